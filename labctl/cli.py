@@ -1,0 +1,238 @@
+"""Command-line interface: ``labctl sim``, ``labctl check``, ``labctl profile schema``.
+
+Exit codes: 0 success; 1 the run failed its own checks (diverged); 2 bad input (profile,
+path, option) — reported as one message, no traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from labctl import __version__
+from labctl.errors import LabctlError, ProfileError
+from labctl.metrics import RobotMetrics, metrics_to_json, profile_metrics
+from labctl.profile import Profile, load_profile, parse_profile
+from labctl.runlog import RunLog
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Real-time lab control for formations of differential-drive robots.")
+profile_app = typer.Typer(no_args_is_help=True, help="Profile utilities.")
+app.add_typer(profile_app, name="profile")
+
+DEFAULT_PROFILE = "paper-exp1-adrc"
+EXIT_DIVERGED = 1
+EXIT_BAD_INPUT = 2
+
+console = Console()
+if not console.is_terminal:
+    console = Console(width=200)
+err_console = Console(stderr=True)
+
+
+def bundled_profiles() -> dict[str, Path]:
+    """Built-in profiles shipped in ``labctl.profiles`` (the repository's ``profiles/``)."""
+    root = resources.files("labctl.profiles")
+    return {Path(p.name).stem: Path(str(p)) for p in root.iterdir() if p.name.endswith((".yaml", ".yml"))}
+
+
+def resolve_profile(ref: str) -> Profile:
+    """A profile from a file path or the name of a built-in profile."""
+    path = Path(ref)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        return load_profile(path)
+    builtin = bundled_profiles()
+    if ref in builtin:
+        return load_profile(builtin[ref])
+    raise ProfileError(
+        f"profile {ref!r}: no such file and no built-in profile of that name; built-in: {', '.join(sorted(builtin))}"
+    )
+
+
+def _fail(exc: LabctlError) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False)
+    return typer.Exit(EXIT_BAD_INPUT)
+
+
+def _with_overrides(profile: Profile, duration: float | None, seed: int | None, controller: str | None) -> Profile:
+    update = {}
+    if duration is not None:
+        update["duration_s"] = duration
+    if seed is not None:
+        update["seed"] = seed
+    if controller is not None:
+        update["controller"] = controller
+    if not update:
+        return profile
+    return parse_profile({**profile.model_dump(mode="json"), **update}, f"{profile.name} (with command-line overrides)")
+
+
+def _fmt(v: float | None, scale: float = 1.0) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float) and math.isnan(v):
+        return "n/a"
+    return f"{v * scale:.2f}"
+
+
+def metrics_table(title: str, rows: list[tuple[str, list[RobotMetrics]]]) -> Table:
+    """One row per (run, robot, signal): RMS and max per window, settling per reference segment."""
+    table = Table(title=title, header_style="bold")
+    first = rows[0][1][0].signals[0]
+    table.add_column("run")
+    table.add_column("robot")
+    table.add_column("error")
+    for key in first.rms:
+        table.add_column(f"RMS {key}", justify="right")
+    for key in first.max_abs:
+        table.add_column(f"max {key}", justify="right")
+    table.add_column(escape("settling [s] per segment"), justify="right")
+    for run, robots in rows:
+        for rm in robots:
+            label = rm.robot if rm.leader is None else f"{rm.robot}→{rm.leader}"
+            for sig in rm.signals:
+                scale, unit = (1000.0, "mm") if sig.unit == "m" else (1000.0, "mrad")
+                settle = ", ".join(_fmt(v) for v in sig.settling_s.values())
+                table.add_row(
+                    run,
+                    label,
+                    escape(f"{sig.signal} [{unit}]"),
+                    *[_fmt(v, scale) for v in sig.rms.values()],
+                    *[_fmt(v, scale) for v in sig.max_abs.values()],
+                    settle,
+                )
+    return table
+
+
+def _bounded(log: RunLog) -> bool:
+    """True when every recorded error is finite and below 10 (m or rad): the run did not diverge."""
+    e = log.error
+    finite = e[np.isfinite(e)]
+    return bool(finite.size) and bool(np.all(np.abs(finite) < 10.0))
+
+
+@app.command()
+def sim(
+    profiles: Annotated[Optional[list[str]], typer.Argument(help="Profile files or built-in names (default: paper-exp1-adrc).")] = None,
+    out: Annotated[Path, typer.Option(help="Folder for summary.json, run logs and figures.")] = Path("out/sim"),
+    figures: Annotated[bool, typer.Option("--figures", help="Write PNG figures like the paper's Figures 4-8.")] = False,
+    duration: Annotated[Optional[float], typer.Option(help="Override duration_s [s].")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Override the noise seed.")] = None,
+    controller: Annotated[Optional[str], typer.Option(help="Override the controller: adrc or pi.")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
+    from labctl.sim.experiment import simulate
+
+    refs = profiles or [DEFAULT_PROFILE]
+    try:
+        loaded = [_with_overrides(resolve_profile(r), duration, seed, controller) for r in refs]
+    except LabctlError as exc:
+        raise _fail(exc) from None
+    out.mkdir(parents=True, exist_ok=True)
+    rows, summary, logs, ok = [], [], [], True
+    for profile in loaded:
+        with Progress(
+            TextColumn(f"[bold]{profile.name}[/]"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+            TimeRemainingColumn(), console=err_console, disable=quiet, transient=True,
+        ) as bar:
+            task = bar.add_task("sim", total=profile.n_ticks())
+            t0 = time.perf_counter()
+            log = simulate(profile, lambda done, total: bar.update(task, completed=done))
+            wall = time.perf_counter() - t0
+        metrics = profile_metrics(log, profile)
+        bounded = _bounded(log)
+        ok &= bounded
+        run_dir = out / profile.name
+        run_dir.mkdir(parents=True, exist_ok=True)
+        log.save_npz(run_dir / "runlog.npz")
+        record = {
+            "profile": profile.name,
+            "controller": profile.controller,
+            "seed": profile.seed,
+            "duration_s": profile.duration_s,
+            "tick_s": profile.tick_s,
+            "ticks": int(log.t.size),
+            "wall_s": wall,
+            "realtime_factor": profile.duration_s / wall if wall > 0 else math.inf,
+            "bounded": bounded,
+            "robots": metrics_to_json(metrics),
+        }
+        (run_dir / "summary.json").write_text(json.dumps(record, indent=2))
+        (run_dir / "profile.resolved.json").write_text(profile.model_dump_json(indent=2))
+        summary.append(record)
+        rows.append((profile.name, metrics))
+        logs.append((profile.name, log))
+        err_console.print(
+            f"{profile.name}: {log.t.size} ticks in {wall:.3f} s ({record['realtime_factor']:.0f}× real time)"
+            + ("" if bounded else " — [red]DIVERGED[/]")
+        )
+    console.print(metrics_table("Tracking errors (simulation)", rows))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if figures:
+        from labctl.figures import write_figures
+
+        fig_dir = out / ("comparison" if len(logs) > 1 else logs[0][0])
+        paths = write_figures(logs, fig_dir)
+        err_console.print(f"figures: {', '.join(str(p) for p in paths)}")
+    err_console.print(f"summary: {out / 'summary.json'}")
+    if not ok:
+        raise typer.Exit(EXIT_DIVERGED)
+
+
+@app.command()
+def check(profile: Annotated[str, typer.Argument(help="Profile file or built-in name.")]) -> None:
+    """Validate a profile; print it resolved (with defaults) and its formation graph."""
+    try:
+        p = resolve_profile(profile)
+    except LabctlError as exc:
+        raise _fail(exc) from None
+    console.print_json(p.model_dump_json())
+    graph = p.graph()
+    console.print(f"[bold]formation[/] (leader {graph.root}, tracks {p.robot(graph.root).trajectory.kind}):")
+
+    def show(name: str, depth: int) -> None:
+        console.print("  " * depth + ("└─ " if depth else "") + name)
+        for child in graph.children[name]:
+            show(child, depth + 1)
+
+    show(graph.root, 1)
+
+
+@profile_app.command("schema")
+def profile_schema() -> None:
+    """Print the JSON Schema of profiles (for editor completion and validation)."""
+    console.print_json(json.dumps(Profile.model_json_schema()))
+
+
+@profile_app.command("list")
+def profile_list() -> None:
+    """List the built-in profiles."""
+    for name, path in sorted(bundled_profiles().items()):
+        console.print(f"{name}  [dim]{path}[/]")
+
+
+@app.command()
+def version() -> None:
+    """Print the labctl version."""
+    console.print(__version__)
+
+
+def main() -> None:
+    """Entry point: run the CLI; user errors exit 2 without a traceback."""
+    try:
+        app()
+    except LabctlError as exc:
+        err_console.print(f"error: {exc}", highlight=False)
+        sys.exit(EXIT_BAD_INPUT)

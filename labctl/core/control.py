@@ -1,0 +1,299 @@
+"""Control laws: leader and follower ADRC (eqs. 14, 16, 24, 27) and the PI baseline (section 4.1).
+
+Every controller is split in two pure steps so the applied command — after wheel
+saturation and the safety supervisor — is what the observer or integrator sees:
+
+    out = ctrl.compute(state, measurement, reference)      # u, errors, estimates, status
+    state = ctrl.update(state, out, u_applied)              # advance to the next tick
+
+Units: errors in metres (leader x/y, follower d) and radians (follower α); commands
+u = (v [m/s], ω [rad/s]). No controller uses a time derivative of any reference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from labctl.core.kinematics import (
+    Matrix2,
+    PairMeasurement,
+    Pose,
+    Vector2,
+    front_point,
+    leader_matrix,
+    matvec2,
+    pair_determinant,
+    pair_input_matrix,
+    solve2,
+    wrap_angle,
+)
+from labctl.core.observer import ChannelState, DiscreteGPIO
+from labctl.errors import ConfigurationError
+
+STATUS_OK = "ok"
+STATUS_OUT_OF_VIEW = "out_of_view"
+STATUS_SINGULAR = "singular"
+
+VIEW_LIMIT_RAD = math.pi / 2.0 + 0.1
+"""|α| beyond which the leader counts as out of view (set (7)); 0.1 rad past π/2 so the
+paper's α* = π/2 does not flicker in and out with measurement noise."""
+
+
+@dataclass(frozen=True)
+class WheelGeometry:
+    """Differential-drive geometry: wheel radius r [m], wheel base b [m], wheel speed limit [rad/s]."""
+
+    wheel_radius: float
+    wheel_base: float
+    wheel_speed_max: float
+
+    def to_wheels(self, v: float, omega: float) -> tuple[float, float]:
+        """(ω_right, ω_left) [rad/s] for body velocities (v [m/s], ω [rad/s])."""
+        half = 0.5 * self.wheel_base * omega
+        return ((v + half) / self.wheel_radius, (v - half) / self.wheel_radius)
+
+    def from_wheels(self, w_right: float, w_left: float) -> tuple[float, float]:
+        """(v [m/s], ω [rad/s]) for wheel speeds [rad/s]."""
+        r = self.wheel_radius
+        return (0.5 * r * (w_right + w_left), r * (w_right - w_left) / self.wheel_base)
+
+
+def saturate_wheels(u: Vector2, geometry: WheelGeometry) -> tuple[Vector2, bool]:
+    """Scale (v, ω) so both wheel speeds stay within the limit, keeping the direction of (v, ω).
+
+    Returns the command and whether it was scaled. A non-finite command becomes a stop.
+    """
+    v, omega = u
+    if not (math.isfinite(v) and math.isfinite(omega)):
+        return (0.0, 0.0), True
+    w_r, w_l = geometry.to_wheels(v, omega)
+    peak = max(abs(w_r), abs(w_l))
+    if peak <= geometry.wheel_speed_max:
+        return (v, omega), False
+    scale = geometry.wheel_speed_max / peak
+    return (v * scale, omega * scale), True
+
+
+class ControlOutput(NamedTuple):
+    """One controller's result for one tick.
+
+    u: raw command (v [m/s], ω [rad/s]) before saturation; e: tracking error (leader: χ − χ* [m];
+    follower: (d − d* [m], α − α* [rad])); z_hat: total-disturbance estimate Φ̂ per channel
+    (for PI: the integral term, which plays the same role); status: ok / out_of_view / singular;
+    input_matrix: the matrix M with ė = M u + Φ used by ``update``; reference: the set-point
+    of this tick (leader χ* [m]; follower (d* [m], α* [rad])).
+    """
+
+    u: Vector2
+    e: Vector2
+    z_hat: Vector2
+    status: str
+    input_matrix: Matrix2
+    reference: Vector2 = (0.0, 0.0)
+
+
+def _check_pair(name: str, values: Vector2) -> Vector2:
+    a, b = float(values[0]), float(values[1])
+    if not (math.isfinite(a) and math.isfinite(b) and a > 0.0 and b > 0.0):
+        raise ConfigurationError(f"{name} must be two positive numbers, got {values!r}")
+    return (a, b)
+
+
+def leader_error(pose: Pose, reference: Vector2, l: float) -> Vector2:
+    """e_χn = χ_n − χ* [m; world frame] (eq. 17)."""
+    chi = front_point(pose, l)
+    return (chi[0] - reference[0], chi[1] - reference[1])
+
+
+def follower_error(eta: PairMeasurement, eta_ref: PairMeasurement) -> Vector2:
+    """e_ij = η_ij − η*_ij with the angle error wrapped to [-π, π) (eq. 8)."""
+    return (eta.d - eta_ref.d, wrap_angle(eta.alpha - eta_ref.alpha))
+
+
+def _negate(m: Matrix2) -> Matrix2:
+    return ((-m[0][0], -m[0][1]), (-m[1][0], -m[1][1]))
+
+
+class _GpioLaw:
+    """Shared ADRC machinery: two GPIO channels and the proportional gain K = W̄² (eqs. 16, 27)."""
+
+    def __init__(self, h: float, zeta: Vector2, omega: Vector2, wbar: Vector2, extended_states: int) -> None:
+        zeta = _check_pair("zeta", zeta)
+        omega = _check_pair("omega", omega)
+        wbar = _check_pair("wbar", wbar)
+        self.h = h
+        self.channels = tuple(
+            DiscreteGPIO.design(z, w, h, extended_states) for z, w in zip(zeta, omega)
+        )
+        self.k = (wbar[0] ** 2, wbar[1] ** 2)
+
+    def initial_state(self, e: Vector2) -> tuple[ChannelState, ChannelState]:
+        return (self.channels[0].initial(e[0]), self.channels[1].initial(e[1]))
+
+    def update(
+        self, state: tuple[ChannelState, ChannelState], out: ControlOutput, u_applied: Vector2
+    ) -> tuple[ChannelState, ChannelState]:
+        """Advance both channels with the applied command u [v m/s, ω rad/s]."""
+        b = matvec2(out.input_matrix, u_applied)
+        return (
+            self.channels[0].step(state[0], b[0], out.e[0]),
+            self.channels[1].step(state[1], b[1], out.e[1]),
+        )
+
+
+class LeaderADRC(_GpioLaw):
+    """Leader ADRC: u_n = −A_n⁻¹ (K_n e + Φ̂_n) (eq. 24), K_n = W̄_n² (eq. 27), GPIO of eq. (21).
+
+    State: per channel (x, y) the observer state (ê, ẑ₁, …).
+    """
+
+    def __init__(
+        self,
+        l: float,
+        h: float,
+        zeta: Vector2 = (7.0, 7.0),
+        omega: Vector2 = (40.0, 40.0),
+        wbar: Vector2 = (1.2, 1.2),
+        extended_states: int = 1,
+    ) -> None:
+        super().__init__(h, zeta, omega, wbar, extended_states)
+        self.l = l
+
+    def compute(self, state: tuple[ChannelState, ChannelState], pose: Pose, reference: Vector2) -> ControlOutput:
+        """Command for the leader at pose [m, rad] tracking the reference point χ* [m]."""
+        e = leader_error(pose, reference, self.l)
+        a_n = leader_matrix(pose.theta, self.l)
+        z_hat = (state[0][1], state[1][1])
+        rhs = (-(self.k[0] * e[0] + z_hat[0]), -(self.k[1] * e[1] + z_hat[1]))
+        return ControlOutput(solve2(a_n, rhs), e, z_hat, STATUS_OK, a_n, reference)
+
+
+class FollowerADRC(_GpioLaw):
+    """Follower ADRC: u_i = B_ij⁻¹ (K_i e_ij + Φ̂_ij) (eq. 14), K_i = W̄_i² (eq. 16), GPIO of eq. (11).
+
+    Uses only η_ij = (d, α). When |det B_ij| < ``singular_margin`` (Proposition 1) the
+    command is a stop and the status says ``singular`` instead of dividing by ~0.
+
+    Reference steps (like α* = π/2 → π/4): e = η − η* jumps by −Δη* at a known instant, so
+    the observer's ê is shifted by the same amount instead of reading the step as a
+    disturbance (which would kick Φ̂ by ~λ₁·Δη* and drive the robot backwards).
+    State: (channel d, channel α, η* of the previous tick).
+    """
+
+    def initial_state(self, e: Vector2, reference: Vector2 | None = None):  # type: ignore[override]
+        return super().initial_state(e) + (reference,)
+
+    def update(self, state, out: ControlOutput, u_applied: Vector2):  # type: ignore[override]
+        ch_d, ch_a, previous = state
+        if previous is not None and previous != out.reference:
+            shift_d = out.reference[0] - previous[0]
+            shift_a = wrap_angle(out.reference[1] - previous[1])
+            ch_d = (ch_d[0] - shift_d,) + ch_d[1:]
+            ch_a = (ch_a[0] - shift_a,) + ch_a[1:]
+        return super().update((ch_d, ch_a), out, u_applied) + (out.reference,)
+
+    def __init__(
+        self,
+        l: float,
+        h: float,
+        zeta: Vector2 = (4.0, 4.0),
+        omega: Vector2 = (30.0, 30.0),
+        wbar: Vector2 = (1.2, 1.2),
+        extended_states: int = 1,
+        singular_margin: float = 0.05,
+    ) -> None:
+        super().__init__(h, zeta, omega, wbar, extended_states)
+        self.l = l
+        self.singular_margin = singular_margin
+
+    def compute(
+        self, state: tuple[ChannelState, ChannelState], eta: PairMeasurement, eta_ref: PairMeasurement
+    ) -> ControlOutput:
+        """Command for the follower measuring η = (d [m], α [rad]) with reference η*."""
+        e = follower_error(eta, eta_ref)
+        b_ij = pair_input_matrix(eta, self.l)
+        minus_b = _negate(b_ij)
+        z_hat = (state[0][1], state[1][1])
+        return _follower_command(b_ij, minus_b, e, z_hat, self.k, eta, eta_ref, self.l, self.singular_margin)
+
+
+def _follower_command(
+    b_ij: Matrix2,
+    minus_b: Matrix2,
+    e: Vector2,
+    correction: Vector2,
+    k: Vector2,
+    eta: PairMeasurement,
+    eta_ref: PairMeasurement,
+    l: float,
+    singular_margin: float,
+) -> ControlOutput:
+    reference = (eta_ref.d, eta_ref.alpha)
+    if abs(pair_determinant(eta, l)) < singular_margin:
+        return ControlOutput((0.0, 0.0), e, correction, STATUS_SINGULAR, minus_b, reference)
+    status = STATUS_OK if abs(eta.alpha) <= VIEW_LIMIT_RAD else STATUS_OUT_OF_VIEW
+    rhs = (k[0] * e[0] + correction[0], k[1] * e[1] + correction[1])
+    return ControlOutput(solve2(b_ij, rhs), e, correction, status, minus_b, reference)
+
+
+def pi_gains(wbar: Vector2) -> tuple[Vector2, Vector2]:
+    """PI gains of section 4.1: W_PI = W̄²/2, K_P = 2 W_PI, K_I = W_PI². Returns (K_P, K_I)."""
+    wbar = _check_pair("wbar", wbar)
+    w_pi = (wbar[0] ** 2 / 2.0, wbar[1] ** 2 / 2.0)
+    return (2.0 * w_pi[0], 2.0 * w_pi[1]), (w_pi[0] ** 2, w_pi[1] ** 2)
+
+
+class _PiLaw:
+    """Shared PI machinery. State: the error integrals ∫e dt per channel.
+
+    The integral is frozen on ticks where the applied command differs from the raw one
+    (saturation or a supervisor stop): conditional-integration anti-windup.
+    """
+
+    def __init__(self, h: float, wbar: Vector2) -> None:
+        self.h = h
+        self.kp, self.ki = pi_gains(wbar)
+
+    def initial_state(self, e: Vector2, reference: Vector2 | None = None) -> Vector2:
+        return (0.0, 0.0)
+
+    def update(self, state: Vector2, out: ControlOutput, u_applied: Vector2) -> Vector2:
+        if u_applied != out.u:
+            return state
+        return (state[0] + self.h * out.e[0], state[1] + self.h * out.e[1])
+
+    def _integral_term(self, state: Vector2) -> Vector2:
+        return (self.ki[0] * state[0], self.ki[1] * state[1])
+
+
+class LeaderPI(_PiLaw):
+    """Leader PI: u_n = −A_n⁻¹ (K_P e + K_I ∫e) (section 4.1)."""
+
+    def __init__(self, l: float, h: float, wbar: Vector2 = (1.2, 1.2)) -> None:
+        super().__init__(h, wbar)
+        self.l = l
+
+    def compute(self, state: Vector2, pose: Pose, reference: Vector2) -> ControlOutput:
+        e = leader_error(pose, reference, self.l)
+        a_n = leader_matrix(pose.theta, self.l)
+        integral = self._integral_term(state)
+        rhs = (-(self.kp[0] * e[0] + integral[0]), -(self.kp[1] * e[1] + integral[1]))
+        return ControlOutput(solve2(a_n, rhs), e, integral, STATUS_OK, a_n, reference)
+
+
+class FollowerPI(_PiLaw):
+    """Follower PI: u_i = B_ij⁻¹ (K_P e + K_I ∫e) (section 4.1); singular guard as in FollowerADRC."""
+
+    def __init__(self, l: float, h: float, wbar: Vector2 = (1.2, 1.2), singular_margin: float = 0.05) -> None:
+        super().__init__(h, wbar)
+        self.l = l
+        self.singular_margin = singular_margin
+
+    def compute(self, state: Vector2, eta: PairMeasurement, eta_ref: PairMeasurement) -> ControlOutput:
+        e = follower_error(eta, eta_ref)
+        b_ij = pair_input_matrix(eta, self.l)
+        return _follower_command(
+            b_ij, _negate(b_ij), e, self._integral_term(state), self.kp, eta, eta_ref, self.l, self.singular_margin
+        )

@@ -1,0 +1,161 @@
+"""Formation graph (who follows whom) and the formation controller of one tick.
+
+The graph is a rooted tree: exactly one leader tracks a trajectory; every other robot
+names the robot it follows. Chains and trees of any depth and size are allowed.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, NamedTuple, Union
+
+from labctl.core.control import (
+    ControlOutput,
+    FollowerADRC,
+    FollowerPI,
+    LeaderADRC,
+    LeaderPI,
+    WheelGeometry,
+    follower_error,
+    leader_error,
+    saturate_wheels,
+)
+from labctl.core.kinematics import PairMeasurement, Pose, Vector2, front_point, pair_measurement
+from labctl.core.references import FormationSchedule, Trajectory
+from labctl.errors import ConfigurationError
+
+
+class FormationGraph:
+    """Validated leader/follower tree. ``leader_of[name]`` is None for the single root leader."""
+
+    def __init__(self, leader_of: Mapping[str, str | None]) -> None:
+        roots = [name for name, leader in leader_of.items() if leader is None]
+        if len(roots) != 1:
+            raise ConfigurationError(
+                f"a formation needs exactly one leader (a robot that follows nobody), got {len(roots)}: {roots}"
+            )
+        for name, leader in leader_of.items():
+            if leader is not None and leader not in leader_of:
+                raise ConfigurationError(f"robot {name!r} follows {leader!r}, which is not a robot of the formation")
+            if leader == name:
+                raise ConfigurationError(f"robot {name!r} follows itself")
+        self.leader_of = dict(leader_of)
+        self.root = roots[0]
+        self.order = self._topological_order()
+
+    def _topological_order(self) -> list[str]:
+        children: dict[str, list[str]] = {name: [] for name in self.leader_of}
+        for name, leader in self.leader_of.items():
+            if leader is not None:
+                children[leader].append(name)
+        order, frontier = [], [self.root]
+        while frontier:
+            node = frontier.pop(0)
+            order.append(node)
+            frontier.extend(children[node])
+        if len(order) != len(self.leader_of):
+            cyclic = sorted(set(self.leader_of) - set(order))
+            raise ConfigurationError(f"formation has a cycle: robots {cyclic} never reach the leader {self.root!r}")
+        self.children = children
+        return order
+
+    def descendants(self, name: str) -> list[str]:
+        """Every robot that follows ``name`` directly or through others."""
+        out, frontier = [], list(self.children[name])
+        while frontier:
+            node = frontier.pop(0)
+            out.append(node)
+            frontier.extend(self.children[node])
+        return out
+
+    def followers(self) -> list[str]:
+        return [n for n in self.order if n != self.root]
+
+
+LeaderLaw = Union[LeaderADRC, LeaderPI]
+FollowerLaw = Union[FollowerADRC, FollowerPI]
+
+
+class RobotResult(NamedTuple):
+    """One robot's tick: raw controller output and the saturated command (v [m/s], ω [rad/s])."""
+
+    output: ControlOutput
+    command: Vector2
+    saturated: bool
+    measurement: Vector2
+
+
+class FormationController:
+    """All robots' controllers for one tick, pure: ``compute`` then ``update`` with the applied commands.
+
+    State is a dict robot name → controller state (immutable tuples); a robot's state
+    is created on its first measurement.
+    """
+
+    def __init__(
+        self,
+        graph: FormationGraph,
+        trajectory: Trajectory,
+        schedules: Mapping[str, FormationSchedule],
+        leader_law: LeaderLaw,
+        follower_laws: Mapping[str, FollowerLaw],
+        geometry: Mapping[str, WheelGeometry],
+        l: float,
+    ) -> None:
+        missing = [n for n in graph.followers() if n not in follower_laws or n not in schedules]
+        if missing:
+            raise ConfigurationError(f"followers without a law or formation schedule: {missing}")
+        self.graph = graph
+        self.trajectory = trajectory
+        self.schedules = dict(schedules)
+        self.leader_law = leader_law
+        self.follower_laws = dict(follower_laws)
+        self.geometry = dict(geometry)
+        self.l = l
+
+    def measure(self, name: str, poses: Mapping[str, Pose]) -> PairMeasurement:
+        """η of follower ``name`` to its leader from their poses (eq. 3)."""
+        return pair_measurement(poses[name], poses[self.graph.leader_of[name]], self.l)
+
+    def compute(
+        self, state: Mapping[str, object], t: float, poses: Mapping[str, Pose]
+    ) -> tuple[dict[str, object], dict[str, RobotResult]]:
+        """Commands at control time t [s] for robots whose pose (and leader's pose) is given.
+
+        Returns the state (with newly initialised robots) and each robot's result.
+        """
+        state = dict(state)
+        results: dict[str, RobotResult] = {}
+        root = self.graph.root
+        if root in poses:
+            ref = self.trajectory.point(t)
+            law = self.leader_law
+            if root not in state:
+                state[root] = law.initial_state(leader_error(poses[root], ref, self.l))
+            out = law.compute(state[root], poses[root], ref)
+            results[root] = self._finish(root, out, front_point(poses[root], self.l))
+        for name in self.graph.order[1:]:
+            leader = self.graph.leader_of[name]
+            if name not in poses or leader not in poses:
+                continue
+            eta = self.measure(name, poses)
+            eta_ref = self.schedules[name].reference(t)
+            law = self.follower_laws[name]
+            if name not in state:
+                state[name] = law.initial_state(follower_error(eta, eta_ref), (eta_ref.d, eta_ref.alpha))
+            out = law.compute(state[name], eta, eta_ref)
+            results[name] = self._finish(name, out, (eta.d, eta.alpha))
+        return state, results
+
+    def _finish(self, name: str, out: ControlOutput, measurement: Vector2) -> RobotResult:
+        command, saturated = saturate_wheels(out.u, self.geometry[name])
+        return RobotResult(out, command, saturated, measurement)
+
+    def update(
+        self, state: Mapping[str, object], results: Mapping[str, RobotResult], applied: Mapping[str, Vector2]
+    ) -> dict[str, object]:
+        """Advance every computed robot's observer/integrator with the command actually applied."""
+        new_state = dict(state)
+        for name, res in results.items():
+            law = self.leader_law if name == self.graph.root else self.follower_laws[name]
+            new_state[name] = law.update(state[name], res.output, applied.get(name, (0.0, 0.0)))
+        return new_state

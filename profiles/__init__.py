@@ -1,0 +1,1 @@
+"""Built-in profiles (YAML), installed as ``labctl.profiles``."""
