@@ -162,7 +162,7 @@ class SlopeSpec(_Model):
 class PlantSpec(_Model):
     """Simulated plant (eq. 1 with slip, slopes, noise, motor lag, command delay)."""
 
-    substeps: int = Field(default=4, ge=1, le=100)
+    substeps: int = Field(default=2, ge=1, le=100)
     motor_time_constant_s: NonNegativeFloat = 0.02
     command_delay_ticks: int = Field(default=0, ge=0, le=200)
     position_noise_m: NonNegativeFloat = 0.0005

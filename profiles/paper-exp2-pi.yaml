@@ -34,7 +34,7 @@ robots:
       - {from_s: 15.0, d: 0.25, alpha: 0.7853981633974483}
     initial_pose: [1.03, 0.16, -1.45]
 plant:
-  substeps: 4
+  substeps: 2
   motor_time_constant_s: 0.02
   command_delay_ticks: 1
   position_noise_m: 0.0005

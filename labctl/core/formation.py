@@ -6,6 +6,7 @@ names the robot it follows. Chains and trees of any depth and size are allowed.
 
 from __future__ import annotations
 
+import math
 from typing import Mapping, NamedTuple, Union
 
 from labctl.core.control import (
@@ -19,7 +20,7 @@ from labctl.core.control import (
     leader_error,
     saturate_wheels,
 )
-from labctl.core.kinematics import PairMeasurement, Pose, Vector2, front_point, pair_measurement
+from labctl.core.kinematics import PairMeasurement, Pose, Vector2, front_point, pair_measurement, wrap_angle
 from labctl.core.references import FormationSchedule, Trajectory
 from labctl.errors import ConfigurationError
 
@@ -117,38 +118,52 @@ class FormationController:
         return pair_measurement(poses[name], poses[self.graph.leader_of[name]], self.l)
 
     def compute(
-        self, state: Mapping[str, object], t: float, poses: Mapping[str, Pose]
+        self,
+        state: Mapping[str, object],
+        t: float,
+        poses: Mapping[str, Pose],
+        pair_measurements: Mapping[str, PairMeasurement] | None = None,
     ) -> tuple[dict[str, object], dict[str, RobotResult]]:
-        """Commands at control time t [s] for robots whose pose (and leader's pose) is given.
+        """Commands at control time t [s] for every robot that has what its law needs.
 
-        Returns the state (with newly initialised robots) and each robot's result.
+        The leader needs its pose [m, rad]. A follower needs η = (d, α) to its leader: taken
+        from ``pair_measurements`` when given (an onboard sensor), else from both poses
+        (eq. 3). Returns the state (with newly initialised robots) and each robot's result.
         """
         state = dict(state)
         results: dict[str, RobotResult] = {}
+        l = self.l
+        chis = {name: front_point(pose, l) for name, pose in poses.items()}
         root = self.graph.root
         if root in poses:
             ref = self.trajectory.point(t)
             law = self.leader_law
             if root not in state:
-                state[root] = law.initial_state(leader_error(poses[root], ref, self.l))
+                state[root] = law.initial_state(leader_error(poses[root], ref, l))
             out = law.compute(state[root], poses[root], ref)
-            results[root] = self._finish(root, out, front_point(poses[root], self.l))
+            results[root] = self._finish(root, out, chis[root])
+        leader_of = self.graph.leader_of
+        given = pair_measurements or {}
         for name in self.graph.order[1:]:
-            leader = self.graph.leader_of[name]
-            if name not in poses or leader not in poses:
-                continue
-            eta = self.measure(name, poses)
+            eta = given.get(name)
+            if eta is None:
+                leader = leader_of[name]
+                if name not in chis or leader not in chis:
+                    continue
+                ci, cj = chis[name], chis[leader]
+                dx, dy = cj[0] - ci[0], cj[1] - ci[1]
+                eta = PairMeasurement(math.hypot(dx, dy), wrap_angle(poses[name].theta - math.atan2(dy, dx)))
             eta_ref = self.schedules[name].reference(t)
             law = self.follower_laws[name]
             if name not in state:
                 state[name] = law.initial_state(follower_error(eta, eta_ref), (eta_ref.d, eta_ref.alpha))
             out = law.compute(state[name], eta, eta_ref)
-            results[name] = self._finish(name, out, (eta.d, eta.alpha))
+            results[name] = self._finish(name, out, eta)
         return state, results
 
     def _finish(self, name: str, out: ControlOutput, measurement: Vector2) -> RobotResult:
         command, saturated = saturate_wheels(out.u, self.geometry[name])
-        return RobotResult(out, command, saturated, measurement)
+        return RobotResult(out, command, saturated, (measurement[0], measurement[1]))
 
     def update(
         self, state: Mapping[str, object], results: Mapping[str, RobotResult], applied: Mapping[str, Vector2]

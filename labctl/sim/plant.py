@@ -12,7 +12,8 @@ Per robot, per integration substep dt = h / substeps:
      fraction of v sideways, to the left for positive values), each modulated by a slow
      sinusoid so the disturbance is smooth, bounded and time-varying (Assumption 1);
    - slopes: inside a rectangle of the arena, with smooth edges, a drift of
-     ``drift_gain · sin(angle)`` [m/s] pointing downhill.
+     ``drift_gain · sin(angle)`` [m/s] pointing downhill (evaluated at the start of each
+     tick: it varies over the edge width, centimetres, far slower than a tick).
 
 Measurements are the true poses plus Gaussian noise (VICON-like, 0.5 mm), drawn from a
 seeded generator so runs repeat exactly. The plant is pure computation: no clock, no I/O.
@@ -60,6 +61,11 @@ class SlopeRegion:
 
     def weight(self, x: float, y: float) -> float:
         """0 outside, 1 inside, smoothstep across the edges."""
+        half = 0.5 * self.edge_m
+        if x <= self.x_min - half or x >= self.x_max + half or y <= self.y_min - half or y >= self.y_max + half:
+            return 0.0
+        if self.x_min + half <= x <= self.x_max - half and self.y_min + half <= y <= self.y_max - half:
+            return 1.0
         return _band(x, self.x_min, self.x_max, self.edge_m) * _band(y, self.y_min, self.y_max, self.edge_m)
 
     def drift(self, x: float, y: float) -> Vector2:
@@ -89,7 +95,7 @@ class PlantConfig:
     """Simulator settings. h: control tick [s]; substeps per tick (integration step h/substeps)."""
 
     h: float = 0.005
-    substeps: int = 4
+    substeps: int = 2
     motor_time_constant_s: float = 0.02
     command_delay_ticks: int = 0
     position_noise_m: float = 0.0005
@@ -127,7 +133,7 @@ class Plant:
         self.names = list(robots)
         self.t = 0.0
         self._rng = np.random.default_rng(config.seed)
-        self._noise: list[tuple[float, float, float]] = []
+        self._noise: list[list[float]] = []
         self._lag = (
             1.0 - math.exp(-config.h / config.substeps / config.motor_time_constant_s)
             if config.motor_time_constant_s > 0.0
@@ -160,6 +166,11 @@ class Plant:
             r_over_b = geom.wheel_radius / geom.wheel_base
             x, y, theta = robot.x, robot.y, robot.theta
             w_right, w_left = robot.w_right, robot.w_left
+            sx = sy = 0.0
+            for slope in slopes:
+                dx, dy = slope.drift(x, y)
+                sx += dx
+                sy += dy
             px = py = 0.0
             t = self.t
             for _ in range(n_sub):
@@ -167,21 +178,17 @@ class Plant:
                 w_left += (target_l - w_left) * lag
                 v = half_r * (w_right + w_left)
                 w = r_over_b * (w_right - w_left)
-                c, s = cos(theta), sin(theta)
-                px = py = 0.0
+                theta_mid = theta + 0.5 * w * dt
+                c, s = cos(theta_mid), sin(theta_mid)
+                px, py = sx, sy
                 if has_slip:
                     m = v * (1.0 + slip.variation * sin(_TWO_PI * t / slip.period_s + robot.phase))
                     along = -slip.longitudinal * m
                     side = slip.lateral * m
-                    px = c * along - s * side
-                    py = s * along + c * side
-                for slope in slopes:
-                    dx, dy = slope.drift(x, y)
-                    px += dx
-                    py += dy
-                theta_mid = theta + 0.5 * w * dt
-                x += (v * cos(theta_mid) + px) * dt
-                y += (v * sin(theta_mid) + py) * dt
+                    px += c * along - s * side
+                    py += s * along + c * side
+                x += (v * c + px) * dt
+                y += (v * s + py) * dt
                 theta += w * dt
                 t += dt
             robot.x, robot.y, robot.theta = x, y, theta
@@ -215,4 +222,4 @@ class Plant:
             cfg.position_noise_m,
             cfg.heading_noise_rad,
         )
-        self._noise = [tuple(row) for row in block[::-1].tolist()]
+        self._noise = block[::-1].tolist()
