@@ -180,6 +180,67 @@ class MetricsSpec(_Model):
     angle_band_rad: PositiveFloat = 0.05
 
 
+class GeofenceSpec(_Model):
+    """The arena rectangle [m]; a robot outside it is stopped (latched)."""
+
+    x: Point = (-2.5, 2.5)
+    y: Point = (-2.0, 2.0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "GeofenceSpec":
+        if self.x[0] >= self.x[1] or self.y[0] >= self.y[1]:
+            raise ValueError(f"geofence needs x=[min, max], y=[min, max] with min < max, got x={self.x}, y={self.y}")
+        return self
+
+
+class SafetySpec(_Model):
+    """Safety supervisor limits (labctl.runtime.safety). SI units.
+
+    stale_pose_s: a body without a fresh frame for this long stops its robot and its followers;
+    max_body_speed_mps / max_body_turn_rate_rad_s: faster apparent motion is a rejected jump;
+    wheel_accel_max [rad/s²]; min_distance_m between robot centres; resume: 'auto' (after
+    resume_hold_s all clear) or 'manual' (every stop latches until cleared).
+    """
+
+    stale_pose_s: PositiveFloat = 0.05
+    max_body_speed_mps: PositiveFloat = 3.0
+    max_body_turn_rate_rad_s: PositiveFloat = 30.0
+    wheel_accel_max: PositiveFloat = 400.0
+    geofence: Optional[GeofenceSpec] = GeofenceSpec()
+    min_distance_m: NonNegativeFloat = 0.1
+    stop_on_out_of_view: bool = True
+    resume: Literal["auto", "manual"] = "auto"
+    resume_hold_s: NonNegativeFloat = 0.2
+
+
+class DriverSection(BaseModel):
+    """One driver's section: ``driver`` names it (entry point); the other fields are its options,
+    validated by the driver's own model when the run is assembled."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    driver: str = Field(min_length=1)
+
+
+class LinkSection(DriverSection):
+    """A robot link: ``robot`` names the robot it drives."""
+
+    robot: str
+
+
+class DriversSpec(_Model):
+    """Which pose source and robot links a run uses (default: the simulated lab).
+
+    ``bodies`` maps robot names to motion-capture body names where they differ;
+    ``preflight_timeout_s`` bounds the wait for every body and link before anything moves.
+    """
+
+    pose_source: DriverSection = DriverSection(driver="sim")
+    default_link: DriverSection = DriverSection(driver="sim")
+    links: list[LinkSection] = []
+    bodies: dict[str, str] = {}
+    preflight_timeout_s: PositiveFloat = 5.0
+
+
 class Profile(_Model):
     """A whole experiment. ``controller`` picks the ADRC (paper) or the PI baseline for every robot."""
 
@@ -196,6 +257,8 @@ class Profile(_Model):
     singular_margin: PositiveFloat = 0.05
     robots: list[RobotSpec] = Field(min_length=1)
     plant: PlantSpec = PlantSpec()
+    safety: SafetySpec = SafetySpec()
+    drivers: DriversSpec = DriversSpec()
     metrics: MetricsSpec = MetricsSpec()
 
     @field_validator("tick_s")
@@ -215,6 +278,8 @@ class Profile(_Model):
             FormationGraph({r.name: r.follows for r in self.robots})
         except ConfigurationError as exc:
             raise ValueError(f"robots: {exc}") from None
+        self._check_drivers(names)
+        self._check_limits()
         l = self.geometry.front_point_l
         for i, robot in enumerate(self.robots):
             for j, seg in enumerate(robot.formation or []):
@@ -230,6 +295,62 @@ class Profile(_Model):
                         f"(|l/d + cos alpha| < {self.singular_margin}); expected a formation away from cos alpha = -l/d"
                     )
         return self
+
+    def _check_drivers(self, names: list[str]) -> None:
+        seen: set[str] = set()
+        for i, link in enumerate(self.drivers.links):
+            if link.robot not in names:
+                raise ValueError(f"drivers.links[{i}].robot = {link.robot!r}: no such robot; expected one of {names}")
+            if link.robot in seen:
+                raise ValueError(f"drivers.links[{i}].robot = {link.robot!r}: robot has two links; expected one per robot")
+            seen.add(link.robot)
+        for robot, body in self.drivers.bodies.items():
+            if robot not in names:
+                raise ValueError(f"drivers.bodies.{robot} = {body!r}: no such robot; expected one of {names}")
+        bodies = list(self.drivers.bodies.values())
+        dupes = sorted({b for b in bodies if bodies.count(b) > 1})
+        if dupes:
+            raise ValueError(f"drivers.bodies: motion-capture bodies {dupes} are mapped to two robots")
+
+    def _check_limits(self) -> None:
+        s, g = self.safety, self.geometry
+        if s.stale_pose_s < self.tick_s:
+            raise ValueError(
+                f"safety.stale_pose_s = {s.stale_pose_s} s is shorter than tick_s = {self.tick_s} s; "
+                "every pose would be stale by the next tick"
+            )
+        top_speed = g.wheel_speed_max * g.wheel_radius
+        if s.max_body_speed_mps < top_speed:
+            raise ValueError(
+                f"safety.max_body_speed_mps = {s.max_body_speed_mps} m/s is below the robots' top speed "
+                f"{top_speed:.3f} m/s (wheel_speed_max x wheel_radius); real motion would be rejected as jumps"
+            )
+        for robot in self.robots:
+            for j, seg in enumerate(robot.formation or []):
+                if seg.d <= s.min_distance_m:
+                    raise ValueError(
+                        f"robots ({robot.name}).formation[{j}].d = {seg.d} m is not above safety.min_distance_m = "
+                        f"{s.min_distance_m} m; the formation itself would trigger the minimum-distance stop"
+                    )
+        if s.geofence is not None:
+            traj = next(r for r in self.robots if r.follows is None).trajectory.build()  # type: ignore[union-attr]
+            (x0, x1), (y0, y1) = s.geofence.x, s.geofence.y
+            n = max(int(self.duration_s / 0.1), 1)
+            for i in range(n + 1):
+                px, py = traj.point(i * self.duration_s / n)
+                if not (x0 <= px <= x1 and y0 <= py <= y1):
+                    raise ValueError(
+                        f"the leader's trajectory leaves safety.geofence (x={s.geofence.x}, y={s.geofence.y}) at "
+                        f"t = {i * self.duration_s / n:.1f} s, point ({px:.2f}, {py:.2f}) m"
+                    )
+
+    def body_of(self, robot: str) -> str:
+        """The motion-capture body name of a robot."""
+        return self.drivers.bodies.get(robot, robot)
+
+    def link_section(self, robot: str) -> DriverSection:
+        """The link driver section of a robot (its own or the default)."""
+        return next((l for l in self.drivers.links if l.robot == robot), self.drivers.default_link)
 
     def robot(self, name: str) -> RobotSpec:
         return next(r for r in self.robots if r.name == name)

@@ -95,6 +95,34 @@ class RunLogBuilder:
         self.saturated: list[bool] = []
         self.pairs: dict[str, list[float]] = {k: [] for k in self.PAIRS}
 
+    def record(self, out, measured, truth=None, disturbances=None) -> None:
+        """Append one tick (a ControlTick TickOutput) with the measured and, if known, true poses."""
+        self.t.append(out.time_s)
+        nan = self.NAN_PAIR
+        pairs = self.pairs
+        nan3 = (nan[0], nan[0], nan[0])
+        for name in self.names:
+            self.pose_measured.extend(measured.get(name, nan3))
+            self.pose_true.extend(truth[name] if truth is not None else nan3)
+            res = out.results.get(name)
+            if res is None:
+                for key in self.PAIRS:
+                    pairs[key].extend(nan)
+                pairs["command"][-2:] = out.applied.get(name, nan)
+                self.status.append(STATUS_CODES["no_data"])
+                self.saturated.append(False)
+                continue
+            o = res.output
+            pairs["command"].extend(out.applied.get(name, nan))
+            pairs["u_raw"].extend(o.u)
+            pairs["measurement"].extend(res.measurement)
+            pairs["reference"].extend(o.reference)
+            pairs["error"].extend(o.e)
+            pairs["z_hat"].extend(o.z_hat)
+            pairs["disturbance"].extend(disturbances[name] if disturbances is not None else nan)
+            self.status.append(STATUS_CODES[o.status])
+            self.saturated.append(res.saturated)
+
     def __len__(self) -> int:
         return len(self.t)
 

@@ -1,0 +1,37 @@
+"""Assemble a run's drivers from a profile through the registry (before anything moves)."""
+
+from __future__ import annotations
+
+from labctl.profile import Profile
+from labctl.runtime.ports import PoseSource, RobotLink
+from labctl.runtime.registry import POSE_SOURCES, ROBOT_LINKS, DriverContext, validate_options
+
+
+def build_drivers(profile: Profile, clock) -> tuple[PoseSource, dict[str, RobotLink], DriverContext]:
+    """The pose source and one link per robot; ProfileError naming the section on bad options."""
+    context = DriverContext(profile, clock)
+    raw = profile.drivers.pose_source.model_dump()
+    plugin, options = validate_options(POSE_SOURCES, "drivers.pose_source", raw)
+    source = plugin.create(options, context, None)
+    links: dict[str, RobotLink] = {}
+    for name in profile.graph().order:
+        section = profile.link_section(name)
+        where = next(
+            (f"drivers.links[{i}]" for i, l in enumerate(profile.drivers.links) if l.robot == name),
+            "drivers.default_link",
+        )
+        data = section.model_dump()
+        data.pop("robot", None)
+        plugin, options = validate_options(ROBOT_LINKS, where, data)
+        links[name] = plugin.create(options, context, name)
+    return source, links, context
+
+
+def check_drivers(profile: Profile) -> None:
+    """Validate every driver section without creating anything."""
+    validate_options(POSE_SOURCES, "drivers.pose_source", profile.drivers.pose_source.model_dump())
+    for i, link in enumerate(profile.drivers.links):
+        data = link.model_dump()
+        data.pop("robot", None)
+        validate_options(ROBOT_LINKS, f"drivers.links[{i}]", data)
+    validate_options(ROBOT_LINKS, "drivers.default_link", profile.drivers.default_link.model_dump())

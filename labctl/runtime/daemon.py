@@ -1,0 +1,370 @@
+"""The daemon: drivers + ControlTick on the tick engine, with a lifecycle that always stops robots.
+
+Lifecycle of :meth:`Daemon.run`:
+
+1. open the pose source and every link (a driver that cannot work → exit 3, nothing moved);
+2. pre-flight: wait (bounded) until every robot's body is tracked and every link is up, and
+   say what is missing (→ exit 3);
+3. tick at ``t0 + k·h`` until the duration ends (exit 0), SIGINT (130), SIGTERM (143), or an
+   exception in the tick or any task (exit 4);
+4. whatever happened: a stop command to every robot, links closed, the run log flushed.
+
+Nothing in a tick waits on I/O: the tick reads the newest frame, computes, and queues one
+command per robot on its link; printing, keyboard and signals run in other tasks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+from labctl.errors import ProfileError
+from labctl.profile import Profile
+from labctl.runlog import RunLog, RunLogBuilder
+from labctl.runtime.clock import Clock
+from labctl.runtime.control_tick import ControlTick, TickOutput
+from labctl.runtime.ports import PoseFrame, PoseSource, RobotCommand, RobotLink
+from labctl.runtime.safety import SafetyEvent
+from labctl.runtime.tick_engine import TickEngine, TickStatsSnapshot
+
+EXIT_OK = 0
+EXIT_PREFLIGHT = 3
+EXIT_FAULT = 4
+EXIT_SIGINT = 130
+EXIT_SIGTERM = 143
+
+CLOSE_TIMEOUT_S = 2.0
+
+
+@dataclass
+class RunOutcome:
+    """How a run ended: exit code, reason, tick statistics, safety events, the run log."""
+
+    exit_code: int
+    reason: str
+    stats: TickStatsSnapshot | None
+    events: list[SafetyEvent]
+    log: RunLog | None
+    rejections: dict[str, int] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class StatusLine:
+    """What the live status line shows (see :func:`format_status`)."""
+
+    control_time_s: float
+    ticks: int
+    stats: TickStatsSnapshot
+    errors: Mapping[str, tuple[float, float]]
+    stopped: Mapping[str, frozenset[str]]
+    estop: str | None
+    tick_rate_hz: float
+
+
+def format_status(s: StatusLine) -> str:
+    """One line: time, tick rate, lateness p99, missed, per-robot error, safety state."""
+    parts = [
+        f"t={s.control_time_s:7.2f}s",
+        f"{s.tick_rate_hz:6.1f} Hz",
+        f"late p99 {s.stats.lateness_p99_s * 1e3:5.2f} ms",
+        f"missed {s.stats.missed}",
+    ]
+    for name, (a, b) in s.errors.items():
+        parts.append(f"{name} {a * 1e3:+6.1f}/{b * 1e3:+6.1f}")
+    if s.estop:
+        parts.append(f"E-STOP ({s.estop})")
+    elif s.stopped:
+        parts.append("stopped " + ", ".join(f"{n}({'+'.join(sorted(r))})" for n, r in s.stopped.items()))
+    else:
+        parts.append("safety ok")
+    return " | ".join(parts)
+
+
+class Daemon:
+    """One run of a profile with the given pose source and links on the given clock."""
+
+    def __init__(
+        self,
+        profile: Profile,
+        clock: Clock,
+        source: PoseSource,
+        links: Mapping[str, RobotLink],
+        *,
+        dry_run: bool = False,
+        status: Callable[[StatusLine], None] | None = None,
+        status_period_s: float = 0.5,
+        install_signal_handlers: bool = True,
+        keyboard: bool = False,
+        on_event: Callable[[SafetyEvent], None] | None = None,
+    ) -> None:
+        self.profile = profile
+        self.clock = clock
+        self.source = source
+        self.links = dict(links)
+        self.dry_run = dry_run
+        self.status = status
+        self.status_period_s = status_period_s
+        self.install_signal_handlers = install_signal_handlers
+        self.keyboard = keyboard
+        self.on_event = on_event
+        self.tick = ControlTick(profile)
+        self.names = list(self.tick.graph.order)
+        missing = [n for n in self.names if n not in self.links]
+        if missing:
+            raise ProfileError(f"robots without a link: {missing}")
+        self.log = RunLogBuilder(self.names, dict(self.tick.graph.leader_of), profile.controller, profile.tick_s)
+        self.events: list[SafetyEvent] = []
+        self._hooks = [h for h in [getattr(source, "on_tick", None)] if h is not None]
+        self._hooks += [h for h in (getattr(link, "on_tick", None) for link in self.links.values()) if h is not None]
+        self._body_to_robot = {profile.body_of(n): n for n in self.names}
+        self._rename = any(b != r for b, r in self._body_to_robot.items())
+        self._stop = asyncio.Event()
+        self._stop_reason: tuple[int, str] | None = None
+        self._last_out: TickOutput | None = None
+        self._k = 0
+        self._requests: list[tuple[str, str]] = []
+        self._engine: TickEngine | None = None
+
+    # -- control from outside the tick (signals, keyboard, tests) -------------------------
+    def request_stop(self, reason: str, exit_code: int = EXIT_OK) -> None:
+        """End the run at the next tick boundary (first reason wins)."""
+        if self._stop_reason is None:
+            self._stop_reason = (exit_code, reason)
+        self._stop.set()
+
+    def estop(self, reason: str = "programmatic") -> None:
+        """Latch the e-stop (applied at the next tick)."""
+        self._requests.append(("estop", reason))
+
+    def clear_estop(self, reason: str = "programmatic") -> None:
+        """Clear the e-stop and every latched stop (applied at the next tick)."""
+        self._requests.append(("clear", reason))
+
+    # -- the tick ----------------------------------------------------------------------
+    def _frame(self) -> PoseFrame | None:
+        frame = self.source.latest()
+        if frame is None or not self._rename:
+            return frame
+        poses = {self._body_to_robot.get(body, body): pose for body, pose in frame.poses.items()}
+        return PoseFrame(frame.frame_number, frame.receive_time, poses, frame.capture_time)
+
+    def _on_tick(self, k: int, lateness_s: float) -> None:
+        now = self.clock.now()
+        self._k = k
+        for hook in self._hooks:
+            hook(k)
+        supervisor = self.tick.supervisor
+        while self._requests:
+            kind, reason = self._requests.pop(0)
+            if kind == "estop":
+                supervisor.estop(k, now, reason)
+            else:
+                supervisor.clear(k, now, reason)
+        frame = self._frame()
+        link_up = {name: link.health().up for name, link in self.links.items()}
+        out = self.tick.run(k, frame, link_up, now)
+        if not self.dry_run:
+            for name, applied in out.applied.items():
+                command = self.tick.command(name, k, applied)
+                link = self.links[name]
+                if command.stop:
+                    link.stop(command)
+                else:
+                    link.send(command)
+        self.log.record(out, out.fresh)
+        if out.events:
+            self.events.extend(out.events)
+            if self.on_event is not None:
+                for event in out.events:
+                    self.on_event(event)
+        self._last_out = out
+
+    # -- lifecycle ---------------------------------------------------------------------
+    async def _open(self) -> str | None:
+        try:
+            await self.source.start()
+            for link in self.links.values():
+                await link.open()
+        except Exception as exc:  # any driver failure at open is a pre-flight failure, reported by name
+            return f"could not open drivers: {exc}"
+        return None
+
+    async def _preflight(self) -> str | None:
+        deadline = time.monotonic() + self.profile.drivers.preflight_timeout_s
+        while True:
+            seen = {self._body_to_robot.get(b, b) for b in self.source.bodies()}
+            missing_bodies = [n for n in self.names if n not in seen]
+            down = {n: link.health() for n, link in self.links.items() if not link.health().up}
+            if not missing_bodies and not down:
+                return None
+            if time.monotonic() >= deadline:
+                problems = []
+                if missing_bodies:
+                    bodies = ", ".join(f"{n} (body {self.profile.body_of(n)!r})" for n in missing_bodies)
+                    problems.append(f"not tracked: {bodies}")
+                if down:
+                    problems.append("links down: " + ", ".join(f"{n} ({h.detail})" for n, h in down.items()))
+                return "pre-flight failed after " f"{self.profile.drivers.preflight_timeout_s:g} s: " + "; ".join(problems)
+            await asyncio.sleep(0.05)
+
+    def _stop_all(self) -> None:
+        k = self._k
+        for name, link in self.links.items():
+            command = RobotCommand(k, k * self.tick.h, 0.0, 0.0, 0.0, 0.0, stop=True)
+            with contextlib.suppress(Exception):
+                link.stop(command)
+
+    async def _close_all(self) -> list[str]:
+        problems = []
+        for name, link in self.links.items():
+            try:
+                await asyncio.wait_for(link.close(), CLOSE_TIMEOUT_S)
+            except Exception as exc:  # closing must go on for the other links whatever one does
+                problems.append(f"{name}: {exc!r}")
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self.source.close(), CLOSE_TIMEOUT_S)
+        return problems
+
+    def _install_signals(self, loop: asyncio.AbstractEventLoop) -> list[int]:
+        if not self.install_signal_handlers:
+            return []
+        handlers = {
+            signal.SIGINT: lambda: self.request_stop("SIGINT", EXIT_SIGINT),
+            signal.SIGTERM: lambda: self.request_stop("SIGTERM", EXIT_SIGTERM),
+            signal.SIGUSR1: lambda: self.estop("SIGUSR1"),
+            signal.SIGUSR2: lambda: self.clear_estop("SIGUSR2"),
+        }
+        installed = []
+        for sig, handler in handlers.items():
+            try:
+                loop.add_signal_handler(sig, handler)
+                installed.append(sig)
+            except (RuntimeError, ValueError, NotImplementedError):
+                continue
+        return installed
+
+    async def _status_loop(self, t_start: float) -> None:
+        while not self._stop.is_set():
+            try:
+                await asyncio.wait_for(self._stop.wait(), self.status_period_s)
+            except asyncio.TimeoutError:
+                pass
+            self._emit_status(t_start)
+
+    def _emit_status(self, t_start: float) -> None:
+        if self.status is None or self._engine is None:
+            return
+        out = self._last_out
+        errors = {}
+        if out is not None:
+            errors = {n: r.output.e for n, r in out.results.items()}
+        snap = self._engine.stats.snapshot()
+        elapsed = max(time.monotonic() - t_start, 1e-9)
+        self.status(
+            StatusLine(
+                self._k * self.tick.h,
+                snap.ticks,
+                snap,
+                errors,
+                self.tick.supervisor.stopped_robots(),
+                self.tick.supervisor.state.estop_reason,
+                snap.ticks / elapsed,
+            )
+        )
+
+    async def _keyboard_loop(self) -> None:
+        """'e' or space: e-stop; 'c': clear; 'q': stop the run. Only on a terminal."""
+        import termios
+        import tty
+
+        fd = sys.stdin.fileno()
+        old = termios.tcgetattr(fd)
+        loop = asyncio.get_running_loop()
+        keys: asyncio.Queue[str] = asyncio.Queue()
+        tty.setcbreak(fd)
+        loop.add_reader(fd, lambda: keys.put_nowait(os.read(fd, 1).decode(errors="replace")))
+        try:
+            while True:
+                key = await keys.get()
+                if key in ("e", " "):
+                    self.estop("keyboard")
+                elif key == "c":
+                    self.clear_estop("keyboard")
+                elif key == "q":
+                    self.request_stop("keyboard quit", EXIT_OK)
+        finally:
+            loop.remove_reader(fd)
+            termios.tcsetattr(fd, termios.TCSADRAIN, old)
+
+    async def run(self, duration_s: float | None = None) -> RunOutcome:
+        """Run until the duration [s] (default: the profile's) ends or something stops it."""
+        wall0 = time.monotonic()
+        loop = asyncio.get_running_loop()
+        duration = self.profile.duration_s if duration_s is None else duration_s
+        n_ticks = int(round(duration / self.tick.h))
+        installed = self._install_signals(loop)
+        helpers: list[asyncio.Task] = []
+        stats = None
+        try:
+            problem = await self._open()
+            if problem is None:
+                problem = await self._preflight()
+            if problem is not None:
+                self._stop_reason = (EXIT_PREFLIGHT, problem)
+            else:
+                self._engine = TickEngine(self.clock, self.tick.h, self._on_tick)
+                if self.status is not None:
+                    helpers.append(asyncio.create_task(self._status_loop(wall0)))
+                if self.keyboard and sys.stdin.isatty():
+                    helpers.append(asyncio.create_task(self._keyboard_loop()))
+                engine_task = asyncio.create_task(self._engine.run(n_ticks, self._stop))
+                watched = {engine_task, *helpers}
+                done, _ = await asyncio.wait(watched, return_when=asyncio.FIRST_COMPLETED)
+                if engine_task not in done:
+                    failed = next(iter(done))
+                    exc = failed.exception()
+                    self.request_stop(f"task failed: {exc!r}", EXIT_FAULT)
+                    await engine_task
+                engine_task.result()
+                if self._stop_reason is None:
+                    self._stop_reason = (EXIT_OK, f"duration of {duration:g} s completed")
+        except asyncio.CancelledError:
+            self._stop_reason = self._stop_reason or (EXIT_FAULT, "cancelled")
+            raise
+        except Exception as exc:  # the tick or a driver raised: stop robots, report, exit 4
+            self._stop_reason = (EXIT_FAULT, f"fault: {type(exc).__name__}: {exc}")
+        finally:
+            self._stop_all()
+            for task in helpers:
+                task.cancel()
+            for task in helpers:
+                with contextlib.suppress(BaseException):
+                    await task
+            close_problems = await self._close_all()
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+            if self._engine is not None:
+                stats = self._engine.stats.snapshot()
+                self._emit_status(wall0)
+        code, reason = self._stop_reason or (EXIT_FAULT, "unknown")
+        if close_problems:
+            reason += "; closing: " + "; ".join(close_problems)
+        log = self.log.build(
+            {
+                "profile": self.profile.name,
+                "seed": self.profile.seed,
+                "front_point_l": self.profile.geometry.front_point_l,
+                "exit_code": code,
+                "reason": reason,
+            }
+        ) if len(self.log) else None
+        return RunOutcome(
+            code, reason, stats, list(self.events), log, self.tick.supervisor.rejection_counts(), time.monotonic() - wall0
+        )

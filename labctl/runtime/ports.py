@@ -1,0 +1,118 @@
+"""Ports: the two small contracts between the daemon and the hardware edges.
+
+Adapters live in ``drivers/`` (installed as ``labctl.drivers``) and are found through the
+entry-point groups ``labctl.pose_sources`` and ``labctl.robot_links`` (see
+``labctl.runtime.registry``). The docstrings here are the specification an adapter meets.
+
+Rules for every adapter:
+
+* Nothing called from the tick blocks: ``latest()``, ``send()``, ``stop()`` and
+  ``health()`` return at once (queue, write to a non-blocking transport, or drop).
+* Library errors are translated at the boundary into :class:`labctl.errors.LabctlError`
+  subclasses (``DriverError``); a lost link is reported through ``health()``, not raised
+  from ``send()``.
+* ``stop()`` always goes out when the transport is up (it bypasses any rate limiting and
+  is repeated by the daemon every tick while a robot is stopped).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping, Protocol, runtime_checkable
+
+from labctl.core.kinematics import Pose
+from labctl.errors import LabctlError
+
+
+class DriverError(LabctlError, RuntimeError):
+    """A driver failed to open, or was configured with something that cannot work."""
+
+
+@dataclass(frozen=True)
+class PoseFrame:
+    """One motion-capture frame.
+
+    frame_number: the source's counter (strictly increasing for a healthy source);
+    capture_time: when the frame was captured, on the source's clock [s] (None if unknown);
+    receive_time: when the host received it, on the daemon's clock [s];
+    poses: body name → pose [m, m, rad; world frame]. An occluded body is simply absent.
+    """
+
+    frame_number: int
+    receive_time: float
+    poses: Mapping[str, Pose]
+    capture_time: float | None = None
+
+
+@dataclass(frozen=True)
+class LinkHealth:
+    """A link's state: up, a human-readable detail, round-trip time [s] and counters."""
+
+    up: bool
+    detail: str = ""
+    round_trip_s: float | None = None
+    sent: int = 0
+    lost: int = 0
+    extra: Mapping[str, float] = field(default_factory=dict)
+
+
+@runtime_checkable
+class PoseSource(Protocol):
+    """A stream of pose frames.
+
+    ``start`` connects (may await); afterwards frames arrive in the background and
+    ``latest`` hands the daemon the newest frame received since its previous call (or None),
+    without blocking. ``close`` releases everything (idempotent).
+    """
+
+    name: str
+
+    async def start(self) -> None: ...
+
+    def latest(self) -> PoseFrame | None: ...
+
+    def bodies(self) -> set[str]:
+        """Bodies seen so far (for the pre-flight check)."""
+        ...
+
+    async def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class RobotCommand:
+    """A command for one robot at tick ``tick``: body velocities and the matching wheel speeds.
+
+    v [m/s], omega [rad/s]; wheel_right / wheel_left [rad/s] computed by the host with the
+    profile's wheel radius and base; ``stop`` marks a stop command (all zeros).
+    """
+
+    tick: int
+    time_s: float
+    v: float
+    omega: float
+    wheel_right: float
+    wheel_left: float
+    stop: bool = False
+
+
+@runtime_checkable
+class RobotLink(Protocol):
+    """The way to one robot.
+
+    ``open`` connects (may await; raises DriverError when it cannot work at all, e.g. a
+    port that does not exist). ``send`` queues one command without blocking; ``stop``
+    queues a stop that always goes out; ``health`` reports without blocking; ``close``
+    sends a final stop when possible and releases everything (idempotent).
+    """
+
+    robot: str
+
+    async def open(self) -> None: ...
+
+    def send(self, command: RobotCommand) -> None: ...
+
+    def stop(self, command: RobotCommand) -> None: ...
+
+    def health(self) -> LinkHealth: ...
+
+    async def close(self) -> None: ...

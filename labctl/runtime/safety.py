@@ -1,0 +1,299 @@
+"""Safety supervisor: between the controllers and the robot links. Pure: no clock, no I/O.
+
+Per tick k (control time t = k·h [s]):
+
+1. ``ingest(frame, now)`` checks the newest pose frame: a frame whose counter or times go
+   backwards is rejected whole; per body, NaN/inf poses, unknown bodies and jumps faster
+   than physics allows (``max_body_speed_mps``, ``max_body_turn_rate_rad_s`` since the last
+   accepted pose) are rejected. Every rejection is counted per cause and reported once per
+   cause as an event.
+2. ``decide(k, results, link_up)`` turns controller commands into applied commands: a robot
+   is stopped while any reason holds — e-stop (latched), stale pose of itself or of any robot
+   up its leader chain, geofence, minimum distance, near-singular or out-of-view formation,
+   link down, no controller output. Moving robots get wheel-speed and wheel-acceleration
+   limits. Geofence and minimum-distance stops latch until ``clear``; with
+   ``resume: manual`` every stop latches. A robot resumes only after ``resume_hold_s``
+   without any reason.
+
+Every stop, resume and rejection is a :class:`SafetyEvent` with its tick and reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping
+
+from labctl.core.control import STATUS_OUT_OF_VIEW, STATUS_SINGULAR, WheelGeometry
+from labctl.core.formation import FormationGraph, RobotResult
+from labctl.core.kinematics import Pose, Vector2, wrap_angle
+from labctl.runtime.ports import PoseFrame
+
+ESTOP = "estop"
+STALE = "stale_pose"
+STALE_LEADER = "stale_leader"
+GEOFENCE = "geofence"
+MIN_DISTANCE = "min_distance"
+LINK_DOWN = "link_down"
+SINGULAR = "singular"
+OUT_OF_VIEW = "out_of_view"
+NO_OUTPUT = "no_controller_output"
+LATCHING = frozenset({ESTOP, GEOFENCE, MIN_DISTANCE})
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits in SI units. geofence: ((x_min, x_max), (y_min, y_max)) [m] or None."""
+
+    stale_pose_s: float = 0.05
+    max_body_speed_mps: float = 3.0
+    max_body_turn_rate_rad_s: float = 30.0
+    wheel_accel_max: float = 400.0
+    geofence: tuple[tuple[float, float], tuple[float, float]] | None = ((-2.5, 2.5), (-2.0, 2.0))
+    min_distance_m: float = 0.1
+    stop_on_out_of_view: bool = True
+    resume: str = "auto"
+    resume_hold_s: float = 0.2
+
+
+@dataclass(frozen=True)
+class SafetyEvent:
+    """Something the supervisor did: kind is 'stop', 'resume', 'reject', 'estop', 'clear'."""
+
+    tick: int
+    time_s: float
+    kind: str
+    robot: str | None
+    reason: str
+
+
+@dataclass
+class SafetyState:
+    """What the supervisor remembers between ticks."""
+
+    tracks: dict[str, tuple[Pose, float]] = field(default_factory=dict)
+    last_frame_number: int | None = None
+    last_frame_time: float | None = None
+    latched: dict[str, set[str]] = field(default_factory=dict)
+    stopped: dict[str, frozenset[str]] = field(default_factory=dict)
+    clear_since: dict[str, float] = field(default_factory=dict)
+    last_wheels: dict[str, tuple[float, float]] = field(default_factory=dict)
+    rejections: dict[str, int] = field(default_factory=dict)
+    estop_reason: str | None = None
+
+
+class SafetySupervisor:
+    """Checks frames and commands for the robots of one formation."""
+
+    def __init__(
+        self, limits: SafetyLimits, graph: FormationGraph, geometry: Mapping[str, WheelGeometry], h: float
+    ) -> None:
+        self.limits = limits
+        self.graph = graph
+        self.geometry = dict(geometry)
+        self.h = h
+        self.robots = list(graph.order)
+        self.state = SafetyState(latched={r: set() for r in self.robots})
+        self.events: list[SafetyEvent] = []
+        self._chains = {r: self._leader_chain(r) for r in self.robots}
+
+    def _leader_chain(self, name: str) -> list[str]:
+        chain, node = [], self.graph.leader_of[name]
+        while node is not None:
+            chain.append(node)
+            node = self.graph.leader_of[node]
+        return chain
+
+    def drain_events(self) -> list[SafetyEvent]:
+        """Events since the previous call (the daemon logs and records them)."""
+        out, self.events = self.events, []
+        return out
+
+    def _reject(self, tick: int, now: float, cause: str, robot: str | None = None) -> None:
+        counts = self.state.rejections
+        counts[cause] = counts.get(cause, 0) + 1
+        if counts[cause] == 1:
+            self.events.append(SafetyEvent(tick, now, "reject", robot, cause))
+
+    def ingest(self, frame: PoseFrame | None, tick: int, now: float) -> dict[str, Pose]:
+        """Accept the frame's valid poses; return every robot's pose that is fresh at ``now`` [s]."""
+        st = self.state
+        if frame is not None:
+            ft = frame.capture_time if frame.capture_time is not None else frame.receive_time
+            if st.last_frame_number is not None and frame.frame_number <= st.last_frame_number:
+                self._reject(tick, now, "frame counter did not increase")
+            elif st.last_frame_time is not None and ft < st.last_frame_time:
+                self._reject(tick, now, "frame timestamp went backwards")
+            else:
+                st.last_frame_number = frame.frame_number
+                st.last_frame_time = ft
+                for body, pose in frame.poses.items():
+                    self._ingest_body(body, pose, frame.receive_time, ft, tick, now)
+        horizon = now - self.limits.stale_pose_s - 1e-12
+        return {name: pose for name, (pose, seen) in st.tracks.items() if seen >= horizon}
+
+    def _ingest_body(self, body: str, pose: Pose, receive_time: float, ft: float, tick: int, now: float) -> None:
+        if body not in self.state.latched:
+            self._reject(tick, now, f"unknown body {body!r}")
+            return
+        x, y, theta = pose
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
+            self._reject(tick, now, f"non-finite pose of {body!r}", body)
+            return
+        track = self.state.tracks.get(body)
+        if track is not None:
+            last, seen = track
+            dt = max(receive_time - seen, self.h)
+            step = math.hypot(x - last[0], y - last[1])
+            turn = abs(wrap_angle(theta - last[2]))
+            if step > self.limits.max_body_speed_mps * dt or turn > self.limits.max_body_turn_rate_rad_s * dt:
+                self._reject(tick, now, f"pose jump of {body!r}", body)
+                return
+        self.state.tracks[body] = (pose if type(pose) is Pose else Pose(float(x), float(y), float(theta)), receive_time)
+
+    def estop(self, tick: int, now: float, reason: str) -> None:
+        """Latch the e-stop for every robot."""
+        if self.state.estop_reason is None:
+            self.events.append(SafetyEvent(tick, now, "estop", None, reason))
+        self.state.estop_reason = reason
+        for latched in self.state.latched.values():
+            latched.add(ESTOP)
+
+    def clear(self, tick: int, now: float, reason: str = "cleared") -> None:
+        """Clear every latched stop (e-stop, geofence, minimum distance, manual-resume stops)."""
+        self.events.append(SafetyEvent(tick, now, "clear", None, reason))
+        self.state.estop_reason = None
+        for latched in self.state.latched.values():
+            latched.clear()
+
+    @property
+    def estopped(self) -> bool:
+        return self.state.estop_reason is not None
+
+    def _conditions(
+        self, fresh: Mapping[str, Pose], results: Mapping[str, RobotResult], link_up: Mapping[str, bool]
+    ) -> dict[str, set[str]]:
+        """Reasons to stop, per robot that has any."""
+        lim = self.limits
+        reasons: dict[str, set[str]] = {}
+
+        def add(name: str, reason: str) -> None:
+            reasons.setdefault(name, set()).add(reason)
+
+        fence = lim.geofence
+        for name in self.robots:
+            pose = fresh.get(name)
+            if pose is None:
+                add(name, STALE)
+            elif fence is not None and not (
+                fence[0][0] <= pose.x <= fence[0][1] and fence[1][0] <= pose.y <= fence[1][1]
+            ):
+                add(name, GEOFENCE)
+            for leader in self._chains[name]:
+                if leader not in fresh:
+                    add(name, STALE_LEADER)
+                    break
+            if not link_up.get(name, False):
+                add(name, LINK_DOWN)
+            res = results.get(name)
+            if res is None:
+                add(name, NO_OUTPUT)
+            elif res.output.status == STATUS_SINGULAR:
+                add(name, SINGULAR)
+            elif res.output.status == STATUS_OUT_OF_VIEW and lim.stop_on_out_of_view:
+                add(name, OUT_OF_VIEW)
+        names = [n for n in self.robots if n in fresh]
+        d_min = lim.min_distance_m
+        for i, a in enumerate(names):
+            pa = fresh[a]
+            for b in names[i + 1 :]:
+                pb = fresh[b]
+                if abs(pa.x - pb.x) < d_min and abs(pa.y - pb.y) < d_min and math.hypot(pa.x - pb.x, pa.y - pb.y) < d_min:
+                    add(a, MIN_DISTANCE)
+                    add(b, MIN_DISTANCE)
+        return reasons
+
+    def decide(
+        self,
+        tick: int,
+        now: float,
+        fresh: Mapping[str, Pose],
+        results: Mapping[str, RobotResult],
+        link_up: Mapping[str, bool],
+    ) -> dict[str, Vector2]:
+        """Applied command (v [m/s], ω [rad/s]) per robot; (0, 0) for every stopped robot."""
+        st, lim = self.state, self.limits
+        conditions = self._conditions(fresh, results, link_up)
+        applied: dict[str, Vector2] = {}
+        manual = lim.resume == "manual"
+        for name in self.robots:
+            latched = st.latched[name]
+            now_reasons = conditions.get(name)
+            if now_reasons is None and not latched:
+                if name not in st.stopped:
+                    applied[name] = self._limit(name, results[name].command)
+                    continue
+                active: frozenset[str] = frozenset()
+            else:
+                now_reasons = now_reasons or set()
+                for reason in now_reasons:
+                    if manual or reason in LATCHING:
+                        latched.add(reason)
+                active = frozenset(now_reasons | latched)
+            was = st.stopped.get(name)
+            if active:
+                st.clear_since.pop(name, None)
+                if was != active:
+                    new = sorted(active - (was or frozenset()))
+                    if new:
+                        self.events.append(SafetyEvent(tick, now, "stop", name, ", ".join(new)))
+                    st.stopped[name] = active
+                applied[name] = (0.0, 0.0)
+                st.last_wheels[name] = (0.0, 0.0)
+                continue
+            if was is not None:
+                since = st.clear_since.setdefault(name, now)
+                if now - since < lim.resume_hold_s - 1e-12:
+                    applied[name] = (0.0, 0.0)
+                    st.last_wheels[name] = (0.0, 0.0)
+                    continue
+                del st.stopped[name]
+                st.clear_since.pop(name, None)
+                self.events.append(SafetyEvent(tick, now, "resume", name, "all clear"))
+            applied[name] = self._limit(name, results[name].command)
+        return applied
+
+    def _limit(self, name: str, command: Vector2) -> Vector2:
+        """Wheel-speed limit (keeping direction) and wheel-acceleration limit [rad/s²]."""
+        geom = self.geometry[name]
+        w_r, w_l = geom.to_wheels(*command)
+        changed = False
+        peak = max(abs(w_r), abs(w_l))
+        if peak > geom.wheel_speed_max:
+            w_r, w_l = w_r * geom.wheel_speed_max / peak, w_l * geom.wheel_speed_max / peak
+            changed = True
+        prev_r, prev_l = self.state.last_wheels.get(name, (0.0, 0.0))
+        max_step = self.limits.wheel_accel_max * self.h
+        dr, dl = w_r - prev_r, w_l - prev_l
+        big = max(abs(dr), abs(dl))
+        if big > max_step:
+            scale = max_step / big
+            w_r, w_l = prev_r + dr * scale, prev_l + dl * scale
+            changed = True
+        self.state.last_wheels[name] = (w_r, w_l)
+        return geom.from_wheels(w_r, w_l) if changed else command
+
+    def stopped_robots(self) -> dict[str, frozenset[str]]:
+        """Robots currently stopped, with their reasons."""
+        return dict(self.state.stopped)
+
+    def rejection_counts(self) -> dict[str, int]:
+        return dict(self.state.rejections)
+
+
+def descendants_of(graph: FormationGraph, names: Iterable[str]) -> set[str]:
+    """Robots that follow any of ``names`` directly or through others."""
+    out: set[str] = set()
+    for n in names:
+        out.update(graph.descendants(n))
+    return out

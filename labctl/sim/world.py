@@ -1,0 +1,46 @@
+"""The simulated floor as the daemon's hardware sees it: a plant that advances tick by tick.
+
+``frame(k)`` first advances the plant until it has integrated k ticks (holding the last
+command across ticks the caller skipped, as a real robot would), then returns a noisy
+pose frame. ``apply(commands)`` sets what the robots do from now on. Driving it from the
+tick index keeps a simulated run identical whatever clock drives it.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+from labctl.build import build_plant
+from labctl.core.kinematics import Pose, Vector2
+from labctl.profile import Profile
+from labctl.runtime.ports import PoseFrame
+
+
+class SimWorld:
+    """The profile's robots on the simulated floor."""
+
+    def __init__(self, profile: Profile) -> None:
+        self.plant = build_plant(profile)
+        self.h = profile.tick_s
+        self.ticks_done = 0
+        self.pending: dict[str, Vector2] = {}
+        self.last_measured: dict[str, Pose] = {}
+        self.last_truth: dict[str, Pose] = {}
+
+    def frame(self, k: int, receive_time: float | None = None) -> PoseFrame:
+        """Advance to tick k and measure; capture time is the simulated time k·h [s]."""
+        while self.ticks_done < k:
+            self.plant.apply(self.pending)
+            self.plant.advance()
+            self.ticks_done += 1
+        self.last_truth = self.plant.true_poses()
+        self.last_measured = self.plant.measure()
+        t = k * self.h
+        return PoseFrame(k, t if receive_time is None else receive_time, self.last_measured, capture_time=t)
+
+    def apply(self, commands: Mapping[str, Vector2]) -> None:
+        """Commands (v [m/s], ω [rad/s]) from now on; a robot not named keeps its last command."""
+        self.pending.update(commands)
+
+    def disturbances(self) -> dict[str, Vector2]:
+        return self.plant.disturbances()
