@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import asdict
 import sys
 import time
 from importlib import resources
@@ -191,11 +192,117 @@ def sim(
         raise typer.Exit(EXIT_DIVERGED)
 
 
+def _tick_table(stats) -> Table:
+    table = Table(title="Tick timing", header_style="bold")
+    for col in ("ticks", "missed", "late > 1 ms", "lateness median [µs]", "p99 [µs]", "max [µs]", "compute median [µs]", "p99 [µs] "):
+        table.add_column(escape(col), justify="right")
+    table.add_row(
+        str(stats.ticks), str(stats.missed), str(stats.late_over_threshold),
+        f"{stats.lateness_median_s * 1e6:.0f}", f"{stats.lateness_p99_s * 1e6:.0f}", f"{stats.lateness_max_s * 1e6:.0f}",
+        f"{stats.compute_median_s * 1e6:.0f}", f"{stats.compute_p99_s * 1e6:.0f}",
+    )
+    return table
+
+
+@app.command()
+def run(
+    profile: Annotated[str, typer.Argument(help="Profile file or built-in name.")] = DEFAULT_PROFILE,
+    duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Everything but sending commands to the robots.")] = False,
+    virtual: Annotated[bool, typer.Option("--virtual", help="Virtual clock: as fast as the CPU allows (simulated lab only).")] = False,
+    out: Annotated[Path, typer.Option(help="Folder for the run log and summary.")] = Path("out/run"),
+    realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick (needs root or CAP_SYS_NICE).")] = True,
+    keyboard: Annotated[bool, typer.Option(help="Keys on a terminal: e/space e-stop, c clear, q quit.")] = True,
+) -> None:
+    """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
+
+    SIGINT/SIGTERM stop every robot and exit (130/143); SIGUSR1 latches the e-stop, SIGUSR2 clears it.
+    """
+    import asyncio
+
+    from labctl.runtime.assembly import build_drivers, check_drivers
+    from labctl.runtime.clock import RealTimeClock, VirtualClock, try_realtime_priority
+    from labctl.runtime.daemon import Daemon, format_status
+
+    try:
+        p = resolve_profile(profile)
+        if duration is not None:
+            p = _with_overrides(p, duration, None, None)
+        check_drivers(p)
+        clock = VirtualClock() if virtual else RealTimeClock()
+        source, links, _ = build_drivers(p, clock)
+    except LabctlError as exc:
+        raise _fail(exc) from None
+    if virtual and (p.drivers.pose_source.driver != "sim"):
+        raise _fail(ProfileError("--virtual needs the simulated lab (drivers.pose_source.driver: sim)"))
+    fifo = False if virtual or not realtime_priority else try_realtime_priority()
+    mode = "virtual clock" if virtual else f"real time{' (SCHED_FIFO)' if fifo else ''}"
+    err_console.print(
+        f"[bold]labctl run[/] {p.name}: {len(p.robots)} robots, {p.controller}, tick {p.tick_s * 1e3:g} ms, "
+        f"{p.duration_s:g} s, {mode}{', DRY RUN (no commands sent)' if dry_run else ''}"
+    )
+    live = err_console.is_terminal
+
+    def show(status) -> None:
+        line = format_status(status)
+        if live:
+            err_console.file.write("\r" + line[: max(err_console.width - 1, 40)])
+            err_console.file.flush()
+        else:
+            err_console.print(line, highlight=False)
+
+    def event(e) -> None:
+        if live:
+            err_console.file.write("\n")
+        err_console.print(f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}", highlight=False, markup=False)
+
+    daemon = Daemon(
+        p, clock, source, links, dry_run=dry_run, status=None if virtual else show,
+        status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
+    )
+    try:
+        outcome = asyncio.run(daemon.run())
+    finally:
+        if hasattr(clock, "close"):
+            clock.close()
+    if live:
+        err_console.file.write("\n")
+    err_console.print(f"run ended: {outcome.reason} (exit {outcome.exit_code}) after {outcome.wall_s:.2f} s")
+    if outcome.stats is not None:
+        console.print(_tick_table(outcome.stats))
+    if outcome.rejections:
+        err_console.print("rejected: " + ", ".join(f"{k} ×{v}" for k, v in outcome.rejections.items()), markup=False)
+    if outcome.log is not None:
+        run_dir = out / p.name
+        run_dir.mkdir(parents=True, exist_ok=True)
+        outcome.log.save_npz(run_dir / "runlog.npz")
+        metrics = profile_metrics(outcome.log, p)
+        console.print(metrics_table("Tracking errors (run)", [(p.name, metrics)]))
+        record = {
+            "profile": p.name,
+            "mode": mode,
+            "dry_run": dry_run,
+            "exit_code": outcome.exit_code,
+            "reason": outcome.reason,
+            "ticks": None if outcome.stats is None else asdict(outcome.stats),
+            "events": [asdict(e) for e in outcome.events],
+            "rejections": outcome.rejections,
+            "robots": metrics_to_json(metrics),
+        }
+        (run_dir / "summary.json").write_text(json.dumps(record, indent=2))
+        (run_dir / "profile.resolved.json").write_text(p.model_dump_json(indent=2))
+        err_console.print(f"summary: {run_dir / 'summary.json'}")
+    raise typer.Exit(outcome.exit_code)
+
+
 @app.command()
 def check(profile: Annotated[str, typer.Argument(help="Profile file or built-in name.")]) -> None:
     """Validate a profile; print it resolved (with defaults) and its formation graph."""
+    from labctl.runtime.assembly import check_drivers
+
     try:
         p = resolve_profile(profile)
+        check_drivers(p)
     except LabctlError as exc:
         raise _fail(exc) from None
     console.print_json(p.model_dump_json())
@@ -208,12 +315,26 @@ def check(profile: Annotated[str, typer.Argument(help="Profile file or built-in 
             show(child, depth + 1)
 
     show(graph.root, 1)
+    console.print(f"[bold]pose source[/]: {p.drivers.pose_source.driver}")
+    for name in graph.order:
+        console.print(f"[bold]link[/] {name}: {p.link_section(name).driver} (body {p.body_of(name)!r})")
 
 
 @profile_app.command("schema")
 def profile_schema() -> None:
     """Print the JSON Schema of profiles (for editor completion and validation)."""
     console.print_json(json.dumps(Profile.model_json_schema()))
+
+
+@app.command()
+def drivers() -> None:
+    """List the installed pose-source and robot-link drivers (entry points)."""
+    from labctl.runtime.registry import POSE_SOURCES, ROBOT_LINKS, available
+
+    for group, label in ((POSE_SOURCES, "pose sources"), (ROBOT_LINKS, "robot links")):
+        console.print(f"[bold]{label}[/] ({group}):")
+        for name, target in sorted(available(group).items()):
+            console.print(f"  {name:12s} [dim]{target}[/]")
 
 
 @profile_app.command("list")

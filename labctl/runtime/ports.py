@@ -17,8 +17,7 @@ Rules for every adapter:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Mapping, Protocol, runtime_checkable
+from typing import Mapping, NamedTuple, Protocol, runtime_checkable
 
 from labctl.core.kinematics import Pose
 from labctl.errors import LabctlError
@@ -28,8 +27,7 @@ class DriverError(LabctlError, RuntimeError):
     """A driver failed to open, or was configured with something that cannot work."""
 
 
-@dataclass(frozen=True)
-class PoseFrame:
+class PoseFrame(NamedTuple):
     """One motion-capture frame.
 
     frame_number: the source's counter (strictly increasing for a healthy source);
@@ -44,8 +42,7 @@ class PoseFrame:
     capture_time: float | None = None
 
 
-@dataclass(frozen=True)
-class LinkHealth:
+class LinkHealth(NamedTuple):
     """A link's state: up, a human-readable detail, round-trip time [s] and counters."""
 
     up: bool
@@ -53,7 +50,7 @@ class LinkHealth:
     round_trip_s: float | None = None
     sent: int = 0
     lost: int = 0
-    extra: Mapping[str, float] = field(default_factory=dict)
+    extra: Mapping[str, float] | None = None
 
 
 @runtime_checkable
@@ -78,8 +75,7 @@ class PoseSource(Protocol):
     async def close(self) -> None: ...
 
 
-@dataclass(frozen=True)
-class RobotCommand:
+class RobotCommand(NamedTuple):
     """A command for one robot at tick ``tick``: body velocities and the matching wheel speeds.
 
     v [m/s], omega [rad/s]; wheel_right / wheel_left [rad/s] computed by the host with the

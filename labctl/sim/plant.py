@@ -10,7 +10,8 @@ Per robot, per integration substep dt = h / substeps:
    φ = [φx, φy] [m/s; world frame] sums
    - wheel slip: longitudinal (a fraction of v lost along the heading) and lateral (a
      fraction of v sideways, to the left for positive values), each modulated by a slow
-     sinusoid so the disturbance is smooth, bounded and time-varying (Assumption 1);
+     sinusoid (evaluated once per tick) so the disturbance is smooth, bounded and
+     time-varying (Assumption 1);
    - slopes: inside a rectangle of the arena, with smooth edges, a drift of
      ``drift_gain · sin(angle)`` [m/s] pointing downhill (evaluated at the start of each
      tick: it varies over the edge width, centimetres, far slower than a tick).
@@ -172,7 +173,11 @@ class Plant:
                 sx += dx
                 sy += dy
             px = py = 0.0
-            t = self.t
+            k_along = k_side = 0.0
+            if has_slip:
+                modulation = 1.0 + slip.variation * sin(_TWO_PI * self.t / slip.period_s + robot.phase)
+                k_along = -slip.longitudinal * modulation
+                k_side = slip.lateral * modulation
             for _ in range(n_sub):
                 w_right += (target_r - w_right) * lag
                 w_left += (target_l - w_left) * lag
@@ -180,17 +185,12 @@ class Plant:
                 w = r_over_b * (w_right - w_left)
                 theta_mid = theta + 0.5 * w * dt
                 c, s = cos(theta_mid), sin(theta_mid)
-                px, py = sx, sy
-                if has_slip:
-                    m = v * (1.0 + slip.variation * sin(_TWO_PI * t / slip.period_s + robot.phase))
-                    along = -slip.longitudinal * m
-                    side = slip.lateral * m
-                    px += c * along - s * side
-                    py += s * along + c * side
+                along, side = v * k_along, v * k_side
+                px = sx + c * along - s * side
+                py = sy + s * along + c * side
                 x += (v * c + px) * dt
                 y += (v * s + py) * dt
                 theta += w * dt
-                t += dt
             robot.x, robot.y, robot.theta = x, y, theta
             robot.w_right, robot.w_left = w_right, w_left
             robot.phi = (px, py)
