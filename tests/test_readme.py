@@ -28,3 +28,30 @@ def test_quick_start_scripts_exist():
     for script in re.findall(r"bash (scripts/\S+\.sh)", quick):
         assert (REPO / script).is_file(), script
     assert "scripts/test.sh" in (REPO / ".ci" / "run").read_text()
+
+
+def test_dockerfile_copies_every_installed_folder():
+    import tomllib
+
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
+    folders = set(pyproject["tool"]["setuptools"]["package-dir"].values())
+    docker = (REPO / "Dockerfile").read_text()
+    for folder in folders:
+        assert f"COPY {folder} ./{folder}" in docker, folder
+    assert "pip install --no-cache-dir ." in docker
+
+
+def test_non_editable_install_ships_drivers_and_profiles(tmp_path):
+    import subprocess
+    import sys
+
+    target = tmp_path / "site"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation", "--target", str(target), str(REPO)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert (target / "labctl" / "drivers" / "sim.py").is_file()
+    assert (target / "labctl" / "profiles" / "paper-exp1-adrc.yaml").is_file()
+    eps = list(target.glob("labctl-*.dist-info/entry_points.txt"))
+    assert eps and "labctl.robot_links" in eps[0].read_text()
