@@ -1,0 +1,1 @@
+"""Driver package (see its README/spec)."""
