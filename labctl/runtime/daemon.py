@@ -32,6 +32,7 @@ from labctl.runtime.control_tick import ControlTick, TickOutput
 from labctl.runtime.ports import PoseFrame, PoseSource, RobotCommand, RobotLink
 from labctl.runtime.safety import SafetyEvent
 from labctl.runtime.tick_engine import TickEngine, TickStatsSnapshot
+from labctl.telemetry import TelemetryConsumer, TelemetryHub, TelemetrySample
 
 EXIT_OK = 0
 EXIT_PREFLIGHT = 3
@@ -53,6 +54,7 @@ class RunOutcome:
     log: RunLog | None
     rejections: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
+    telemetry_drops: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,7 @@ class Daemon:
         install_signal_handlers: bool = True,
         keyboard: bool = False,
         on_event: Callable[[SafetyEvent], None] | None = None,
+        telemetry: list[TelemetryConsumer] | None = None,
     ) -> None:
         self.profile = profile
         self.clock = clock
@@ -115,6 +118,8 @@ class Daemon:
         self.keyboard = keyboard
         self.on_event = on_event
         self.tick = ControlTick(profile)
+        self.telemetry = TelemetryHub(list(telemetry or []))
+        self._pending_events: list[SafetyEvent] = []
         self.names = list(self.tick.graph.order)
         missing = [n for n in self.names if n not in self.links]
         if missing:
@@ -156,17 +161,20 @@ class Daemon:
         return PoseFrame(frame.frame_number, frame.receive_time, poses, frame.capture_time)
 
     def _on_tick(self, k: int, lateness_s: float) -> None:
+        started = time.perf_counter()
         now = self.clock.now()
         self._k = k
         for hook in self._hooks:
             hook(k)
         supervisor = self.tick.supervisor
-        while self._requests:
-            kind, reason = self._requests.pop(0)
-            if kind == "estop":
-                supervisor.estop(k, now, reason)
-            else:
-                supervisor.clear(k, now, reason)
+        requests: tuple[tuple[str, str], ...] = ()
+        if self._requests:
+            requests, self._requests = tuple(self._requests), []
+            for kind, reason in requests:
+                if kind == "estop":
+                    supervisor.estop(k, now, reason)
+                else:
+                    supervisor.clear(k, now, reason)
         frame = self._frame()
         link_up = {name: link.health().up for name, link in self.links.items()}
         out = self.tick.run(k, frame, link_up, now)
@@ -181,10 +189,11 @@ class Daemon:
         self.log.record(out, out.fresh)
         if out.events:
             self.events.extend(out.events)
-            if self.on_event is not None:
-                for event in out.events:
-                    self.on_event(event)
+            self._pending_events.extend(out.events)
         self._last_out = out
+        self.telemetry.push(
+            TelemetrySample(k, out.time_s, now, lateness_s, time.perf_counter() - started, frame, link_up, requests, out)
+        )
 
     # -- lifecycle ---------------------------------------------------------------------
     async def _open(self) -> str | None:
@@ -258,6 +267,20 @@ class Daemon:
                 pass
             self._emit_status(t_start)
 
+    def _report_events(self) -> None:
+        pending, self._pending_events = self._pending_events, []
+        if self.on_event is not None:
+            for event in pending:
+                self.on_event(event)
+
+    async def _event_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                await asyncio.wait_for(self._stop.wait(), 0.1)
+            except asyncio.TimeoutError:
+                pass
+            self._report_events()
+
     def _emit_status(self, t_start: float) -> None:
         if self.status is None or self._engine is None:
             return
@@ -322,6 +345,10 @@ class Daemon:
                 self._engine = TickEngine(self.clock, self.tick.h, self._on_tick)
                 if self.status is not None:
                     helpers.append(asyncio.create_task(self._status_loop(wall0)))
+                if self.on_event is not None:
+                    helpers.append(asyncio.create_task(self._event_loop()))
+                if self.telemetry.consumers:
+                    helpers.append(asyncio.create_task(self.telemetry.run(self._stop)))
                 if self.keyboard and sys.stdin.isatty():
                     helpers.append(asyncio.create_task(self._keyboard_loop()))
                 engine_task = asyncio.create_task(self._engine.run(n_ticks, self._stop))
@@ -350,6 +377,11 @@ class Daemon:
             close_problems = await self._close_all()
             for sig in installed:
                 loop.remove_signal_handler(sig)
+            self._report_events()
+            try:
+                self.telemetry.close()
+            except Exception as exc:  # a failing recorder must not hide how the run ended
+                close_problems.append(f"telemetry: {exc!r}")
             if self._engine is not None:
                 stats = self._engine.stats.snapshot()
                 self._emit_status(wall0)
@@ -366,5 +398,12 @@ class Daemon:
             }
         ) if len(self.log) else None
         return RunOutcome(
-            code, reason, stats, list(self.events), log, self.tick.supervisor.rejection_counts(), time.monotonic() - wall0
+            code,
+            reason,
+            stats,
+            list(self.events),
+            log,
+            self.tick.supervisor.rejection_counts(),
+            time.monotonic() - wall0,
+            self.telemetry.drop_counts(),
         )
