@@ -39,7 +39,7 @@ EXIT_BAD_INPUT = 2
 console = Console()
 if not console.is_terminal:
     console = Console(width=200)
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 
 def bundled_profiles() -> dict[str, Path]:
@@ -123,17 +123,26 @@ def _bounded(log: RunLog) -> bool:
     return bool(finite.size) and bool(np.all(np.abs(finite) < 10.0))
 
 
+def _progress(label: str, quiet: bool) -> Progress:
+    return Progress(
+        TextColumn(f"[bold]{escape(label)}[/]"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+        TimeRemainingColumn(), console=err_console, disable=quiet, transient=True,
+    )
+
+
 @app.command()
 def sim(
     profiles: Annotated[Optional[list[str]], typer.Argument(help="Profile files or built-in names (default: paper-exp1-adrc).")] = None,
-    out: Annotated[Path, typer.Option(help="Folder for summary.json, run logs and figures.")] = Path("out/sim"),
+    out: Annotated[Path, typer.Option(help="Sessions folder: one session per profile (log.mcap, summary.json, runlog.npz).")] = Path("sessions"),
     figures: Annotated[bool, typer.Option("--figures", help="Write PNG figures like the paper's Figures 4-8.")] = False,
     duration: Annotated[Optional[float], typer.Option(help="Override duration_s [s].")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Override the noise seed.")] = None,
     controller: Annotated[Optional[str], typer.Option(help="Override the controller: adrc or pi.")] = None,
+    record: Annotated[bool, typer.Option(help="Write the session log (log.mcap) as the run goes.")] = True,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
+    from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
     from labctl.sim.experiment import simulate
 
     refs = profiles or [DEFAULT_PROFILE]
@@ -141,24 +150,23 @@ def sim(
         loaded = [_with_overrides(resolve_profile(r), duration, seed, controller) for r in refs]
     except LabctlError as exc:
         raise _fail(exc) from None
-    out.mkdir(parents=True, exist_ok=True)
     rows, summary, logs, ok = [], [], [], True
     for profile in loaded:
-        with Progress(
-            TextColumn(f"[bold]{profile.name}[/]"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
-            TimeRemainingColumn(), console=err_console, disable=quiet, transient=True,
-        ) as bar:
+        try:
+            folder = new_session_dir(out, profile.name)
+            recorder = SessionRecorder(folder, profile, "sim") if record else None
+        except (OSError, SessionError) as exc:
+            raise _fail(SessionError(f"cannot create a session under {out}: {exc}")) from None
+        with _progress(profile.name, quiet) as bar:
             task = bar.add_task("sim", total=profile.n_ticks())
             t0 = time.perf_counter()
-            log = simulate(profile, lambda done, total: bar.update(task, completed=done))
+            log = simulate(profile, lambda done, total: bar.update(task, completed=done), recorder)
             wall = time.perf_counter() - t0
         metrics = profile_metrics(log, profile)
         bounded = _bounded(log)
         ok &= bounded
-        run_dir = out / profile.name
-        run_dir.mkdir(parents=True, exist_ok=True)
-        log.save_npz(run_dir / "runlog.npz")
-        record = {
+        log.save_npz(folder / "runlog.npz")
+        result = {
             "profile": profile.name,
             "controller": profile.controller,
             "seed": profile.seed,
@@ -170,26 +178,37 @@ def sim(
             "bounded": bounded,
             "robots": metrics_to_json(metrics),
         }
-        (run_dir / "summary.json").write_text(json.dumps(record, indent=2))
-        (run_dir / "profile.resolved.json").write_text(profile.model_dump_json(indent=2))
-        summary.append(record)
+        (folder / "summary.json").write_text(json.dumps(result, indent=2))
+        if recorder is not None:
+            recorder.finalize(exit_code=0 if bounded else EXIT_DIVERGED, reason="simulation completed" if bounded else "diverged",
+                              metrics=_metrics_brief(metrics))
+        summary.append({**result, "session": str(folder)})
         rows.append((profile.name, metrics))
         logs.append((profile.name, log))
         err_console.print(
-            f"{profile.name}: {log.t.size} ticks in {wall:.3f} s ({record['realtime_factor']:.0f}× real time)"
+            f"{profile.name}: {log.t.size} ticks in {wall:.3f} s ({result['realtime_factor']:.0f}× real time"
+            + (", with recording" if record else "") + f") → {folder}"
             + ("" if bounded else " — [red]DIVERGED[/]")
         )
     console.print(metrics_table("Tracking errors (simulation)", rows))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if figures:
         from labctl.figures import write_figures
 
-        fig_dir = out / ("comparison" if len(logs) > 1 else logs[0][0])
+        fig_dir = (out / f"comparison-{'-vs-'.join(n for n, _ in logs)}") if len(logs) > 1 else Path(summary[0]["session"]) / "figures"
         paths = write_figures(logs, fig_dir)
-        err_console.print(f"figures: {', '.join(str(p) for p in paths)}")
-    err_console.print(f"summary: {out / 'summary.json'}")
+        err_console.print(f"figures: {fig_dir} ({len(paths)} PNG)")
     if not ok:
         raise typer.Exit(EXIT_DIVERGED)
+
+
+def _metrics_brief(metrics: list[RobotMetrics]) -> dict:
+    """RMS per robot and signal over the first window, for session listings."""
+    brief = {}
+    for rm in metrics:
+        for sig in rm.signals:
+            first = next(iter(sig.rms.values()))
+            brief[f"{rm.robot}.{sig.signal}_rms"] = first
+    return brief
 
 
 def _tick_table(stats) -> Table:
@@ -210,7 +229,7 @@ def run(
     duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Everything but sending commands to the robots.")] = False,
     virtual: Annotated[bool, typer.Option("--virtual", help="Virtual clock: as fast as the CPU allows (simulated lab only).")] = False,
-    out: Annotated[Path, typer.Option(help="Folder for the run log and summary.")] = Path("out/run"),
+    out: Annotated[Path, typer.Option(help="Sessions folder; the run's session is created inside it.")] = Path("sessions"),
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick (needs root or CAP_SYS_NICE).")] = True,
     keyboard: Annotated[bool, typer.Option(help="Keys on a terminal: e/space e-stop, c clear, q quit.")] = True,
 ) -> None:
@@ -256,9 +275,18 @@ def run(
             err_console.file.write("\n")
         err_console.print(f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}", highlight=False, markup=False)
 
+    from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
+
+    try:
+        folder = new_session_dir(out, p.name)
+        recorder = SessionRecorder(folder, p, "run", {"mode": mode, "dry_run": dry_run})
+    except (OSError, SessionError) as exc:
+        raise _fail(SessionError(f"cannot create a session under {out}: {exc}")) from None
+    err_console.print(f"session: {folder}")
     daemon = Daemon(
         p, clock, source, links, dry_run=dry_run, status=None if virtual else show,
         status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
+        telemetry=[recorder],
     )
     try:
         outcome = asyncio.run(daemon.run())
@@ -272,11 +300,17 @@ def run(
         console.print(_tick_table(outcome.stats))
     if outcome.rejections:
         err_console.print("rejected: " + ", ".join(f"{k} ×{v}" for k, v in outcome.rejections.items()), markup=False)
+    if outcome.telemetry_drops and any(outcome.telemetry_drops.values()):
+        err_console.print(f"telemetry drops: {outcome.telemetry_drops}")
+    metrics = profile_metrics(outcome.log, p) if outcome.log is not None else []
+    recorder.finalize(
+        exit_code=outcome.exit_code, reason=outcome.reason,
+        ticks_stats=None if outcome.stats is None else asdict(outcome.stats),
+        rejections=outcome.rejections, telemetry_drops=outcome.telemetry_drops, metrics=_metrics_brief(metrics),
+    )
     if outcome.log is not None:
-        run_dir = out / p.name
-        run_dir.mkdir(parents=True, exist_ok=True)
+        run_dir = folder
         outcome.log.save_npz(run_dir / "runlog.npz")
-        metrics = profile_metrics(outcome.log, p)
         console.print(metrics_table("Tracking errors (run)", [(p.name, metrics)]))
         record = {
             "profile": p.name,
@@ -293,6 +327,151 @@ def run(
         (run_dir / "profile.resolved.json").write_text(p.model_dump_json(indent=2))
         err_console.print(f"summary: {run_dir / 'summary.json'}")
     raise typer.Exit(outcome.exit_code)
+
+
+def _read_session(ref: str):
+    from labctl.session.reader import read_session
+
+    try:
+        session = read_session(ref)
+    except LabctlError as exc:
+        raise _fail(exc) from None
+    if session.truncated:
+        err_console.print(f"[yellow]warning:[/] {escape(str(session.path))}: {escape(session.summary_line())}")
+    return session
+
+
+def _apply_sets(profile: Profile, sets: list[str], controller: str | None) -> Profile:
+    """Profile with ``key.path=value`` overrides (values in YAML) and optionally another controller."""
+    import yaml
+
+    data = profile.model_dump(mode="json")
+    for item in sets:
+        if "=" not in item:
+            raise ProfileError(f"--set {item!r}: expected key.path=value, e.g. follower_gains.wbar=[2,2]")
+        key, raw = item.split("=", 1)
+        node = data
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            if not isinstance(node, dict) or part not in node:
+                raise ProfileError(f"--set {item!r}: the profile has no field {key!r}")
+            node = node[part]
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise ProfileError(f"--set {item!r}: value is not valid YAML ({exc})") from None
+    if controller is not None:
+        data["controller"] = controller
+    data["name"] = f"{profile.name}-what-if"
+    return parse_profile(data, "what-if profile (--set/--controller)")
+
+
+@app.command()
+def replay(
+    session: Annotated[str, typer.Argument(help="Session folder.")],
+    controller: Annotated[Optional[str], typer.Option(help="What-if: re-run with this controller (adrc or pi).")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="What-if: override a profile field, e.g. leader_gains.wbar=[2,2].")] = None,
+    rerun: Annotated[Optional[str], typer.Option(help="Play back into Rerun: spawn | save:PATH.rrd | serve:HOST:PORT | connect:URL.")] = None,
+    speed: Annotated[float, typer.Option(help="Rerun playback speed: 1 = real time, 10 = ten times, 0 = all at once.")] = 0.0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """Re-run the controllers on a session's recorded inputs.
+
+    Default: verify that they reproduce the recorded commands bit for bit (exit 1 naming the
+    first divergent tick and robot otherwise). With --controller/--set: a what-if comparison on
+    the same recorded inputs (open loop). With --rerun: play the session back into Rerun.
+    """
+    from labctl.session.replay import verify, what_if
+
+    s = _read_session(session)
+    if rerun is not None:
+        from labctl.session.playback import play_to_rerun
+
+        try:
+            wall = play_to_rerun(s, rerun, speed, None if quiet else err_console)
+        except LabctlError as exc:
+            raise _fail(exc) from None
+        err_console.print(f"played {s.summary_line()} into Rerun ({rerun}) in {wall:.2f} s")
+        return
+    if controller is not None or set_:
+        try:
+            other = _apply_sets(s.profile, set_ or [], controller)
+        except LabctlError as exc:
+            raise _fail(exc) from None
+        recorded = s.to_runlog()
+        with _progress("what-if", quiet) as bar:
+            task = bar.add_task("what-if", total=len(s.ticks))
+            t0 = time.perf_counter()
+            alt = what_if(s, other, lambda d, t: bar.update(task, completed=d))
+            wall = time.perf_counter() - t0
+        rows = [("recorded " + s.profile.controller, profile_metrics(recorded, s.profile)),
+                (f"what-if {other.controller}", profile_metrics(alt, other))]
+        console.print(metrics_table("Recorded vs what-if on the same recorded poses (open loop)", rows))
+        diff = np.nanmax(np.abs(alt.command - recorded.command)) if recorded.command.size else 0.0
+        err_console.print(f"what-if over {len(s.ticks)} ticks in {wall:.3f} s; largest command difference {diff:.4g}")
+        return
+    with _progress("verify", quiet) as bar:
+        task = bar.add_task("verify", total=len(s.ticks))
+        t0 = time.perf_counter()
+        result = verify(s, lambda d, t: bar.update(task, completed=d))
+        wall = time.perf_counter() - t0
+    speedup = s.duration_s / wall if wall > 0 else math.inf
+    if result.identical:
+        err_console.print(
+            f"replay reproduces all {result.commands} commands of {result.ticks} ticks bit for bit "
+            f"({s.duration_s:.2f} s of session in {wall:.3f} s, {speedup:.0f}× real time)"
+        )
+        return
+    d = result.divergence
+    err_console.print(f"[red]replay diverges[/] at tick {d.tick} ({d.tick * s.profile.tick_s:.3f} s), robot {d.robot}: recorded {d.recorded}, replayed {d.replayed}")
+    raise typer.Exit(EXIT_DIVERGED)
+
+
+@app.command()
+def report(
+    sessions: Annotated[list[str], typer.Argument(help="One or more session folders (several share the figures' axes).")],
+    out: Annotated[Optional[Path], typer.Option(help="Folder for the PNG figures and metrics.json (default: SESSION/report).")] = None,
+) -> None:
+    """Paper-style figures (Figs. 4-8, 11-16) and the metrics table of recorded sessions."""
+    from labctl.figures import write_figures
+
+    loaded = [_read_session(ref) for ref in sessions]
+    runs, rows, metrics_json = [], [], []
+    for s in loaded:
+        label = f"{s.profile.name} ({s.path.name})" if len({x.profile.name for x in loaded}) < len(loaded) else s.profile.name
+        log = s.to_runlog()
+        metrics = profile_metrics(log, s.profile)
+        runs.append((label, log))
+        rows.append((label, metrics))
+        metrics_json.append({"session": str(s.path), "label": label, "truncated": s.truncated,
+                             "readable_ticks": len(s.ticks), "robots": metrics_to_json(metrics)})
+    target = out or (loaded[0].path / "report")
+    paths = write_figures(runs, target)
+    (target / "metrics.json").write_text(json.dumps(metrics_json, indent=2))
+    console.print(metrics_table("Tracking errors (recorded)", rows))
+    err_console.print(f"report: {target} ({len(paths)} figures, metrics.json)")
+
+
+@app.command("sessions")
+def sessions_list(root: Annotated[Path, typer.Argument(help="Sessions folder.")] = Path("sessions")) -> None:
+    """List recorded sessions: when, profile, robots, controller, duration and result."""
+    from labctl.session.reader import list_sessions
+
+    table = Table(title=escape(f"Sessions in {root}"), header_style="bold")
+    for col in ("session", "kind", "profile", "robots", "controller", "duration [s]", "result"):
+        table.add_column(escape(col))
+    for folder, meta, problem in list_sessions(root):
+        if meta is None:
+            table.add_row(folder.name, "", "", "", "", "", problem)
+            continue
+        duration = meta.get("recorded_duration_s")
+        status = meta.get("status")
+        result = meta.get("reason", "") if status == "completed" else "incomplete (killed or running)"
+        table.add_row(
+            folder.name, str(meta.get("kind", "")), str(meta.get("profile", "")), ", ".join(meta.get("robots", [])),
+            str(meta.get("controller", "")), "?" if duration is None else f"{duration:.2f}", escape(str(result)),
+        )
+    console.print(table)
 
 
 @app.command()

@@ -19,6 +19,12 @@ from tests.conftest import profile_dict
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
+def _only_session(root):
+    folders = [p for p in root.iterdir() if (p / "session.json").is_file()]
+    assert len(folders) == 1, folders
+    return folders[0]
+
+
 def _labctl(*args, timeout=120, **kw):
     return subprocess.run([sys.executable, "-m", "labctl", *args], capture_output=True, text=True, timeout=timeout, env=ENV, **kw)
 
@@ -28,8 +34,8 @@ def test_virtual_run_matches_sim_bit_for_bit(tmp_path):
     run = _labctl("run", "paper-exp1-adrc", "--virtual", "--duration", "2", "--out", str(tmp_path / "run"))
     assert sim.returncode == 0, sim.stderr
     assert run.returncode == 0, run.stderr
-    a = RunLog.load_npz(tmp_path / "sim" / "paper-exp1-adrc" / "runlog.npz")
-    b = RunLog.load_npz(tmp_path / "run" / "paper-exp1-adrc" / "runlog.npz")
+    a = RunLog.load_npz(_only_session(tmp_path / "sim") / "runlog.npz")
+    b = RunLog.load_npz(_only_session(tmp_path / "run") / "runlog.npz")
     assert a.command.tobytes() == b.command.tobytes()
 
 
@@ -49,9 +55,11 @@ def test_sigterm_to_a_real_time_run_stops_and_exits_143(tmp_path):
             proc.wait()
     assert proc.returncode == 143, err
     assert "SIGTERM" in err
-    summary = json.loads((tmp_path / "paper-exp1-adrc" / "summary.json").read_text())
+    session = _only_session(tmp_path)
+    summary = json.loads((session / "summary.json").read_text())
     assert summary["exit_code"] == 143
-    log = RunLog.load_npz(tmp_path / "paper-exp1-adrc" / "runlog.npz")
+    assert json.loads((session / "session.json").read_text())["exit_code"] == 143
+    log = RunLog.load_npz(session / "runlog.npz")
     assert 0.2 < log.t[-1] < 29.0
     assert np.all(np.isfinite(log.command))
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import math
 from dataclasses import asdict
 
 from labctl.core.kinematics import Vector2
@@ -17,14 +18,19 @@ from labctl.profile import Profile
 from labctl.runlog import RunLog, RunLogBuilder
 from labctl.runtime.control_tick import ControlTick
 from labctl.runtime.safety import SafetyEvent
+from labctl.session.recorder import SessionRecorder
 from labctl.sim.world import SimWorld
+from labctl.telemetry import TelemetrySample
 
 
 class SimulatedLab:
     """The profile's formation on the simulated floor. Call ``step(k)`` for k = 0, 1, 2, …"""
 
-    def __init__(self, profile: Profile) -> None:
+    def __init__(self, profile: Profile, recorder: SessionRecorder | None = None, batch: int = 200) -> None:
         self.profile = profile
+        self.recorder = recorder
+        self.batch = batch
+        self._pending: list[TelemetrySample] = []
         self.tick = ControlTick(profile)
         self.world = SimWorld(profile)
         self.h = profile.tick_s
@@ -38,9 +44,21 @@ class SimulatedLab:
         frame = self.world.frame(k)
         out = self.tick.run(k, frame, self.link_up)
         self.world.apply(out.applied)
-        self.log.record(out, frame.poses, self.world.last_truth, self.world.disturbances())
+        disturbances = self.world.disturbances()
+        self.log.record(out, frame.poses, self.world.last_truth, disturbances)
         self.events.extend(out.events)
+        if self.recorder is not None:
+            self._pending.append(TelemetrySample(k, out.time_s, out.time_s, 0.0, math.nan, frame, self.link_up, (), out))
+            self.recorder.write_truth(k, out.time_s, self.world.last_truth, disturbances)
+            if len(self._pending) >= self.batch:
+                self.flush()
         return dict(out.applied)
+
+    def flush(self) -> None:
+        """Hand pending ticks to the recorder."""
+        if self.recorder is not None and self._pending:
+            self.recorder.consume(self._pending, 0)
+            self._pending = []
 
     def result(self) -> RunLog:
         return self.log.build(
@@ -53,12 +71,20 @@ class SimulatedLab:
         )
 
 
-def simulate(profile: Profile, progress: Callable[[int, int], None] | None = None) -> RunLog:
-    """Run the whole profile as fast as the CPU allows; ``progress(done, total)`` every 200 ticks."""
-    lab = SimulatedLab(profile)
+def simulate(
+    profile: Profile,
+    progress: Callable[[int, int], None] | None = None,
+    recorder: SessionRecorder | None = None,
+) -> RunLog:
+    """Run the whole profile as fast as the CPU allows; ``progress(done, total)`` every 200 ticks.
+
+    With a recorder, the session log is written every 200 ticks as the run goes.
+    """
+    lab = SimulatedLab(profile, recorder)
     n = profile.n_ticks()
     for k in range(n):
         lab.step(k)
         if progress is not None and (k % 200 == 0 or k == n - 1):
             progress(k + 1, n)
+    lab.flush()
     return lab.result()

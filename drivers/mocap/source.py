@@ -1,0 +1,564 @@
+"""The motion-capture pose source: a supervised child process forwarding frames over a pipe.
+
+Transport (measured with ``python -m labctl.drivers.mocap.bench_mocap``, mock backend at
+200 Hz, 4 bodies, 2-vCPU VM; see that script's docstring for the full table): an anonymous
+``os.pipe`` carrying length-prefixed binary records (:mod:`.wire`), read by one parent thread
+blocked in ``poll``. Child → parent latency (child's ``time.monotonic()`` after
+``waitForNextFrame`` to the parent's after ``os.read``): median ~60–90 µs, p99 ~0.2–0.4 ms;
+parent CPU ~1 % of a core, child ~1 % at 200 Hz.
+
+Why a pipe and not the alternatives:
+
+* The daemon needs a *receive* time for each frame on its own clock; a reader that wakes on
+  arrival gives it directly. Shared memory would have to be polled (from the tick, so the
+  receive time would be quantised to the tick, or from a spinning thread, which costs a
+  core), and needs a seqlock for torn reads.
+* A pipe is the cheapest kernel channel for one writer and one reader (no protocol stack as
+  with a socket), atomic for writes of up to PIPE_BUF = 4096 bytes (a whole frame of ~40
+  bodies), and gives EOF the moment the child dies, which is the fastest death detector.
+* ``multiprocessing.Pipe`` would add pickling and a ``spawn`` child that re-imports the
+  daemon's ``__main__``; ``subprocess`` + ``-m labctl.drivers.mocap.child`` starts a
+  stdlib-only interpreter (~50 ms) and is killed with plain signals.
+
+The reader thread never touches the event loop (``call_soon_threadsafe`` costs 40–66 µs):
+it stores the newest frame under a lock, and :meth:`MocapPoseSource.latest` swaps it out,
+which costs ~1 µs in the tick.
+
+Units and conventions: libmotioncapture already returns metres for VICON and Qualisys (it
+divides their millimetres by 1000); OptiTrack streams in Motive's unit (metres by default);
+VRPN in whatever the server sends (metres by convention). ``position_scale`` multiplies them
+into metres. Yaw comes from the quaternion (w, x, y, z) about ``up_axis`` (see
+:mod:`.geometry`), plus ``yaw_offset_rad``. motioncapture carries no timestamps, so
+``capture_time`` is None and the daemon's stale-pose rule works on ``receive_time``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import importlib.util
+import json
+import logging
+import math
+import os
+import select
+import subprocess
+import sys
+import threading
+import time
+from typing import Literal, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, model_validator
+
+from labctl.core.kinematics import Pose
+from labctl.drivers.mocap import wire
+from labctl.runtime.ports import DriverError, LinkHealth, PoseFrame
+from labctl.runtime.registry import DriverContext, DriverPlugin
+
+log = logging.getLogger(__name__)
+
+System = Literal["vicon", "optitrack", "qualisys", "vrpn", "mock"]
+
+#: Backend keys libmotioncapture 1.1 reads from its config dict, by system, with their type.
+#: (``hostname`` has its own option; "enable_pointclout" is libmotioncapture's own spelling.)
+BACKEND_KEYS: dict[str, dict[str, type]] = {
+    "vicon": {"enable_objects": bool, "enable_pointclout": bool, "enable_pointcloud": bool},
+    "optitrack": {"interface_ip": str, "port_command": int},
+    "qualisys": {"port": int, "enable_objects": bool, "enable_pointcloud": bool, "enable_pointclout": bool},
+    "vrpn": {},
+    "mock": {"rigid_bodies": str, "pointcloud": str, "frequency": int},
+}
+#: We never use point clouds: ask the backends not to stream them (overridable in ``config``).
+_DEFAULTS: dict[str, dict[str, str]] = {
+    "vicon": {"enable_pointclout": "0", "enable_pointcloud": "0"},
+    "qualisys": {"enable_pointclout": "0", "enable_pointcloud": "0"},
+}
+
+ConfigValue = Union[StrictBool, StrictInt, StrictFloat, str]
+MockBody = tuple[float, float, float, float, float, float, float]
+
+CHILD_MODULE = "labctl.drivers.mocap.child"
+_BACKOFF_RESET_AFTER_S = 1.0
+_LOG_TAIL_BYTES = 2000
+
+
+class MocapSourceOptions(BaseModel):
+    """``drivers.pose_source`` for motion capture through libmotioncapture.
+
+    system: which backend; hostname: the server ("host[:port]" for VICON, default port 801;
+    ignored by mock); config: further backend keys (``BACKEND_KEYS``), passed as strings;
+    mock_bodies: for ``system: mock``, static bodies name → (x, y, z [m], qw, qx, qy, qz),
+    NaN for an occluded body; mock_frequency_hz: the mock's frame rate;
+    up_axis / yaw_offset_rad / position_scale: see :mod:`labctl.drivers.mocap.geometry`;
+    connect_timeout_s: a child that gives no frame this long after it started is restarted;
+    frame_timeout_s: a child whose frames stop this long is restarted;
+    restart_backoff_initial_s / _max_s: restart delay, doubling after each failed child,
+    back to the initial one after a child that streamed for a second;
+    terminate_timeout_s: SIGTERM → SIGKILL grace at close (the daemon allows 2 s in all).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    driver: Literal["mocap"] = "mocap"
+    system: System
+    hostname: str = "localhost"
+    config: dict[str, ConfigValue] = {}
+    mock_bodies: dict[str, MockBody] = {}
+    mock_frequency_hz: int = Field(100, gt=0, le=10_000)
+    up_axis: Literal["z", "y"] = "z"
+    yaw_offset_rad: float = Field(0.0, allow_inf_nan=False)
+    position_scale: float = Field(1.0, gt=0.0, allow_inf_nan=False)
+    connect_timeout_s: float = Field(10.0, gt=0.0, allow_inf_nan=False)
+    frame_timeout_s: float = Field(0.5, gt=0.0, allow_inf_nan=False)
+    restart_backoff_initial_s: float = Field(0.5, gt=0.0, allow_inf_nan=False)
+    restart_backoff_max_s: float = Field(10.0, gt=0.0, allow_inf_nan=False)
+    terminate_timeout_s: float = Field(0.5, gt=0.0, le=1.5, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "MocapSourceOptions":
+        if self.restart_backoff_max_s < self.restart_backoff_initial_s:
+            raise ValueError(
+                f"restart_backoff_max_s = {self.restart_backoff_max_s} must be >= "
+                f"restart_backoff_initial_s = {self.restart_backoff_initial_s}"
+            )
+        if self.system != "mock" and not self.hostname.strip():
+            raise ValueError(f"hostname must name the {self.system} server, got {self.hostname!r}")
+        known = BACKEND_KEYS[self.system]
+        for key, value in self.config.items():
+            if key == "hostname":
+                raise ValueError("config.hostname: use the hostname option instead")
+            if key not in known:
+                listed = ", ".join(sorted(known)) or "none"
+                raise ValueError(f"config.{key} = {value!r} is not read by the {self.system} backend; known keys: {listed}")
+            _check_value(f"config.{key}", value, known[key])
+        if self.system != "mock" and self.mock_bodies:
+            raise ValueError(f"mock_bodies is only for system 'mock', not {self.system!r}")
+        if self.mock_bodies and "rigid_bodies" in self.config:
+            raise ValueError("give the mock's bodies either as mock_bodies or as config.rigid_bodies, not both")
+        for name in self.mock_bodies:
+            if not name or len(name) > 99 or any(c in name for c in "();,") or name != name.strip():
+                raise ValueError(
+                    f"mock_bodies name {name!r}: 1-99 characters, no '(', ')', ';', ',' or surrounding spaces"
+                )
+        return self
+
+    def backend_config(self) -> dict[str, str]:
+        """The string dict handed to ``motioncapture.connect``."""
+        cfg = dict(_DEFAULTS.get(self.system, {}))
+        if self.system == "mock":
+            cfg["frequency"] = str(self.mock_frequency_hz)
+            if self.mock_bodies:
+                cfg["rigid_bodies"] = ";".join(
+                    f"{name}({','.join(repr(float(v)) for v in values)})" for name, values in self.mock_bodies.items()
+                )
+        else:
+            cfg["hostname"] = self.hostname.strip()
+        for key, value in self.config.items():
+            cfg[key] = ("1" if value else "0") if isinstance(value, bool) else str(value)
+        return cfg
+
+
+def _check_value(where: str, value: ConfigValue, kind: type) -> None:
+    if kind is bool:
+        if not isinstance(value, bool) and str(value).lower() not in ("0", "1", "true", "false"):
+            raise ValueError(f"{where} = {value!r}: expected true/false")
+    elif kind is int:
+        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, str) and value.strip().lstrip("-").isdigit())):
+            raise ValueError(f"{where} = {value!r}: expected an integer")
+        if where.endswith("frequency") and int(value) <= 0:
+            raise ValueError(f"{where} = {value!r}: expected a positive integer [Hz]")
+
+
+class _ChildEnded(Exception):
+    """Internal: why a child was given up (``fatal``: do not restart)."""
+
+    def __init__(self, reason: str, fatal: bool = False, streamed_s: float = 0.0) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.fatal = fatal
+        self.streamed_s = streamed_s
+
+
+class MocapPoseSource:
+    """Pose frames from a motion-capture system, through a supervised child process.
+
+    ``start()`` launches the supervisor thread, which runs the child, reads its frames and
+    restarts it (exponential back-off) when it dies, garbles its stream or stops producing
+    frames; it raises DriverError only for what a restart cannot fix (motioncapture missing,
+    a child that cannot start, a backend that rejects its configuration).
+
+    Health, for the daemon's status line: :attr:`state` ("starting", "connecting",
+    "connected", "streaming", "restarting", "failed", "closed"), :attr:`status` (a sentence),
+    :attr:`restarts`, :attr:`last_error`, :meth:`health`.
+    Counters: ``frames_received``, ``frames_dropped`` (gaps in the child's counter),
+    ``occluded`` (body → frames it was absent from with NaN), ``rejected`` (cause → count).
+
+    Frame numbers continue across restarts (``offset + child counter``), so they stay strictly
+    increasing for the daemon's stale-frame check.
+    """
+
+    def __init__(self, options: MocapSourceOptions, clock, *, name: str = "mocap", python: str | None = None) -> None:
+        self.options = options
+        self.clock = clock
+        self.name = name
+        self._python = python or sys.executable
+        self._backend_config = options.backend_config()
+        self._lock = threading.Lock()
+        self._latest: PoseFrame | None = None
+        self._seen: set[str] = set()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._first_report = threading.Event()
+        self._wake_r = self._wake_w = -1
+        self._proc: subprocess.Popen | None = None
+        self._closed = False
+        self._fatal: str | None = None
+        self._number_offset = 0
+        self._last_number = 0
+        self._last_counter = 0
+        self._children = 0
+        self._log_tail = b""
+        self.state = "idle"
+        self.status = "not started"
+        self.restarts = 0
+        self.last_error: str | None = None
+        self.frames_received = 0
+        self.frames_dropped = 0
+        self.occluded: collections.Counter[str] = collections.Counter()
+        self.rejected: collections.Counter[str] = collections.Counter()
+        self.latencies: collections.deque[float] = collections.deque(maxlen=65536)
+        self.restart_delays: list[float] = []
+
+    # -- the PoseSource contract -----------------------------------------------------------
+    async def start(self) -> None:
+        if self._thread is not None:
+            return
+        if self._closed:
+            raise DriverError("mocap pose source was closed; make a new one")
+        if importlib.util.find_spec("motioncapture") is None:
+            raise DriverError("mocap pose source needs the motioncapture package (pip install motioncapture)")
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_w, False)
+        self.state, self.status = "starting", f"starting the {self.options.system} child process"
+        self._thread = threading.Thread(target=self._supervise, name=f"mocap-{self.options.system}", daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + max(self.options.connect_timeout_s, 5.0)
+        while not self._first_report.is_set():
+            if time.monotonic() >= deadline:
+                await self.close()
+                raise DriverError(f"mocap child for {self.options.system} gave no sign of life; log: {self.log_tail()!r}")
+            await asyncio.sleep(0.01)
+        if self._fatal is not None:
+            message = self._fatal
+            await self.close()
+            raise DriverError(f"mocap {self.options.system}: {message}")
+
+    def latest(self) -> PoseFrame | None:
+        with self._lock:
+            frame, self._latest = self._latest, None
+        return frame
+
+    def bodies(self) -> set[str]:
+        return set(self._seen)
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        await asyncio.to_thread(self._shutdown)
+
+    # -- health ----------------------------------------------------------------------------
+    def health(self) -> LinkHealth:
+        lat = sorted(self.latencies)[len(self.latencies) // 2] if self.latencies else None
+        return LinkHealth(
+            self.state == "streaming",
+            self.status,
+            lat,
+            self.frames_received,
+            self.frames_dropped,
+            {
+                "restarts": float(self.restarts),
+                "occluded": float(sum(self.occluded.values())),
+                "rejected": float(sum(self.rejected.values())),
+                "bodies": float(len(self._seen)),
+            },
+        )
+
+    @property
+    def child_pid(self) -> int | None:
+        """The running child's pid (None between children)."""
+        proc = self._proc
+        return proc.pid if proc is not None and proc.returncode is None else None
+
+    def log_tail(self) -> str:
+        """The last lines the child (or its libraries) printed."""
+        return self._log_tail.decode("utf-8", "replace").strip()
+
+    # -- supervisor thread -----------------------------------------------------------------
+    def _supervise(self) -> None:
+        delay = self.options.restart_backoff_initial_s
+        try:
+            while not self._stop.is_set():
+                try:
+                    self._run_child()
+                    return  # stop requested
+                except _ChildEnded as end:
+                    self.last_error = end.reason
+                    if end.fatal or (self._children == 1 and not self._first_report.is_set()):
+                        self._fatal = end.reason
+                        self.state, self.status = "failed", f"failed: {end.reason}"
+                        log.error("mocap %s: %s", self.options.system, end.reason)
+                        return
+                    if end.streamed_s >= _BACKOFF_RESET_AFTER_S:
+                        delay = self.options.restart_backoff_initial_s
+                finally:
+                    self._first_report.set()
+                    self._reap()
+                self.restarts += 1
+                self.restart_delays.append(delay)
+                self.state = "restarting"
+                self.status = f"lost ({self.last_error}); restart #{self.restarts} in {delay:.2g} s"
+                log.warning("mocap %s: %s", self.options.system, self.status)
+                if self._wait_wake(delay):
+                    return
+                delay = min(delay * 2.0, self.options.restart_backoff_max_s)
+        finally:
+            if self._stop.is_set():
+                self.state, self.status = "closed", "closed"
+
+    def _spawn(self) -> tuple[subprocess.Popen, int, int]:
+        r, w = os.pipe()
+        spec = {
+            "fd": w,
+            "parent_pid": os.getpid(),
+            "system": self.options.system,
+            "config": self._backend_config,
+            "up_axis": self.options.up_axis,
+            "yaw_offset_rad": self.options.yaw_offset_rad,
+            "position_scale": self.options.position_scale,
+        }
+        try:
+            proc = subprocess.Popen(
+                [self._python, "-m", CHILD_MODULE, json.dumps(spec)],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                pass_fds=(w,),
+                close_fds=True,
+            )
+        except OSError as exc:
+            os.close(r)
+            raise _ChildEnded(f"cannot start {self._python}: {exc}", fatal=True) from None
+        finally:
+            os.close(w)
+        self._children += 1
+        assert proc.stdout is not None
+        log_fd = proc.stdout.fileno()
+        os.set_blocking(log_fd, False)
+        return proc, r, log_fd
+
+    def _run_child(self) -> None:
+        """Run one child until it is lost (raises _ChildEnded) or a stop is requested."""
+        proc, data_fd, log_fd = self._spawn()
+        self._proc = proc
+        self._log_tail = b""
+        self._number_offset = self._last_number
+        self._last_counter = 0
+        self.state, self.status = "starting", f"started child pid {proc.pid}"
+        poller = select.poll()
+        for fd in (data_fd, log_fd, self._wake_r):
+            poller.register(fd, select.POLLIN)
+        reader = wire.RecordReader()
+        spawned = time.monotonic()
+        first_frame = last_frame = None
+        child_error = ""
+        opts = self.options
+
+        def streamed() -> float:
+            return last_frame - first_frame if first_frame is not None and last_frame is not None else 0.0
+
+        try:
+            while True:
+                if last_frame is None:
+                    deadline = spawned + opts.connect_timeout_s
+                    what = f"no frame within connect_timeout_s = {opts.connect_timeout_s:g} s"
+                else:
+                    deadline = last_frame + opts.frame_timeout_s
+                    what = f"no frame for frame_timeout_s = {opts.frame_timeout_s:g} s"
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0:
+                    raise _ChildEnded(f"{what} (state {self.state})", streamed_s=streamed())
+                for fd, _event in poller.poll(math.ceil(remaining * 1000.0)):
+                    if fd == self._wake_r:
+                        return
+                    if fd == log_fd:
+                        chunk = _read(log_fd)
+                        if chunk:
+                            self._log_tail = (self._log_tail + chunk)[-_LOG_TAIL_BYTES:]
+                        elif chunk is not None:
+                            poller.unregister(log_fd)
+                        continue
+                    chunk = _read(data_fd)
+                    receive_time = self.clock.now()
+                    t_mono = time.monotonic()
+                    if chunk is None:
+                        continue
+                    if not chunk:
+                        rc = _wait(proc, 1.0)
+                        said = child_error or (self.log_tail().splitlines() or [""])[-1]
+                        raise _ChildEnded(
+                            f"child exited ({_describe_rc(rc)})" + (f": {said}" if said else ""),
+                            fatal=rc == 3,
+                            streamed_s=streamed(),
+                        )
+                    reader.feed(chunk)
+                    try:
+                        records = [wire.decode_payload(p) for p in reader.payloads()]
+                    except wire.WireError as exc:
+                        self._reject(f"undecodable record from child: {exc}")
+                        raise _ChildEnded(f"undecodable record from child: {exc}", streamed_s=streamed()) from None
+                    newest = None
+                    for rec in records:
+                        if isinstance(rec, wire.FrameRecord):
+                            newest = rec
+                            self._count_frame(rec, t_mono)
+                        else:
+                            child_error = self._on_status(rec) or child_error
+                    if newest is not None:
+                        self._publish(newest, receive_time)
+                        last_frame = t_mono
+                        if first_frame is None:
+                            first_frame = t_mono
+                        if self.state != "streaming":
+                            self.state = "streaming"
+                            self.status = f"streaming from {self._where()} (child pid {proc.pid})"
+        finally:
+            os.close(data_fd)
+
+    def _on_status(self, rec: wire.StatusRecord) -> str | None:
+        if rec.state == wire.CONNECTING:
+            self.state, self.status = "connecting", rec.message
+            self._first_report.set()
+        elif rec.state == wire.CONNECTED:
+            self.state, self.status = "connected", f"{rec.message}; waiting for frames"
+            self._first_report.set()
+        elif rec.state == wire.WARNING:
+            self._reject(rec.message)
+        elif rec.state in (wire.FATAL, wire.ERROR):
+            return rec.message
+        return None
+
+    def _count_frame(self, rec: wire.FrameRecord, t_mono: float) -> None:
+        self.frames_received += 1
+        gap = rec.counter - self._last_counter - 1
+        if gap > 0:
+            self.frames_dropped += gap
+        self._last_counter = rec.counter
+        self.latencies.append(t_mono - rec.child_time)
+
+    def _publish(self, rec: wire.FrameRecord, receive_time: float) -> None:
+        poses = {}
+        for name, x, y, theta in rec.bodies:
+            if math.isfinite(x) and math.isfinite(y) and math.isfinite(theta):
+                poses[name] = Pose(x, y, theta)
+            else:
+                if name not in self.occluded:
+                    log.info("mocap %s: body %r not visible (NaN pose); absent from frames while it lasts", self.options.system, name)
+                self.occluded[name] += 1
+        if not poses.keys() <= self._seen:
+            self._seen = self._seen | poses.keys()
+        number = self._number_offset + rec.counter
+        self._last_number = number
+        frame = PoseFrame(number, receive_time, poses, None)
+        with self._lock:
+            self._latest = frame
+
+    def _reject(self, cause: str) -> None:
+        if cause not in self.rejected:
+            log.warning("mocap %s: %s", self.options.system, cause)
+        self.rejected[cause] += 1
+
+    def _where(self) -> str:
+        return self.options.system if self.options.system == "mock" else f"{self.options.system} at {self.options.hostname}"
+
+    def _wait_wake(self, timeout: float) -> bool:
+        """Sleep up to ``timeout`` s; True if a stop was requested."""
+        if self._stop.is_set():
+            return True
+        ready, _, _ = select.select([self._wake_r], [], [], timeout)
+        return bool(ready) or self._stop.is_set()
+
+    def _reap(self) -> None:
+        """End the current child: SIGTERM, then SIGKILL after terminate_timeout_s; always wait."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        if proc.poll() is None:
+            proc.terminate()
+            if _wait(proc, self.options.terminate_timeout_s) is None:
+                proc.kill()
+                proc.wait()
+        if proc.stdout is not None:
+            try:
+                chunk = _read(proc.stdout.fileno())
+                if chunk:
+                    self._log_tail = (self._log_tail + chunk)[-_LOG_TAIL_BYTES:]
+            finally:
+                proc.stdout.close()
+
+    def _shutdown(self) -> None:
+        self._stop.set()
+        if self._wake_w >= 0:
+            try:
+                os.write(self._wake_w, b"x")
+            except OSError:
+                pass
+        thread = self._thread
+        if thread is not None:
+            thread.join(self.options.terminate_timeout_s + 1.0)
+        if thread is None or not thread.is_alive():
+            self._reap()  # no-op when the thread already did it
+            for fd in (self._wake_r, self._wake_w):
+                if fd >= 0:
+                    os.close(fd)
+            self._wake_r = self._wake_w = -1
+        else:  # the thread is stuck: make sure at least the child is gone
+            proc = self._proc
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+        self.state, self.status = "closed", "closed"
+
+
+def _read(fd: int) -> bytes | None:
+    """Up to 64 KiB; b"" at EOF (or a dead descriptor), None if nothing is there yet."""
+    try:
+        return os.read(fd, 65536)
+    except BlockingIOError:
+        return None
+    except OSError:
+        return b""
+
+
+def _wait(proc: subprocess.Popen, timeout: float) -> Optional[int]:
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def _describe_rc(rc: int | None) -> str:
+    if rc is None:
+        return "still running"
+    if rc < 0:
+        return f"killed by signal {-rc}"
+    return f"exit code {rc}"
+
+
+def _create(options: MocapSourceOptions, context: DriverContext, robot=None) -> MocapPoseSource:
+    return MocapPoseSource(options, context.clock)
+
+
+POSE_SOURCE = DriverPlugin(
+    MocapSourceOptions,
+    _create,
+    "motion capture via libmotioncapture (vicon, optitrack, qualisys, vrpn, mock) in a child process",
+)

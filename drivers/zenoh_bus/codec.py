@@ -1,0 +1,241 @@
+"""Key expressions and payload codecs of labctl on Zenoh (the text of KEYS.md as code).
+
+Pure functions, no zenoh import: builders return ``bytes`` (``encode_*``), parsers take
+``bytes`` and return a value or raise :class:`PayloadError` whose ``cause`` is a short,
+stable string (used to count and report drops once per cause).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from typing import NamedTuple
+
+from labctl.core.kinematics import Pose
+
+ROOT = "labctl"
+
+
+# -- keys ------------------------------------------------------------------------------------
+def lab_prefix(lab: str) -> str:
+    return f"{ROOT}/{lab}"
+
+
+def pose_key(lab: str, body: str) -> str:
+    return f"{ROOT}/{lab}/pose/{body}"
+
+
+def pose_selector(lab: str) -> str:
+    return f"{ROOT}/{lab}/pose/**"
+
+
+def robot_key(lab: str, robot: str, leaf: str) -> str:
+    """``labctl/<lab>/robot/<robot>/<leaf>`` with leaf ``cmd``, ``status`` or ``alive``."""
+    return f"{ROOT}/{lab}/robot/{robot}/{leaf}"
+
+
+def estop_key(lab: str) -> str:
+    return f"{ROOT}/{lab}/estop"
+
+
+def cmd_vel_key(namespace: str) -> str:
+    return f"{namespace.strip('/')}/cmd_vel"
+
+
+# -- errors ----------------------------------------------------------------------------------
+class PayloadError(ValueError):
+    """A sample that does not decode; ``cause`` names why (stable, for counting)."""
+
+    def __init__(self, cause: str, detail: str = "") -> None:
+        super().__init__(f"{cause}: {detail}" if detail else cause)
+        self.cause = cause
+
+
+def _object(payload: bytes) -> dict:
+    try:
+        value = json.loads(payload)
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise PayloadError("not JSON", str(exc)) from None
+    if not isinstance(value, dict):
+        raise PayloadError("not a JSON object", type(value).__name__)
+    return value
+
+
+def _float(obj: dict, name: str, cause: str = "bad field") -> float:
+    value = obj.get(name)
+    if type(value) is bool or not isinstance(value, (int, float)):
+        raise PayloadError(f"{cause} {name!r}" if value is not None else f"missing field {name!r}", repr(value))
+    return float(value)
+
+
+def _int(obj: dict, name: str) -> int:
+    value = obj.get(name)
+    if type(value) is bool or not isinstance(value, int):
+        raise PayloadError(f"bad field {name!r}" if value is not None else f"missing field {name!r}", repr(value))
+    return value
+
+
+def _bool(obj: dict, name: str) -> bool:
+    value = obj.get(name)
+    if not isinstance(value, bool):
+        raise PayloadError(f"bad field {name!r}" if value is not None else f"missing field {name!r}", repr(value))
+    return value
+
+
+def _dumps(obj: dict) -> bytes:
+    # allow_nan=False: a NaN never goes on the wire as the non-JSON token NaN.
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+# -- pose ------------------------------------------------------------------------------------
+class PoseSample(NamedTuple):
+    """One body's pose: the sender's per-body frame counter, capture time [s] or None, pose."""
+
+    frame: int
+    capture_time: float | None
+    pose: Pose
+
+
+def encode_pose(frame: int, x: float, y: float, theta: float, capture_time: float | None = None) -> bytes:
+    return _dumps({"frame": frame, "capture_time": capture_time, "x": x, "y": y, "theta": theta})
+
+
+def decode_pose(payload: bytes) -> PoseSample:
+    """A pose sample; PayloadError("non-finite pose") for NaN/inf (JSON's NaN tokens included)."""
+    obj = _object(payload)
+    x, y, theta = _float(obj, "x"), _float(obj, "y"), _float(obj, "theta")
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
+        raise PayloadError("non-finite pose", f"({x}, {y}, {theta})")
+    frame = _int(obj, "frame")
+    capture = obj.get("capture_time")
+    if capture is not None:
+        capture = _float(obj, "capture_time")
+        if not math.isfinite(capture):
+            raise PayloadError("non-finite capture_time", repr(capture))
+    return PoseSample(frame, capture, Pose(x, y, theta))
+
+
+# -- command ---------------------------------------------------------------------------------
+class Command(NamedTuple):
+    """A decoded ``cmd`` sample (fields as in KEYS.md)."""
+
+    seq: int
+    tick: int
+    t: float
+    v: float
+    omega: float
+    wheel_right: float
+    wheel_left: float
+    stop: bool
+
+
+def encode_command(
+    seq: int, tick: int, t: float, v: float, omega: float, wheel_right: float, wheel_left: float, stop: bool
+) -> bytes:
+    """The ``cmd`` JSON. Non-finite speeds are a caller bug the robot would reject: sent as a stop."""
+    if not (math.isfinite(v) and math.isfinite(omega) and math.isfinite(wheel_right) and math.isfinite(wheel_left)):
+        v = omega = wheel_right = wheel_left = 0.0
+        stop = True
+    return _dumps(
+        {
+            "seq": seq,
+            "tick": tick,
+            "t": t,
+            "v": v,
+            "omega": omega,
+            "wheel_right": wheel_right,
+            "wheel_left": wheel_left,
+            "stop": stop,
+        }
+    )
+
+
+def decode_command(payload: bytes) -> Command:
+    obj = _object(payload)
+    cmd = Command(
+        _int(obj, "seq"),
+        _int(obj, "tick"),
+        _float(obj, "t"),
+        _float(obj, "v"),
+        _float(obj, "omega"),
+        _float(obj, "wheel_right"),
+        _float(obj, "wheel_left"),
+        _bool(obj, "stop"),
+    )
+    if not all(math.isfinite(value) for value in cmd[2:7]):
+        raise PayloadError("non-finite command", repr(cmd))
+    return cmd
+
+
+# -- status ----------------------------------------------------------------------------------
+class Status(NamedTuple):
+    """A decoded ``status`` sample; rx / rejected are the robot's command counters (optional)."""
+
+    seq_ack: int
+    t: float
+    battery_v: float
+    wheel_right: float
+    wheel_left: float
+    stopped: bool
+    rx: int = 0
+    rejected: int = 0
+
+
+def encode_status(status: Status) -> bytes:
+    return _dumps(status._asdict())
+
+
+def decode_status(payload: bytes) -> Status:
+    obj = _object(payload)
+    return Status(
+        _int(obj, "seq_ack"),
+        _float(obj, "t"),
+        _float(obj, "battery_v"),
+        _float(obj, "wheel_right"),
+        _float(obj, "wheel_left"),
+        _bool(obj, "stopped"),
+        _int(obj, "rx") if "rx" in obj else 0,
+        _int(obj, "rejected") if "rejected" in obj else 0,
+    )
+
+
+# -- e-stop ----------------------------------------------------------------------------------
+class EstopState(NamedTuple):
+    """The e-stop key's state: active, why, and who set it."""
+
+    active: bool
+    reason: str
+    by: str
+
+
+def encode_estop(active: bool, reason: str = "", by: str = "") -> bytes:
+    return _dumps({"active": bool(active), "reason": str(reason), "by": str(by)})
+
+
+def decode_estop(payload: bytes) -> EstopState:
+    obj = _object(payload)
+    active = _bool(obj, "active")
+    reason, by = obj.get("reason", ""), obj.get("by", "")
+    if not isinstance(reason, str) or not isinstance(by, str):
+        raise PayloadError("bad field 'reason' or 'by'", repr((reason, by)))
+    return EstopState(active, reason, by)
+
+
+# -- ROS 2 geometry_msgs/msg/Twist in CDR ----------------------------------------------------
+CDR_LE_HEADER = b"\x00\x01\x00\x00"  # encapsulation kind CDR_LE, options 0
+_TWIST = struct.Struct("<6d")
+
+
+def encode_twist(linear: tuple[float, float, float], angular: tuple[float, float, float]) -> bytes:
+    """``geometry_msgs/msg/Twist`` as zenoh-bridge-ros2dds carries it: the 4-byte CDR_LE
+    encapsulation header, then linear x, y, z and angular x, y, z as float64 little-endian
+    (8-byte alignment is counted from after the header, so there is no padding): 52 bytes."""
+    return CDR_LE_HEADER + _TWIST.pack(*linear, *angular)
+
+
+def decode_twist(payload: bytes) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    if len(payload) != 4 + _TWIST.size or payload[:2] != CDR_LE_HEADER[:2]:
+        raise PayloadError("not a CDR_LE Twist", f"{len(payload)} bytes")
+    values = _TWIST.unpack_from(payload, 4)
+    return (values[0], values[1], values[2]), (values[3], values[4], values[5])

@@ -1,0 +1,222 @@
+"""``ZenohLink``: a robot link over Zenoh (keys and payloads in KEYS.md).
+
+* ``send``/``stop`` put one ``cmd`` sample per call on ``labctl/<lab>/robot/<robot>/cmd``
+  through a declared publisher (congestion control DROP, priority REAL_TIME, express): the put
+  hands the bytes to Zenoh's transmission queue and returns; it never waits on the network.
+  With ``ros2_cmd_vel_namespace`` the same command also goes out as a CDR Twist.
+* The robot's ``status`` samples acknowledge commands (``seq_ack``): round trip = now − the
+  send time of that seq; gaps in ``seq_ack`` count as lost commands.
+* The robot's liveliness token ``.../alive`` is watched (with history, so a token declared
+  before ``open`` is seen): its disappearance — the robot process died or was cut off —
+  takes the link down at once; so does no status for ``status_timeout_s``.
+
+Zenoh's callbacks run on Zenoh's threads and only write plain attributes (atomic under the
+GIL); ``health`` reads them. Transport times use ``time.monotonic`` (CLOCK_MONOTONIC, the same
+axis as the robot process on one host), not the daemon's injected clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import zenoh
+
+from labctl.runtime.ports import DriverError, LinkHealth, RobotCommand
+
+from . import codec
+from .options import ZenohLinkOptions
+from .session import _clean, pool_of
+
+log = logging.getLogger(__name__)
+
+_RING = 1024  # send times kept for round-trip matching (5 s of commands at 200 Hz)
+
+
+class ZenohLink:
+    """The way to one robot through Zenoh; see the module docstring."""
+
+    def __init__(self, robot: str, options: ZenohLinkOptions, shared: dict) -> None:
+        self.robot = robot
+        self.options = options
+        self.robot_key = options.robot_key or robot
+        lab = options.lab
+        self.cmd_key = codec.robot_key(lab, self.robot_key, "cmd")
+        self.status_key = codec.robot_key(lab, self.robot_key, "status")
+        self.alive_key = codec.robot_key(lab, self.robot_key, "alive")
+        self.cmd_vel_key = (
+            codec.cmd_vel_key(options.ros2_cmd_vel_namespace) if options.ros2_cmd_vel_namespace else None
+        )
+        self._shared = shared
+        self._session: zenoh.Session | None = None
+        self._publisher = None
+        self._twist_publisher = None
+        self._subscribers: list = []
+        self._open = False
+        self._seq = 0
+        self._sent_seq = [-1] * _RING
+        self._sent_t = [0.0] * _RING
+        # written by Zenoh callbacks
+        self.alive = False
+        self.alive_changed_at: float | None = None
+        self.last_status: codec.Status | None = None
+        self.last_status_at: float | None = None
+        self.round_trip_s: float | None = None
+        self.acked = 0
+        self.lost = 0
+        self.put_errors = 0
+        self.dropped: dict[str, int] = {}
+        self.sent = 0
+
+    # -- lifecycle -----------------------------------------------------------------------
+    async def open(self) -> None:
+        if self._open:
+            return
+        pool = pool_of(self._shared)
+        session = await pool.acquire(self.options)
+        try:
+            self._publisher = session.declare_publisher(
+                self.cmd_key,
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )
+            if self.cmd_vel_key is not None:
+                self._twist_publisher = session.declare_publisher(
+                    self.cmd_vel_key,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.REAL_TIME,
+                    express=True,
+                )
+            self._subscribers.append(session.declare_subscriber(self.status_key, self._on_status))
+            self._subscribers.append(
+                session.liveliness().declare_subscriber(self.alive_key, self._on_alive, history=True)
+            )
+        except zenoh.ZError as exc:
+            self._undeclare()
+            await pool.release(self.options)
+            raise DriverError(f"zenoh link to {self.robot}: cannot declare its keys: {_clean(exc)}") from None
+        self._session = session
+        self._open = True
+
+    async def close(self) -> None:
+        if not self._open:
+            return
+        self._open = False
+        session = self._session
+        try:
+            session.put(
+                self.cmd_key,
+                self._command_bytes(self._seq + 1, -1, 0.0, 0.0, 0.0, 0.0, True),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )
+            if self._twist_publisher is not None:
+                self._twist_publisher.put(codec.encode_twist((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+        except zenoh.ZError:
+            pass
+        self._undeclare()
+        self._session = None
+        await pool_of(self._shared).release(self.options)
+
+    def _undeclare(self) -> None:
+        for entity in [*self._subscribers, self._publisher, self._twist_publisher]:
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    pass
+        self._subscribers = []
+        self._publisher = self._twist_publisher = None
+
+    # -- the tick path (never blocks) ----------------------------------------------------
+    def send(self, command: RobotCommand) -> None:
+        c = command
+        self._put(c.tick, c.v, c.omega, c.wheel_right, c.wheel_left, c.stop)
+
+    def stop(self, command: RobotCommand) -> None:
+        self._put(command.tick, 0.0, 0.0, 0.0, 0.0, True)
+
+    def _command_bytes(self, seq: int, tick: int, v: float, omega: float, wr: float, wl: float, stop: bool) -> bytes:
+        return codec.encode_command(seq, tick, time.monotonic(), v, omega, wr, wl, stop)
+
+    def _put(self, tick: int, v: float, omega: float, wr: float, wl: float, stop: bool) -> None:
+        publisher = self._publisher
+        if not self._open or publisher is None:
+            return
+        self._seq = seq = self._seq + 1
+        t = time.monotonic()
+        payload = codec.encode_command(seq, tick, t, v, omega, wr, wl, stop)
+        slot = seq % _RING
+        self._sent_seq[slot] = seq
+        self._sent_t[slot] = t
+        try:
+            publisher.put(payload)
+            if self._twist_publisher is not None:
+                self._twist_publisher.put(codec.encode_twist((v, 0.0, 0.0), (0.0, 0.0, omega)))
+        except zenoh.ZError:
+            self.put_errors += 1
+            return
+        self.sent += 1
+
+    def health(self) -> LinkHealth:
+        extra = {"alive": 1.0 if self.alive else 0.0, "acked": float(self.acked)}
+        if not self._open:
+            return LinkHealth(False, "closed", self.round_trip_s, self.sent, self.lost, extra)
+        opts = self.options
+        if opts.liveliness_required and not self.alive:
+            detail = (
+                f"robot process gone: liveliness token {self.alive_key} dropped"
+                if self.alive_changed_at is not None
+                else f"waiting for the robot's liveliness token {self.alive_key}"
+            )
+            return LinkHealth(False, detail, self.round_trip_s, self.sent, self.lost, extra)
+        timeout = opts.status_timeout_s
+        if timeout is not None:
+            at = self.last_status_at
+            if at is None:
+                return LinkHealth(False, f"no status yet on {self.status_key}", None, self.sent, self.lost, extra)
+            age = time.monotonic() - at
+            if age > timeout:
+                detail = f"no status on {self.status_key} for {age:.2f} s (timeout {timeout} s)"
+                return LinkHealth(False, detail, self.round_trip_s, self.sent, self.lost, extra)
+            status = self.last_status
+            extra["battery_v"] = status.battery_v
+            extra["status_age_s"] = age
+        return LinkHealth(True, "ok", self.round_trip_s, self.sent, self.lost, extra)
+
+    # -- Zenoh callbacks (Zenoh's threads) -----------------------------------------------
+    def _drop(self, cause: str) -> None:
+        count = self.dropped.get(cause, 0) + 1
+        self.dropped[cause] = count
+        if count == 1:
+            log.warning("zenoh link %s: dropped a status sample (%s); counting further ones", self.robot, cause)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            status = codec.decode_status(sample.payload.to_bytes())
+        except codec.PayloadError as exc:
+            self._drop(exc.cause)
+            return
+        now = time.monotonic()
+        last = self.last_status
+        last_ack = last.seq_ack if last is not None else 0
+        ack = status.seq_ack
+        if ack > last_ack:
+            slot = ack % _RING
+            if self._sent_seq[slot] == ack:
+                self.round_trip_s = now - self._sent_t[slot]
+                self.acked += 1
+            if last_ack > 0:  # a gap in the acknowledged sequence: commands that never arrived
+                self.lost += ack - last_ack - 1
+        self.last_status = status
+        self.last_status_at = now
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self.alive = sample.kind == zenoh.SampleKind.PUT
+        self.alive_changed_at = time.monotonic()
+        if not self.alive:
+            log.warning("zenoh link %s: liveliness token %s dropped", self.robot, self.alive_key)

@@ -1,0 +1,117 @@
+"""Profile options of the Zenoh drivers (pydantic only: importing this never imports zenoh).
+
+A profile section looks like::
+
+    drivers:
+      pose_source: {driver: zenoh, listen: ["tcp/0.0.0.0:7447"], lab: lab}
+      default_link: {driver: zenoh, listen: ["tcp/0.0.0.0:7447"], lab: lab}
+
+Every Zenoh driver of one run with the same session settings (mode, endpoints, scouting)
+shares one Zenoh session. Endpoints are only checked for their ``<protocol>/<address>`` form
+here; whether they parse and bind is found out when the session opens (``open``/``start``
+raise :class:`labctl.runtime.ports.DriverError` naming the endpoint).
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+SESSION_POOL_KEY = "zenoh_sessions"  # DriverContext.shared key of the run's Zenoh session pool
+
+PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+
+# A single chunk of a key expression: no separators, no wildcards, no selector characters.
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_ENDPOINT = re.compile(r"^[a-z][a-z0-9+\-]*/\S+$")
+
+
+def _check_chunk(value: str, what: str) -> str:
+    if not _CHUNK.match(value):
+        raise ValueError(f"{what} {value!r} must be one key-expression chunk: letters, digits, '_', '.', '-'")
+    return value
+
+
+class ZenohSessionOptions(BaseModel):
+    """How to join the Zenoh network, and the lab's key prefix ``labctl/<lab>``.
+
+    mode: ``peer`` (talk to peers and routers directly) or ``client`` (through a router);
+    listen / connect: Zenoh endpoints such as ``tcp/127.0.0.1:7447`` (``<protocol>/<address>``);
+    multicast_scouting / gossip_scouting: Zenoh's discovery (both on by default, as in Zenoh;
+    turn both off and give explicit endpoints to pin a session, as the tests do);
+    lab: the ``<lab>`` chunk of every key (``labctl/<lab>/...``).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = True
+    gossip_scouting: bool = True
+    lab: str = "lab"
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        for endpoint in value:
+            if not _ENDPOINT.match(endpoint):
+                raise ValueError(f"endpoint {endpoint!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+        return value
+
+    @field_validator("lab")
+    @classmethod
+    def _lab(cls, value: str) -> str:
+        return _check_chunk(value, "lab")
+
+    def session_key(self) -> tuple:
+        """What identifies a session: drivers with equal keys share one Zenoh session."""
+        return (self.mode, self.listen, self.connect, self.multicast_scouting, self.gossip_scouting)
+
+
+class ZenohPoseSourceOptions(ZenohSessionOptions):
+    """Poses read from ``labctl/<lab>/pose/**`` (one body per sample, see KEYS.md).
+
+    accept_unknown_bodies: keep bodies the profile does not name (default: drop and count them).
+    """
+
+    driver: Literal["zenoh"] = "zenoh"
+    accept_unknown_bodies: bool = False
+
+
+class ZenohLinkOptions(ZenohSessionOptions):
+    """A robot reached through Zenoh.
+
+    robot_key: the ``<robot>`` chunk of the robot's keys (default: the robot's name in the profile);
+    ros2_cmd_vel_namespace: also publish each command as ``geometry_msgs/msg/Twist`` (CDR) on
+    ``<namespace>/cmd_vel``, the key zenoh-bridge-ros2dds maps the ROS 2 topic
+    ``/<namespace>/cmd_vel`` to (leading and trailing '/' are ignored);
+    liveliness_required: the link is down while the robot's liveliness token is absent;
+    status_timeout_s: the link is down when no status came for this long [s]; ``null`` for
+    robots that publish no status (e.g. ROS 2 robots behind the bridge).
+    """
+
+    driver: Literal["zenoh"] = "zenoh"
+    robot_key: Optional[str] = None
+    ros2_cmd_vel_namespace: Optional[str] = None
+    liveliness_required: bool = True
+    status_timeout_s: Optional[PositiveFloat] = 0.25
+
+    @field_validator("robot_key")
+    @classmethod
+    def _robot_key(cls, value: Optional[str]) -> Optional[str]:
+        return None if value is None else _check_chunk(value, "robot_key")
+
+    @field_validator("ros2_cmd_vel_namespace")
+    @classmethod
+    def _namespace(cls, value: Optional[str]) -> Optional[str]:
+        if value is None:
+            return None
+        stripped = value.strip("/")
+        if not stripped:
+            raise ValueError(f"ros2_cmd_vel_namespace {value!r} is empty; use null for no ROS 2 output")
+        for chunk in stripped.split("/"):
+            _check_chunk(chunk, "ros2_cmd_vel_namespace chunk")
+        return stripped

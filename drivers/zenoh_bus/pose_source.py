@@ -1,0 +1,126 @@
+"""``ZenohPoseSource``: pose frames from ``labctl/<lab>/pose/<body>`` (one body per sample).
+
+A frame is what arrived since the previous ``latest()`` call: the newest pose of every body
+that sent one (a body that sent nothing is absent, and the daemon's stale-pose rule handles
+it). Frame fields:
+
+* ``frame_number``: a local counter, +1 per frame handed out;
+* ``receive_time``: the *arrival* time, on the injected clock (``context.clock.now()`` read in
+  Zenoh's callback thread), of the oldest sample in the frame — conservative for the
+  stale-pose rule, and strictly increasing from frame to frame;
+* ``capture_time``: None — bodies come from different senders whose clocks may differ; a
+  mixed frame has no single capture time (per-body capture times are in ``capture_times``).
+
+Dropped and counted (``dropped``, by cause; each cause logged once), never raised: payloads
+that are not JSON objects, missing or mistyped fields, NaN/inf poses, keys with no body or
+nested below a body, and bodies the profile does not name (unless ``accept_unknown_bodies``).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import zenoh
+
+from labctl.core.kinematics import Pose
+from labctl.runtime.ports import DriverError, PoseFrame
+
+from . import codec
+from .options import ZenohPoseSourceOptions
+from .session import _clean, pool_of
+
+log = logging.getLogger(__name__)
+
+
+class ZenohPoseSource:
+    """Newest pose per body from Zenoh; see the module docstring."""
+
+    name = "zenoh"
+
+    def __init__(
+        self, options: ZenohPoseSourceOptions, clock, shared: dict, expected_bodies: set[str] | None = None
+    ) -> None:
+        self.options = options
+        self.clock = clock
+        self._shared = shared
+        self.expected_bodies = None if expected_bodies is None else set(expected_bodies)
+        self.selector = codec.pose_selector(options.lab)
+        self._prefix = codec.pose_key(options.lab, "")
+        self._lock = threading.Lock()
+        self._pending: dict[str, tuple[Pose, float]] = {}
+        self._seen: set[str] = set()
+        self.capture_times: dict[str, float | None] = {}
+        self._subscriber = None
+        self._started = False
+        self.frames = 0
+        self.received = 0
+        self.dropped: dict[str, int] = {}
+
+    async def start(self) -> None:
+        if self._started:
+            return
+        pool = pool_of(self._shared)
+        session = await pool.acquire(self.options)
+        try:
+            self._subscriber = session.declare_subscriber(self.selector, self._on_sample)
+        except zenoh.ZError as exc:
+            await pool.release(self.options)
+            raise DriverError(f"zenoh pose source: cannot subscribe to {self.selector}: {_clean(exc)}") from None
+        self._started = True
+
+    def latest(self) -> PoseFrame | None:
+        if not self._pending:
+            return None
+        with self._lock:
+            pending, self._pending = self._pending, {}
+        self.frames += 1
+        receive = min(t for _, t in pending.values())
+        return PoseFrame(self.frames, receive, {body: pose for body, (pose, _) in pending.items()}, None)
+
+    def bodies(self) -> set[str]:
+        return set(self._seen)
+
+    async def close(self) -> None:
+        if not self._started:
+            return
+        self._started = False
+        try:
+            self._subscriber.undeclare()
+        except zenoh.ZError:
+            pass
+        self._subscriber = None
+        with self._lock:
+            self._pending = {}
+        await pool_of(self._shared).release(self.options)
+
+    # -- Zenoh callback (Zenoh's thread) -------------------------------------------------
+    def _drop(self, cause: str, key: str) -> None:
+        count = self.dropped.get(cause, 0) + 1
+        self.dropped[cause] = count
+        if count == 1:
+            log.warning("zenoh pose source: dropped a sample on %s (%s); counting further ones", key, cause)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        key = str(sample.key_expr)
+        body = key[len(self._prefix) :] if key.startswith(self._prefix) else ""
+        if not body or "/" in body:
+            self._drop("pose key is not labctl/<lab>/pose/<body>", key)
+            return
+        if self.expected_bodies is not None and body not in self.expected_bodies:
+            self._drop(f"unknown body {body!r}", key)
+            return
+        try:
+            decoded = codec.decode_pose(sample.payload.to_bytes())
+        except codec.PayloadError as exc:
+            self._drop(exc.cause, key)
+            return
+        now = self.clock.now()
+        with self._lock:
+            self._pending[body] = (decoded.pose, now)
+        if body not in self._seen:
+            self._seen.add(body)
+        self.capture_times[body] = decoded.capture_time
+        self.received += 1

@@ -1,0 +1,231 @@
+"""A robot process on the Zenoh bus: the robot end of KEYS.md, with emulated motion.
+
+    python -m labctl.drivers.zenoh_bus.robot --robot R1 --lab lab \\
+        --connect tcp/127.0.0.1:7447 --no-scouting --pose 0,0,0
+
+It declares its liveliness token ``labctl/<lab>/robot/<robot>/alive``, takes commands from
+``.../cmd``, integrates its motion with :class:`labctl.sim.plant.Plant` (one robot, fixed step
+``--rate`` Hz), and publishes
+
+* ``.../status`` — at once for every valid command (``seq_ack`` = its seq, so the host measures
+  the round trip) and every ``--status-period`` seconds;
+* ``labctl/<lab>/pose/<robot>`` — its pose every step, as a motion-capture bridge would.
+
+Watchdog: no valid command for ``--watchdog`` seconds (0.25 s, KEYS.md) → wheels commanded to
+zero and ``stopped: true``. A ``stop: true`` command stops it too. Undecodable or non-finite
+commands are counted by cause (first of each cause reported on stderr) and ignored.
+SIGTERM/SIGINT: a final stopped status, token undeclared, session closed, exit 0.
+
+``--stats-out PATH`` writes, at exit, a JSON summary: counters, the one-way command latency
+``t_receive − t`` of every command [s] (valid on one host: both ends use CLOCK_MONOTONIC),
+and the process's CPU time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import signal
+import sys
+import threading
+import time
+
+import zenoh
+
+from labctl.core.control import WheelGeometry
+from labctl.core.kinematics import Pose
+from labctl.runtime.ports import DriverError
+from labctl.sim.plant import Plant, PlantConfig
+
+from . import codec
+from .session import open_session
+
+WATCHDOG_S = 0.25
+
+
+def _pose(text: str) -> Pose:
+    try:
+        x, y, theta = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected x,y,theta in metres and radians, got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, theta)):
+        raise argparse.ArgumentTypeError(f"pose {text!r} is not finite")
+    return Pose(x, y, theta)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m labctl.drivers.zenoh_bus.robot", description=__doc__.split("\n")[0])
+    p.add_argument("--robot", required=True, help="the <robot> chunk of its keys")
+    p.add_argument("--lab", default="lab")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer")
+    p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
+    p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint (repeatable)")
+    p.add_argument("--no-scouting", action="store_true", help="multicast and gossip scouting off")
+    p.add_argument("--pose", type=_pose, default=Pose(0.0, 0.0, 0.0), help="initial x,y,theta [m, m, rad]")
+    p.add_argument("--rate", type=float, default=200.0, help="integration and pose rate [Hz]")
+    p.add_argument("--status-period", type=float, default=0.05, help="status heartbeat period [s]")
+    p.add_argument("--watchdog", type=float, default=WATCHDOG_S, help="stop after this long without a command [s]")
+    p.add_argument("--wheel-radius", type=float, default=0.045)
+    p.add_argument("--wheel-base", type=float, default=0.25)
+    p.add_argument("--wheel-speed-max", type=float, default=30.0)
+    p.add_argument("--noise-m", type=float, default=0.0, help="pose position noise [m]")
+    p.add_argument("--noise-rad", type=float, default=0.0, help="pose heading noise [rad]")
+    p.add_argument("--battery-v", type=float, default=12.0)
+    p.add_argument("--stats-out", default=None, help="write a JSON summary here at exit")
+    args = p.parse_args(argv)
+    if not args.rate > 0 or not args.status_period > 0 or not args.watchdog > 0:
+        p.error("--rate, --status-period and --watchdog must be positive")
+    return args
+
+
+class RobotProcess:
+    """One emulated robot on the bus (see the module docstring)."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.name = args.robot
+        self.h = 1.0 / args.rate
+        geometry = WheelGeometry(args.wheel_radius, args.wheel_base, args.wheel_speed_max)
+        config = PlantConfig(h=self.h, substeps=2, position_noise_m=args.noise_m, heading_noise_rad=args.noise_rad)
+        self.plant = Plant(config, {self.name: (args.pose, geometry)})
+        self._state = self.plant.robots[self.name]
+        self.keys = {leaf: codec.robot_key(args.lab, self.name, leaf) for leaf in ("cmd", "status", "alive")}
+        self.pose_key = codec.pose_key(args.lab, self.name)
+        self._lock = threading.Lock()
+        self._cmd: codec.Command | None = None  # newest valid command
+        self._cmd_at = -math.inf  # its arrival [s, monotonic]
+        self._seq_ack = 0
+        self.stopped = True
+        self.rx = 0
+        self.rejected: dict[str, int] = {}
+        self.latencies: list[float] = []
+        self._keep_latencies = args.stats_out is not None
+        self._running = True
+        self._status_pub = None
+
+    # -- Zenoh callback ------------------------------------------------------------------
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        now = time.monotonic()
+        try:
+            cmd = codec.decode_command(sample.payload.to_bytes())
+        except codec.PayloadError as exc:
+            count = self.rejected.get(exc.cause, 0) + 1
+            self.rejected[exc.cause] = count
+            if count == 1:
+                print(f"robot {self.name}: rejected a command ({exc}); counting further ones", file=sys.stderr, flush=True)
+            return
+        with self._lock:  # arrival order is the host's order (one publisher, one reliable link)
+            self._cmd, self._cmd_at, self._seq_ack = cmd, now, cmd.seq
+        self.rx += 1
+        if self._keep_latencies and len(self.latencies) < 1_000_000:
+            self.latencies.append(now - cmd.t)
+        self._publish_status()
+
+    def _publish_status(self) -> None:
+        pub = self._status_pub
+        if pub is None:
+            return
+        s = self._state
+        status = codec.Status(
+            self._seq_ack,
+            time.monotonic(),
+            self.args.battery_v,
+            s.w_right,
+            s.w_left,
+            self.stopped,
+            self.rx,
+            sum(self.rejected.values()),
+        )
+        try:
+            pub.put(codec.encode_status(status))
+        except zenoh.ZError:
+            pass
+
+    # -- main loop -----------------------------------------------------------------------
+    def request_stop(self, *_args) -> None:
+        self._running = False
+
+    def run(self) -> int:
+        args = self.args
+        session = open_session(args.mode, args.listen, args.connect, not args.no_scouting, not args.no_scouting)
+        drop = zenoh.CongestionControl.DROP
+        token = session.liveliness().declare_token(self.keys["alive"])
+        self._status_pub = session.declare_publisher(self.keys["status"], congestion_control=drop, express=True)
+        pose_pub = session.declare_publisher(self.pose_key, congestion_control=drop, express=True)
+        subscriber = session.declare_subscriber(self.keys["cmd"], self._on_cmd)
+        print(f"ready {self.name}", flush=True)
+        t0 = time.monotonic()
+        cpu0 = time.process_time()
+        frame = 0
+        next_step = time.monotonic()
+        next_status = next_step
+        try:
+            while self._running:
+                now = time.monotonic()
+                with self._lock:
+                    cmd, cmd_at = self._cmd, self._cmd_at
+                if cmd is None or cmd.stop or now - cmd_at > args.watchdog:
+                    self.stopped = True
+                    self.plant.apply({self.name: (0.0, 0.0)})
+                else:
+                    self.stopped = False
+                    self.plant.apply({self.name: (cmd.v, cmd.omega)})
+                self.plant.advance()
+                frame += 1
+                pose = self.plant.measure()[self.name]
+                pose_pub.put(codec.encode_pose(frame, pose.x, pose.y, pose.theta, capture_time=now))
+                if now >= next_status:
+                    next_status = now + args.status_period
+                    self._publish_status()
+                next_step += self.h
+                delay = next_step - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                elif delay < -0.1:  # fell far behind (suspended?): resynchronise instead of racing
+                    next_step = time.monotonic()
+        finally:
+            self.stopped = True
+            self._publish_status()
+            wall = time.monotonic() - t0
+            cpu = time.process_time() - cpu0
+            for entity in (subscriber, pose_pub, self._status_pub, token):
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    pass
+            self._status_pub = None
+            session.close()
+        summary = {
+            "robot": self.name,
+            "rx": self.rx,
+            "rejected": self.rejected,
+            "steps": frame,
+            "wall_s": wall,
+            "cpu_s": cpu,
+            "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+        }
+        if args.stats_out:
+            with open(args.stats_out, "w") as f:
+                json.dump({**summary, "latencies_s": self.latencies}, f)
+        print(json.dumps(summary), flush=True)
+        return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    robot = RobotProcess(args)
+    signal.signal(signal.SIGTERM, robot.request_stop)
+    signal.signal(signal.SIGINT, robot.request_stop)
+    try:
+        return robot.run()
+    except DriverError as exc:
+        print(f"robot {args.robot}: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

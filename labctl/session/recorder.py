@@ -1,0 +1,275 @@
+"""Session recording: a folder per run with the resolved profile and an MCAP log written as it happens.
+
+Layout of a session folder::
+
+    session.json          format, versions, what ran, and (at the end) how it ended
+    profile.json          the resolved profile (every default filled in)
+    log.mcap              every input frame, every tick (inputs, commands, controller state,
+                          timing) and every safety event, as JSON messages with JSON Schemas
+                          (Foxglove and the mcap CLI open it)
+
+Topics of ``log.mcap`` (log_time = control time k·h in ns):
+
+* ``/labctl/frame`` — the raw pose frame a tick read: tick, frame_number, receive_time [s],
+  capture_time [s or null], poses {body: [x m, y m, θ rad]} (after body→robot renaming);
+* ``/labctl/tick`` — tick, t [s], now [s, daemon clock], lateness and compute [s], link_up,
+  e-stop requests applied, applied commands {robot: [v m/s, ω rad/s]} and per robot the
+  controller's raw command u, error e, estimate z_hat, measurement, reference, status and
+  saturation;
+* ``/labctl/truth`` (simulation only) — true poses and disturbances;
+* ``/labctl/event`` — safety events.
+
+Floats are written by orjson (shortest round-trip repr; NaN and ±inf become null, read back
+as NaN). Crash safety: messages are written unchunked and the file is flushed after every batch the
+telemetry hub hands over (every ~20 ms), so a SIGKILL loses at most the last batch. JSON
+floats round-trip exactly, so a replay can reproduce commands bit for bit.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import sys
+from pathlib import Path
+from typing import Any, Mapping
+
+import orjson
+from mcap.writer import CompressionType, Writer
+
+from labctl import __version__
+from labctl.errors import LabctlError
+from labctl.profile import Profile
+from labctl.telemetry import TelemetrySample
+
+FORMAT = "labctl-session"
+FORMAT_VERSION = 1
+
+TOPIC_FRAME = "/labctl/frame"
+TOPIC_TICK = "/labctl/tick"
+TOPIC_TRUTH = "/labctl/truth"
+TOPIC_EVENT = "/labctl/event"
+
+_NUM = {"type": "number"}
+_PAIR = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
+SCHEMAS: dict[str, dict] = {
+    TOPIC_FRAME: {
+        "title": "labctl.PoseFrame",
+        "type": "object",
+        "properties": {
+            "tick": {"type": "integer"},
+            "frame_number": {"type": "integer"},
+            "receive_time": _NUM,
+            "capture_time": {"type": ["number", "null"]},
+            "poses": {"type": "object", "additionalProperties": {"type": "array", "items": _NUM}},
+        },
+    },
+    TOPIC_TICK: {
+        "title": "labctl.Tick",
+        "type": "object",
+        "properties": {
+            "tick": {"type": "integer"},
+            "t": _NUM,
+            "now": _NUM,
+            "lateness": _NUM,
+            "compute": _NUM,
+            "link_up": {"type": "object", "additionalProperties": {"type": "boolean"}},
+            "requests": {"type": "array"},
+            "applied": {"type": "object", "additionalProperties": _PAIR},
+            "robots": {
+                "type": "object",
+                "additionalProperties": {
+                    "type": "object",
+                    "properties": {
+                        "u": _PAIR, "e": _PAIR, "z_hat": _PAIR, "meas": _PAIR, "ref": _PAIR,
+                        "status": {"type": "string"}, "sat": {"type": "boolean"},
+                    },
+                },
+            },
+        },
+    },
+    TOPIC_TRUTH: {
+        "title": "labctl.SimTruth",
+        "type": "object",
+        "properties": {"tick": {"type": "integer"}, "poses": {"type": "object"}, "disturbances": {"type": "object"}},
+    },
+    TOPIC_EVENT: {
+        "title": "labctl.SafetyEvent",
+        "type": "object",
+        "properties": {
+            "tick": {"type": "integer"}, "time_s": _NUM, "kind": {"type": "string"},
+            "robot": {"type": ["string", "null"]}, "reason": {"type": "string"},
+        },
+    },
+}
+
+
+class SessionError(LabctlError, ValueError):
+    """A session folder cannot be written or read; the message says what and how much was readable."""
+
+
+def versions() -> dict[str, str]:
+    """Versions of what shaped a run's numbers."""
+    import numpy
+    import scipy
+
+    return {
+        "labctl": __version__,
+        "python": sys.version.split()[0],
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "platform": platform.platform(),
+    }
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def _write_json_atomically(path: Path, data: Mapping[str, Any]) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def new_session_dir(root: Path, profile_name: str) -> Path:
+    """A fresh folder ``root/<UTC time>-<profile>`` (suffixed if it exists)."""
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    base = root / f"{stamp}-{profile_name}"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = Path(f"{base}-{n}")
+    path.mkdir(parents=True)
+    return path
+
+
+class SessionRecorder:
+    """A TelemetryConsumer that writes the session log incrementally.
+
+    Its queue is long (``queue_length`` ticks, default 60 s at 200 Hz): a recording should never
+    drop; if it ever does, the drops are counted in session.json.
+    """
+
+    name = "recorder"
+
+    def __init__(self, folder: Path, profile: Profile, kind: str, extra: Mapping[str, Any] | None = None,
+                 queue_length: int = 12000) -> None:
+        self.folder = Path(folder)
+        self.profile = profile
+        self.queue_length = queue_length
+        self.dropped = 0
+        self.ticks = 0
+        self.frames = 0
+        self.last_tick: int | None = None
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            (self.folder / "profile.json").write_text(profile.model_dump_json(indent=2))
+            self.meta: dict[str, Any] = {
+                "format": FORMAT,
+                "format_version": FORMAT_VERSION,
+                "versions": versions(),
+                "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "kind": kind,
+                "profile": profile.name,
+                "controller": profile.controller,
+                "robots": list(profile.graph().order),
+                "tick_s": profile.tick_s,
+                "planned_duration_s": profile.duration_s,
+                "status": "recording",
+                **dict(extra or {}),
+            }
+            _write_json_atomically(self.folder / "session.json", self.meta)
+            self._file = open(self.folder / "log.mcap", "wb")
+        except OSError as exc:
+            raise SessionError(f"cannot write session folder {self.folder}: {exc.strerror or exc}") from None
+        self._writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)
+        self._writer.start(profile="labctl", library=f"labctl {__version__}")
+        self._channels = {}
+        for topic, schema in SCHEMAS.items():
+            sid = self._writer.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+            self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self._closed = False
+
+    def _put(self, topic: str, tick: int, t: float, payload: Mapping[str, Any]) -> None:
+        ns = int(round(t * 1e9))
+        self._writer.add_message(
+            self._channels[topic], log_time=ns, publish_time=ns, sequence=tick & 0xFFFFFFFF,
+            data=orjson.dumps(payload),
+        )
+
+    def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
+        """Write a batch (frames, ticks, events), then flush to the OS."""
+        self.dropped += dropped
+        for s in samples:
+            self._write_sample(s)
+        self._file.flush()
+
+    def _write_sample(self, s: TelemetrySample) -> None:
+        out = s.out
+        frame = s.frame
+        if frame is not None:
+            self._put(TOPIC_FRAME, s.tick, s.time_s, {
+                "tick": s.tick,
+                "frame_number": frame.frame_number,
+                "receive_time": frame.receive_time,
+                "capture_time": frame.capture_time,
+                "poses": {b: [p[0], p[1], p[2]] for b, p in frame.poses.items()},
+            })
+            self.frames += 1
+        robots = {}
+        for name, res in out.results.items():
+            o = res.output
+            robots[name] = {
+                "u": list(o.u), "e": list(o.e), "z_hat": list(o.z_hat), "meas": list(res.measurement),
+                "ref": list(o.reference), "status": o.status, "sat": res.saturated,
+            }
+        self._put(TOPIC_TICK, s.tick, s.time_s, {
+            "tick": s.tick,
+            "t": s.time_s,
+            "now": s.now,
+            "lateness": _finite(s.lateness_s),
+            "compute": _finite(s.compute_s),
+            "link_up": dict(s.link_up),
+            "requests": [list(r) for r in s.requests],
+            "applied": {n: [u[0], u[1]] for n, u in out.applied.items()},
+            "robots": robots,
+        })
+        for e in out.events:
+            self._put(TOPIC_EVENT, s.tick, s.time_s, {
+                "tick": e.tick, "time_s": e.time_s, "kind": e.kind, "robot": e.robot, "reason": e.reason,
+            })
+        self.ticks += 1
+        self.last_tick = s.tick
+
+    def write_truth(self, tick: int, t: float, poses: Mapping[str, Any], disturbances: Mapping[str, Any]) -> None:
+        """Simulation ground truth for a tick (not available in the lab)."""
+        self._put(TOPIC_TRUTH, tick, t, {
+            "tick": tick,
+            "poses": {n: [p[0], p[1], p[2]] for n, p in poses.items()},
+            "disturbances": {n: [d[0], d[1]] for n, d in disturbances.items()},
+        })
+
+    def close(self) -> None:
+        """Close the log: writes the MCAP summary and footer (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._writer.finish()
+        self._file.close()
+
+    def finalize(self, **result: Any) -> None:
+        """Close the log and record in session.json how the run ended (exit code, reason, metrics)."""
+        self.close()
+        self.meta.update(
+            status="completed",
+            ticks=self.ticks,
+            frames=self.frames,
+            last_tick=self.last_tick,
+            recorded_duration_s=None if self.last_tick is None else (self.last_tick + 1) * self.profile.tick_s,
+            recorder_drops=self.dropped,
+            **result,
+        )
+        _write_json_atomically(self.folder / "session.json", self.meta)

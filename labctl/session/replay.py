@@ -1,0 +1,89 @@
+"""Replay a session's recorded inputs through the controllers.
+
+``verify``: a fresh ControlTick (controllers + safety supervisor) fed the recorded frames,
+link states, clock times and e-stop requests, tick by tick, must reproduce the recorded
+applied commands bit for bit; otherwise the first tick and robot that diverge are named.
+
+``what_if``: the same recorded inputs through another profile (other gains, the other
+controller). This is open loop — the recorded poses do not react to the new commands — so
+it shows what the controller would have commanded and estimated, not how robots would
+have moved.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+from labctl.profile import Profile
+from labctl.runlog import RunLog, RunLogBuilder
+from labctl.runtime.control_tick import ControlTick
+from labctl.session.reader import Session
+
+
+@dataclass(frozen=True)
+class Divergence:
+    tick: int
+    robot: str
+    recorded: tuple[float, float] | None
+    replayed: tuple[float, float] | None
+
+
+@dataclass(frozen=True)
+class VerifyResult:
+    ticks: int
+    commands: int
+    divergence: Divergence | None
+
+    @property
+    def identical(self) -> bool:
+        return self.divergence is None
+
+
+def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], None] | None,
+           on_tick: Callable[[dict, object], bool] | None = None) -> RunLog:
+    tick = ControlTick(profile)
+    names = list(tick.graph.order)
+    log = RunLogBuilder(names, dict(tick.graph.leader_of), profile.controller, profile.tick_s)
+    total = len(session.ticks)
+    for i, rec in enumerate(session.ticks):
+        k = rec["tick"]
+        for kind, reason in rec.get("requests", []):
+            if kind == "estop":
+                tick.supervisor.estop(k, rec["now"], reason)
+            else:
+                tick.supervisor.clear(k, rec["now"], reason)
+        frame = session.frame(k)
+        out = tick.run(k, frame, rec["link_up"], rec["now"])
+        log.record(out, frame.poses if frame is not None else {})
+        if on_tick is not None and not on_tick(rec, out):
+            break
+        if progress is not None and (i % 500 == 0 or i == total - 1):
+            progress(i + 1, total)
+    return log.build({"profile": profile.name, "front_point_l": profile.geometry.front_point_l, "replay_of": str(session.path)})
+
+
+def verify(session: Session, progress: Callable[[int, int], None] | None = None) -> VerifyResult:
+    """Re-run the recorded profile on the recorded inputs; compare applied commands exactly."""
+    found: list[Divergence] = []
+    counted = [0, 0]
+
+    def compare(rec: dict, out) -> bool:
+        counted[0] += 1
+        recorded = rec["applied"]
+        for name in sorted(set(recorded) | set(out.applied)):
+            r = recorded.get(name)
+            p = out.applied.get(name)
+            counted[1] += 1
+            if r is None or p is None or float(r[0]) != p[0] or float(r[1]) != p[1]:
+                found.append(Divergence(rec["tick"], name, None if r is None else (r[0], r[1]), p))
+                return False
+        return True
+
+    _rerun(session, session.profile, progress, compare)
+    return VerifyResult(counted[0], counted[1], found[0] if found else None)
+
+
+def what_if(session: Session, profile: Profile, progress: Callable[[int, int], None] | None = None) -> RunLog:
+    """The recorded inputs through ``profile`` (open loop); returns the what-if run log."""
+    return _rerun(session, profile, progress)
