@@ -78,6 +78,7 @@ class EmulatedRobot:
         self.rx_count = 0
         self.commands_applied = 0
         self.watchdog_trips = 0
+        self.watchdog_delay_s: float | None = None  # last trip: step time − last accepted COMMAND [s]
         self._seq = 0
         self._angle = [0.0, 0.0]  # wheel angles [rad] left, right
 
@@ -135,6 +136,8 @@ class EmulatedRobot:
             self.target = (0.0, 0.0)
             self.watchdog_stop = True
             self.watchdog_trips += 1
+            if self.last_command_at is not None:
+                self.watchdog_delay_s = now - self.last_command_at
         left, right = (0.0, 0.0) if self.latched else self.target
         self.plant.apply({self.name: self.geometry.from_wheels(right, left)})
         self.plant.advance()
@@ -183,6 +186,7 @@ class EmulatedRobot:
             "latched": self.latched,
             "watchdog_stop": self.watchdog_stop,
             "watchdog_trips": self.watchdog_trips,
+            "watchdog_delay_s": self.watchdog_delay_s,
             "rx_count": self.rx_count,
             "commands_applied": self.commands_applied,
             "dropped": {**self.decoder.errors, **self.dropped},

@@ -24,8 +24,6 @@ from labctl.core.kinematics import (
     front_point,
     leader_matrix,
     matvec2,
-    pair_determinant,
-    pair_input_matrix,
     solve2,
     wrap_angle,
 )
@@ -68,10 +66,10 @@ def saturate_wheels(u: Vector2, geometry: WheelGeometry) -> tuple[Vector2, bool]
     v, omega = u
     if not (math.isfinite(v) and math.isfinite(omega)):
         return (0.0, 0.0), True
-    w_r, w_l = geometry.to_wheels(v, omega)
-    peak = max(abs(w_r), abs(w_l))
+    # max(|ω_r|, |ω_l|) = (|v| + |b ω / 2|) / r
+    peak = (abs(v) + abs(0.5 * geometry.wheel_base * omega)) / geometry.wheel_radius
     if peak <= geometry.wheel_speed_max:
-        return (v, omega), False
+        return u, False
     scale = geometry.wheel_speed_max / peak
     return (v * scale, omega * scale), True
 
@@ -110,10 +108,6 @@ def leader_error(pose: Pose, reference: Vector2, l: float) -> Vector2:
 def follower_error(eta: PairMeasurement, eta_ref: PairMeasurement) -> Vector2:
     """e_ij = η_ij − η*_ij with the angle error wrapped to [-π, π) (eq. 8)."""
     return (eta.d - eta_ref.d, wrap_angle(eta.alpha - eta_ref.alpha))
-
-
-def _negate(m: Matrix2) -> Matrix2:
-    return ((-m[0][0], -m[0][1]), (-m[1][0], -m[1][1]))
 
 
 class _GpioLaw:
@@ -212,17 +206,11 @@ class FollowerADRC(_GpioLaw):
         self, state: tuple[ChannelState, ChannelState], eta: PairMeasurement, eta_ref: PairMeasurement
     ) -> ControlOutput:
         """Command for the follower measuring η = (d [m], α [rad]) with reference η*."""
-        e = follower_error(eta, eta_ref)
-        b_ij = pair_input_matrix(eta, self.l)
-        minus_b = _negate(b_ij)
         z_hat = (state[0][1], state[1][1])
-        return _follower_command(b_ij, minus_b, e, z_hat, self.k, eta, eta_ref, self.l, self.singular_margin)
+        return _follower_command(z_hat, self.k, eta, eta_ref, self.l, self.singular_margin)
 
 
 def _follower_command(
-    b_ij: Matrix2,
-    minus_b: Matrix2,
-    e: Vector2,
     correction: Vector2,
     k: Vector2,
     eta: PairMeasurement,
@@ -230,12 +218,25 @@ def _follower_command(
     l: float,
     singular_margin: float,
 ) -> ControlOutput:
+    """u = B_ij⁻¹ (K e + correction) (eq. 14 / PI of section 4.1) with the Proposition 1 guard.
+
+    B_ij = [[cos α, −l sin α], [−sin α / d, −(1 + (l/d) cos α)]] (eq. 6), det B_ij = −(l/d + cos α).
+    """
+    d, alpha = eta
+    e = (d - eta_ref.d, wrap_angle(alpha - eta_ref.alpha))
+    c, s = math.cos(alpha), math.sin(alpha)
+    l_d = l / d
+    b11, b12, b21, b22 = c, -l * s, -s / d, -(1.0 + l_d * c)
+    minus_b = ((-b11, -b12), (-b21, -b22))
     reference = (eta_ref.d, eta_ref.alpha)
-    if abs(pair_determinant(eta, l)) < singular_margin:
+    det = -(l_d + c)
+    if abs(det) < singular_margin:
         return ControlOutput((0.0, 0.0), e, correction, STATUS_SINGULAR, minus_b, reference)
-    status = STATUS_OK if abs(eta.alpha) <= VIEW_LIMIT_RAD else STATUS_OUT_OF_VIEW
-    rhs = (k[0] * e[0] + correction[0], k[1] * e[1] + correction[1])
-    return ControlOutput(solve2(b_ij, rhs), e, correction, status, minus_b, reference)
+    status = STATUS_OK if abs(alpha) <= VIEW_LIMIT_RAD else STATUS_OUT_OF_VIEW
+    r0 = k[0] * e[0] + correction[0]
+    r1 = k[1] * e[1] + correction[1]
+    u = ((b22 * r0 - b12 * r1) / det, (b11 * r1 - b21 * r0) / det)
+    return ControlOutput(u, e, correction, status, minus_b, reference)
 
 
 def pi_gains(wbar: Vector2) -> tuple[Vector2, Vector2]:
@@ -292,8 +293,4 @@ class FollowerPI(_PiLaw):
         self.singular_margin = singular_margin
 
     def compute(self, state: Vector2, eta: PairMeasurement, eta_ref: PairMeasurement) -> ControlOutput:
-        e = follower_error(eta, eta_ref)
-        b_ij = pair_input_matrix(eta, self.l)
-        return _follower_command(
-            b_ij, _negate(b_ij), e, self._integral_term(state), self.kp, eta, eta_ref, self.l, self.singular_margin
-        )
+        return _follower_command(self._integral_term(state), self.kp, eta, eta_ref, self.l, self.singular_margin)

@@ -133,7 +133,8 @@ class FormationController:
         state = dict(state)
         results: dict[str, RobotResult] = {}
         l = self.l
-        chis = {name: front_point(pose, l) for name, pose in poses.items()}
+        cos, sin = math.cos, math.sin
+        chis = {name: (p.x + l * cos(p.theta), p.y + l * sin(p.theta)) for name, p in poses.items()}
         root = self.graph.root
         if root in poses:
             ref = self.trajectory.point(t)

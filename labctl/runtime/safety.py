@@ -266,16 +266,20 @@ class SafetySupervisor:
     def _limit(self, name: str, command: Vector2) -> Vector2:
         """Wheel-speed limit (keeping direction) and wheel-acceleration limit [rad/s²]."""
         geom = self.geometry[name]
-        w_r, w_l = geom.to_wheels(*command)
+        v, omega = command
+        half = 0.5 * geom.wheel_base * omega
+        r = geom.wheel_radius
+        w_r, w_l = (v + half) / r, (v - half) / r
         changed = False
-        peak = max(abs(w_r), abs(w_l))
+        peak = (abs(v) + abs(half)) / r
         if peak > geom.wheel_speed_max:
-            w_r, w_l = w_r * geom.wheel_speed_max / peak, w_l * geom.wheel_speed_max / peak
+            scale = geom.wheel_speed_max / peak
+            w_r, w_l = w_r * scale, w_l * scale
             changed = True
         prev_r, prev_l = self.state.last_wheels.get(name, (0.0, 0.0))
         max_step = self.limits.wheel_accel_max * self.h
         dr, dl = w_r - prev_r, w_l - prev_l
-        big = max(abs(dr), abs(dl))
+        big = abs(dr) if abs(dr) > abs(dl) else abs(dl)
         if big > max_step:
             scale = max_step / big
             w_r, w_l = prev_r + dr * scale, prev_l + dl * scale

@@ -161,8 +161,14 @@ class Plant:
             geom = robot.geometry
             target_r, target_l = geom.to_wheels(v_cmd, w_cmd)
             wmax = geom.wheel_speed_max
-            target_r = min(max(target_r, -wmax), wmax)
-            target_l = min(max(target_l, -wmax), wmax)
+            if target_r > wmax:
+                target_r = wmax
+            elif target_r < -wmax:
+                target_r = -wmax
+            if target_l > wmax:
+                target_l = wmax
+            elif target_l < -wmax:
+                target_l = -wmax
             half_r = 0.5 * geom.wheel_radius
             r_over_b = geom.wheel_radius / geom.wheel_base
             x, y, theta = robot.x, robot.y, robot.theta
