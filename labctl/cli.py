@@ -249,7 +249,7 @@ def run(
             p = _with_overrides(p, duration, None, None)
         check_drivers(p)
         clock = VirtualClock() if virtual else RealTimeClock()
-        source, links, _ = build_drivers(p, clock)
+        source, links, context = build_drivers(p, clock)
     except LabctlError as exc:
         raise _fail(exc) from None
     if virtual and (p.drivers.pose_source.driver != "sim"):
@@ -286,7 +286,7 @@ def run(
     daemon = Daemon(
         p, clock, source, links, dry_run=dry_run, status=None if virtual else show,
         status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
-        telemetry=[recorder],
+        telemetry=[recorder], context=context,
     )
     try:
         outcome = asyncio.run(daemon.run())

@@ -220,7 +220,8 @@ def corrupted_streams(draw):
 @settings(max_examples=300)
 def test_flipped_dropped_duplicated_bytes_never_yield_a_changed_frame(case):
     frames, victim, corrupted, fault, at_delimiter = case
-    stream = b"".join(frames[:victim]) + corrupted + b"".join(frames[victim + 1 :])
+    # a live line always brings a later delimiter: end with one so a corrupted last frame completes
+    stream = b"".join(frames[:victim]) + corrupted + b"".join(frames[victim + 1 :]) + b"\x00"
     decoder = codec.StreamDecoder()
     got = decoder.feed(stream)
     originals = [codec.decode_frame(f) for f in frames]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -219,6 +220,8 @@ def test_child_dies_with_its_parent_process(tmp_path):
     )
     parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     try:
+        ready, _, _ = select.select([parent.stdout], [], [], 20.0)
+        assert ready, "the parent process did not report its mocap child"
         child = int(parent.stdout.readline())
         assert not gone(child)
     finally:

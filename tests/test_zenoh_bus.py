@@ -180,10 +180,7 @@ def test_commands_move_the_robot_and_poses_come_back(endpoint, spawn_robot):
             proc = spawn_robot("R1", "0.5,-0.2,0")
             await wait_for(lambda: link.health().up, 15.0, "the robot's token and status")
 
-            async def until_pose(pred):
-                await wait_for(lambda: (tracker.drain(), "R1" in tracker.poses and pred(tracker.poses["R1"]))[1], 5, "pose")
-
-            await until_pose(lambda p: True)
+            await wait_for(lambda: (tracker.drain(), "R1" in tracker.poses)[1], 5.0, "the first pose")
             start = tracker.poses["R1"]
             assert math.isclose(start.x, 0.5, abs_tol=1e-6) and math.isclose(start.y, -0.2, abs_tol=1e-6)
             k = 0
@@ -362,8 +359,10 @@ def test_bad_commands_and_statuses_are_dropped_and_counted(endpoint, spawn_robot
                 b"\x00\x01garbage",
                 b'"just a string"',
                 b'{"seq": 1}',
-                b'{"seq": 1, "tick": 0, "t": 0, "v": NaN, "omega": 0, "wheel_right": 0, "wheel_left": 0, "stop": false}',
-                b'{"seq": "1", "tick": 0, "t": 0, "v": 1, "omega": 0, "wheel_right": 0, "wheel_left": 0, "stop": false}',
+                b'{"seq": 1, "tick": 0, "t": 0, "v": NaN, "omega": 0, '
+                b'"wheel_right": 0, "wheel_left": 0, "stop": false}',
+                b'{"seq": "1", "tick": 0, "t": 0, "v": 1, "omega": 0, '
+                b'"wheel_right": 0, "wheel_left": 0, "stop": false}',
             ]
             for payload in garbage:
                 session.put(link.cmd_key, payload)

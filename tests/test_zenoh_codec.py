@@ -97,7 +97,14 @@ def test_decoders_raise_only_payload_errors_on_arbitrary_bytes(data):
 @given(
     st.dictionaries(
         st.sampled_from(["frame", "capture_time", "x", "y", "theta", "seq", "stop", "active"]),
-        st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=5), st.lists(st.integers(), max_size=3)),
+        st.one_of(
+            st.none(),
+            st.booleans(),
+            st.integers(),
+            st.floats(),
+            st.text(max_size=5),
+            st.lists(st.integers(), max_size=3),
+        ),
         max_size=8,
     )
 )
@@ -111,7 +118,7 @@ def test_decoders_raise_only_payload_errors_on_arbitrary_objects(obj):
 
 
 def test_package_import_does_not_import_zenoh():
-    code = "import sys, labctl.drivers.zenoh_bus as z; assert 'zenoh' not in sys.modules, 'zenoh imported'; print(z.ROBOT_LINK.summary)"
+    code = "import sys, labctl.drivers.zenoh_bus as z; assert 'zenoh' not in sys.modules; print(z.ROBOT_LINK.summary)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
 
@@ -148,3 +155,24 @@ def test_bad_link_options_are_profile_errors_naming_the_field(raw, field):
 def test_bad_source_options_are_profile_errors():
     with pytest.raises(ProfileError, match="drivers.pose_source.connect"):
         validate_options(POSE_SOURCES, "drivers.pose_source", {"driver": "zenoh", "connect": ["nonsense"]})
+
+
+def test_build_drivers_from_a_profile_creates_zenoh_adapters_without_opening(exp1_dict):
+    from labctl.profile import parse_profile
+    from labctl.runtime.assembly import build_drivers
+    from labctl.drivers.zenoh_bus.link import ZenohLink
+    from labctl.drivers.zenoh_bus.pose_source import ZenohPoseSource
+
+    session = {"listen": ["tcp/127.0.0.1:7447"], "multicast_scouting": False, "gossip_scouting": False}
+    exp1_dict["drivers"] = {
+        "pose_source": {"driver": "zenoh", **session},
+        "default_link": {"driver": "zenoh", **session},
+    }
+    profile = parse_profile(exp1_dict, "zenoh-exp1")
+    source, links, context = build_drivers(profile, clock=None)
+    assert isinstance(source, ZenohPoseSource)
+    names = {robot.name for robot in profile.robots}
+    assert source.expected_bodies == {profile.body_of(name) for name in names}
+    assert set(links) == names and all(isinstance(link, ZenohLink) for link in links.values())
+    assert {link.cmd_key for link in links.values()} == {f"labctl/lab/robot/{name}/cmd" for name in names}
+    assert context.shared == {}  # nothing opened before open()/start()

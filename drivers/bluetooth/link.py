@@ -99,6 +99,8 @@ class BluetoothLink:
         self._last_status_at: float | None = None
         self._status: codec.Status | None = None
         self._baseline: tuple[int, int] | None = None  # (seq_ack, rx_count) of the previous STATUS
+        self._connect_seq = 0  # the first sequence number of the current connection
+        self.seq_ack: int | None = None  # the newest of this connection's frames the robot acknowledged
         self._rtt: float | None = None
         self._rtt_max = 0.0
         self._down_reason = "not opened"
@@ -152,6 +154,7 @@ class BluetoothLink:
         self._last_status_at = None
         self._baseline = None
         self._need_resume = True
+        self._connect_seq = self._seq
         now = time.monotonic()
         # A lone delimiter ends any partial frame on the robot, then a STOP latches it.
         self._write(b"\x00" + self._frame(codec.FrameType.STOP, now), 1, now, force=True)
@@ -235,6 +238,11 @@ class BluetoothLink:
             up, detail = True, where + _describe_flags(status.flags if status else 0)
         return LinkHealth(up, detail, self._rtt, self.sent, self.lost, extra)
 
+    @property
+    def last_seq(self) -> int:
+        """The sequence number of the newest frame sent (u16)."""
+        return (self._seq - 1) & 0xFFFF
+
     # -- internals -----------------------------------------------------------------------
     def _next_seq(self, now: float) -> int:
         seq = self._seq
@@ -291,6 +299,13 @@ class BluetoothLink:
             self._on_status(codec.parse_status(frame), now)
 
     def _on_status(self, status: codec.Status, now: float) -> None:
+        self._status = status
+        self._last_status_at = now
+        # Round trip and loss only from a STATUS acknowledging a frame of this connection
+        # (a robot that has heard nothing yet sends rx_count 0).
+        since_connect = (status.seq_ack - self._connect_seq) & 0xFFFF
+        if status.rx_count == 0 or since_connect >= ((self._seq - self._connect_seq) & 0xFFFF):
+            return
         i = status.seq_ack % _RING
         if self._sent_seq[i] == status.seq_ack:
             rtt = now - self._sent_at[i] - status.ack_age_us * 1e-6
@@ -303,8 +318,7 @@ class BluetoothLink:
             if d_seq < 0x8000 and d_rx <= d_seq:
                 self.lost += d_seq - d_rx
         self._baseline = (status.seq_ack, status.rx_count)
-        self._status = status
-        self._last_status_at = now
+        self.seq_ack = status.seq_ack
 
     def _on_lost(self, protocol: _Protocol, exc: Exception | None) -> None:
         if protocol is not self._protocol:

@@ -130,10 +130,11 @@ def run(spec: dict) -> int:
                     out.status(wire.WARNING, f"rigidBodies raised {exc!s} (frame {counter} sent without bodies)")
             bodies = []
             for name, rb in rigid.items():
-                p = tuple(rb.position.tolist())
+                a = rb.position  # float32 numpy array of 3; .item() is the cheapest way out (~0.2 µs)
+                p = (a.item(0), a.item(1), a.item(2))
                 q = rb.rotation
                 qt = (q.w, q.x, q.y, q.z)
-                if len(p) == 3 and all(map(math.isfinite, p)) and quaternion_is_valid(*qt):
+                if math.isfinite(p[0] + p[1] + p[2]) and quaternion_is_valid(*qt):
                     bodies.append((name, *planar_pose(p, qt, up_axis, yaw_offset, scale)))
                 else:
                     bodies.append((name, *_NAN3))

@@ -169,7 +169,9 @@ async def main_async(args: argparse.Namespace) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m labctl.drivers.zenoh_bus.bench_zenoh", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m labctl.drivers.zenoh_bus.bench_zenoh", description=__doc__.split("\n")[0]
+    )
     parser.add_argument("--robots", type=int, nargs="+", default=[1, 3])
     parser.add_argument("--rate", type=float, default=200.0)
     parser.add_argument("--duration", type=float, default=10.0)
@@ -177,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     results = asyncio.run(main_async(args))
     print()
-    print(f"{'robots':>6} {'lat med':>8} {'lat p99':>8} {'rtt med':>8} {'send us':>8} {'host %/robot':>12} {'robot proc %':>12}")
+    header = ("robots", "lat med", "lat p99", "rtt med", "send us", "host %/robot", "robot proc %")
+    print(" ".join(f"{h:>{w}}" for h, w in zip(header, (6, 8, 8, 8, 8, 12, 12))))
     for r in results:
         print(
             f"{r['robots']:>6} {r['latency_median_ms']:>6.3f}ms {r['latency_p99_ms']:>6.3f}ms "

@@ -100,7 +100,9 @@ def publish_estop(session: zenoh.Session, lab: str, active: bool, reason: str = 
 def main(argv: list[str] | None = None) -> int:
     from .session import open_session
 
-    parser = argparse.ArgumentParser(prog="python -m labctl.drivers.zenoh_bus.estop", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m labctl.drivers.zenoh_bus.estop", description=__doc__.split("\n")[0]
+    )
     parser.add_argument("state", choices=["on", "off"])
     parser.add_argument("--lab", default="lab")
     parser.add_argument("--reason", default="")

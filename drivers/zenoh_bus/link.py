@@ -5,7 +5,8 @@
   hands the bytes to Zenoh's transmission queue and returns; it never waits on the network.
   With ``ros2_cmd_vel_namespace`` the same command also goes out as a CDR Twist.
 * The robot's ``status`` samples acknowledge commands (``seq_ack``): round trip = now − the
-  send time of that seq; gaps in ``seq_ack`` count as lost commands.
+  send time of that seq; lost commands = seqs acknowledged minus commands the robot counted
+  (``rx``), or, from a robot that sends no ``rx``, the gaps in ``seq_ack``.
 * The robot's liveliness token ``.../alive`` is watched (with history, so a token declared
   before ``open`` is seen): its disappearance — the robot process died or was cut off —
   takes the link down at once; so does no status for ``status_timeout_s``.
@@ -64,6 +65,8 @@ class ZenohLink:
         self.round_trip_s: float | None = None
         self.acked = 0
         self.lost = 0
+        self._loss_base: tuple[int, int] | None = None  # (seq_ack, rx) of the first status counted
+        self._lost_before = 0
         self.put_errors = 0
         self.dropped: dict[str, int] = {}
         self.sent = 0
@@ -210,10 +213,22 @@ class ZenohLink:
             if self._sent_seq[slot] == ack:
                 self.round_trip_s = now - self._sent_t[slot]
                 self.acked += 1
-            if last_ack > 0:  # a gap in the acknowledged sequence: commands that never arrived
+            if status.rx > 0:
+                self._count_lost(ack, status.rx)
+            elif last_ack > 0:  # no rx counter: a gap in seq_ack (lost commands or lost acks)
                 self.lost += ack - last_ack - 1
         self.last_status = status
         self.last_status_at = now
+
+    def _count_lost(self, ack: int, rx: int) -> None:
+        """Commands sent between two acknowledged seqs minus those the robot counted (``rx``): exact,
+        whatever acks were lost. The baseline restarts when the robot (rx) or the host (seq) restarts."""
+        base = self._loss_base
+        if base is None or rx < base[1] or ack < base[0]:
+            self._loss_base = (ack, rx)
+            self._lost_before = self.lost
+            return
+        self.lost = self._lost_before + max((ack - base[0]) - (rx - base[1]), 0)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         self.alive = sample.kind == zenoh.SampleKind.PUT

@@ -116,7 +116,8 @@ class RobotProcess:
             count = self.rejected.get(exc.cause, 0) + 1
             self.rejected[exc.cause] = count
             if count == 1:
-                print(f"robot {self.name}: rejected a command ({exc}); counting further ones", file=sys.stderr, flush=True)
+                message = f"robot {self.name}: rejected a command ({exc}); counting further ones"
+                print(message, file=sys.stderr, flush=True)
             return
         with self._lock:  # arrival order is the host's order (one publisher, one reliable link)
             self._cmd, self._cmd_at, self._seq_ack = cmd, now, cmd.seq

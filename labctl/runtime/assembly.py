@@ -35,3 +35,16 @@ def check_drivers(profile: Profile) -> None:
         data.pop("robot", None)
         validate_options(ROBOT_LINKS, f"drivers.links[{i}]", data)
     validate_options(ROBOT_LINKS, "drivers.default_link", profile.drivers.default_link.model_dump())
+
+
+def estop_watchers(context: DriverContext) -> list:
+    """E-stop watchers the run's drivers opened (Zenoh's ``labctl/<lab>/estop`` key); call after open.
+
+    Each has a non-blocking ``poll() -> list[state]`` with ``state.active`` and ``state.reason``.
+    """
+    watchers: list = []
+    if any(key.startswith("zenoh") for key in context.shared):
+        from labctl.drivers.zenoh_bus import estop_watchers as zenoh_watchers
+
+        watchers.extend(zenoh_watchers(context))
+    return watchers

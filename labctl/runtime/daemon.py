@@ -28,8 +28,10 @@ from labctl.errors import ProfileError
 from labctl.profile import Profile
 from labctl.runlog import RunLog, RunLogBuilder
 from labctl.runtime.clock import Clock
+from labctl.runtime.assembly import estop_watchers
 from labctl.runtime.control_tick import ControlTick, TickOutput
 from labctl.runtime.ports import PoseFrame, PoseSource, RobotCommand, RobotLink
+from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import SafetyEvent
 from labctl.runtime.tick_engine import TickEngine, TickStatsSnapshot
 from labctl.telemetry import TelemetryConsumer, TelemetryHub, TelemetrySample
@@ -106,6 +108,7 @@ class Daemon:
         keyboard: bool = False,
         on_event: Callable[[SafetyEvent], None] | None = None,
         telemetry: list[TelemetryConsumer] | None = None,
+        context: DriverContext | None = None,
     ) -> None:
         self.profile = profile
         self.clock = clock
@@ -119,6 +122,8 @@ class Daemon:
         self.on_event = on_event
         self.tick = ControlTick(profile)
         self.telemetry = TelemetryHub(list(telemetry or []))
+        self.context = context
+        self._estop_watchers: list = []
         self._pending_events: list[SafetyEvent] = []
         self.names = list(self.tick.graph.order)
         missing = [n for n in self.names if n not in self.links]
@@ -168,6 +173,10 @@ class Daemon:
             hook(k)
         supervisor = self.tick.supervisor
         requests: tuple[tuple[str, str], ...] = ()
+        for watcher in self._estop_watchers:
+            for state in watcher.poll():
+                by = getattr(state, "by", "") or "bus"
+                self._requests.append(("estop" if state.active else "clear", f"{state.reason or 'e-stop key'} (by {by})"))
         if self._requests:
             requests, self._requests = tuple(self._requests), []
             for kind, reason in requests:
@@ -201,6 +210,8 @@ class Daemon:
             await self.source.start()
             for link in self.links.values():
                 await link.open()
+            if self.context is not None:
+                self._estop_watchers = estop_watchers(self.context)
         except Exception as exc:  # any driver failure at open is a pre-flight failure, reported by name
             return f"could not open drivers: {exc}"
         return None
@@ -335,6 +346,7 @@ class Daemon:
         installed = self._install_signals(loop)
         helpers: list[asyncio.Task] = []
         stats = None
+        ticking_since = wall0
         try:
             problem = await self._open()
             if problem is None:
@@ -343,8 +355,9 @@ class Daemon:
                 self._stop_reason = (EXIT_PREFLIGHT, problem)
             else:
                 self._engine = TickEngine(self.clock, self.tick.h, self._on_tick)
+                ticking_since = time.monotonic()
                 if self.status is not None:
-                    helpers.append(asyncio.create_task(self._status_loop(wall0)))
+                    helpers.append(asyncio.create_task(self._status_loop(ticking_since)))
                 if self.on_event is not None:
                     helpers.append(asyncio.create_task(self._event_loop()))
                 if self.telemetry.consumers:
@@ -384,7 +397,7 @@ class Daemon:
                 close_problems.append(f"telemetry: {exc!r}")
             if self._engine is not None:
                 stats = self._engine.stats.snapshot()
-                self._emit_status(wall0)
+                self._emit_status(ticking_since)
         code, reason = self._stop_reason or (EXIT_FAULT, "unknown")
         if close_problems:
             reason += "; closing: " + "; ".join(close_problems)

@@ -1,0 +1,93 @@
+"""End to end: the paper's experiment 1 through `labctl run` with hardware drivers on loopback.
+
+Zenoh: three robot processes on the bus (their poses close the loop through the Zenoh pose
+source). Every process is a real child process, cleaned up whatever happens.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from labctl.runlog import RunLog
+from labctl.session.reader import read_session
+from labctl.session.replay import verify
+from tests.conftest import PROFILES
+
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stop(procs):
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _metric(summary, robot, signal, window):
+    rm = next(r for r in summary["robots"] if r["robot"] == robot)
+    return next(s for s in rm["signals"] if s["signal"] == signal)["rms"][window]
+
+
+def test_experiment_1_over_zenoh_with_robot_processes(tmp_path):
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    data = yaml.safe_load((PROFILES / "zenoh-lab-exp1-adrc.yaml").read_text())
+    for key in ("pose_source", "default_link"):
+        data["drivers"][key]["listen"] = [endpoint]
+    data["duration_s"] = 12.0
+    data["metrics"]["windows_s"] = [[0.0, 12.0], [5.0, 12.0]]
+    profile_path = tmp_path / "zenoh.yaml"
+    profile_path.write_text(yaml.safe_dump(data))
+    robots = []
+    daemon = None
+    try:
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "labctl", "run", str(profile_path), "--out", str(tmp_path / "sessions"),
+             "--no-keyboard"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+        )
+        time.sleep(1.5)  # let the daemon bind its endpoint; robots retry anyway
+        for r in data["robots"]:
+            pose = ",".join(str(v) for v in r["initial_pose"])
+            robots.append(subprocess.Popen(
+                [sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--connect", endpoint,
+                 "--no-scouting", "--pose", pose, "--wheel-radius", "0.045", "--wheel-base", "0.25",
+                 "--noise-m", "0.0005", "--noise-rad", "0.002"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV,
+            ))
+        out, err = daemon.communicate(timeout=90)
+    finally:
+        _stop(robots + ([daemon] if daemon is not None else []))
+    assert daemon.returncode == 0, err
+    folder = next(p for p in (tmp_path / "sessions").iterdir() if (p / "session.json").is_file())
+    summary = json.loads((folder / "summary.json").read_text())
+    ticks = summary["ticks"]
+    print(err[-2000:])
+    assert ticks["ticks"] + ticks["missed"] == 2400
+    # converged like the simulation (flat floor, no slip in the robot emulators)
+    assert _metric(summary, "R3", "position", "5-12s") < 0.015
+    for follower in ("R2", "R1"):
+        assert _metric(summary, follower, "distance", "5-12s") < 0.01
+        assert _metric(summary, follower, "angle", "5-12s") < 0.05
+    session = read_session(folder)
+    assert verify(session).identical

@@ -1,0 +1,230 @@
+"""Rerun telemetry: a real simulated daemon run saved to .rrd, checked with the Rerun CLI and read
+back with ``rerun.chunk.RrdReader``; replay of the RunLog gives the same series; an absent
+viewer or a dead writer never blocks the run. No viewer is spawned (no display here)."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from labctl.runtime.assembly import build_drivers
+from labctl.runtime.clock import VirtualClock
+from labctl.runtime.daemon import EXIT_OK, Daemon
+from labctl.telemetry.rerun_sink import RerunTarget, RerunTelemetry, log_runlog
+from tests.conftest import load
+
+RERUN_CLI = Path(sys.executable).with_name("rerun")
+ESTOP_TICK, CLEAR_TICK = 200, 300
+
+
+@pytest.fixture(autouse=True)
+def _no_analytics(monkeypatch):
+    # the SDK and the CLI both stay quiet and offline; inherited by the writer process
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
+    monkeypatch.setenv("CI", "1")
+
+
+def _profile(**overrides):
+    overrides.setdefault("duration_s", 2.0)
+    return load("paper-exp1-adrc", **overrides)
+
+
+def _run(profile, sink, hooks=None):
+    """The daemon with the sim drivers on a virtual clock; ``hooks[k](daemon)`` at tick k."""
+    clock = VirtualClock()
+    source, links, _ = build_drivers(profile, clock)
+    daemon = Daemon(profile, clock, source, links, install_signal_handlers=False, telemetry=[sink])
+    if hooks:
+        daemon._hooks.append(lambda k: hooks[k](daemon) if k in hooks else None)
+    return asyncio.run(daemon.run()), daemon
+
+
+def _read(path: Path) -> dict[str, dict[int, object]]:
+    """entity path → {tick: value}; scalar series give floats, text logs all lines of a tick."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict[int, object]] = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        if "tick" not in names:
+            continue
+        ticks = batch.column(names.index("tick")).to_pylist()
+        column = next((c for c in ("Scalars:scalars", "TextLog:text") if c in names), None)
+        if column is None:
+            continue
+        values = batch.column(names.index(column))
+        assert isinstance(values, (pa.ListArray, pa.LargeListArray))
+        series = out.setdefault(chunk.entity_path, {})
+        for k, v in zip(ticks, values.to_pylist()):
+            if column == "TextLog:text":
+                series[k] = (series.get(k, "") + "\n" + v[0]).strip()
+            else:
+                series[k] = v[0]
+    return out
+
+
+def _verify(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([str(RERUN_CLI), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory):
+    """A 2 s simulated run saved by the live sink, with an e-stop and its clearing."""
+    profile = _profile()
+    path = tmp_path_factory.mktemp("rerun") / "live.rrd"
+    mp = pytest.MonkeyPatch()
+    mp.setenv("RERUN_ANALYTICS", "0")
+    mp.setenv("CI", "1")
+    try:
+        sink = RerunTelemetry(profile, RerunTarget(mode="save", path=path), queue_length=100_000)
+        sink.start()
+        hooks = {ESTOP_TICK: lambda d: d.estop("test e-stop"), CLEAR_TICK: lambda d: d.clear_estop("test clear")}
+        outcome, _ = _run(profile, sink, hooks)
+        assert sink.wait_closed(30), "the writer did not finish"
+    finally:
+        mp.undo()
+    return profile, outcome, sink, path
+
+
+def test_saved_rrd_passes_rerun_verify(live_run):
+    _, outcome, sink, path = live_run
+    assert outcome.exit_code == EXIT_OK
+    assert sink.writer_exit_code == 0
+    assert outcome.telemetry_drops == {"rerun": 0} and sink.drops == 0
+    result = _verify(path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "verified without error" in result.stdout + result.stderr
+
+
+def test_rrd_holds_errors_and_estimates_at_the_right_ticks(live_run):
+    profile, outcome, _, path = live_run
+    log = outcome.log
+    data = _read(path)
+    graph = profile.graph()
+    n_ticks = len(log.t)
+    assert n_ticks == 400
+    for name in graph.order:
+        i = log.index(name)
+        chans = ("x", "y") if name == graph.root else ("d", "alpha")
+        for c, suffix in enumerate(chans):
+            for group, arr in (("errors", log.error), ("estimates", log.z_hat)):
+                key = f"/{group}/{name}/{'e' if group == 'errors' else 'z'}_{suffix}"
+                expected = {k: float(arr[k, i, c]) for k in range(n_ticks) if np.isfinite(arr[k, i, c])}
+                assert len(expected) > 0.9 * n_ticks, key
+                assert data[key] == expected, key  # bit-for-bit float64, same ticks
+        k = n_ticks // 2
+        assert data[f"/commands/{name}/v"][k] == log.command[k, i, 0]
+    follower = graph.followers()[0]
+    j = log.index(follower)
+    assert data[f"/formation/{follower}/d"][100] == log.measurement[100, j, 0]
+    assert data[f"/formation/{follower}/alpha_ref"][100] == log.reference[100, j, 1]
+    assert set(data["/timing/lateness_ms"]) == set(range(n_ticks))
+
+
+def test_safety_events_are_text_log_entries_at_their_tick(live_run):
+    _, outcome, _, path = live_run
+    events = _read(path)["/events"]
+    assert outcome.events, "the e-stop should have produced events"
+    for e in outcome.events:
+        assert e.tick in events and e.kind in events[e.tick]
+    assert any("estop" in text for k, text in events.items() if k == ESTOP_TICK)
+    assert any("clear" in text for k, text in events.items() if k == CLEAR_TICK)
+
+
+def test_replay_of_the_runlog_gives_the_same_series_as_live(live_run, tmp_path):
+    import rerun as rr
+
+    profile, outcome, _, live_path = live_run
+    path = tmp_path / "replay.rrd"
+    stream = rr.RecordingStream("labctl-replay-test")
+    stream.save(path)
+    t0 = time.perf_counter()
+    n = log_runlog(stream, outcome.log, profile, outcome.events)
+    elapsed = time.perf_counter() - t0
+    stream.flush()
+    stream.disconnect()
+    assert n == len(outcome.log.t)
+    assert elapsed < 5.0
+    assert _verify(path).returncode == 0
+    live, replay = _read(live_path), _read(path)
+    compared = [p for p in live if not p.startswith("/timing")]
+    assert len(compared) >= 3 * 10 + 1
+    for p in compared:
+        assert replay[p] == live[p], p
+    assert not any(p.startswith("/timing") for p in replay)  # a RunLog has no tick timing
+
+
+def test_absent_viewer_never_blocks_the_caller(tmp_path):
+    profile = _profile(duration_s=1.0)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nothing listens there
+    sink = RerunTelemetry(profile, RerunTarget(mode="connect", url=f"rerun+http://127.0.0.1:{port}/proxy"),
+                          flush_timeout_s=0.5, disconnect_timeout_s=1.0)
+    timings: dict[str, list[float]] = {"start": [], "consume": [], "close": []}
+
+    def timed(name, fn):
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                timings[name].append(time.perf_counter() - t0)
+        return wrapper
+
+    sink.start = timed("start", sink.start)
+    sink.consume = timed("consume", sink.consume)
+    sink.close = timed("close", sink.close)
+    sink.start()
+    outcome, _ = _run(profile, sink)
+    assert outcome.exit_code == EXIT_OK
+    assert outcome.stats.ticks == 200
+    assert timings["consume"] and len(timings["close"]) == 1
+    for name, values in timings.items():
+        assert max(values) < 0.5, (name, max(values))
+    # the writer gives up on the viewer by itself, bounded (flush + disconnect timeouts)
+    t0 = time.monotonic()
+    assert sink.wait_closed(30)
+    assert time.monotonic() - t0 < 10.0
+
+
+def test_a_dead_writer_costs_drops_not_ticks(tmp_path):
+    profile = _profile(duration_s=1.0)
+    sink = RerunTelemetry(profile, RerunTarget(mode="save", path=tmp_path / "dead.rrd"))
+    sink.start()
+
+    def kill(_daemon):
+        sink._proc.kill()
+        sink._proc.wait(10)
+
+    outcome, _ = _run(profile, sink, {50: kill, 51: lambda d: time.sleep(0.05)})
+    assert outcome.exit_code == EXIT_OK
+    assert outcome.stats.ticks == 200
+    assert sink.writer_dead
+    assert sink.send_drops > 0
+    assert sink.samples_sent + sink.send_drops + sink.hub_drops == 200
+
+
+def test_target_validation():
+    with pytest.raises(ValidationError, match="needs a path"):
+        RerunTarget(mode="save")
+    with pytest.raises(ValidationError, match="rerun\\+http"):
+        RerunTarget(mode="connect", url="http://localhost:9876")
+    with pytest.raises(ValidationError):
+        RerunTarget(mode="teleport")
+    t = RerunTarget(mode="serve", port=9877, path=Path("x.rrd"))
+    assert "9877" in t.describe() and "x.rrd" in t.describe()
+    assert RerunTarget(mode="connect").url == "rerun+http://127.0.0.1:9876/proxy"
