@@ -15,7 +15,8 @@ and is waited for after it. Rerun streams at full rate (every tick, every series
 - ``save``: an ``.rrd`` file in a temporary folder.
 
 Printed per variant: ticks, lateness median / p99 / max, ticks over 1 ms late, missed ticks,
-telemetry drops (hub queue + Rerun send buffer), the Rerun writer's CPU, and the ratio of p99
+telemetry drops (hub queue + Rerun send buffer), the Rerun writer's CPU during the slices (% of
+one core, start-up and shutdown excluded), and the ratio of p99
 with Rerun over p99 with telemetry off (the issue's target: within 10 %, i.e. ≤ 1.10).
 """
 
@@ -26,7 +27,6 @@ import asyncio
 import math
 import os
 import platform
-import resource
 import sys
 import tempfile
 import time
@@ -58,6 +58,7 @@ class Result:
     send_drops: int = 0
     writer_cpu_s: float = 0.0
     wall_s: float = 0.0
+    slice_p99_s: list[float] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
 
     def row(self) -> dict[str, float]:
@@ -81,9 +82,13 @@ def load_profile(seconds: float) -> Profile:
     return parse_profile(data, PROFILE.stem)
 
 
-def children_cpu_s() -> float:
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return ru.ru_utime + ru.ru_stime
+def process_cpu_s(pid: int) -> float:
+    """CPU time [s] of a live process (all its threads), from /proc; NaN if unavailable."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return math.nan
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 async def run_slice(variant: str, args: argparse.Namespace, res: Result, workdir: Path, k: int) -> None:
@@ -101,7 +106,17 @@ async def run_slice(variant: str, args: argparse.Namespace, res: Result, workdir
     if variant in ("recorder", "recorder+rerun"):
         consumers.append(SessionRecorder(workdir / f"session-{variant}-{k}", profile, "bench"))
     clock = RealTimeClock()
-    cpu0 = children_cpu_s()
+    first = len(res.lateness)
+    pid = sink._proc.pid if sink is not None and sink._proc is not None else None
+    cpu = [process_cpu_s(pid) if pid is not None else math.nan, math.nan]
+    if sink is not None:
+        close = sink.close
+
+        def close_after_reading_cpu() -> None:
+            cpu[1] = process_cpu_s(pid) if pid is not None else math.nan
+            close()
+
+        sink.close = close_after_reading_cpu  # type: ignore[method-assign]
     try:
         source, links, _ = build_drivers(profile, clock)
         daemon = Daemon(profile, clock, source, links, install_signal_handlers=False, telemetry=consumers)
@@ -123,16 +138,18 @@ async def run_slice(variant: str, args: argparse.Namespace, res: Result, workdir
         res.wall_s += time.monotonic() - w0
     finally:
         clock.close()
+    lat = np.frombuffer(res.lateness, dtype=np.float64)[first:]
+    res.slice_p99_s.append(float(np.quantile(lat, 0.99)) if len(lat) else math.nan)
     if outcome.exit_code != EXIT_OK:
         res.failures.append(outcome.reason)
     if outcome.stats is not None:
         res.missed += outcome.stats.missed
     res.hub_drops += sum(outcome.telemetry_drops.values())
     if sink is not None:
+        res.writer_cpu_s += cpu[1] - cpu[0]  # steady state: after start-up, before shutdown
         res.send_drops += sink.send_drops
         if not sink.wait_closed(30):
             res.failures.append("Rerun writer did not finish within 30 s")
-        res.writer_cpu_s += children_cpu_s() - cpu0
         if args.target == "save" and sink.target.path is not None:
             sink.target.path.unlink(missing_ok=True)
 
@@ -182,13 +199,17 @@ def main() -> None:
               f"{row['max_us']:>9.0f}{row['over_1ms']:>7}{row['missed']:>8}{row['drops']:>7}{cpu:>14}")
         for failure in res.failures:
             print(f"  {res.name}: {failure}")
+    by_name = {r.name: r for r in results}
     if "off" in rows:
         base = rows["off"]["p99_us"]
         for name in rows:
             if name != "off":
                 ratio = rows[name]["p99_us"] / base
                 verdict = "within 10 %" if ratio <= 1.10 else "NOT within 10 %"
-                print(f"p99 {name} / off: {ratio:.2f} ({verdict})")
+                paired = np.median(np.array(by_name[name].slice_p99_s) / np.array(by_name["off"].slice_p99_s))
+                print(f"p99 {name} / off: {ratio:.2f} ({verdict}); median of per-round ratios {paired:.2f}")
+        print("p99 per slice [µs]: " + "; ".join(
+            f"{r.name} " + " ".join(f"{x * 1e6:.0f}" for x in r.slice_p99_s) for r in results))
 
 
 if __name__ == "__main__":

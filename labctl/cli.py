@@ -249,7 +249,8 @@ def run(
             p = _with_overrides(p, duration, None, None)
         check_drivers(p)
         clock = VirtualClock() if virtual else RealTimeClock()
-        source, links, context = build_drivers(p, clock)
+        central = [r for r in p.graph().order if r not in p.agents.robots]
+        source, links, context = build_drivers(p, clock, robots=central)
     except LabctlError as exc:
         raise _fail(exc) from None
     if virtual and (p.drivers.pose_source.driver != "sim"):
@@ -283,13 +284,38 @@ def run(
     except (OSError, SessionError) as exc:
         raise _fail(SessionError(f"cannot create a session under {out}: {exc}")) from None
     err_console.print(f"session: {folder}")
+    supervisor = None
+    extra: dict = {}
+    if p.agents.robots:
+        from labctl.agents.supervisor import AgentSupervisor
+
+        supervisor = AgentSupervisor(p, context)
+        extra = dict(
+            controlled=central, merge_out=supervisor.merge, preflight_checks=[supervisor.preflight],
+            start_at=supervisor.start_at, on_estop=supervisor.publish_estop,
+        )
+        err_console.print(f"supervisor mode: agents {', '.join(p.agents.robots)} compute their own robots")
     daemon = Daemon(
         p, clock, source, links, dry_run=dry_run, status=None if virtual else show,
         status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
-        telemetry=[recorder], context=context,
+        telemetry=[recorder], context=context, **extra,
     )
+
+    async def main():
+        if supervisor is None:
+            return await daemon.run()
+        try:
+            await supervisor.open()
+        except LabctlError as exc:
+            raise _fail(exc) from None
+        try:
+            return await daemon.run()
+        finally:
+            supervisor.publish_control(False, "supervisor: run ended")
+            await supervisor.close()
+
     try:
-        outcome = asyncio.run(daemon.run())
+        outcome = asyncio.run(main())
     finally:
         if hasattr(clock, "close"):
             clock.close()
@@ -364,6 +390,49 @@ def _apply_sets(profile: Profile, sets: list[str], controller: str | None) -> Pr
         data["controller"] = controller
     data["name"] = f"{profile.name}-what-if"
     return parse_profile(data, "what-if profile (--set/--controller)")
+
+
+@app.command()
+def agent(
+    profile: Annotated[str, typer.Argument(help="Profile file or built-in name (with an agents: section).")],
+    robot: Annotated[str, typer.Option("--robot", help="The robot whose controller this agent runs.")],
+    out: Annotated[Path, typer.Option(help="Sessions folder for this agent's own session.")] = Path("sessions"),
+    duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
+    realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick.")] = True,
+) -> None:
+    """Run one robot's controller (leader or follower) in its own process, on the Zenoh bus."""
+    import asyncio
+
+    from labctl.agents.agent import run_agent
+    from labctl.runtime.assembly import check_drivers
+    from labctl.runtime.clock import RealTimeClock, try_realtime_priority
+
+    try:
+        p = resolve_profile(profile)
+        if duration is not None:
+            p = _with_overrides(p, duration, None, None)
+        from labctl.agents.agent import agent_profile
+
+        check_drivers(agent_profile(p))
+        if robot not in p.agents.robots:
+            raise ProfileError(f"--robot {robot!r}: not listed in agents.robots {p.agents.robots}")
+    except LabctlError as exc:
+        raise _fail(exc) from None
+    fifo = try_realtime_priority() if realtime_priority else False
+    err_console.print(f"[bold]labctl agent[/] {p.name} --robot {robot}: tick {p.tick_s * 1e3:g} ms{' (SCHED_FIFO)' if fifo else ''}")
+
+    def event(e) -> None:
+        err_console.print(f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}", highlight=False, markup=False)
+
+    clock = RealTimeClock()
+    try:
+        outcome, folder = asyncio.run(run_agent(p, robot, clock, out, on_event=event))
+    except LabctlError as exc:
+        raise _fail(exc) from None
+    finally:
+        clock.close()
+    err_console.print(f"agent {robot} ended: {outcome.reason} (exit {outcome.exit_code}); session {folder}")
+    raise typer.Exit(outcome.exit_code)
 
 
 @app.command()

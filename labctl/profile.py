@@ -241,6 +241,30 @@ class DriversSpec(_Model):
     preflight_timeout_s: PositiveFloat = 5.0
 
 
+class AgentsSpec(_Model):
+    """Decentralised runs: robots whose controller runs in ``labctl agent`` (one process each).
+
+    bus / supervisor_bus: the agents' and the supervisor's Zenoh session settings (mode,
+    listen, connect, multicast_scouting, gossip_scouting, lab — drivers/zenoh_bus/options.py;
+    typically the supervisor a router that listens, agents clients that connect); drivers:
+    the pose source and links agents use (default: the profile's ``drivers``); lab: the
+    ``<lab>`` key chunk;
+    leader_timeout_s: a follower's agent stops its robot when its leader's agent has been
+    silent this long [s] or its liveliness token is gone; wait_for_start: agents hold their
+    robots until the supervisor starts the experiment; future_tolerance_s: messages stamped
+    further ahead than this [s] of the receiver's clock are dropped.
+    """
+
+    robots: list[str] = []
+    lab: str = "lab"
+    bus: dict[str, object] = {}
+    supervisor_bus: dict[str, object] = {}
+    drivers: Optional[DriversSpec] = None
+    leader_timeout_s: PositiveFloat = 0.1
+    wait_for_start: bool = True
+    future_tolerance_s: PositiveFloat = 0.5
+
+
 class Profile(_Model):
     """A whole experiment. ``controller`` picks the ADRC (paper) or the PI baseline for every robot."""
 
@@ -259,6 +283,7 @@ class Profile(_Model):
     plant: PlantSpec = PlantSpec()
     safety: SafetySpec = SafetySpec()
     drivers: DriversSpec = DriversSpec()
+    agents: AgentsSpec = AgentsSpec()
     metrics: MetricsSpec = MetricsSpec()
 
     @field_validator("tick_s")
@@ -304,6 +329,9 @@ class Profile(_Model):
             if link.robot in seen:
                 raise ValueError(f"drivers.links[{i}].robot = {link.robot!r}: robot has two links; expected one per robot")
             seen.add(link.robot)
+        for i, robot in enumerate(self.agents.robots):
+            if robot not in names:
+                raise ValueError(f"agents.robots[{i}] = {robot!r}: no such robot; expected one of {names}")
         for robot, body in self.drivers.bodies.items():
             if robot not in names:
                 raise ValueError(f"drivers.bodies.{robot} = {body!r}: no such robot; expected one of {names}")

@@ -226,8 +226,9 @@ def test_flipped_dropped_duplicated_bytes_never_yield_a_changed_frame(case):
     got = decoder.feed(stream)
     originals = [codec.decode_frame(f) for f in frames]
     assert all(frame in originals for frame in got)
-    if fault == "duplicate" and at_delimiter:
-        assert got == originals  # a doubled delimiter is harmless
+    harmless = at_delimiter and (fault == "duplicate" or (fault == "drop" and victim == len(frames) - 1))
+    if harmless:  # a doubled delimiter, or the last one dropped and brought by the next frame
+        assert got == originals
     else:
         assert decoder.dropped >= 1
         assert len(got) < len(frames)

@@ -5,7 +5,6 @@ viewer or a dead writer never blocks the run. No viewer is spawned (no display h
 from __future__ import annotations
 
 import asyncio
-import os
 import socket
 import subprocess
 import sys

@@ -12,12 +12,14 @@ plays the daemon's tick: ``latest()`` every 5 ms on absolute deadlines. Reports
   (the last includes the emulated tick loop), as % of one core;
 * the cost of one ``latest()`` call.
 
-Measured on the 2-vCPU VM (median of runs; see the issue note for the raw output)::
+Measured on the 2-vCPU VM with other work running (load average 1.6-3.4)::
 
-    latency child→parent   median ~0.06-0.1 ms   p99 ~0.2-0.5 ms
-    child CPU              ~1-2 % of a core at 200 Hz, 4 bodies
-    parent reader thread   ~1 % of a core
-    latest()               ~1 µs
+    4 bodies, tick loop        latency median 0.135 ms  p99 1.8 ms   child 3.1 %  reader 1.9 %  parent 12.2 %
+    4 bodies, idle parent      latency median 0.15 ms   p99 1.2 ms   child 3.3 %  reader 2.2 %  parent 2.6 %
+    20 bodies, tick loop       latency median 0.47 ms   p99 4.5 ms   child 4.8 %  reader 2.8 %  parent 12.8 %
+
+"parent" with the tick loop is dominated by RealTimeClock's final spin, not by this driver.
+The mock at 200 Hz gives ~185 frames/s (it sleeps 1/f after each frame's work).
 """
 
 from __future__ import annotations
@@ -51,7 +53,9 @@ def _pct(values: list[float], q: float) -> float:
 
 
 async def bench(seconds: float, hz: int, n_bodies: int, tick_s: float) -> dict[str, float]:
-    bodies = {f"robot{i}": (0.1 * i, -0.2 * i, 0.05, math.cos(0.1 * i), 0.0, 0.0, math.sin(0.1 * i)) for i in range(n_bodies)}
+    bodies = {
+        f"robot{i}": (0.1 * i, -0.2 * i, 0.05, math.cos(0.1 * i), 0.0, 0.0, math.sin(0.1 * i)) for i in range(n_bodies)
+    }
     clock = RealTimeClock()
     source = MocapPoseSource(MocapSourceOptions(system="mock", mock_bodies=bodies, mock_frequency_hz=hz), clock)
     await source.start()

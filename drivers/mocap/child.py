@@ -109,7 +109,8 @@ def run(spec: dict) -> int:
         return EXIT_FATAL
     except RuntimeError as exc:
         if "Unknown motion capture type" in str(exc):
-            out.status(wire.FATAL, f"motioncapture {getattr(motioncapture, '__version__', '?')} has no {system!r} backend")
+            version = getattr(motioncapture, "__version__", "?")
+            out.status(wire.FATAL, f"motioncapture {version} has no {system!r} backend")
             return EXIT_FATAL
         out.status(wire.ERROR, f"connect to {system}{where} failed: {exc}")
         return EXIT_CONNECT

@@ -1,11 +1,20 @@
 """The motion-capture pose source: a supervised child process forwarding frames over a pipe.
 
-Transport (measured with ``python -m labctl.drivers.mocap.bench_mocap``, mock backend at
-200 Hz, 4 bodies, 2-vCPU VM; see that script's docstring for the full table): an anonymous
-``os.pipe`` carrying length-prefixed binary records (:mod:`.wire`), read by one parent thread
-blocked in ``poll``. Child → parent latency (child's ``time.monotonic()`` after
-``waitForNextFrame`` to the parent's after ``os.read``): median ~60–90 µs, p99 ~0.2–0.4 ms;
-parent CPU ~1 % of a core, child ~1 % at 200 Hz.
+Transport: an anonymous ``os.pipe`` carrying length-prefixed binary records (:mod:`.wire`),
+read by one parent thread blocked in ``poll``. Measured on the 2-vCPU VM while other work ran
+(load average 1.6-3.4), mock backend at 200 Hz, 4 bodies, 10 s, ``bench_mocap.py``:
+
+    child→parent latency (after waitForNextFrame → after os.read)   median 0.14-0.17 ms, p99 1.2-2.7 ms
+    child CPU                                                        ~3 % of a core
+    parent reader thread CPU                                         ~2 % of a core
+    latest()                                                         0.35 µs warm (7-16 µs cold after a sleep, VM)
+
+Most of the median is the child's own work on waking (pybind ``rigidBodies`` and conversions:
+~10 µs warm, ~80-110 µs right after the 5 ms sleep on this VM); the p99 and the rare
+multi-millisecond maxima are VM scheduling (a bare pipe ping between two processes, no
+mocap, measured at the same time: median 40-50 µs, p99 0.2-0.3 ms, max 3-5 ms). Same ping
+through other transports: AF_UNIX SOCK_SEQPACKET median 61 µs / p99 0.38 ms;
+``multiprocessing.Pipe`` with pickled dicts 128 µs / 0.91 ms and 1.5× the parent CPU.
 
 Why a pipe and not the alternatives:
 
@@ -128,7 +137,9 @@ class MocapSourceOptions(BaseModel):
                 raise ValueError("config.hostname: use the hostname option instead")
             if key not in known:
                 listed = ", ".join(sorted(known)) or "none"
-                raise ValueError(f"config.{key} = {value!r} is not read by the {self.system} backend; known keys: {listed}")
+                raise ValueError(
+                    f"config.{key} = {value!r} is not read by the {self.system} backend; known keys: {listed}"
+                )
             _check_value(f"config.{key}", value, known[key])
         if self.system != "mock" and self.mock_bodies:
             raise ValueError(f"mock_bodies is only for system 'mock', not {self.system!r}")
@@ -162,7 +173,8 @@ def _check_value(where: str, value: ConfigValue, kind: type) -> None:
         if not isinstance(value, bool) and str(value).lower() not in ("0", "1", "true", "false"):
             raise ValueError(f"{where} = {value!r}: expected true/false")
     elif kind is int:
-        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, str) and value.strip().lstrip("-").isdigit())):
+        integer = isinstance(value, int) or (isinstance(value, str) and value.strip().lstrip("-").isdigit())
+        if isinstance(value, bool) or not integer:
             raise ValueError(f"{where} = {value!r}: expected an integer")
         if where.endswith("frequency") and int(value) <= 0:
             raise ValueError(f"{where} = {value!r}: expected a positive integer [Hz]")
@@ -245,7 +257,9 @@ class MocapPoseSource:
         while not self._first_report.is_set():
             if time.monotonic() >= deadline:
                 await self.close()
-                raise DriverError(f"mocap child for {self.options.system} gave no sign of life; log: {self.log_tail()!r}")
+                raise DriverError(
+                    f"mocap child for {self.options.system} gave no sign of life; log: {self.log_tail()!r}"
+                )
             await asyncio.sleep(0.01)
         if self._fatal is not None:
             message = self._fatal
@@ -462,7 +476,7 @@ class MocapPoseSource:
                 poses[name] = Pose(x, y, theta)
             else:
                 if name not in self.occluded:
-                    log.info("mocap %s: body %r not visible (NaN pose); absent from frames while it lasts", self.options.system, name)
+                    log.info("mocap %s: body %r not visible (NaN pose); absent while it lasts", self.options.system, name)
                 self.occluded[name] += 1
         if not poses.keys() <= self._seen:
             self._seen = self._seen | poses.keys()
@@ -478,7 +492,8 @@ class MocapPoseSource:
         self.rejected[cause] += 1
 
     def _where(self) -> str:
-        return self.options.system if self.options.system == "mock" else f"{self.options.system} at {self.options.hostname}"
+        system = self.options.system
+        return system if system == "mock" else f"{system} at {self.options.hostname}"
 
     def _wait_wake(self, timeout: float) -> bool:
         """Sleep up to ``timeout`` s; True if a stop was requested."""

@@ -123,12 +123,14 @@ class FormationController:
         t: float,
         poses: Mapping[str, Pose],
         pair_measurements: Mapping[str, PairMeasurement] | None = None,
+        only: set[str] | None = None,
     ) -> tuple[dict[str, object], dict[str, RobotResult]]:
         """Commands at control time t [s] for every robot that has what its law needs.
 
         The leader needs its pose [m, rad]. A follower needs η = (d, α) to its leader: taken
         from ``pair_measurements`` when given (an onboard sensor), else from both poses
-        (eq. 3). Returns the state (with newly initialised robots) and each robot's result.
+        (eq. 3). ``only`` restricts the computation to those robots (an agent computes its own).
+        Returns the state (with newly initialised robots) and each robot's result.
         """
         state = dict(state)
         results: dict[str, RobotResult] = {}
@@ -136,7 +138,7 @@ class FormationController:
         cos, sin = math.cos, math.sin
         chis = {name: (p.x + l * cos(p.theta), p.y + l * sin(p.theta)) for name, p in poses.items()}
         root = self.graph.root
-        if root in poses:
+        if root in poses and (only is None or root in only):
             ref = self.trajectory.point(t)
             law = self.leader_law
             if root not in state:
@@ -146,6 +148,8 @@ class FormationController:
         leader_of = self.graph.leader_of
         given = pair_measurements or {}
         for name in self.graph.order[1:]:
+            if only is not None and name not in only:
+                continue
             eta = given.get(name)
             if eta is None:
                 leader = leader_of[name]

@@ -7,14 +7,19 @@ from labctl.runtime.ports import PoseSource, RobotLink
 from labctl.runtime.registry import POSE_SOURCES, ROBOT_LINKS, DriverContext, validate_options
 
 
-def build_drivers(profile: Profile, clock) -> tuple[PoseSource, dict[str, RobotLink], DriverContext]:
-    """The pose source and one link per robot; ProfileError naming the section on bad options."""
+def build_drivers(
+    profile: Profile, clock, robots: list[str] | None = None
+) -> tuple[PoseSource, dict[str, RobotLink], DriverContext]:
+    """The pose source and one link per robot (or per robot of ``robots``); ProfileError naming
+    the section on bad options."""
     context = DriverContext(profile, clock)
     raw = profile.drivers.pose_source.model_dump()
     plugin, options = validate_options(POSE_SOURCES, "drivers.pose_source", raw)
     source = plugin.create(options, context, None)
     links: dict[str, RobotLink] = {}
     for name in profile.graph().order:
+        if robots is not None and name not in robots:
+            continue
         section = profile.link_section(name)
         where = next(
             (f"drivers.links[{i}]" for i, l in enumerate(profile.drivers.links) if l.robot == name),

@@ -50,21 +50,33 @@ def safety_limits(profile: Profile) -> SafetyLimits:
 class ControlTick:
     """Formation controller + safety supervisor for one profile."""
 
-    def __init__(self, profile: Profile) -> None:
+    def __init__(self, profile: Profile, controlled: list[str] | None = None, leader_chain: str = "full") -> None:
+        """``controlled``: robots this tick computes and commands (default: all — the central
+        daemon; an agent controls one)."""
         self.profile = profile
         self.h = profile.tick_s
         self.controller = build_formation_controller(profile)
         self.graph = self.controller.graph
-        self.supervisor = SafetySupervisor(safety_limits(profile), self.graph, self.controller.geometry, self.h)
+        self.controlled = None if controlled is None else set(controlled)
+        self.supervisor = SafetySupervisor(
+            safety_limits(profile), self.graph, self.controller.geometry, self.h, controlled, leader_chain
+        )
         self.state: dict[str, object] = {}
 
-    def run(self, k: int, frame: PoseFrame | None, link_up: Mapping[str, bool], now: float | None = None) -> TickOutput:
+    def run(
+        self,
+        k: int,
+        frame: PoseFrame | None,
+        link_up: Mapping[str, bool],
+        now: float | None = None,
+        extra_stops: Mapping[str, str] | None = None,
+    ) -> TickOutput:
         """Tick k. ``now`` [s] is the daemon clock for staleness (default: the control time k·h)."""
         t = k * self.h
         now = t if now is None else now
         fresh = self.supervisor.ingest(frame, k, now)
-        self.state, results = self.controller.compute(self.state, t, fresh)
-        applied = self.supervisor.decide(k, now, fresh, results, link_up)
+        self.state, results = self.controller.compute(self.state, t, fresh, only=self.controlled)
+        applied = self.supervisor.decide(k, now, fresh, results, link_up, extra_stops)
         self.state = self.controller.update(self.state, results, applied)
         return TickOutput(k, t, fresh, results, applied, self.supervisor.drain_events())
 

@@ -109,7 +109,22 @@ class Daemon:
         on_event: Callable[[SafetyEvent], None] | None = None,
         telemetry: list[TelemetryConsumer] | None = None,
         context: DriverContext | None = None,
+        controlled: list[str] | None = None,
+        leader_chain: str = "full",
+        extra_stops: Callable[[int], Mapping[str, str] | None] | None = None,
+        tick_hooks: list[Callable[[int], None]] | None = None,
+        merge_out: Callable[[TickOutput], TickOutput] | None = None,
+        preflight_checks: list[Callable[[], str | None]] | None = None,
+        on_estop: Callable[[bool, str], None] | None = None,
+        start_at: Callable[[], float | None] | None = None,
     ) -> None:
+        """``controlled``: robots this daemon commands (default all; an agent: its own robot);
+        ``extra_stops(k)``: stops decided outside the supervisor (e.g. leader agent lost);
+        ``tick_hooks``: called with k at the start of every tick (must not block);
+        ``merge_out``: completes a tick's output for recording (the supervisor adds its agents');
+        ``preflight_checks``: more pre-flight conditions (None = ok, else what is missing);
+        ``on_estop(active, reason)``: told of local e-stop/clear requests (to publish them);
+        ``start_at()``: called after pre-flight, returns the clock time of tick 0 (None: now)."""
         self.profile = profile
         self.clock = clock
         self.source = source
@@ -120,20 +135,27 @@ class Daemon:
         self.install_signal_handlers = install_signal_handlers
         self.keyboard = keyboard
         self.on_event = on_event
-        self.tick = ControlTick(profile)
+        self.tick = ControlTick(profile, controlled, leader_chain)
+        self.extra_stops = extra_stops
+        self.merge_out = merge_out
+        self.preflight_checks = list(preflight_checks or [])
+        self.on_estop = on_estop
+        self.start_at = start_at
         self.telemetry = TelemetryHub(list(telemetry or []))
         self.context = context
         self._estop_watchers: list = []
+        self._pending_publish: list[tuple[bool, str]] = []
         self._pending_events: list[SafetyEvent] = []
-        self.names = list(self.tick.graph.order)
+        self.names = list(self.tick.supervisor.robots)
         missing = [n for n in self.names if n not in self.links]
         if missing:
             raise ProfileError(f"robots without a link: {missing}")
-        self.log = RunLogBuilder(self.names, dict(self.tick.graph.leader_of), profile.controller, profile.tick_s)
+        self.log = RunLogBuilder(list(self.tick.graph.order), dict(self.tick.graph.leader_of), profile.controller, profile.tick_s)
         self.events: list[SafetyEvent] = []
         self._hooks = [h for h in [getattr(source, "on_tick", None)] if h is not None]
         self._hooks += [h for h in (getattr(link, "on_tick", None) for link in self.links.values()) if h is not None]
-        self._body_to_robot = {profile.body_of(n): n for n in self.names}
+        self._hooks += list(tick_hooks or [])
+        self._body_to_robot = {profile.body_of(n): n for n in self.tick.graph.order}
         self._rename = any(b != r for b, r in self._body_to_robot.items())
         self._stop = asyncio.Event()
         self._stop_reason: tuple[int, str] | None = None
@@ -173,35 +195,43 @@ class Daemon:
             hook(k)
         supervisor = self.tick.supervisor
         requests: tuple[tuple[str, str], ...] = ()
+        local = bool(self._requests)
         for watcher in self._estop_watchers:
             for state in watcher.poll():
                 by = getattr(state, "by", "") or "bus"
                 self._requests.append(("estop" if state.active else "clear", f"{state.reason or 'e-stop key'} (by {by})"))
         if self._requests:
             requests, self._requests = tuple(self._requests), []
-            for kind, reason in requests:
+            for i, (kind, reason) in enumerate(requests):
                 if kind == "estop":
                     supervisor.estop(k, now, reason)
                 else:
                     supervisor.clear(k, now, reason)
+                if local and self.on_estop is not None and "(by " not in reason:
+                    self._pending_publish.append((kind == "estop", reason))
         frame = self._frame()
         link_up = {name: link.health().up for name, link in self.links.items()}
-        out = self.tick.run(k, frame, link_up, now)
+        extra = self.extra_stops(k) if self.extra_stops is not None else None
+        out = self.tick.run(k, frame, link_up, now, extra)
         if not self.dry_run:
             for name, applied in out.applied.items():
                 command = self.tick.command(name, k, applied)
-                link = self.links[name]
+                link = self.links.get(name)
+                if link is None:
+                    continue
                 if command.stop:
                     link.stop(command)
                 else:
                     link.send(command)
+        if self.merge_out is not None:
+            out = self.merge_out(out)
         self.log.record(out, out.fresh)
         if out.events:
             self.events.extend(out.events)
             self._pending_events.extend(out.events)
         self._last_out = out
         self.telemetry.push(
-            TelemetrySample(k, out.time_s, now, lateness_s, time.perf_counter() - started, frame, link_up, requests, out)
+            TelemetrySample(k, out.time_s, now, lateness_s, time.perf_counter() - started, frame, link_up, requests, out, extra)
         )
 
     # -- lifecycle ---------------------------------------------------------------------
@@ -220,9 +250,13 @@ class Daemon:
         deadline = time.monotonic() + self.profile.drivers.preflight_timeout_s
         while True:
             seen = {self._body_to_robot.get(b, b) for b in self.source.bodies()}
-            missing_bodies = [n for n in self.names if n not in seen]
+            needed = list(self.names) + [
+                leader for n in self.names if (leader := self.tick.graph.leader_of[n]) is not None and leader not in self.names
+            ]
+            missing_bodies = [n for n in needed if n not in seen]
             down = {n: link.health() for n, link in self.links.items() if not link.health().up}
-            if not missing_bodies and not down:
+            others = [problem for check in self.preflight_checks if (problem := check()) is not None]
+            if not missing_bodies and not down and not others:
                 return None
             if time.monotonic() >= deadline:
                 problems = []
@@ -231,6 +265,7 @@ class Daemon:
                     problems.append(f"not tracked: {bodies}")
                 if down:
                     problems.append("links down: " + ", ".join(f"{n} ({h.detail})" for n, h in down.items()))
+                problems.extend(others)
                 return "pre-flight failed after " f"{self.profile.drivers.preflight_timeout_s:g} s: " + "; ".join(problems)
             await asyncio.sleep(0.05)
 
@@ -279,6 +314,10 @@ class Daemon:
             self._emit_status(t_start)
 
     def _report_events(self) -> None:
+        publish, self._pending_publish = self._pending_publish, []
+        if self.on_estop is not None:
+            for active, reason in publish:
+                self.on_estop(active, reason)
         pending, self._pending_events = self._pending_events, []
         if self.on_event is not None:
             for event in pending:
@@ -358,13 +397,14 @@ class Daemon:
                 ticking_since = time.monotonic()
                 if self.status is not None:
                     helpers.append(asyncio.create_task(self._status_loop(ticking_since)))
-                if self.on_event is not None:
+                if self.on_event is not None or self.on_estop is not None:
                     helpers.append(asyncio.create_task(self._event_loop()))
                 if self.telemetry.consumers:
                     helpers.append(asyncio.create_task(self.telemetry.run(self._stop)))
                 if self.keyboard and sys.stdin.isatty():
                     helpers.append(asyncio.create_task(self._keyboard_loop()))
-                engine_task = asyncio.create_task(self._engine.run(n_ticks, self._stop))
+                t0 = self.start_at() if self.start_at is not None else None
+                engine_task = asyncio.create_task(self._engine.run(n_ticks, self._stop, t0))
                 watched = {engine_task, *helpers}
                 done, _ = await asyncio.wait(watched, return_when=asyncio.FIRST_COMPLETED)
                 if engine_task not in done:

@@ -86,16 +86,29 @@ class SafetySupervisor:
     """Checks frames and commands for the robots of one formation."""
 
     def __init__(
-        self, limits: SafetyLimits, graph: FormationGraph, geometry: Mapping[str, WheelGeometry], h: float
+        self,
+        limits: SafetyLimits,
+        graph: FormationGraph,
+        geometry: Mapping[str, WheelGeometry],
+        h: float,
+        controlled: Iterable[str] | None = None,
+        leader_chain: str = "full",
     ) -> None:
+        """``controlled``: the robots this supervisor commands (default all); ``leader_chain``:
+        'full' stops a robot when any robot up its leader chain is stale (central daemon),
+        'direct' only for its own leader (an agent: upstream agents stop their own robots)."""
         self.limits = limits
         self.graph = graph
         self.geometry = dict(geometry)
         self.h = h
-        self.robots = list(graph.order)
+        wanted = set(graph.order if controlled is None else controlled)
+        self.robots = [r for r in graph.order if r in wanted]
+        self.known = set(graph.order)
         self.state = SafetyState(latched={r: set() for r in self.robots})
         self.events: list[SafetyEvent] = []
         self._chains = {r: self._leader_chain(r) for r in self.robots}
+        if leader_chain == "direct":
+            self._chains = {r: chain[:1] for r, chain in self._chains.items()}
 
     def _leader_chain(self, name: str) -> list[str]:
         chain, node = [], self.graph.leader_of[name]
@@ -133,7 +146,7 @@ class SafetySupervisor:
         return {name: pose for name, (pose, seen) in st.tracks.items() if seen >= horizon}
 
     def _ingest_body(self, body: str, pose: Pose, receive_time: float, ft: float, tick: int, now: float) -> None:
-        if body not in self.state.latched:
+        if body not in self.known:
             self._reject(tick, now, f"unknown body {body!r}")
             return
         x, y, theta = pose
@@ -202,15 +215,17 @@ class SafetySupervisor:
                 add(name, SINGULAR)
             elif res.output.status == STATUS_OUT_OF_VIEW and lim.stop_on_out_of_view:
                 add(name, OUT_OF_VIEW)
-        names = [n for n in self.robots if n in fresh]
+        names = [n for n in self.graph.order if n in fresh]
         d_min = lim.min_distance_m
         for i, a in enumerate(names):
             pa = fresh[a]
             for b in names[i + 1 :]:
                 pb = fresh[b]
                 if abs(pa.x - pb.x) < d_min and abs(pa.y - pb.y) < d_min and math.hypot(pa.x - pb.x, pa.y - pb.y) < d_min:
-                    add(a, MIN_DISTANCE)
-                    add(b, MIN_DISTANCE)
+                    if a in self._chains:
+                        add(a, MIN_DISTANCE)
+                    if b in self._chains:
+                        add(b, MIN_DISTANCE)
         return reasons
 
     def decide(
@@ -220,10 +235,19 @@ class SafetySupervisor:
         fresh: Mapping[str, Pose],
         results: Mapping[str, RobotResult],
         link_up: Mapping[str, bool],
+        extra_stops: Mapping[str, str] | None = None,
     ) -> dict[str, Vector2]:
-        """Applied command (v [m/s], ω [rad/s]) per robot; (0, 0) for every stopped robot."""
+        """Applied command (v [m/s], ω [rad/s]) per robot; (0, 0) for every stopped robot.
+
+        ``extra_stops``: robot → reason for stops decided outside (a leader agent lost, the
+        experiment not started); they hold while given and do not latch.
+        """
         st, lim = self.state, self.limits
         conditions = self._conditions(fresh, results, link_up)
+        if extra_stops:
+            for name, reason in extra_stops.items():
+                if name in st.latched:
+                    conditions.setdefault(name, set()).add(reason)
         applied: dict[str, Vector2] = {}
         manual = lim.resume == "manual"
         for name in self.robots:

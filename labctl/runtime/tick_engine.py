@@ -191,14 +191,16 @@ class TickEngine:
         return self._t0 + k * self._h
 
     async def run(
-        self, n_ticks: int | None = None, stop: asyncio.Event | None = None
+        self, n_ticks: int | None = None, stop: asyncio.Event | None = None, t0: float | None = None
     ) -> TickStats:
         """Tick until index ``n_ticks`` is reached or ``stop`` is set; return the statistics.
 
         ``n_ticks`` bounds the tick *index*: the run covers indices ``0 .. n_ticks-1``, i.e.
         control time ``[0, n_ticks·h)``, missed indices included, so at most ``n_ticks`` calls.
         ``None`` runs until ``stop``. ``stop`` is checked at every tick boundary (before
-        sleeping and after waking); a tick that has begun always completes.
+        sleeping and after waking); a tick that has begun always completes. ``t0`` [s, clock
+        time] fixes the deadline of tick 0 (e.g. an experiment start agreed between processes);
+        default: now.
         """
         if n_ticks is not None and (
             isinstance(n_ticks, bool) or not isinstance(n_ticks, int) or n_ticks < 0
@@ -208,17 +210,17 @@ class TickEngine:
             raise RuntimeError("TickEngine.run is already running")
         self._running = True
         try:
-            return await self._run(n_ticks, stop)
+            return await self._run(n_ticks, stop, t0)
         finally:
             self._running = False
 
-    async def _run(self, n_ticks: int | None, stop: asyncio.Event | None) -> TickStats:
+    async def _run(self, n_ticks: int | None, stop: asyncio.Event | None, t0: float | None = None) -> TickStats:
         clock = self._clock
         on_tick = self._on_tick
         stats = self._stats = TickStats(self._stats_capacity)
         latest = self._overrun == "latest"
         end = math.inf if n_ticks is None else n_ticks
-        self._t0 = clock.now()
+        self._t0 = clock.now() if t0 is None else float(t0)
         k = 0
         while k < end:
             if stop is not None and stop.is_set():

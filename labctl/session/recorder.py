@@ -234,6 +234,7 @@ class SessionRecorder:
             "compute": _finite(s.compute_s),
             "link_up": dict(s.link_up),
             "requests": [list(r) for r in s.requests],
+            "extra_stops": dict(s.extra_stops or {}),
             "applied": {n: [u[0], u[1]] for n, u in out.applied.items()},
             "robots": robots,
         })

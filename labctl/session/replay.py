@@ -42,7 +42,8 @@ class VerifyResult:
 
 def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], None] | None,
            on_tick: Callable[[dict, object], bool] | None = None) -> RunLog:
-    tick = ControlTick(profile)
+    controlled = session.meta.get("controlled")
+    tick = ControlTick(profile, controlled, session.meta.get("leader_chain", "full"))
     names = list(tick.graph.order)
     log = RunLogBuilder(names, dict(tick.graph.leader_of), profile.controller, profile.tick_s)
     total = len(session.ticks)
@@ -54,7 +55,7 @@ def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], No
             else:
                 tick.supervisor.clear(k, rec["now"], reason)
         frame = session.frame(k)
-        out = tick.run(k, frame, rec["link_up"], rec["now"])
+        out = tick.run(k, frame, rec["link_up"], rec["now"], rec.get("extra_stops") or None)
         log.record(out, frame.poses if frame is not None else {})
         if on_tick is not None and not on_tick(rec, out):
             break

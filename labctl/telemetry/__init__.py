@@ -23,7 +23,8 @@ class TelemetrySample(NamedTuple):
     compute_s of the tick [s] (compute of the previous tick is known only afterwards, so
     ``compute_s`` is the previous tick's, NaN at k = 0); frame: the raw frame the tick read
     (None if no new frame); link_up per robot; requests: e-stop/clear requests applied at
-    this tick as (kind, reason); out: the ControlTick result.
+    this tick as (kind, reason); out: the ControlTick result; extra_stops: stops decided
+    outside the supervisor (robot → reason), e.g. a leader agent lost.
     """
 
     tick: int
@@ -35,6 +36,7 @@ class TelemetrySample(NamedTuple):
     link_up: Mapping[str, bool]
     requests: tuple[tuple[str, str], ...]
     out: TickOutput
+    extra_stops: Mapping[str, str] | None = None
 
 
 class TelemetryConsumer(Protocol):

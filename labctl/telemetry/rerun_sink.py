@@ -611,7 +611,7 @@ class RerunTelemetry:
         *,
         recording_id: Optional[str] = None,
         queue_length: Optional[int] = None,
-        flush_s: float = 0.1,
+        flush_s: float = 0.2,
         max_pending_bytes: int = 8 * 1024 * 1024,
         close_wait_s: float = 0.25,
         flush_timeout_s: float = 2.0,
@@ -880,17 +880,24 @@ class _Writer:
         self.report(f"streaming to {target.describe()}", uri)
 
     def run(self, frames: _FrameBuffer, early: Sequence[Any] = ()) -> None:
-        """Receive rows, write them every ``flush_s``; on close or EOF flush and disconnect."""
+        """Every ``flush_s``: take whatever the socket holds and write it; on close/EOF, finish.
+
+        The writer polls instead of waiting on the socket, so the daemon's ``send`` never wakes
+        a process (a wake-up can preempt the sender on a busy CPU) and each flush is one block.
+        """
+        try:
+            os.nice(10)  # best effort: telemetry yields the CPU to the control loop
+        except OSError:
+            pass
         threading.Thread(target=self.attach, name="rerun-attach", daemon=True).start()
         self.writer.log_static()
-        rows: list[np.ndarray] = []
-        events: list[tuple] = []
         width = self.config.layout.width
         flush_s = self.config.flush_s
         next_flush = time.monotonic() + flush_s
-        done = False
-        messages = list(early)  # frames that came in the same read as the config
+        messages, done = list(early), False  # frames that came in the same read as the config
         while True:
+            rows: list[np.ndarray] = []
+            events: list[tuple] = []
             for msg in messages:
                 if msg[0] == "rows":
                     _, n, raw, evs = msg
@@ -898,25 +905,28 @@ class _Writer:
                     events.extend(evs)
                 elif msg[0] == "close":
                     done = True
-            if (rows or events) and (done or time.monotonic() >= next_flush):
-                block = np.concatenate(rows) if rows else np.empty((0, width))
-                self.writer.write(block, events)
-                rows, events = [], []
-                next_flush = time.monotonic() + flush_s
+            if rows or events:
+                self.writer.write(np.concatenate(rows) if rows else np.empty((0, width)), events)
             if done:
                 break
-            timeout = max(0.0, next_flush - time.monotonic()) if rows or events else None
-            messages = []
-            ready, _, _ = select.select([self.sock], [], [], timeout)
-            if ready:
-                try:
-                    data = self.sock.recv(1 << 20)
-                except OSError:
-                    data = b""
-                if not data:
-                    done = True
-                messages = frames.feed(data)
+            time.sleep(max(0.0, next_flush - time.monotonic()))
+            next_flush = max(next_flush + flush_s, time.monotonic())
+            messages, done = self._receive(frames)
         self.shutdown()
+
+    def _receive(self, frames: _FrameBuffer) -> tuple[list[Any], bool]:
+        """Everything the socket holds now, without waiting; (frames, EOF seen)."""
+        messages: list[Any] = []
+        while True:
+            try:
+                data = self.sock.recv(1 << 20, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return messages, False
+            except OSError:
+                return messages, True
+            if not data:
+                return messages, True
+            messages.extend(frames.feed(data))
 
     def shutdown(self) -> None:
         """Flush and disconnect, each bounded; a watchdog ends the process if the SDK hangs."""

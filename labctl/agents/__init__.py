@@ -1,0 +1,1 @@
+"""Agents on the lab bus: access control for the supervisor and per-robot agents."""

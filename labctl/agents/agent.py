@@ -1,0 +1,194 @@
+"""``labctl agent PROFILE --robot NAME``: one robot's controller in its own process.
+
+The agent runs the same tick engine, ControlTick and safety supervisor as the daemon, for its
+own robot only (``controlled = [robot]``, leader chain 'direct': it needs its own pose and its
+leader's). Poses come from the profile's pose source (Zenoh in a distributed lab), commands go
+to the robot's own link (any driver). On the bus (labctl.agents.bus) it declares a liveliness
+token, publishes its telemetry every tick, follows the supervisor's start/stop, and stops its
+robot when its leader's agent is gone or silent longer than ``agents.leader_timeout_s``.
+It writes its own session, which ``labctl replay`` verifies bit for bit like any other.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+from typing import Any
+
+from labctl.agents.bus import (
+    AgentReport,
+    DropCounter,
+    agent_alive_key,
+    agent_telemetry_key,
+    control_key,
+    decode_telemetry,
+    encode_telemetry,
+)
+from labctl.errors import ProfileError
+from labctl.profile import Profile
+from labctl.runtime.assembly import build_drivers
+from labctl.runtime.daemon import Daemon, RunOutcome
+from labctl.runtime.registry import DriverContext
+from labctl.telemetry import TelemetrySample
+
+LEADER_AGENT_LOST = "leader_agent_lost"
+NOT_STARTED = "waiting_for_supervisor_start"
+
+
+def bus_options(profile: Profile, supervisor: bool = False):
+    """The Zenoh session settings of agents (``agents.bus``) or of the supervisor (``agents.supervisor_bus``)."""
+    from labctl.drivers.zenoh_bus.options import ZenohSessionOptions
+
+    raw = profile.agents.supervisor_bus if supervisor else profile.agents.bus
+    data = dict(raw)
+    data.setdefault("lab", profile.agents.lab)
+    return ZenohSessionOptions.model_validate(data)
+
+
+def agent_profile(profile: Profile) -> Profile:
+    """The profile as an agent uses it: ``agents.drivers`` in place of ``drivers`` when given."""
+    if profile.agents.drivers is None:
+        return profile
+    return profile.model_copy(update={"drivers": profile.agents.drivers})
+
+
+class AgentNode:
+    """One agent's presence on the bus. Callbacks store; the tick reads (never blocks)."""
+
+    name = "agent-bus"
+    queue_length = 400
+
+    def __init__(self, profile: Profile, robot: str, context: DriverContext) -> None:
+        self.profile = profile
+        self.robot = robot
+        self.context = context
+        self.lab = profile.agents.lab
+        self.leader = profile.graph().leader_of[robot]
+        self.leader_has_agent = self.leader is not None and self.leader in profile.agents.robots
+        self.options = bus_options(profile)
+        self.drops = DropCounter()
+        self.leader_alive = False
+        self.leader_report: AgentReport | None = None
+        self.leader_seen_at: float | None = None
+        self.started = not profile.agents.wait_for_start
+        self.start_unix: float | None = None
+        self.stop_requested: str | None = None
+        self._session = None
+        self._declared: list[Any] = []
+        self._last_tick: dict[str, int] = {}
+
+    async def open(self) -> None:
+        from labctl.drivers.zenoh_bus.session import pool_of
+
+        self._session = await pool_of(self.context.shared).acquire(self.options)
+        s = self._session
+        self._declared.append(s.liveliness().declare_token(agent_alive_key(self.lab, self.robot)))
+        self._publisher = s.declare_publisher(agent_telemetry_key(self.lab, self.robot))
+        self._declared.append(self._publisher)
+        self._declared.append(s.declare_subscriber(control_key(self.lab), self._on_control))
+        if self.leader_has_agent:
+            self._declared.append(
+                s.liveliness().declare_subscriber(agent_alive_key(self.lab, self.leader), self._on_leader_alive, history=True)
+            )
+            self._declared.append(s.declare_subscriber(agent_telemetry_key(self.lab, self.leader), self._on_leader_telemetry))
+
+    def _on_control(self, sample) -> None:
+        import orjson
+
+        try:
+            data = orjson.loads(bytes(sample.payload))
+            run = bool(data["run"])
+        except (orjson.JSONDecodeError, KeyError, TypeError):
+            self.drops.drop("undecodable control payload")
+            return
+        if run:
+            self.started = True
+            start = data.get("start_unix")
+            if isinstance(start, (int, float)):
+                self.start_unix = float(start)
+        elif self.started:
+            self.stop_requested = str(data.get("reason", "supervisor stopped the experiment"))
+
+    def _on_leader_alive(self, sample) -> None:
+        import zenoh
+
+        self.leader_alive = sample.kind == zenoh.SampleKind.PUT
+
+    def _on_leader_telemetry(self, sample) -> None:
+        local = self._session.new_timestamp().get_time_as_ntp64().as_nanos()
+        report = decode_telemetry(
+            bytes(sample.payload), self.leader, {self.leader}, self._last_tick, local,
+            self.profile.agents.future_tolerance_s, self.drops,
+        )
+        if report is not None:
+            self._last_tick[self.leader] = report.tick
+            self.leader_report = report
+            self.leader_seen_at = time.monotonic()
+
+    def extra_stops(self, k: int) -> dict[str, str] | None:
+        """Stops decided on the bus for this tick (read by the tick, never blocks)."""
+        if not self.started:
+            return {self.robot: NOT_STARTED}
+        if self.leader_has_agent:
+            seen = self.leader_seen_at
+            silent = seen is None or time.monotonic() - seen > self.profile.agents.leader_timeout_s
+            if not self.leader_alive or silent:
+                return {self.robot: LEADER_AGENT_LOST}
+        return None
+
+    # TelemetryConsumer: publish each tick off the tick path
+    def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
+        if self._session is None:
+            return
+        for s in samples:
+            hlc = self._session.new_timestamp().get_time_as_ntp64().as_nanos()
+            self._publisher.put(encode_telemetry(self.robot, hlc, s))
+
+    def close(self) -> None:
+        for item in reversed(self._declared):
+            try:
+                item.undeclare()
+            except Exception:  # undeclaring on a closing session must not hide how the run ended
+                pass
+        self._declared.clear()
+
+    async def release(self) -> None:
+        from labctl.drivers.zenoh_bus.session import pool_of
+
+        if self._session is not None:
+            self._session = None
+            await pool_of(self.context.shared).release(self.options)
+
+
+async def run_agent(profile: Profile, robot: str, clock, session_root: Path, status=None, on_event=None) -> tuple[RunOutcome, Path]:
+    """Run one agent until the profile's duration ends, the supervisor stops it, or a signal."""
+    from labctl.session.recorder import SessionRecorder, new_session_dir
+
+    if robot not in profile.agents.robots:
+        raise ProfileError(f"--robot {robot!r}: not in agents.robots {profile.agents.robots}")
+    profile = agent_profile(profile)
+    source, links, context = build_drivers(profile, clock, robots=[robot])
+    node = AgentNode(profile, robot, context)
+    folder = new_session_dir(session_root, f"{profile.name}-agent-{robot}")
+    recorder = SessionRecorder(folder, profile, "agent", {"robot": robot, "controlled": [robot], "leader_chain": "direct"})
+    daemon = Daemon(
+        profile, clock, source, links, controlled=[robot], leader_chain="direct", extra_stops=node.extra_stops,
+        telemetry=[recorder, node], context=context, status=status, on_event=on_event,
+        tick_hooks=[lambda k: daemon.request_stop(f"supervisor: {node.stop_requested}") if node.stop_requested else None],
+    )
+    await node.open()
+    if profile.agents.wait_for_start:
+        deadline = time.monotonic() + 3 * profile.drivers.preflight_timeout_s
+        while node.start_unix is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        if node.start_unix is not None:
+            start_unix = node.start_unix
+            daemon.start_at = lambda: time.monotonic() + (start_unix - time.time())
+    try:
+        outcome = await daemon.run()
+    finally:
+        node.close()
+        await node.release()
+    recorder.finalize(exit_code=outcome.exit_code, reason=outcome.reason, bus_drops=node.drops.counts)
+    return outcome, folder

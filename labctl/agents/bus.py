@@ -1,0 +1,138 @@
+"""The agents' keys on Zenoh: liveliness, telemetry, experiment control (see drivers/zenoh_bus/KEYS.md).
+
+| key | who | payload |
+|---|---|---|
+| ``labctl/<lab>/agent/<robot>/alive`` | each agent | liveliness token |
+| ``labctl/<lab>/agent/<robot>/telemetry`` | each agent, every tick | JSON: robot, tick, t, hlc (Zenoh HLC, ns), lateness, compute, applied [v, ω], u, e, z_hat, meas, ref, status, sat, stopped (reasons), pose [x, y, θ] |
+| ``labctl/<lab>/control`` | the supervisor | JSON: {"run": bool, "reason": str} — start / stop of the experiment |
+
+Every message carries its sender's tick and a Zenoh HLC timestamp (``session.new_timestamp()``,
+as integer nanoseconds since the Unix epoch) that a receiver compares with its own HLC. Zenoh callbacks run on Zenoh's threads;
+they only store into plain attributes that the tick reads (no loop calls per sample).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import orjson
+
+NS_PER_S = 1e9
+
+
+def agent_alive_key(lab: str, robot: str) -> str:
+    return f"labctl/{lab}/agent/{robot}/alive"
+
+
+def agent_telemetry_key(lab: str, robot: str) -> str:
+    return f"labctl/{lab}/agent/{robot}/telemetry"
+
+
+def control_key(lab: str) -> str:
+    return f"labctl/{lab}/control"
+
+
+def hlc_seconds(hlc_ns: int) -> float:
+    """An HLC timestamp [ns since the Unix epoch] as seconds."""
+    return hlc_ns / NS_PER_S
+
+
+@dataclass
+class DropCounter:
+    """Dropped messages by cause; each cause is reported once (``new_causes``)."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+    _unreported: list[str] = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def drop(self, cause: str) -> None:
+        with self._lock:
+            n = self.counts.get(cause, 0) + 1
+            self.counts[cause] = n
+            if n == 1:
+                self._unreported.append(cause)
+
+    def new_causes(self) -> list[str]:
+        with self._lock:
+            out, self._unreported = self._unreported, []
+        return out
+
+
+@dataclass
+class AgentReport:
+    """The newest telemetry of one agent, as received."""
+
+    robot: str
+    tick: int
+    hlc: int
+    received_hlc: int
+    data: dict[str, Any]
+
+
+def decode_telemetry(
+    payload: bytes,
+    key_robot: str,
+    known: set[str],
+    last_tick: Mapping[str, int],
+    local_hlc: int,
+    future_tolerance_s: float,
+    drops: DropCounter,
+) -> AgentReport | None:
+    """Validate one agent telemetry message; None (and a counted drop) when it must not be used."""
+    if key_robot not in known:
+        drops.drop(f"telemetry from unknown robot {key_robot!r}")
+        return None
+    try:
+        data = orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        drops.drop("undecodable telemetry payload")
+        return None
+    if not isinstance(data, dict) or data.get("robot") != key_robot or not isinstance(data.get("tick"), int):
+        drops.drop("telemetry of the wrong shape")
+        return None
+    hlc = data.get("hlc")
+    if not isinstance(hlc, int):
+        drops.drop("telemetry without an HLC timestamp")
+        return None
+    if hlc_seconds(hlc) - hlc_seconds(local_hlc) > future_tolerance_s:
+        drops.drop("telemetry timestamp from the future")
+        return None
+    previous = last_tick.get(key_robot)
+    if previous is not None and data["tick"] <= previous:
+        drops.drop("telemetry tick went backwards")
+        return None
+    for name in ("applied", "u", "e", "z_hat"):
+        value = data.get(name)
+        if value is not None and not (isinstance(value, list) and all(isinstance(v, (int, float)) and math.isfinite(v) for v in value)):
+            drops.drop(f"telemetry field {name!r} not a list of finite numbers")
+            return None
+    return AgentReport(key_robot, data["tick"], hlc, local_hlc, data)
+
+
+def encode_telemetry(robot: str, hlc: int, sample) -> bytes:
+    """One agent tick (a TelemetrySample of its own daemon) as the telemetry payload."""
+    out = sample.out
+    res = out.results.get(robot)
+    pose = out.fresh.get(robot)
+    applied = out.applied.get(robot, (0.0, 0.0))
+    payload: dict[str, Any] = {
+        "robot": robot,
+        "tick": sample.tick,
+        "t": sample.time_s,
+        "hlc": hlc,
+        "lateness": sample.lateness_s if math.isfinite(sample.lateness_s) else None,
+        "compute": sample.compute_s if math.isfinite(sample.compute_s) else None,
+        "applied": [applied[0], applied[1]],
+        "pose": None if pose is None else [pose[0], pose[1], pose[2]],
+        "stopped": sorted((sample.extra_stops or {}).values()),
+    }
+    if res is not None:
+        o = res.output
+        payload.update(
+            u=list(o.u), e=list(o.e), z_hat=list(o.z_hat), meas=list(res.measurement), ref=list(o.reference),
+            status=o.status, sat=res.saturated,
+        )
+    return orjson.dumps(payload)

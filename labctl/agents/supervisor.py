@@ -1,0 +1,166 @@
+"""Supervisor mode of ``labctl run``: robots with agents are computed by their agents.
+
+The supervisor computes nothing for them. It watches the agents' liveliness, collects their
+telemetry into the same session recording (and Rerun view) as a central run, owns the e-stop
+(published on ``labctl/<lab>/estop`` so every agent latches it) and the start/stop of the
+experiment (``labctl/<lab>/control``), and reports which agents are alive. Robots without an
+agent are still controlled centrally by the supervisor itself.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import orjson
+
+from labctl.agents.agent import bus_options
+from labctl.agents.bus import AgentReport, DropCounter, agent_alive_key, agent_telemetry_key, control_key, decode_telemetry
+from labctl.core.control import ControlOutput
+from labctl.core.formation import RobotResult
+from labctl.profile import Profile
+from labctl.runtime.control_tick import TickOutput
+from labctl.runtime.registry import DriverContext
+from labctl.runtime.safety import SafetyEvent
+
+
+class AgentSupervisor:
+    """The supervisor's side of the agents' bus."""
+
+    def __init__(self, profile: Profile, context: DriverContext) -> None:
+        self.profile = profile
+        self.context = context
+        self.lab = profile.agents.lab
+        self.agents = list(profile.agents.robots)
+        self.options = bus_options(profile, supervisor=True)
+        self.drops = DropCounter()
+        self.alive: set[str] = set()
+        self.ever_alive: set[str] = set()
+        self.reports: dict[str, AgentReport] = {}
+        self.report_times: dict[str, float] = {}
+        self.lost: list[tuple[float, str]] = []
+        self.started = False
+        self._last_tick: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._session = None
+        self._declared: list[Any] = []
+        self._events: list[tuple[str, str | None, str]] = []
+
+    async def open(self) -> None:
+        from labctl.drivers.zenoh_bus.session import pool_of
+
+        self._session = await pool_of(self.context.shared).acquire(self.options)
+        s = self._session
+        self._declared.append(
+            s.liveliness().declare_subscriber(agent_alive_key(self.lab, "*"), self._on_alive, history=True)
+        )
+        self._declared.append(s.declare_subscriber(agent_telemetry_key(self.lab, "*"), self._on_telemetry))
+
+    @staticmethod
+    def _robot_of(key: str) -> str:
+        parts = str(key).split("/")
+        return parts[3] if len(parts) > 3 else ""
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        robot = self._robot_of(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if robot not in self.agents:
+                    self.drops.drop(f"agent for unknown robot {robot!r}")
+                    return
+                self.alive.add(robot)
+                self.ever_alive.add(robot)
+                self._events.append(("agent_alive", robot, "liveliness token declared"))
+            else:
+                self.alive.discard(robot)
+                self.lost.append((time.monotonic(), robot))
+                self._events.append(("agent_lost", robot, "liveliness token dropped (agent died or cut off)"))
+
+    def _on_telemetry(self, sample) -> None:
+        robot = self._robot_of(sample.key_expr)
+        local = self._session.new_timestamp().get_time_as_ntp64().as_nanos()
+        report = decode_telemetry(
+            bytes(sample.payload), robot, set(self.agents), self._last_tick, local,
+            self.profile.agents.future_tolerance_s, self.drops,
+        )
+        if report is not None:
+            with self._lock:
+                self._last_tick[robot] = report.tick
+                self.reports[robot] = report
+                self.report_times[robot] = time.monotonic()
+
+    def preflight(self) -> str | None:
+        """None when every agent is alive, else what is missing."""
+        missing = [r for r in self.agents if r not in self.alive]
+        return None if not missing else f"agents not alive: {', '.join(missing)}"
+
+    def publish_control(self, run: bool, reason: str) -> None:
+        if self._session is not None:
+            self._session.put(control_key(self.lab), orjson.dumps({"run": run, "reason": reason, "by": "supervisor"}))
+            self.started = self.started or run
+
+    def publish_estop(self, active: bool, reason: str) -> None:
+        if self._session is not None:
+            payload = orjson.dumps({"active": active, "reason": reason, "by": "supervisor"})
+            self._session.put(f"labctl/{self.lab}/estop", payload)
+
+    def start_at(self, lead_s: float = 1.0) -> float:
+        """After pre-flight (every agent alive): publish the experiment start ``lead_s`` ahead as
+        Unix time; return it on this process's monotonic clock (the supervisor's tick 0)."""
+        start_unix = time.time() + lead_s
+        if self._session is not None:
+            payload = {"run": True, "start_unix": start_unix, "reason": "supervisor: all agents alive", "by": "supervisor"}
+            self._session.put(control_key(self.lab), orjson.dumps(payload))
+        self.started = True
+        return time.monotonic() + lead_s
+
+    def drain_events(self, tick: int, time_s: float) -> list[SafetyEvent]:
+        with self._lock:
+            events, self._events = self._events, []
+        causes = self.drops.new_causes()
+        out = [SafetyEvent(tick, time_s, kind, robot, reason) for kind, robot, reason in events]
+        out += [SafetyEvent(tick, time_s, "reject", None, cause) for cause in causes]
+        return out
+
+    def merge(self, out: TickOutput) -> TickOutput:
+        """The supervisor's tick with the agents' newest reports filled in (for recording and Rerun)."""
+        with self._lock:
+            reports = dict(self.reports)
+        results = dict(out.results)
+        applied = dict(out.applied)
+        fresh = dict(out.fresh)
+        for robot, rep in reports.items():
+            d = rep.data
+            applied[robot] = tuple(d["applied"])
+            if d.get("pose") is not None and robot not in fresh:
+                from labctl.core.kinematics import Pose
+
+                fresh[robot] = Pose(*d["pose"])
+            if "u" in d:
+                output = ControlOutput(
+                    tuple(d["u"]), tuple(d["e"]), tuple(d["z_hat"]), d["status"], ((0.0, 0.0), (0.0, 0.0)), tuple(d["ref"])
+                )
+                results[robot] = RobotResult(output, applied[robot], bool(d["sat"]), tuple(d["meas"]))
+        events = list(out.events) + self.drain_events(out.tick, out.time_s)
+        return TickOutput(out.tick, out.time_s, fresh, results, applied, events)
+
+    def status(self) -> str:
+        with self._lock:
+            alive = sorted(self.alive)
+        return f"agents alive: {', '.join(alive) or 'none'} of {', '.join(self.agents)}"
+
+    async def close(self) -> None:
+        from labctl.drivers.zenoh_bus.session import pool_of
+
+        for item in reversed(self._declared):
+            try:
+                item.undeclare()
+            except Exception:  # undeclaring on a closing session must not hide how the run ended
+                pass
+        self._declared.clear()
+        if self._session is not None:
+            self._session = None
+            await pool_of(self.context.shared).release(self.options)

@@ -1,0 +1,133 @@
+"""Decentralised experiment 1: three agent processes, three robot processes and the supervisor,
+all on loopback through the supervisor's Zenoh router. Killing the middle agent stops its
+follower; the supervisor's session records when and why."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import yaml
+
+from labctl.metrics import profile_metrics
+from labctl.session.reader import read_session
+from labctl.session.replay import verify
+from tests.conftest import PROFILES
+
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stop(procs):
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _profile(tmp_path, port):
+    data = yaml.safe_load((PROFILES / "zenoh-agents-exp1-adrc.yaml").read_text())
+    listen, connect = [f"tcp/127.0.0.1:{port}"], [f"tcp/127.0.0.1:{port}"]
+    for key in ("pose_source", "default_link"):
+        data["drivers"][key]["listen"] = listen
+        data["agents"]["drivers"][key]["connect"] = connect
+    data["agents"]["supervisor_bus"]["listen"] = listen
+    data["agents"]["bus"]["connect"] = connect
+    data["duration_s"] = 16.0
+    data["metrics"]["windows_s"] = [[4.0, 9.0]]
+    path = tmp_path / "agents.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path, data
+
+
+def _sessions(root):
+    return [p for p in root.iterdir() if (p / "session.json").is_file()] if root.exists() else []
+
+
+def test_agents_run_experiment_1_and_a_killed_agent_stops_its_follower(tmp_path):
+    port = _free_port()
+    path, data = _profile(tmp_path, port)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    procs, agents = [], {}
+    try:
+        supervisor = subprocess.Popen(
+            [sys.executable, "-m", "labctl", "run", str(path), "--out", str(tmp_path / "sup"), "--no-keyboard"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+        )
+        procs.append(supervisor)
+        time.sleep(1.5)
+        for r in data["robots"]:
+            pose = ",".join(str(v) for v in r["initial_pose"])
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--mode", "client",
+                 "--connect", endpoint, "--no-scouting", "--pose", pose, "--noise-m", "0.0005", "--noise-rad", "0.002"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV,
+            ))
+        for name in ("R3", "R2", "R1"):
+            agents[name] = subprocess.Popen(
+                [sys.executable, "-m", "labctl", "agent", str(path), "--robot", name, "--out", str(tmp_path / f"agent-{name}"),
+                 "--duration", "30"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV,
+            )
+            procs.append(agents[name])
+        # wait until R1's agent has run 10 s of control time, then kill the middle agent
+        deadline = time.monotonic() + 90
+        killed_at = None
+        while time.monotonic() < deadline and killed_at is None:
+            time.sleep(0.2)
+            folders = _sessions(tmp_path / "agent-R1")
+            if not folders:
+                continue
+            try:
+                s = read_session(folders[0])
+            except Exception:
+                continue
+            moving = [t for t in s.ticks if not t.get("extra_stops")]
+            if moving and moving[-1]["t"] - moving[0]["t"] >= 10.0:
+                agents["R2"].send_signal(signal.SIGKILL)
+                killed_at = time.monotonic()
+        assert killed_at is not None, "agents never got going: " + agents["R1"].stderr.read()[-2000:] if agents["R1"].poll() is not None else "timeout"
+        out, err = supervisor.communicate(timeout=60)
+        for name in ("R3", "R1"):
+            agents[name].wait(timeout=30)
+    finally:
+        _stop(procs)
+    assert supervisor.returncode == 0, err
+    # R1's agent stopped its robot when R2's agent vanished: latency from the kill (same CLOCK_MONOTONIC)
+    r1 = read_session(_sessions(tmp_path / "agent-R1")[0])
+    lost = [t for t in r1.ticks if t["now"] >= killed_at and "R1" in (t.get("extra_stops") or {})]
+    assert lost, "R1 never stopped"
+    latency = lost[0]["now"] - killed_at
+    print(f"R1 stopped {latency * 1e3:.1f} ms after the middle agent was killed")
+    assert latency < 0.5
+    assert all(t["applied"]["R1"] == [0.0, 0.0] for t in r1.ticks if t["now"] >= killed_at + 0.15)
+    assert verify(r1).identical
+    # the supervisor recorded the agents' telemetry and the loss, and its session reads like any other
+    sup = read_session(_sessions(tmp_path / "sup")[0])
+    assert any(e["kind"] == "agent_lost" and e["robot"] == "R2" for e in sup.events)
+    log = sup.to_runlog()
+    metrics = {m.robot: m for m in profile_metrics(log, sup.profile)}
+    pos = metrics["R3"].signals[0].rms["4-9s"]
+    dist = [metrics[f].signals[0].rms["4-9s"] for f in ("R2", "R1")]
+    ang = [metrics[f].signals[1].rms["4-9s"] for f in ("R2", "R1")]
+    print("supervisor-recorded RMS 4-9 s:", pos, dist, ang)
+    assert pos < 0.015 and max(dist) < 0.01 and max(ang) < 0.05
+    report = subprocess.run([sys.executable, "-m", "labctl", "report", str(sup.path), "--out", str(tmp_path / "rep")],
+                            capture_output=True, text=True, timeout=120, env=ENV)
+    assert report.returncode == 0, report.stderr
