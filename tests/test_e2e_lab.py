@@ -91,3 +91,62 @@ def test_experiment_1_over_zenoh_with_robot_processes(tmp_path):
         assert _metric(summary, follower, "angle", "5-12s") < 0.05
     session = read_session(folder)
     assert verify(session).identical
+
+
+def _socat_pair(tmp_path, name):
+    host, robot = tmp_path / f"{name}-host", tmp_path / f"{name}-robot"
+    proc = subprocess.Popen(
+        ["socat", "-d", "-d", f"pty,raw,echo=0,link={host}", f"pty,raw,echo=0,link={robot}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 10
+    while not (host.exists() and robot.exists()):
+        assert time.monotonic() < deadline, "socat did not create the pty pair"
+        time.sleep(0.05)
+    return proc, host, robot
+
+
+@pytest.mark.skipif(not __import__("shutil").which("socat"), reason="socat not installed")
+def test_experiment_1_over_bluetooth_ptys_to_emulated_robots(tmp_path):
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    data = yaml.safe_load((PROFILES / "lab-vicon-bluetooth-exp1-adrc.yaml").read_text())
+    data["drivers"]["pose_source"] = {"driver": "zenoh", "listen": [endpoint], "multicast_scouting": False, "gossip_scouting": False}
+    data["drivers"]["bodies"] = {}
+    data["duration_s"] = 12.0
+    data["metrics"]["windows_s"] = [[0.0, 12.0], [5.0, 12.0]]
+    procs = []
+    try:
+        links = []
+        for i, r in enumerate(data["robots"]):
+            socat, host, robot_end = _socat_pair(tmp_path, r["name"])
+            procs.append(socat)
+            links.append({"robot": r["name"], "driver": "bluetooth", "port": str(host), "robot_id": i + 1})
+            x, y, theta = r["initial_pose"]
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "labctl.drivers.bluetooth.emulator", "--port", str(robot_end), "--robot-id", str(i + 1),
+                 "--name", r["name"], "--x", str(x), "--y", str(y), "--theta", str(theta),
+                 "--zenoh-pose-key", f"labctl/lab/pose/{r['name']}", "--zenoh-connect", endpoint, "--pose-hz", "200"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV,
+            ))
+        data["drivers"]["links"] = links
+        profile_path = tmp_path / "bt.yaml"
+        profile_path.write_text(yaml.safe_dump(data))
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "labctl", "run", str(profile_path), "--out", str(tmp_path / "sessions"), "--no-keyboard"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+        )
+        procs.append(daemon)
+        out, err = daemon.communicate(timeout=90)
+    finally:
+        _stop(list(reversed(procs)))
+    assert daemon.returncode == 0, err
+    folder = next(p for p in (tmp_path / "sessions").iterdir() if (p / "session.json").is_file())
+    summary = json.loads((folder / "summary.json").read_text())
+    print(err[-1500:])
+    assert summary["ticks"]["ticks"] + summary["ticks"]["missed"] == 2400
+    assert _metric(summary, "R3", "position", "5-12s") < 0.015
+    for follower in ("R2", "R1"):
+        assert _metric(summary, follower, "distance", "5-12s") < 0.01
+        assert _metric(summary, follower, "angle", "5-12s") < 0.05
+    assert verify(read_session(folder)).identical
