@@ -139,6 +139,7 @@ def sim(
     seed: Annotated[Optional[int], typer.Option(help="Override the noise seed.")] = None,
     controller: Annotated[Optional[str], typer.Option(help="Override the controller: adrc or pi.")] = None,
     record: Annotated[bool, typer.Option(help="Write the session log (log.mcap) as the run goes.")] = True,
+    rerun: Annotated[bool, typer.Option("--rerun", help="Also save each run as telemetry.rrd in its session (open with `rerun FILE`).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
@@ -182,6 +183,16 @@ def sim(
         if recorder is not None:
             recorder.finalize(exit_code=0 if bounded else EXIT_DIVERGED, reason="simulation completed" if bounded else "diverged",
                               metrics=_metrics_brief(metrics))
+        if rerun:
+            import rerun as rr
+
+            from labctl.telemetry.rerun_sink import log_runlog
+
+            stream = rr.RecordingStream(application_id="labctl", recording_id=folder.name)
+            stream.save(str(folder / "telemetry.rrd"))
+            log_runlog(stream, log, profile)
+            stream.flush()
+            stream.disconnect()
         summary.append({**result, "session": str(folder)})
         rows.append((profile.name, metrics))
         logs.append((profile.name, log))
@@ -232,6 +243,7 @@ def run(
     out: Annotated[Path, typer.Option(help="Sessions folder; the run's session is created inside it.")] = Path("sessions"),
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick (needs root or CAP_SYS_NICE).")] = True,
     keyboard: Annotated[bool, typer.Option(help="Keys on a terminal: e/space e-stop, c clear, q quit.")] = True,
+    rerun: Annotated[Optional[str], typer.Option(help="Live Rerun: spawn | save:PATH.rrd | serve[:HOST:PORT] | connect[:URL] (written off the tick, in a child process).")] = None,
 ) -> None:
     """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
 
@@ -284,6 +296,20 @@ def run(
     except (OSError, SessionError) as exc:
         raise _fail(SessionError(f"cannot create a session under {out}: {exc}")) from None
     err_console.print(f"session: {folder}")
+    consumers: list = [recorder]
+    rerun_sink = None
+    if rerun is not None:
+        from labctl.session.playback import parse_target
+        from labctl.telemetry.rerun_sink import RerunTelemetry
+
+        try:
+            target = parse_target(rerun)
+        except LabctlError as exc:
+            raise _fail(exc) from None
+        rerun_sink = RerunTelemetry(p, target, recording_name=folder.name)
+        rerun_sink.start()
+        consumers.append(rerun_sink)
+        err_console.print(f"rerun: {target.describe()}")
     supervisor = None
     extra: dict = {}
     if p.agents.robots:
@@ -298,7 +324,7 @@ def run(
     daemon = Daemon(
         p, clock, source, links, dry_run=dry_run, status=None if virtual else show,
         status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
-        telemetry=[recorder], context=context, **extra,
+        telemetry=consumers, context=context, **extra,
     )
 
     async def main():
@@ -321,6 +347,8 @@ def run(
             clock.close()
     if live:
         err_console.file.write("\n")
+    if rerun_sink is not None:
+        rerun_sink.wait_closed(5.0)
     err_console.print(f"run ended: {outcome.reason} (exit {outcome.exit_code}) after {outcome.wall_s:.2f} s")
     if outcome.stats is not None:
         console.print(_tick_table(outcome.stats))

@@ -43,6 +43,9 @@ EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
 
 CLOSE_TIMEOUT_S = 2.0
+DRAIN_EVERY_TICKS = 4
+"""Telemetry consumers get a slice right after every 4th tick (20 ms at 5 ms), when the most
+time is left before the next deadline; the hub's own loop is only a backstop."""
 
 
 @dataclass
@@ -163,6 +166,7 @@ class Daemon:
         self._k = 0
         self._requests: list[tuple[str, str]] = []
         self._engine: TickEngine | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
 
     # -- control from outside the tick (signals, keyboard, tests) -------------------------
     def request_stop(self, reason: str, exit_code: int = EXIT_OK) -> None:
@@ -233,6 +237,8 @@ class Daemon:
         self.telemetry.push(
             TelemetrySample(k, out.time_s, now, lateness_s, time.perf_counter() - started, frame, link_up, requests, out, extra)
         )
+        if self._loop is not None and k % DRAIN_EVERY_TICKS == 0:
+            self._loop.call_soon(self.telemetry.drain_once)
 
     # -- lifecycle ---------------------------------------------------------------------
     async def _open(self) -> str | None:
@@ -380,6 +386,7 @@ class Daemon:
         """Run until the duration [s] (default: the profile's) ends or something stops it."""
         wall0 = time.monotonic()
         loop = asyncio.get_running_loop()
+        self._loop = loop if self.telemetry.consumers else None
         duration = self.profile.duration_s if duration_s is None else duration_s
         n_ticks = int(round(duration / self.tick.h))
         installed = self._install_signals(loop)
@@ -400,7 +407,7 @@ class Daemon:
                 if self.on_event is not None or self.on_estop is not None:
                     helpers.append(asyncio.create_task(self._event_loop()))
                 if self.telemetry.consumers:
-                    helpers.append(asyncio.create_task(self.telemetry.run(self._stop)))
+                    helpers.append(asyncio.create_task(self.telemetry.run(self._stop, period_s=0.1)))
                 if self.keyboard and sys.stdin.isatty():
                     helpers.append(asyncio.create_task(self._keyboard_loop()))
                 t0 = self.start_at() if self.start_at is not None else None

@@ -1,0 +1,92 @@
+"""Play a recorded session back into Rerun: at 1× (real time), faster, or all at once.
+
+Uses the live telemetry's layout and writer (labctl.telemetry.rerun_sink), so a played-back
+session looks exactly like the live view. This runs in the CLI process, never in a daemon.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from labctl.errors import LabctlError
+from labctl.session.reader import Session
+
+
+class PlaybackError(LabctlError, ValueError):
+    """A Rerun target for playback is not usable."""
+
+
+def parse_target(text: str):
+    """``spawn`` | ``save:PATH.rrd`` | ``serve[:HOST:PORT]`` | ``connect[:URL]`` → RerunTarget."""
+    from pydantic import ValidationError
+
+    from labctl.telemetry.rerun_sink import RerunTarget
+
+    mode, _, rest = text.partition(":")
+    try:
+        if mode == "save":
+            return RerunTarget(mode="save", path=Path(rest or "session.rrd"))
+        if mode == "spawn":
+            return RerunTarget(mode="spawn")
+        if mode == "serve":
+            if rest:
+                host, _, port = rest.rpartition(":")
+                return RerunTarget(mode="serve", host=host or "0.0.0.0", port=int(port))
+            return RerunTarget(mode="serve")
+        if mode == "connect":
+            return RerunTarget(mode="connect", url=rest) if rest else RerunTarget(mode="connect")
+    except (ValidationError, ValueError) as exc:
+        raise PlaybackError(f"--rerun {text!r}: {exc}") from None
+    raise PlaybackError(f"--rerun {text!r}: expected spawn, save:PATH.rrd, serve[:HOST:PORT] or connect[:URL]")
+
+
+def play_to_rerun(session: Session, target_text: str, speed: float, console=None) -> float:
+    """Log the session into Rerun; speed 0 = all at once, 1 = real time, 10 = ten times. Returns wall s."""
+    import numpy as np
+    import rerun as rr
+
+    from labctl.runtime.safety import SafetyEvent
+    from labctl.telemetry.rerun_sink import C_TICK, RerunWriter, RunLayout, _sinks, event_tuple, make_blueprint, rows_from_runlog
+
+    if speed < 0:
+        raise PlaybackError(f"--speed {speed}: expected 0 (all at once) or a positive factor")
+    target = parse_target(target_text)
+    log = session.to_runlog()
+    profile = session.profile
+    stream = rr.RecordingStream(application_id="labctl", recording_id=None)
+    sinks, uri = _sinks(target)
+    if sinks:
+        stream.set_sinks(*sinks)
+    if uri and console is not None:
+        console.print(f"serving on {uri}")
+    layout = RunLayout.from_profile(profile)
+    stream.send_blueprint(make_blueprint(layout))
+    writer = RerunWriter(stream, layout)
+    writer.log_static()
+    rows = rows_from_runlog(log, layout)
+    events = sorted(
+        (event_tuple(SafetyEvent(e["tick"], e["time_s"], e["kind"], e["robot"], e["reason"])) for e in session.events),
+        key=lambda e: e[0],
+    )
+    t0 = time.monotonic()
+    block_ticks = len(rows) if speed == 0 else max(int(round(0.1 / profile.tick_s)), 1)
+    j = 0
+    for start in range(0, len(rows), block_ticks):
+        block = rows[start : start + block_ticks]
+        last = block[-1, C_TICK]
+        k = j
+        while k < len(events) and events[k][0] <= last:
+            k += 1
+        writer.write(block, events[j:k])
+        j = k
+        if speed > 0:
+            due = (start + len(block)) * profile.tick_s / speed
+            wait = due - (time.monotonic() - t0)
+            if wait > 0:
+                time.sleep(wait)
+    if j < len(events):
+        writer.write(np.empty((0, layout.width)), events[j:])
+    stream.flush()
+    stream.disconnect()
+    return time.monotonic() - t0
