@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import os
 import signal
 import sys
@@ -237,8 +238,14 @@ class Daemon:
         self.telemetry.push(
             TelemetrySample(k, out.time_s, now, lateness_s, time.perf_counter() - started, frame, link_up, requests, out, extra)
         )
-        if self._loop is not None and k % DRAIN_EVERY_TICKS == 0:
-            self._loop.call_soon(self.telemetry.drain_once)
+        if k % DRAIN_EVERY_TICKS == 0:
+            self._loop.call_soon(self._between_ticks)
+
+    def _between_ticks(self) -> None:
+        """Right after a tick: telemetry slice, then a young-generation GC (automatic GC is off
+        while ticking so a collection never lands inside a tick)."""
+        self.telemetry.drain_once()
+        gc.collect(0)
 
     # -- lifecycle ---------------------------------------------------------------------
     async def _open(self) -> str | None:
@@ -386,13 +393,14 @@ class Daemon:
         """Run until the duration [s] (default: the profile's) ends or something stops it."""
         wall0 = time.monotonic()
         loop = asyncio.get_running_loop()
-        self._loop = loop if self.telemetry.consumers else None
+        self._loop = loop
         duration = self.profile.duration_s if duration_s is None else duration_s
         n_ticks = int(round(duration / self.tick.h))
         installed = self._install_signals(loop)
         helpers: list[asyncio.Task] = []
         stats = None
         ticking_since = wall0
+        gc_was_enabled = False
         try:
             problem = await self._open()
             if problem is None:
@@ -411,6 +419,10 @@ class Daemon:
                 if self.keyboard and sys.stdin.isatty():
                     helpers.append(asyncio.create_task(self._keyboard_loop()))
                 t0 = self.start_at() if self.start_at is not None else None
+                gc.collect()
+                gc.freeze()
+                gc_was_enabled = gc.isenabled()
+                gc.disable()
                 engine_task = asyncio.create_task(self._engine.run(n_ticks, self._stop, t0))
                 watched = {engine_task, *helpers}
                 done, _ = await asyncio.wait(watched, return_when=asyncio.FIRST_COMPLETED)
@@ -429,6 +441,9 @@ class Daemon:
             self._stop_reason = (EXIT_FAULT, f"fault: {type(exc).__name__}: {exc}")
         finally:
             self._stop_all()
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
             for task in helpers:
                 task.cancel()
             for task in helpers:
