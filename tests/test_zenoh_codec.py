@@ -141,7 +141,7 @@ def test_plugins_are_registered_and_validate_options():
     [
         ({"driver": "zenoh", "listne": []}, "listne"),
         ({"driver": "zenoh", "listen": ["127.0.0.1:7447"]}, "listen"),
-        ({"driver": "zenoh", "mode": "router"}, "mode"),
+        ({"driver": "zenoh", "mode": "broker"}, "mode"),
         ({"driver": "zenoh", "lab": "a/b"}, "lab"),
         ({"driver": "zenoh", "robot_key": "R*"}, "robot_key"),
         ({"driver": "zenoh", "status_timeout_s": 0}, "status_timeout_s"),
