@@ -313,8 +313,17 @@ def run(
     supervisor = None
     extra: dict = {}
     if p.agents.robots:
+        import tempfile
+
+        from labctl.agents.access import install_supervisor_access
         from labctl.agents.supervisor import AgentSupervisor
 
+        secrets = Path(tempfile.mkdtemp(prefix="labctl-zenoh-auth-"))
+        try:
+            if install_supervisor_access(p, context.shared, secrets):
+                err_console.print("access control: on (only the supervisor and named agents may command)")
+        except LabctlError as exc:
+            raise _fail(exc) from None
         supervisor = AgentSupervisor(p, context)
         extra = dict(
             controlled=central, merge_out=supervisor.merge, preflight_checks=[supervisor.preflight],
@@ -339,6 +348,9 @@ def run(
         finally:
             supervisor.publish_control(False, "supervisor: run ended")
             await supervisor.close()
+            import shutil
+
+            shutil.rmtree(secrets, ignore_errors=True)
 
     try:
         outcome = asyncio.run(main())

@@ -249,7 +249,8 @@ class AgentsSpec(_Model):
     typically the supervisor a router that listens, agents clients that connect); drivers:
     the pose source and links agents use (default: the profile's ``drivers``); lab: the
     ``<lab>`` key chunk;
-    leader_timeout_s: a follower's agent stops its robot when its leader's agent has been
+    access_control: Zenoh authentication and access control for the lab's keys
+    (docs/zenoh-access-control.md); leader_timeout_s: a follower's agent stops its robot when its leader's agent has been
     silent this long [s] or its liveliness token is gone; wait_for_start: agents hold their
     robots until the supervisor starts the experiment; future_tolerance_s: messages stamped
     further ahead than this [s] of the receiver's clock are dropped.
@@ -263,6 +264,19 @@ class AgentsSpec(_Model):
     leader_timeout_s: PositiveFloat = 0.1
     wait_for_start: bool = True
     future_tolerance_s: PositiveFloat = 0.5
+    access_control: Optional[dict[str, object]] = None
+
+    @field_validator("access_control")
+    @classmethod
+    def _access(cls, v: Optional[dict]) -> Optional[dict]:
+        if v is not None:
+            from labctl.agents.access import parse_access_control
+
+            try:
+                parse_access_control(v, "agents.access_control")
+            except ValueError as exc:
+                raise ValueError(str(exc)) from None
+        return v
 
 
 class Profile(_Model):

@@ -98,20 +98,21 @@ def publish_estop(session: zenoh.Session, lab: str, active: bool, reason: str = 
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .session import open_session
+    from .session import add_auth_arguments, auth_overlay, open_session
 
     parser = argparse.ArgumentParser(
         prog="python -m labctl.drivers.zenoh_bus.estop", description=__doc__.split("\n")[0]
     )
     parser.add_argument("state", choices=["on", "off"])
     parser.add_argument("--lab", default="lab")
+    add_auth_arguments(parser)
     parser.add_argument("--reason", default="")
     parser.add_argument("--by", default=f"{getpass.getuser()}@{socket.gethostname()}")
     parser.add_argument("--mode", choices=["peer", "client"], default="peer")
     parser.add_argument("--connect", action="append", default=[])
     parser.add_argument("--no-scouting", action="store_true", help="multicast and gossip scouting off")
     args = parser.parse_args(argv)
-    session = open_session(args.mode, [], args.connect, not args.no_scouting, not args.no_scouting)
+    session = open_session(args.mode, [], args.connect, not args.no_scouting, not args.no_scouting, auth_overlay(args))
     try:
         time.sleep(0.3)  # let the session reach its peers before the one sample goes out
         publish_estop(session, args.lab, args.state == "on", args.reason, args.by)

@@ -40,7 +40,7 @@ from labctl.runtime.ports import DriverError
 from labctl.sim.plant import Plant, PlantConfig
 
 from . import codec
-from .session import open_session
+from .session import add_auth_arguments, auth_overlay, open_session
 
 WATCHDOG_S = 0.25
 
@@ -63,6 +63,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
     p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint (repeatable)")
     p.add_argument("--no-scouting", action="store_true", help="multicast and gossip scouting off")
+    add_auth_arguments(p)
     p.add_argument("--pose", type=_pose, default=Pose(0.0, 0.0, 0.0), help="initial x,y,theta [m, m, rad]")
     p.add_argument("--rate", type=float, default=200.0, help="integration and pose rate [Hz]")
     p.add_argument("--status-period", type=float, default=0.05, help="status heartbeat period [s]")
@@ -152,7 +153,7 @@ class RobotProcess:
 
     def run(self) -> int:
         args = self.args
-        session = open_session(args.mode, args.listen, args.connect, not args.no_scouting, not args.no_scouting)
+        session = open_session(args.mode, args.listen, args.connect, not args.no_scouting, not args.no_scouting, auth_overlay(args))
         drop = zenoh.CongestionControl.DROP
         token = session.liveliness().declare_token(self.keys["alive"])
         self._status_pub = session.declare_publisher(self.keys["status"], congestion_control=drop, express=True)

@@ -57,12 +57,17 @@ def open_session(
     connect: tuple[str, ...] | list[str] = (),
     multicast: bool = True,
     gossip: bool = True,
+    overlay: dict[str, Any] | None = None,
 ) -> zenoh.Session:
     """Open a Zenoh session (blocking: a peer's unreachable ``connect`` costs ~0.5 s).
 
-    DriverError names the endpoint that is malformed, cannot be bound or cannot be reached.
+    ``overlay``: config path → value inserted last (authentication, access control — kept out
+    of profiles and recordings because it holds credentials). DriverError names the endpoint
+    that is malformed, cannot be bound or cannot be reached.
     """
     config = _config(mode, listen, connect, multicast, gossip)
+    for path, value in (overlay or {}).items():
+        config.insert_json5(path, json.dumps(value))
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:
@@ -79,9 +84,9 @@ def open_session(
         ) from None
 
 
-def open_session_from(options: ZenohSessionOptions) -> zenoh.Session:
+def open_session_from(options: ZenohSessionOptions, overlay: dict[str, Any] | None = None) -> zenoh.Session:
     return open_session(
-        options.mode, options.listen, options.connect, options.multicast_scouting, options.gossip_scouting
+        options.mode, options.listen, options.connect, options.multicast_scouting, options.gossip_scouting, overlay
     )
 
 
@@ -120,13 +125,15 @@ class SessionPool:
     def __init__(self) -> None:
         self._entries: dict[tuple, _Entry] = {}
         self._lock = asyncio.Lock()
+        self.overlay: dict[str, Any] = {}
+        """Config inserted into every session this pool opens (authentication, access control)."""
 
     async def acquire(self, options: ZenohSessionOptions) -> zenoh.Session:
         key = options.session_key()
         async with self._lock:
             entry = self._entries.get(key)
             if entry is None:
-                session = await asyncio.to_thread(open_session_from, options)
+                session = await asyncio.to_thread(open_session_from, options, self.overlay)
                 entry = self._entries[key] = _Entry(session)
             if options.lab not in entry.estops:
                 entry.estops[options.lab] = EstopWatcher(entry.session, options.lab)
@@ -160,3 +167,22 @@ def pool_of(shared: dict[str, Any]) -> SessionPool:
     if pool is None:
         pool = shared[SESSION_POOL_KEY] = SessionPool()
     return pool
+
+
+def add_auth_arguments(parser) -> None:
+    """``--user NAME --password-env VAR``: authenticate to a lab with access control."""
+    parser.add_argument("--user", default=None, help="Zenoh username (labs with access control)")
+    parser.add_argument("--password-env", default="LABCTL_ZENOH_PASSWORD", help="environment variable holding the password")
+
+
+def auth_overlay(args) -> dict[str, Any]:
+    """The usrpwd overlay for a command-line tool's session (empty without --user)."""
+    import os
+
+    user = getattr(args, "user", None)
+    if not user:
+        return {}
+    password = os.environ.get(args.password_env)
+    if not password:
+        raise DriverError(f"--user {user!r}: environment variable {args.password_env} holds no password")
+    return {"transport/auth": {"usrpwd": {"user": user, "password": password}}}

@@ -511,3 +511,48 @@ def to_zenoh_config(config: Mapping[str, Any]):
             message = re.sub(r" at /\S+?\.rs:\d+\.?", "", str(exc)).strip()
             raise AccessConfigError(f"zenoh rejects the {key!r} section: {message}") from None
     return out
+
+
+def session_overlay(snippet: Mapping[str, Any]) -> dict[str, Any]:
+    """The parts of a generated config that labctl's Zenoh session pool inserts into every session
+    it opens (``transport/auth`` and ``access_control``), keyed by config path."""
+    overlay: dict[str, Any] = {}
+    auth = snippet.get("transport", {}).get("auth")
+    if auth:
+        overlay["transport/auth"] = auth
+    if "access_control" in snippet:
+        overlay["access_control"] = snippet["access_control"]
+    return overlay
+
+
+def install_supervisor_access(profile, shared: dict, folder) -> bool:
+    """When the profile enables access control: write the credentials dictionary (0600) into
+    ``folder`` and make every Zenoh session of this run the enforcing node. True if installed."""
+    raw = profile.agents.access_control
+    if not raw:
+        return False
+    spec = parse_access_control(raw, "agents.access_control")
+    if not spec.enabled:
+        return False
+    from labctl.drivers.zenoh_bus.session import pool_of
+
+    listen = list(profile.agents.supervisor_bus.get("listen", [])) or ["tcp/0.0.0.0:7447"]
+    dictionary = write_dictionary(spec, folder)
+    pool_of(shared).overlay = session_overlay(enforcing_node_config(spec, listen, dictionary))
+    return True
+
+
+def install_agent_access(profile, shared: dict, robot: str) -> bool:
+    """When the profile enables access control: every Zenoh session of this agent authenticates
+    as the robot's agent user. True if installed."""
+    raw = profile.agents.access_control
+    if not raw:
+        return False
+    spec = parse_access_control(raw, "agents.access_control")
+    if not spec.enabled:
+        return False
+    from labctl.drivers.zenoh_bus.session import pool_of
+
+    connect = list(profile.agents.bus.get("connect", [])) or ["tcp/127.0.0.1:7447"]
+    pool_of(shared).overlay = session_overlay(user_session_config(spec, robot, connect))
+    return True

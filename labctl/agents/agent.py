@@ -167,8 +167,11 @@ async def run_agent(profile: Profile, robot: str, clock, session_root: Path, sta
 
     if robot not in profile.agents.robots:
         raise ProfileError(f"--robot {robot!r}: not in agents.robots {profile.agents.robots}")
+    from labctl.agents.access import install_agent_access
+
     profile = agent_profile(profile)
     source, links, context = build_drivers(profile, clock, robots=[robot])
+    install_agent_access(profile, context.shared, robot)
     node = AgentNode(profile, robot, context)
     folder = new_session_dir(session_root, f"{profile.name}-agent-{robot}")
     recorder = SessionRecorder(folder, profile, "agent", {"robot": robot, "controlled": [robot], "leader_chain": "direct"})
