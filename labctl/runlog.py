@@ -100,28 +100,33 @@ class RunLogBuilder:
         self.t.append(out.time_s)
         nan = self.NAN_PAIR
         pairs = self.pairs
+        command, u_raw, meas, ref = pairs["command"], pairs["u_raw"], pairs["measurement"], pairs["reference"]
+        error, z_hat, dist = pairs["error"], pairs["z_hat"], pairs["disturbance"]
         nan3 = (nan[0], nan[0], nan[0])
+        results, applied = out.results, out.applied
+        pose_measured, pose_true = self.pose_measured, self.pose_true
+        status, saturated = self.status, self.saturated
         for name in self.names:
-            self.pose_measured.extend(measured.get(name, nan3))
-            self.pose_true.extend(truth[name] if truth is not None else nan3)
-            res = out.results.get(name)
+            pose_measured.extend(measured.get(name, nan3))
+            pose_true.extend(truth[name] if truth is not None else nan3)
+            res = results.get(name)
             if res is None:
                 for key in self.PAIRS:
                     pairs[key].extend(nan)
-                pairs["command"][-2:] = out.applied.get(name, nan)
-                self.status.append(STATUS_CODES["no_data"])
-                self.saturated.append(False)
+                command[-2:] = applied.get(name, nan)
+                status.append(STATUS_CODES["no_data"])
+                saturated.append(False)
                 continue
             o = res.output
-            pairs["command"].extend(out.applied.get(name, nan))
-            pairs["u_raw"].extend(o.u)
-            pairs["measurement"].extend(res.measurement)
-            pairs["reference"].extend(o.reference)
-            pairs["error"].extend(o.e)
-            pairs["z_hat"].extend(o.z_hat)
-            pairs["disturbance"].extend(disturbances[name] if disturbances is not None else nan)
-            self.status.append(STATUS_CODES[o.status])
-            self.saturated.append(res.saturated)
+            command.extend(applied.get(name, nan))
+            u_raw.extend(o.u)
+            meas.extend(res.measurement)
+            ref.extend(o.reference)
+            error.extend(o.e)
+            z_hat.extend(o.z_hat)
+            dist.extend(disturbances[name] if disturbances is not None else nan)
+            status.append(STATUS_CODES[o.status])
+            saturated.append(res.saturated)
 
     def __len__(self) -> int:
         return len(self.t)

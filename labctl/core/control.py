@@ -130,11 +130,11 @@ class _GpioLaw:
         self, state: tuple[ChannelState, ChannelState], out: ControlOutput, u_applied: Vector2
     ) -> tuple[ChannelState, ChannelState]:
         """Advance both channels with the applied command u [v m/s, ω rad/s]."""
-        b = matvec2(out.input_matrix, u_applied)
-        return (
-            self.channels[0].step(state[0], b[0], out.e[0]),
-            self.channels[1].step(state[1], b[1], out.e[1]),
-        )
+        (m11, m12), (m21, m22) = out.input_matrix
+        v, w = u_applied
+        e0, e1 = out.e
+        ch0, ch1 = self.channels
+        return (ch0.step(state[0], m11 * v + m12 * w, e0), ch1.step(state[1], m21 * v + m22 * w, e1))
 
 
 class LeaderADRC(_GpioLaw):
@@ -157,11 +157,21 @@ class LeaderADRC(_GpioLaw):
 
     def compute(self, state: tuple[ChannelState, ChannelState], pose: Pose, reference: Vector2) -> ControlOutput:
         """Command for the leader at pose [m, rad] tracking the reference point χ* [m]."""
-        e = leader_error(pose, reference, self.l)
-        a_n = leader_matrix(pose.theta, self.l)
-        z_hat = (state[0][1], state[1][1])
-        rhs = (-(self.k[0] * e[0] + z_hat[0]), -(self.k[1] * e[1] + z_hat[1]))
-        return ControlOutput(solve2(a_n, rhs), e, z_hat, STATUS_OK, a_n, reference)
+        return _leader_command(pose, reference, self.l, self.k, (state[0][1], state[1][1]))
+
+
+def _leader_command(pose: Pose, reference: Vector2, l: float, k: Vector2, correction: Vector2) -> ControlOutput:
+    """u_n = −A_n⁻¹ (K e + correction) (eq. 24 / PI of section 4.1).
+
+    A_n = [[cos θ, −l sin θ], [sin θ, l cos θ]] (eq. 2), det A_n = l, so
+    A_n⁻¹ = [[cos θ, sin θ], [−sin θ / l, cos θ / l]].
+    """
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    e = (pose.x + l * c - reference[0], pose.y + l * s - reference[1])
+    r0 = -(k[0] * e[0] + correction[0])
+    r1 = -(k[1] * e[1] + correction[1])
+    u = (c * r0 + s * r1, (c * r1 - s * r0) / l)
+    return ControlOutput(u, e, correction, STATUS_OK, ((c, -l * s), (s, l * c)), reference)
 
 
 class FollowerADRC(_GpioLaw):
@@ -277,11 +287,7 @@ class LeaderPI(_PiLaw):
         self.l = l
 
     def compute(self, state: Vector2, pose: Pose, reference: Vector2) -> ControlOutput:
-        e = leader_error(pose, reference, self.l)
-        a_n = leader_matrix(pose.theta, self.l)
-        integral = self._integral_term(state)
-        rhs = (-(self.kp[0] * e[0] + integral[0]), -(self.kp[1] * e[1] + integral[1]))
-        return ControlOutput(solve2(a_n, rhs), e, integral, STATUS_OK, a_n, reference)
+        return _leader_command(pose, reference, self.l, self.kp, self._integral_term(state))
 
 
 class FollowerPI(_PiLaw):

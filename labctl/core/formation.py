@@ -173,9 +173,13 @@ class FormationController:
     def update(
         self, state: Mapping[str, object], results: Mapping[str, RobotResult], applied: Mapping[str, Vector2]
     ) -> dict[str, object]:
-        """Advance every computed robot's observer/integrator with the command actually applied."""
+        """Advance every computed robot's observer/integrator with the command actually applied.
+
+        Returns a new mapping; the one passed in is not modified.
+        """
         new_state = dict(state)
+        root, laws, leader_law = self.graph.root, self.follower_laws, self.leader_law
         for name, res in results.items():
-            law = self.leader_law if name == self.graph.root else self.follower_laws[name]
+            law = leader_law if name == root else laws[name]
             new_state[name] = law.update(state[name], res.output, applied.get(name, (0.0, 0.0)))
         return new_state

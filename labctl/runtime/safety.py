@@ -24,9 +24,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
-from labctl.core.control import STATUS_OUT_OF_VIEW, STATUS_SINGULAR, WheelGeometry
+from labctl.core.control import STATUS_OK, STATUS_OUT_OF_VIEW, STATUS_SINGULAR, WheelGeometry
 from labctl.core.formation import FormationGraph, RobotResult
-from labctl.core.kinematics import Pose, Vector2, wrap_angle
+from labctl.core.kinematics import TWO_PI, Pose, Vector2
 from labctl.runtime.ports import PoseFrame
 
 ESTOP = "estop"
@@ -131,6 +131,7 @@ class SafetySupervisor:
     def ingest(self, frame: PoseFrame | None, tick: int, now: float) -> dict[str, Pose]:
         """Accept the frame's valid poses; return every robot's pose that is fresh at ``now`` [s]."""
         st = self.state
+        tracks = st.tracks
         if frame is not None:
             ft = frame.capture_time if frame.capture_time is not None else frame.receive_time
             if st.last_frame_number is not None and frame.frame_number <= st.last_frame_number:
@@ -140,29 +141,32 @@ class SafetySupervisor:
             else:
                 st.last_frame_number = frame.frame_number
                 st.last_frame_time = ft
+                received = frame.receive_time
+                known = self.known
+                isfinite, hypot = math.isfinite, math.hypot
+                v_max = self.limits.max_body_speed_mps
+                w_max = self.limits.max_body_turn_rate_rad_s
                 for body, pose in frame.poses.items():
-                    self._ingest_body(body, pose, frame.receive_time, ft, tick, now)
+                    if body not in known:
+                        self._reject(tick, now, f"unknown body {body!r}")
+                        continue
+                    x, y, theta = pose
+                    if not (isfinite(x) and isfinite(y) and isfinite(theta)):
+                        self._reject(tick, now, f"non-finite pose of {body!r}", body)
+                        continue
+                    track = tracks.get(body)
+                    if track is not None:
+                        last, seen = track
+                        dt = received - seen
+                        if dt < self.h:
+                            dt = self.h
+                        turn = (theta - last[2] + math.pi) % TWO_PI - math.pi
+                        if hypot(x - last[0], y - last[1]) > v_max * dt or abs(turn) > w_max * dt:
+                            self._reject(tick, now, f"pose jump of {body!r}", body)
+                            continue
+                    tracks[body] = (pose if type(pose) is Pose else Pose(float(x), float(y), float(theta)), received)
         horizon = now - self.limits.stale_pose_s - 1e-12
-        return {name: pose for name, (pose, seen) in st.tracks.items() if seen >= horizon}
-
-    def _ingest_body(self, body: str, pose: Pose, receive_time: float, ft: float, tick: int, now: float) -> None:
-        if body not in self.known:
-            self._reject(tick, now, f"unknown body {body!r}")
-            return
-        x, y, theta = pose
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
-            self._reject(tick, now, f"non-finite pose of {body!r}", body)
-            return
-        track = self.state.tracks.get(body)
-        if track is not None:
-            last, seen = track
-            dt = max(receive_time - seen, self.h)
-            step = math.hypot(x - last[0], y - last[1])
-            turn = abs(wrap_angle(theta - last[2]))
-            if step > self.limits.max_body_speed_mps * dt or turn > self.limits.max_body_turn_rate_rad_s * dt:
-                self._reject(tick, now, f"pose jump of {body!r}", body)
-                return
-        self.state.tracks[body] = (pose if type(pose) is Pose else Pose(float(x), float(y), float(theta)), receive_time)
+        return {name: pose for name, (pose, seen) in tracks.items() if seen >= horizon}
 
     def estop(self, tick: int, now: float, reason: str) -> None:
         """Latch the e-stop for every robot."""
@@ -194,21 +198,31 @@ class SafetySupervisor:
             reasons.setdefault(name, set()).add(reason)
 
         fence = lim.geofence
+        chains = self._chains
         for name in self.robots:
             pose = fresh.get(name)
+            res = results.get(name)
+            if (
+                pose is not None
+                and res is not None
+                and res.output.status == STATUS_OK
+                and link_up.get(name, False)
+                and (fence is None or (fence[0][0] <= pose.x <= fence[0][1] and fence[1][0] <= pose.y <= fence[1][1]))
+                and all(leader in fresh for leader in chains[name])
+            ):
+                continue  # the common case: nothing to stop for
             if pose is None:
                 add(name, STALE)
             elif fence is not None and not (
                 fence[0][0] <= pose.x <= fence[0][1] and fence[1][0] <= pose.y <= fence[1][1]
             ):
                 add(name, GEOFENCE)
-            for leader in self._chains[name]:
+            for leader in chains[name]:
                 if leader not in fresh:
                     add(name, STALE_LEADER)
                     break
             if not link_up.get(name, False):
                 add(name, LINK_DOWN)
-            res = results.get(name)
             if res is None:
                 add(name, NO_OUTPUT)
             elif res.output.status == STATUS_SINGULAR:

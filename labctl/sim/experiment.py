@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import gc
 import math
 from dataclasses import asdict
 
@@ -82,9 +83,19 @@ def simulate(
     """
     lab = SimulatedLab(profile, recorder)
     n = profile.n_ticks()
-    for k in range(n):
-        lab.step(k)
-        if progress is not None and (k % 200 == 0 or k == n - 1):
-            progress(k + 1, n)
+    was_enabled = gc.isenabled()
+    gc.disable()  # the run allocates only acyclic data; young collections run every 200 ticks
+    try:
+        for k in range(n):
+            lab.step(k)
+            if k % 200 == 0:
+                gc.collect(0)
+                if progress is not None:
+                    progress(k + 1, n)
+        if progress is not None:
+            progress(n, n)
+    finally:
+        if was_enabled:
+            gc.enable()
     lab.flush()
     return lab.result()
