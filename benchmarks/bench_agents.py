@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -58,7 +57,6 @@ def _free_port() -> int:
 
 
 def _profile(n: int, endpoint: str):
-    import yaml
 
     from labctl.profile import parse_profile
 
@@ -92,7 +90,7 @@ def bench_supervisor(n: int, seconds: float) -> dict:
         original(sample)
 
     sup._declared[-1].undeclare()
-    sup._declared[-1] = sup._session.declare_subscriber(f"labctl/bench/agent/*/telemetry", counting)
+    sup._declared[-1] = sup._session.declare_subscriber("labctl/bench/agent/*/telemetry", counting)
     pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, endpoint, str(n), str(seconds), "bench"],
                            stdout=subprocess.PIPE, text=True)
     time.sleep(1.0)

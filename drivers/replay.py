@@ -16,7 +16,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from labctl.runtime.ports import DriverError, PoseFrame
-from labctl.runtime.registry import DriverContext, DriverPlugin
+from labctl.runtime.registry import DriverPlugin
 
 
 class ReplaySourceOptions(BaseModel):

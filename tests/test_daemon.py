@@ -7,7 +7,6 @@ import os
 import signal
 
 import numpy as np
-import pytest
 
 from labctl.core.kinematics import Pose
 from labctl.drivers.mock import RecordingLink, ScriptedPoseSource

@@ -4,7 +4,6 @@ follower; the supervisor's session records when and why."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -12,7 +11,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import yaml
 
 from labctl.metrics import profile_metrics

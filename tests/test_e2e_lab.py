@@ -13,11 +13,9 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 import yaml
 
-from labctl.runlog import RunLog
 from labctl.session.reader import read_session
 from labctl.session.replay import verify
 from tests.conftest import PROFILES

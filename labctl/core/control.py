@@ -22,9 +22,6 @@ from labctl.core.kinematics import (
     Pose,
     Vector2,
     front_point,
-    leader_matrix,
-    matvec2,
-    solve2,
     wrap_angle,
 )
 from labctl.core.observer import ChannelState, DiscreteGPIO

@@ -20,7 +20,7 @@ from labctl.core.control import (
     leader_error,
     saturate_wheels,
 )
-from labctl.core.kinematics import PairMeasurement, Pose, Vector2, front_point, pair_measurement, wrap_angle
+from labctl.core.kinematics import PairMeasurement, Pose, Vector2, pair_measurement, wrap_angle
 from labctl.core.references import FormationSchedule, Trajectory
 from labctl.errors import ConfigurationError
 

@@ -74,6 +74,7 @@ class StatusLine:
     stopped: Mapping[str, frozenset[str]]
     estop: str | None
     tick_rate_hz: float
+    source: str = ""
 
 
 def format_status(s: StatusLine) -> str:
@@ -86,6 +87,8 @@ def format_status(s: StatusLine) -> str:
     ]
     for name, (a, b) in s.errors.items():
         parts.append(f"{name} {a * 1e3:+6.1f}/{b * 1e3:+6.1f}")
+    if s.source:
+        parts.append(s.source)
     if s.estop:
         parts.append(f"E-STOP ({s.estop})")
     elif s.stopped:
@@ -362,6 +365,7 @@ class Daemon:
                 self.tick.supervisor.stopped_robots(),
                 self.tick.supervisor.state.estop_reason,
                 snap.ticks / elapsed,
+                str(getattr(self.source, "status", "") or ""),
             )
         )
 
