@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -21,16 +20,10 @@ import yaml
 
 from labctl.agents.access import install_supervisor_access
 from labctl.profile import parse_profile
-from tests.conftest import PROFILES
+from tests.conftest import PROFILES, free_port
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "ROBOT_PW": "robot-secret", "SUP_PW": "sup-secret",
        "AGENT_PW": "agent-secret"}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_without_credentials_no_robot_moves_and_no_estop_clears(tmp_path, monkeypatch):
@@ -41,7 +34,7 @@ def test_without_credentials_no_robot_moves_and_no_estop_clears(tmp_path, monkey
 
     for k in ("ROBOT_PW", "SUP_PW", "AGENT_PW"):
         monkeypatch.setenv(k, ENV[k])
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     data = yaml.safe_load((PROFILES / "zenoh-agents-exp1-adrc.yaml").read_text())
     data["agents"]["supervisor_bus"]["listen"] = [endpoint]

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,27 +15,9 @@ import yaml
 from labctl.metrics import profile_metrics
 from labctl.session.reader import read_session
 from labctl.session.replay import verify
-from tests.conftest import PROFILES
+from tests.conftest import PROFILES, free_port, stop_processes
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _stop(procs):
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 def _profile(tmp_path, port):
@@ -59,7 +40,7 @@ def _sessions(root):
 
 
 def test_agents_run_experiment_1_and_a_killed_agent_stops_its_follower(tmp_path):
-    port = _free_port()
+    port = free_port()
     path, data = _profile(tmp_path, port)
     endpoint = f"tcp/127.0.0.1:{port}"
     procs, agents = [], {}
@@ -105,7 +86,7 @@ def test_agents_run_experiment_1_and_a_killed_agent_stops_its_follower(tmp_path)
         for name in ("R3", "R1"):
             agents[name].wait(timeout=30)
     finally:
-        _stop(procs)
+        stop_processes(procs)
     assert supervisor.returncode == 0, err
     # R1's agent stopped its robot when R2's agent vanished: latency from the kill (same CLOCK_MONOTONIC)
     r1 = read_session(_sessions(tmp_path / "agent-R1")[0])

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -18,27 +17,9 @@ import yaml
 
 from labctl.session.reader import read_session
 from labctl.session.replay import verify
-from tests.conftest import PROFILES
+from tests.conftest import PROFILES, free_port, stop_processes
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _stop(procs):
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 def _metric(summary, robot, signal, window):
@@ -47,7 +28,7 @@ def _metric(summary, robot, signal, window):
 
 
 def test_experiment_1_over_zenoh_with_robot_processes(tmp_path):
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     data = yaml.safe_load((PROFILES / "zenoh-lab-exp1-adrc.yaml").read_text())
     for key in ("pose_source", "default_link"):
@@ -75,7 +56,7 @@ def test_experiment_1_over_zenoh_with_robot_processes(tmp_path):
             ))
         out, err = daemon.communicate(timeout=90)
     finally:
-        _stop(robots + ([daemon] if daemon is not None else []))
+        stop_processes(robots + ([daemon] if daemon is not None else []))
     assert daemon.returncode == 0, err
     folder = next(p for p in (tmp_path / "sessions").iterdir() if (p / "session.json").is_file())
     summary = json.loads((folder / "summary.json").read_text())
@@ -106,7 +87,7 @@ def _socat_pair(tmp_path, name):
 
 @pytest.mark.skipif(not __import__("shutil").which("socat"), reason="socat not installed")
 def test_experiment_1_over_bluetooth_ptys_to_emulated_robots(tmp_path):
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     data = yaml.safe_load((PROFILES / "lab-vicon-bluetooth-exp1-adrc.yaml").read_text())
     data["drivers"]["pose_source"] = {"driver": "zenoh", "listen": [endpoint], "multicast_scouting": False, "gossip_scouting": False}
@@ -137,7 +118,7 @@ def test_experiment_1_over_bluetooth_ptys_to_emulated_robots(tmp_path):
         procs.append(daemon)
         out, err = daemon.communicate(timeout=90)
     finally:
-        _stop(list(reversed(procs)))
+        stop_processes(list(reversed(procs)))
     assert daemon.returncode == 0, err
     folder = next(p for p in (tmp_path / "sessions").iterdir() if (p / "session.json").is_file())
     summary = json.loads((folder / "summary.json").read_text())

@@ -88,7 +88,7 @@ def live_run(tmp_path_factory):
     mp.setenv("RERUN_ANALYTICS", "0")
     mp.setenv("CI", "1")
     try:
-        sink = RerunTelemetry(profile, RerunTarget(mode="save", path=path), queue_length=100_000)
+        sink = RerunTelemetry(profile, RerunTarget(mode="save", path=path), queue_length=100_000, max_pending_bytes=256 << 20)
         sink.start()
         hooks = {ESTOP_TICK: lambda d: d.estop("test e-stop"), CLEAR_TICK: lambda d: d.clear_estop("test clear")}
         outcome, _ = _run(profile, sink, hooks)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from labctl.agents.bus import (
+    undeclare_all,
     AgentReport,
     DropCounter,
     agent_alive_key,
@@ -146,12 +147,7 @@ class AgentNode:
             self._publisher.put(encode_telemetry(self.robot, hlc, s))
 
     def close(self) -> None:
-        for item in reversed(self._declared):
-            try:
-                item.undeclare()
-            except Exception:  # undeclaring on a closing session must not hide how the run ended
-                pass
-        self._declared.clear()
+        undeclare_all(self._declared)
 
     async def release(self) -> None:
         from labctl.drivers.zenoh_bus.session import pool_of

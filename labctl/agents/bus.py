@@ -112,6 +112,17 @@ def decode_telemetry(
     return AgentReport(key_robot, data["tick"], hlc, local_hlc, data)
 
 
+def undeclare_all(declared: list[Any]) -> None:
+    """Undeclare Zenoh entities newest first and forget them; a failure on a closing session is ignored
+    so it cannot hide how the run ended."""
+    for item in reversed(declared):
+        try:
+            item.undeclare()
+        except Exception:  # noqa: BLE001 - see docstring
+            pass
+    declared.clear()
+
+
 def encode_telemetry(robot: str, hlc: int, sample) -> bytes:
     """One agent tick (a TelemetrySample of its own daemon) as the telemetry payload."""
     out = sample.out

@@ -16,7 +16,7 @@ from typing import Any
 import orjson
 
 from labctl.agents.agent import bus_options
-from labctl.agents.bus import AgentReport, DropCounter, agent_alive_key, agent_telemetry_key, control_key, decode_telemetry
+from labctl.agents.bus import undeclare_all, AgentReport, DropCounter, agent_alive_key, agent_telemetry_key, control_key, decode_telemetry
 from labctl.core.control import ControlOutput
 from labctl.core.formation import RobotResult
 from labctl.profile import Profile
@@ -155,12 +155,7 @@ class AgentSupervisor:
     async def close(self) -> None:
         from labctl.drivers.zenoh_bus.session import pool_of
 
-        for item in reversed(self._declared):
-            try:
-                item.undeclare()
-            except Exception:  # undeclaring on a closing session must not hide how the run ended
-                pass
-        self._declared.clear()
+        undeclare_all(self._declared)
         if self._session is not None:
             self._session = None
             await pool_of(self.context.shared).release(self.options)

@@ -43,11 +43,18 @@ def parse_target(text: str):
 
 def play_to_rerun(session: Session, target_text: str, speed: float, console=None) -> float:
     """Log the session into Rerun; speed 0 = all at once, 1 = real time, 10 = ten times. Returns wall s."""
-    import numpy as np
     import rerun as rr
 
     from labctl.runtime.safety import SafetyEvent
-    from labctl.telemetry.rerun_sink import C_TICK, RerunWriter, RunLayout, _sinks, event_tuple, make_blueprint, rows_from_runlog
+    from labctl.telemetry.rerun_sink import (
+        RerunWriter,
+        RunLayout,
+        _sinks,
+        event_tuple,
+        make_blueprint,
+        rows_from_runlog,
+        write_in_blocks,
+    )
 
     if speed < 0:
         raise PlaybackError(f"--speed {speed}: expected 0 (all at once) or a positive factor")
@@ -70,23 +77,15 @@ def play_to_rerun(session: Session, target_text: str, speed: float, console=None
         key=lambda e: e[0],
     )
     t0 = time.monotonic()
-    block_ticks = len(rows) if speed == 0 else max(int(round(0.1 / profile.tick_s)), 1)
-    j = 0
-    for start in range(0, len(rows), block_ticks):
-        block = rows[start : start + block_ticks]
-        last = block[-1, C_TICK]
-        k = j
-        while k < len(events) and events[k][0] <= last:
-            k += 1
-        writer.write(block, events[j:k])
-        j = k
+
+    def pace(written: int) -> None:
         if speed > 0:
-            due = (start + len(block)) * profile.tick_s / speed
-            wait = due - (time.monotonic() - t0)
+            wait = written * profile.tick_s / speed - (time.monotonic() - t0)
             if wait > 0:
                 time.sleep(wait)
-    if j < len(events):
-        writer.write(np.empty((0, layout.width)), events[j:])
+
+    block_ticks = len(rows) if speed == 0 else max(int(round(0.1 / profile.tick_s)), 1)
+    write_in_blocks(writer, rows, events, block_ticks, pace)
     stream.flush()
     stream.disconnect()
     return time.monotonic() - t0

@@ -62,7 +62,7 @@ from array import array
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Literal, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Literal, Optional, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -533,19 +533,28 @@ def log_runlog(stream: "rr.RecordingStream", log: RunLog, profile: "Profile",
     writer.log_static()
     rows = rows_from_runlog(log, layout)
     evs = sorted((event_tuple(e) for e in events), key=lambda e: e[0])
-    step = max(int(rows_per_write), 1)
+    write_in_blocks(writer, rows, evs, rows_per_write)
+    return len(rows)
+
+
+def write_in_blocks(writer: "RerunWriter", rows: np.ndarray, events: Sequence[tuple], block_ticks: int,
+                    after_block: Optional[Callable[[int], None]] = None) -> None:
+    """Write ``rows`` in blocks of ``block_ticks`` ticks, each with the events up to its last tick
+    (``events`` sorted by tick); ``after_block(rows_written)`` runs after each block (pacing)."""
+    step = max(int(block_ticks), 1)
     j = 0
     for start in range(0, len(rows), step):
         block = rows[start : start + step]
         last_tick = block[-1, C_TICK]
         k = j
-        while k < len(evs) and evs[k][0] <= last_tick:
+        while k < len(events) and events[k][0] <= last_tick:
             k += 1
-        writer.write(block, evs[j:k])
+        writer.write(block, events[j:k])
         j = k
-    if j < len(evs):
-        writer.write(np.empty((0, layout.width)), evs[j:])
-    return len(rows)
+        if after_block is not None:
+            after_block(start + len(block))
+    if j < len(events):
+        writer.write(np.empty((0, writer.layout.width)), events[j:])
 
 
 # -- framing over a stream socket -----------------------------------------------------------
