@@ -7,6 +7,7 @@ first). Units: see each field.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,10 +79,15 @@ class RunLog:
 
 
 class RunLogBuilder:
-    """Collects ticks into flat Python lists (cheap appends on the tick path), arrays at the end."""
+    """Collects ticks cheaply on the tick path (one tuple per robot per tick), arrays at the end.
+
+    Row layout per robot: pose_measured (3), pose_true (3), then the pairs in ``PAIRS`` order
+    (2 each), status code, saturated.
+    """
 
     PAIRS = ("command", "u_raw", "measurement", "reference", "error", "z_hat", "disturbance")
     NAN_PAIR = (float("nan"), float("nan"))
+    WIDTH = 3 + 3 + 2 * len(PAIRS) + 2
 
     def __init__(self, names: list[str], leader_of: dict[str, str | None], controller: str, tick_s: float):
         self.names = names
@@ -89,60 +95,48 @@ class RunLogBuilder:
         self.controller = controller
         self.tick_s = tick_s
         self.t: list[float] = []
-        self.pose_true: list[float] = []
-        self.pose_measured: list[float] = []
-        self.status: list[int] = []
-        self.saturated: list[bool] = []
-        self.pairs: dict[str, list[float]] = {k: [] for k in self.PAIRS}
+        self.rows: list[tuple] = []
 
     def record(self, out, measured, truth=None, disturbances=None) -> None:
         """Append one tick (a ControlTick TickOutput) with the measured and, if known, true poses."""
         self.t.append(out.time_s)
-        nan = self.NAN_PAIR
-        pairs = self.pairs
-        command, u_raw, meas, ref = pairs["command"], pairs["u_raw"], pairs["measurement"], pairs["reference"]
-        error, z_hat, dist = pairs["error"], pairs["z_hat"], pairs["disturbance"]
-        nan3 = (nan[0], nan[0], nan[0])
+        nan = math.nan
+        nan3 = (nan, nan, nan)
+        no_data = STATUS_CODES["no_data"]
         results, applied = out.results, out.applied
-        pose_measured, pose_true = self.pose_measured, self.pose_true
-        status, saturated = self.status, self.saturated
+        append = self.rows.append
         for name in self.names:
-            pose_measured.extend(measured.get(name, nan3))
-            pose_true.extend(truth[name] if truth is not None else nan3)
+            pm = measured.get(name, nan3)
+            pt = truth[name] if truth is not None else nan3
             res = results.get(name)
+            cmd = applied.get(name, (nan, nan))
             if res is None:
-                for key in self.PAIRS:
-                    pairs[key].extend(nan)
-                command[-2:] = applied.get(name, nan)
-                status.append(STATUS_CODES["no_data"])
-                saturated.append(False)
+                append((pm[0], pm[1], pm[2], pt[0], pt[1], pt[2], cmd[0], cmd[1],
+                        nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, no_data, False))
                 continue
             o = res.output
-            command.extend(applied.get(name, nan))
-            u_raw.extend(o.u)
-            meas.extend(res.measurement)
-            ref.extend(o.reference)
-            error.extend(o.e)
-            z_hat.extend(o.z_hat)
-            dist.extend(disturbances[name] if disturbances is not None else nan)
-            status.append(STATUS_CODES[o.status])
-            saturated.append(res.saturated)
+            m, u, r, e, z = res.measurement, o.u, o.reference, o.e, o.z_hat
+            d = disturbances[name] if disturbances is not None else (nan, nan)
+            append((pm[0], pm[1], pm[2], pt[0], pt[1], pt[2], cmd[0], cmd[1], u[0], u[1], m[0], m[1],
+                    r[0], r[1], e[0], e[1], z[0], z[1], d[0], d[1], STATUS_CODES[o.status], res.saturated))
 
     def __len__(self) -> int:
         return len(self.t)
 
     def build(self, meta: dict | None = None) -> RunLog:
         n, r = len(self.t), len(self.names)
+        table = np.array(self.rows, dtype=float).reshape(n, r, self.WIDTH) if n else np.zeros((0, r, self.WIDTH))
+        pairs = {key: table[:, :, 6 + 2 * i : 8 + 2 * i].copy() for i, key in enumerate(self.PAIRS)}
         return RunLog(
             names=self.names,
             leader_of=self.leader_of,
             controller=self.controller,
             tick_s=self.tick_s,
             t=np.array(self.t, dtype=float),
-            pose_true=np.array(self.pose_true, dtype=float).reshape(n, r, 3),
-            pose_measured=np.array(self.pose_measured, dtype=float).reshape(n, r, 3),
-            status=np.array(self.status, dtype=np.int8).reshape(n, r),
-            saturated=np.array(self.saturated, dtype=bool).reshape(n, r),
+            pose_measured=table[:, :, 0:3].copy(),
+            pose_true=table[:, :, 3:6].copy(),
+            status=table[:, :, -2].astype(np.int8),
+            saturated=table[:, :, -1].astype(bool),
             meta=dict(meta or {}),
-            **{k: np.array(v, dtype=float).reshape(n, r, 2) for k, v in self.pairs.items()},
+            **pairs,
         )
