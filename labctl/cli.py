@@ -492,7 +492,9 @@ def replay(
     """
     from labctl.session.replay import verify, what_if
 
+    t_read = time.perf_counter()
     s = _read_session(session)
+    t_read = time.perf_counter() - t_read
     if rerun is not None:
         from labctl.session.playback import play_to_rerun
 
@@ -524,11 +526,12 @@ def replay(
         t0 = time.perf_counter()
         result = verify(s, lambda d, t: bar.update(task, completed=d))
         wall = time.perf_counter() - t0
-    speedup = s.duration_s / wall if wall > 0 else math.inf
+    total = wall + t_read
+    speedup = s.duration_s / total if total > 0 else math.inf
     if result.identical:
         err_console.print(
             f"replay reproduces all {result.commands} commands of {result.ticks} ticks bit for bit "
-            f"({s.duration_s:.2f} s of session in {wall:.3f} s, {speedup:.0f}× real time)"
+            f"({s.duration_s:.2f} s of session: read {t_read:.3f} s + replay {wall:.3f} s, {speedup:.0f}× real time)"
         )
         return
     d = result.divergence

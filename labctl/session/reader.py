@@ -129,7 +129,10 @@ def _messages(path: Path) -> Iterator[tuple[str, Message]]:
 
 
 def read_session(path: str | Path) -> Session:
-    """Read a session folder; SessionError (naming what is wrong) if it is not a readable session."""
+    """Read a session folder; SessionError (naming what is wrong) if it is not a readable session.
+
+    Every message is decoded, so damage anywhere in the log is found and reported.
+    """
     folder = Path(path)
     if folder.is_file() and folder.name in ("log.mcap", "session.json"):
         folder = folder.parent

@@ -13,7 +13,7 @@ have moved.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, cast
 
 from labctl.profile import Profile
 from labctl.runlog import RunLog, RunLogBuilder
@@ -41,7 +41,7 @@ class VerifyResult:
 
 
 def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], None] | None,
-           on_tick: Callable[[dict, object], bool] | None = None) -> RunLog:
+           on_tick: Callable[[dict, object], bool] | None = None, record: bool = True) -> RunLog | None:
     controlled = session.meta.get("controlled")
     tick = ControlTick(profile, controlled, session.meta.get("leader_chain", "full"))
     names = list(tick.graph.order)
@@ -56,11 +56,14 @@ def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], No
                 tick.supervisor.clear(k, rec["now"], reason)
         frame = session.frame(k)
         out = tick.run(k, frame, rec["link_up"], rec["now"], rec.get("extra_stops") or None)
-        log.record(out, frame.poses if frame is not None else {})
+        if record:
+            log.record(out, frame.poses if frame is not None else {})
         if on_tick is not None and not on_tick(rec, out):
             break
         if progress is not None and (i % 500 == 0 or i == total - 1):
             progress(i + 1, total)
+    if not record:
+        return None
     return log.build({"profile": profile.name, "front_point_l": profile.geometry.front_point_l, "replay_of": str(session.path)})
 
 
@@ -81,10 +84,10 @@ def verify(session: Session, progress: Callable[[int, int], None] | None = None)
                 return False
         return True
 
-    _rerun(session, session.profile, progress, compare)
+    _rerun(session, session.profile, progress, compare, record=False)
     return VerifyResult(counted[0], counted[1], found[0] if found else None)
 
 
 def what_if(session: Session, profile: Profile, progress: Callable[[int, int], None] | None = None) -> RunLog:
     """The recorded inputs through ``profile`` (open loop); returns the what-if run log."""
-    return _rerun(session, profile, progress)
+    return cast(RunLog, _rerun(session, profile, progress))
