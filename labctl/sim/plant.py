@@ -107,10 +107,13 @@ class PlantConfig:
 
 
 class _RobotPlant:
-    __slots__ = ("geometry", "x", "y", "theta", "w_right", "w_left", "queue", "phase", "phi")
+    __slots__ = ("geometry", "x", "y", "theta", "w_right", "w_left", "queue", "phase", "phi", "consts")
 
     def __init__(self, pose: Pose, geometry: WheelGeometry, delay: int, phase: float) -> None:
         self.geometry = geometry
+        r, b = geometry.wheel_radius, geometry.wheel_base
+        # (1/r, b/2, r/2, r/b, wheel limit): the per-substep arithmetic without attribute lookups
+        self.consts = (1.0 / r, 0.5 * b, 0.5 * r, r / b, geometry.wheel_speed_max)
         self.x, self.y, self.theta = float(pose.x), float(pose.y), float(pose.theta)
         self.w_right = 0.0
         self.w_left = 0.0
@@ -158,9 +161,9 @@ class Plant:
         cos, sin = math.cos, math.sin
         for robot in self.robots.values():
             v_cmd, w_cmd = robot.queue.popleft()
-            geom = robot.geometry
-            target_r, target_l = geom.to_wheels(v_cmd, w_cmd)
-            wmax = geom.wheel_speed_max
+            inv_r, half_b, half_r, r_over_b, wmax = robot.consts
+            target_r = (v_cmd + half_b * w_cmd) * inv_r
+            target_l = (v_cmd - half_b * w_cmd) * inv_r
             if target_r > wmax:
                 target_r = wmax
             elif target_r < -wmax:
@@ -169,8 +172,6 @@ class Plant:
                 target_l = wmax
             elif target_l < -wmax:
                 target_l = -wmax
-            half_r = 0.5 * geom.wheel_radius
-            r_over_b = geom.wheel_radius / geom.wheel_base
             x, y, theta = robot.x, robot.y, robot.theta
             w_right, w_left = robot.w_right, robot.w_left
             sx = sy = 0.0
@@ -213,12 +214,13 @@ class Plant:
     def measure(self) -> dict[str, Pose]:
         """Noisy poses as a motion-capture system reports them; heading wrapped to [-π, π)."""
         out = {}
+        pi, two_pi = math.pi, _TWO_PI
+        if len(self._noise) < len(self.robots):
+            self._refill_noise()
+        pop = self._noise.pop
         for name, r in self.robots.items():
-            if not self._noise:
-                self._refill_noise()
-            nx, ny, nt = self._noise.pop()
-            theta = (r.theta + nt + math.pi) % (2.0 * math.pi) - math.pi
-            out[name] = Pose(r.x + nx, r.y + ny, theta)
+            nx, ny, nt = pop()
+            out[name] = Pose(r.x + nx, r.y + ny, (r.theta + nt + pi) % two_pi - pi)
         return out
 
     def _refill_noise(self) -> None:
@@ -228,4 +230,4 @@ class Plant:
             cfg.position_noise_m,
             cfg.heading_noise_rad,
         )
-        self._noise = block[::-1].tolist()
+        self._noise = block[::-1].tolist() + self._noise
