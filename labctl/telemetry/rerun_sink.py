@@ -857,6 +857,11 @@ def _sinks(target: RerunTarget) -> tuple[list, Optional[str]]:
     return sinks, uri
 
 
+ATTACH_WAIT_S = 1.0
+"""At shutdown the writer waits this long [s] for its sinks to attach (a file sink takes
+milliseconds; a viewer that does not answer is given up on)."""
+
+
 class _Writer:
     def __init__(self, sock: socket.socket, config: _WriterConfig) -> None:
         import rerun as rr
@@ -898,7 +903,8 @@ class _Writer:
             os.nice(10)  # best effort: telemetry yields the CPU to the control loop
         except OSError:
             pass
-        threading.Thread(target=self.attach, name="rerun-attach", daemon=True).start()
+        self.attacher = threading.Thread(target=self.attach, name="rerun-attach", daemon=True)
+        self.attacher.start()
         self.writer.log_static()
         width = self.config.layout.width
         flush_s = self.config.flush_s
@@ -942,6 +948,10 @@ class _Writer:
         watchdog = threading.Timer(self.config.watchdog_s, os._exit, (3,))
         watchdog.daemon = True
         watchdog.start()
+        # the sinks must be attached before flushing, or a short run's data never reaches the .rrd
+        attacher = getattr(self, "attacher", None)
+        if attacher is not None:
+            attacher.join(min(ATTACH_WAIT_S, self.config.watchdog_s / 2))
         try:
             self.stream.flush(timeout_sec=self.config.flush_timeout_s)
         except Exception:  # a viewer that never answered: what it did not get is dropped
