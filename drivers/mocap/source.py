@@ -61,6 +61,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, Stri
 
 from labctl.core.kinematics import Pose
 from labctl.drivers.mocap import wire
+from labctl.errors import LabctlError
 from labctl.runtime.ports import DriverError, LinkHealth, PoseFrame
 from labctl.runtime.registry import DriverContext, DriverPlugin
 
@@ -180,7 +181,7 @@ def _check_value(where: str, value: ConfigValue, kind: type) -> None:
             raise ValueError(f"{where} = {value!r}: expected a positive integer [Hz]")
 
 
-class _ChildEnded(Exception):
+class _ChildEnded(LabctlError):
     """Internal: why a child was given up (``fatal``: do not restart)."""
 
     def __init__(self, reason: str, fatal: bool = False, streamed_s: float = 0.0) -> None:

@@ -32,6 +32,8 @@ from __future__ import annotations
 import struct
 from typing import Iterable, NamedTuple
 
+from labctl.errors import LabctlError
+
 _LEN = struct.Struct("<I")
 _FRAME_HEAD = struct.Struct("<cQdH")
 _BODY_VALUES = struct.Struct("<ddd")
@@ -52,7 +54,7 @@ MAX_NAME_BYTES = 255
 MAX_RECORD_BYTES = 1 << 20
 
 
-class WireError(ValueError):
+class WireError(LabctlError, ValueError):
     """A record that does not decode (the parent counts it and restarts the child)."""
 
 

@@ -13,6 +13,7 @@ import struct
 from typing import NamedTuple
 
 from labctl.core.kinematics import Pose
+from labctl.errors import LabctlError
 
 ROOT = "labctl"
 
@@ -44,7 +45,7 @@ def cmd_vel_key(namespace: str) -> str:
 
 
 # -- errors ----------------------------------------------------------------------------------
-class PayloadError(ValueError):
+class PayloadError(LabctlError, ValueError):
     """A sample that does not decode; ``cause`` names why (stable, for counting)."""
 
     def __init__(self, cause: str, detail: str = "") -> None:
