@@ -1,0 +1,56 @@
+"""Agent telemetry on the bus: what a receiver drops, counts and reports once per cause."""
+
+from __future__ import annotations
+
+import orjson
+
+from labctl.agents.bus import DropCounter, decode_telemetry, hlc_seconds
+
+NOW_NS = 1_800_000_000 * 10**9
+
+
+def _msg(**over):
+    data = {"robot": "R2", "tick": 10, "t": 0.05, "hlc": NOW_NS, "applied": [0.1, 0.2], "u": [0.1, 0.2],
+            "e": [0.0, 0.0], "z_hat": [0.0, 0.0], "meas": [0.25, 1.5], "ref": [0.25, 1.57], "status": "ok", "sat": False}
+    data.update(over)
+    return orjson.dumps(data)
+
+
+def _decode(payload, key_robot="R2", last=None, drops=None):
+    drops = drops if drops is not None else DropCounter()
+    return decode_telemetry(payload, key_robot, {"R1", "R2", "R3"}, last or {}, NOW_NS, 0.5, drops), drops
+
+
+def test_valid_message_is_used():
+    report, drops = _decode(_msg())
+    assert report is not None and report.tick == 10 and not drops.counts
+    assert hlc_seconds(NOW_NS) == 1_800_000_000.0
+
+
+def test_bad_messages_are_dropped_counted_and_reported_once_per_cause():
+    drops = DropCounter()
+    cases = [
+        (_msg(), "R9", {}, "telemetry from unknown robot 'R9'"),
+        (b"\x00not json", "R2", {}, "undecodable telemetry payload"),
+        (_msg(robot="R3"), "R2", {}, "telemetry of the wrong shape"),
+        (_msg(hlc="yesterday"), "R2", {}, "telemetry without an HLC timestamp"),
+        (_msg(hlc=NOW_NS + 2 * 10**9), "R2", {}, "telemetry timestamp from the future"),
+        (_msg(tick=9), "R2", {"R2": 10}, "telemetry tick went backwards"),
+        (_msg(tick=10), "R2", {"R2": 10}, "telemetry tick went backwards"),
+        (_msg(u=[float("nan"), 0.0]), "R2", {}, "telemetry field 'u' not a list of finite numbers"),
+    ]
+    for payload, robot, last, cause in cases:
+        report, _ = _decode(payload, robot, last, drops)
+        assert report is None, cause
+        assert cause in drops.counts, (cause, drops.counts)
+    assert drops.counts["telemetry tick went backwards"] == 2
+    first = drops.new_causes()
+    assert len(first) == len(set(first)) == 7
+    _decode(b"junk", drops=drops)
+    assert drops.new_causes() == []  # the same cause again is counted, not re-reported
+    assert drops.counts["undecodable telemetry payload"] == 2
+
+
+def test_a_slightly_fast_sender_clock_is_tolerated():
+    report, drops = _decode(_msg(hlc=NOW_NS + 2 * 10**8))
+    assert report is not None and not drops.counts
