@@ -119,6 +119,12 @@ class _GpioLaw:
             DiscreteGPIO.design(z, w, h, extended_states) for z, w in zip(zeta, omega)
         )
         self.k = (wbar[0] ** 2, wbar[1] ** 2)
+        # with one extended state, the two 2x2 steps are written out (hot path: every robot, every tick)
+        self._flat = (
+            tuple(c for ch in self.channels for c in (*ch.ad[0], *ch.ad[1], *ch.bd[0], *ch.bd[1]))
+            if extended_states == 1
+            else None
+        )
 
     def initial_state(self, e: Vector2) -> tuple[ChannelState, ChannelState]:
         return (self.channels[0].initial(e[0]), self.channels[1].initial(e[1]))
@@ -126,12 +132,25 @@ class _GpioLaw:
     def update(
         self, state: tuple[ChannelState, ChannelState], out: ControlOutput, u_applied: Vector2
     ) -> tuple[ChannelState, ChannelState]:
-        """Advance both channels with the applied command u [v m/s, ω rad/s]."""
+        """Advance both channels with the applied command u [v m/s, ω rad/s]: x ← Ad x + Bd (b, e)."""
+        return self._advance(state[0], state[1], out, u_applied)
+
+    def _advance(self, x0: ChannelState, x1: ChannelState, out: ControlOutput, u: Vector2) -> tuple[ChannelState, ChannelState]:
         (m11, m12), (m21, m22) = out.input_matrix
-        v, w = u_applied
+        v, w = u
+        b0, b1 = m11 * v + m12 * w, m21 * v + m22 * w
         e0, e1 = out.e
-        ch0, ch1 = self.channels
-        return (ch0.step(state[0], m11 * v + m12 * w, e0), ch1.step(state[1], m21 * v + m22 * w, e1))
+        flat = self._flat
+        if flat is None:
+            ch0, ch1 = self.channels
+            return (ch0.step(x0, b0, e0), ch1.step(x1, b1, e1))
+        p00, p01, p10, p11, q00, q01, q10, q11, r00, r01, r10, r11, s00, s01, s10, s11 = flat
+        y0, y1 = x0
+        z0, z1 = x1
+        return (
+            (p00 * y0 + p01 * y1 + q00 * b0 + q01 * e0, p10 * y0 + p11 * y1 + q10 * b0 + q11 * e0),
+            (r00 * z0 + r01 * z1 + s00 * b1 + s01 * e1, r10 * z0 + r11 * z1 + s10 * b1 + s11 * e1),
+        )
 
 
 class LeaderADRC(_GpioLaw):
@@ -193,7 +212,7 @@ class FollowerADRC(_GpioLaw):
             shift_a = wrap_angle(out.reference[1] - previous[1])
             ch_d = (ch_d[0] - shift_d,) + ch_d[1:]
             ch_a = (ch_a[0] - shift_a,) + ch_a[1:]
-        return super().update((ch_d, ch_a), out, u_applied) + (out.reference,)
+        return (*self._advance(ch_d, ch_a, out, u_applied), out.reference)
 
     def __init__(
         self,

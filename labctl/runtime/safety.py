@@ -208,7 +208,7 @@ class SafetySupervisor:
                 and res.output.status == STATUS_OK
                 and link_up.get(name, False)
                 and (fence is None or (fence[0][0] <= pose.x <= fence[0][1] and fence[1][0] <= pose.y <= fence[1][1]))
-                and all(leader in fresh for leader in chains[name])
+                and _all_in(chains[name], fresh)
             ):
                 continue  # the common case: nothing to stop for
             if pose is None:
@@ -331,6 +331,13 @@ class SafetySupervisor:
 
     def rejection_counts(self) -> dict[str, int]:
         return dict(self.state.rejections)
+
+
+def _all_in(names: list[str], fresh: Mapping[str, Pose]) -> bool:
+    for name in names:
+        if name not in fresh:
+            return False
+    return True
 
 
 def descendants_of(graph: FormationGraph, names: Iterable[str]) -> set[str]:
