@@ -292,7 +292,10 @@ def run(
 
     try:
         folder = new_session_dir(out, p.name)
-        recorder = SessionRecorder(folder, p, "run", {"mode": mode, "dry_run": dry_run})
+        meta = {"mode": mode, "dry_run": dry_run}
+        if p.agents.robots:
+            meta.update(controlled=central, agents=list(p.agents.robots))
+        recorder = SessionRecorder(folder, p, "run", meta)
     except (OSError, SessionError) as exc:
         raise _fail(SessionError(f"cannot create a session under {out}: {exc}")) from None
     err_console.print(f"session: {folder}")
@@ -528,6 +531,9 @@ def replay(
         wall = time.perf_counter() - t0
     total = wall + t_read
     speedup = s.duration_s / total if total > 0 else math.inf
+    agents = s.meta.get("agents") or []
+    if agents:
+        err_console.print(f"robots with agents ({', '.join(agents)}) are verified from the agents' own sessions")
     if result.identical:
         err_console.print(
             f"replay reproduces all {result.commands} commands of {result.ticks} ticks bit for bit "

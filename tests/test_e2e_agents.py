@@ -110,3 +110,7 @@ def test_agents_run_experiment_1_and_a_killed_agent_stops_its_follower(tmp_path)
     report = subprocess.run([sys.executable, "-m", "labctl", "report", str(sup.path), "--out", str(tmp_path / "rep")],
                             capture_output=True, text=True, timeout=120, env=ENV)
     assert report.returncode == 0, report.stderr
+    replay = subprocess.run([sys.executable, "-m", "labctl", "replay", str(sup.path), "-q"],
+                            capture_output=True, text=True, timeout=120, env=ENV)
+    assert replay.returncode == 0, replay.stderr
+    assert "verified from the agents' own sessions" in replay.stderr

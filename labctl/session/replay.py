@@ -31,6 +31,9 @@ class Divergence:
 
 @dataclass(frozen=True)
 class VerifyResult:
+    """Ticks and commands compared. Only robots the recorded process computed are compared: a
+    supervisor's session holds its agents' commands, which their own sessions verify."""
+
     ticks: int
     commands: int
     divergence: Divergence | None
@@ -41,7 +44,7 @@ class VerifyResult:
 
 
 def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], None] | None,
-           on_tick: Callable[[dict, object], bool] | None = None, record: bool = True) -> RunLog | None:
+           on_tick: Callable[[dict, object, ControlTick], bool] | None = None, record: bool = True) -> RunLog | None:
     controlled = session.meta.get("controlled")
     tick = ControlTick(profile, controlled, session.meta.get("leader_chain", "full"))
     names = list(tick.graph.order)
@@ -58,7 +61,7 @@ def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], No
         out = tick.run(k, frame, rec["link_up"], rec["now"], rec.get("extra_stops") or None)
         if record:
             log.record(out, frame.poses if frame is not None else {})
-        if on_tick is not None and not on_tick(rec, out):
+        if on_tick is not None and not on_tick(rec, out, tick):
             break
         if progress is not None and (i % 500 == 0 or i == total - 1):
             progress(i + 1, total)
@@ -72,9 +75,10 @@ def verify(session: Session, progress: Callable[[int, int], None] | None = None)
     found: list[Divergence] = []
     counted = [0, 0]
 
-    def compare(rec: dict, out) -> bool:
+    def compare(rec: dict, out, tick: ControlTick) -> bool:
         counted[0] += 1
-        recorded = rec["applied"]
+        mine = set(tick.supervisor.robots)
+        recorded = {n: u for n, u in rec["applied"].items() if n in mine}
         for name in sorted(set(recorded) | set(out.applied)):
             r = recorded.get(name)
             p = out.applied.get(name)
