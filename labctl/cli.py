@@ -275,18 +275,18 @@ def run(
     )
     live = err_console.is_terminal
 
+    # plain writes, not rich rendering: these run on the daemon's loop between ticks
     def show(status) -> None:
         line = format_status(status)
         if live:
-            err_console.file.write("\r" + line[: max(err_console.width - 1, 40)])
-            err_console.file.flush()
+            sys.stderr.write("\r" + line[: max(err_console.width - 1, 40)])
         else:
-            err_console.print(line, highlight=False)
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
 
     def event(e) -> None:
-        if live:
-            err_console.file.write("\n")
-        err_console.print(f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}", highlight=False, markup=False)
+        sys.stderr.write(("\n" if live else "") + f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}\n")
+        sys.stderr.flush()
 
     from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
 

@@ -1,0 +1,65 @@
+"""Missed ticks of the real-time daemon (sim drivers) with and without SCHED_FIFO.
+
+    .venv/bin/python benchmarks/bench_missed.py [--seconds 60] [--variants fifo,plain,fifo+qos]
+
+Each variant runs the paper's experiment-1 profile through the Daemon on the RealTimeClock for
+``--seconds`` and prints missed deadlines, ticks later than 1 ms, lateness p99 and max.
+``qos`` holds /dev/cpu_dma_latency at 0 (no deep idle states) during the run. Run variants in
+separate invocations too: the machine's stalls come in bursts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import struct
+from pathlib import Path
+
+import yaml
+
+from labctl.profile import parse_profile
+from labctl.runtime.assembly import build_drivers
+from labctl.runtime.clock import RealTimeClock, restore_normal_priority, try_realtime_priority
+from labctl.runtime.daemon import Daemon
+
+PROFILE = Path(__file__).resolve().parent.parent / "profiles" / "paper-exp1-adrc.yaml"
+
+
+def run_variant(variant: str, seconds: float) -> str:
+    profile = parse_profile({**yaml.safe_load(PROFILE.read_text()), "duration_s": seconds})
+    fifo = try_realtime_priority() if "fifo" in variant else not restore_normal_priority()
+    qos_fd = None
+    if "qos" in variant:
+        try:
+            qos_fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+            os.write(qos_fd, struct.pack("i", 0))
+        except OSError as exc:
+            return f"{variant:10s} skipped: /dev/cpu_dma_latency: {exc.strerror}"
+    clock = RealTimeClock()
+    try:
+        source, links, _ = build_drivers(profile, clock)
+        outcome = asyncio.run(Daemon(profile, clock, source, links, install_signal_handlers=False).run())
+    finally:
+        clock.close()
+        if qos_fd is not None:
+            os.close(qos_fd)
+        restore_normal_priority()
+    s = outcome.stats
+    return (
+        f"{variant:10s} fifo={fifo!s:5s} ticks {s.ticks:6d}  missed {s.missed:3d}  late>1ms {s.late_over_threshold:3d}  "
+        f"lateness p99 {s.lateness_p99_s * 1e6:6.0f} us  max {s.lateness_max_s * 1e6:6.0f} us"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--variants", default="fifo,plain")
+    args = parser.parse_args()
+    for variant in args.variants.split(","):
+        print(run_variant(variant.strip(), args.seconds), flush=True)
+
+
+if __name__ == "__main__":
+    main()
