@@ -525,34 +525,38 @@ def session_overlay(snippet: Mapping[str, Any]) -> dict[str, Any]:
     return overlay
 
 
+def _enabled_spec(profile) -> AccessControlSpec | None:
+    """The profile's access control when it is present and enabled, else None."""
+    raw = profile.agents.access_control
+    if not raw:
+        return None
+    spec = parse_access_control(raw, "agents.access_control")
+    return spec if spec.enabled else None
+
+
+def _install(shared: dict, snippet: Mapping[str, Any]) -> None:
+    from labctl.drivers.zenoh_bus.session import pool_of
+
+    pool_of(shared).overlay = session_overlay(snippet)
+
+
 def install_supervisor_access(profile, shared: dict, folder) -> bool:
     """When the profile enables access control: write the credentials dictionary (0600) into
     ``folder`` and make every Zenoh session of this run the enforcing node. True if installed."""
-    raw = profile.agents.access_control
-    if not raw:
+    spec = _enabled_spec(profile)
+    if spec is None:
         return False
-    spec = parse_access_control(raw, "agents.access_control")
-    if not spec.enabled:
-        return False
-    from labctl.drivers.zenoh_bus.session import pool_of
-
     listen = list(profile.agents.supervisor_bus.get("listen", [])) or ["tcp/0.0.0.0:7447"]
-    dictionary = write_dictionary(spec, folder)
-    pool_of(shared).overlay = session_overlay(enforcing_node_config(spec, listen, dictionary))
+    _install(shared, enforcing_node_config(spec, listen, write_dictionary(spec, folder)))
     return True
 
 
 def install_agent_access(profile, shared: dict, robot: str) -> bool:
     """When the profile enables access control: every Zenoh session of this agent authenticates
     as the robot's agent user. True if installed."""
-    raw = profile.agents.access_control
-    if not raw:
+    spec = _enabled_spec(profile)
+    if spec is None:
         return False
-    spec = parse_access_control(raw, "agents.access_control")
-    if not spec.enabled:
-        return False
-    from labctl.drivers.zenoh_bus.session import pool_of
-
     connect = list(profile.agents.bus.get("connect", [])) or ["tcp/127.0.0.1:7447"]
-    pool_of(shared).overlay = session_overlay(user_session_config(spec, robot, connect))
+    _install(shared, user_session_config(spec, robot, connect))
     return True
