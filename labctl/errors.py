@@ -16,9 +16,5 @@ class ProfileError(LabctlError, ValueError):
     """A profile is invalid; the message names the field, the value and what was expected."""
 
 
-class SingularConfiguration(LabctlError, ArithmeticError):
-    """B_ij of eq. (6) is near-singular (cos α ≈ −l/d, Proposition 1)."""
-
-
 class ConfigurationError(LabctlError, ValueError):
     """A parameter passed to a core function is outside its valid range."""

@@ -20,7 +20,7 @@ from labctl.core.control import (
     leader_error,
     saturate_wheels,
 )
-from labctl.core.kinematics import PairMeasurement, Pose, Vector2, pair_measurement, wrap_angle
+from labctl.core.kinematics import PairMeasurement, Pose, Vector2, wrap_angle
 from labctl.core.references import FormationSchedule, Trajectory
 from labctl.errors import ConfigurationError
 
@@ -112,10 +112,6 @@ class FormationController:
         self.follower_laws = dict(follower_laws)
         self.geometry = dict(geometry)
         self.l = l
-
-    def measure(self, name: str, poses: Mapping[str, Pose]) -> PairMeasurement:
-        """η of follower ``name`` to its leader from their poses (eq. 3)."""
-        return pair_measurement(poses[name], poses[self.graph.leader_of[name]], self.l)
 
     def compute(
         self,

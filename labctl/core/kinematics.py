@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from labctl.errors import SingularConfiguration
 
 TWO_PI = 2.0 * math.pi
 
@@ -100,15 +99,6 @@ def leader_in_view(alpha: float) -> bool:
 def is_near_singular(eta: PairMeasurement, l: float, margin: float) -> bool:
     """True when |det B_ij| < margin, i.e. cos α is within ``margin`` of −l/d (Proposition 1)."""
     return abs(pair_determinant(eta, l)) < margin
-
-
-def solve2(m: Matrix2, b: Vector2) -> Vector2:
-    """Solve the 2×2 system m x = b by Cramer's rule; raises on an exactly singular m."""
-    (a11, a12), (a21, a22) = m
-    det = a11 * a22 - a12 * a21
-    if det == 0.0:
-        raise SingularConfiguration("2x2 matrix is singular")
-    return ((a22 * b[0] - a12 * b[1]) / det, (a11 * b[1] - a21 * b[0]) / det)
 
 
 def matvec2(m: Matrix2, u: Vector2) -> Vector2:

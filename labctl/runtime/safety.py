@@ -338,11 +338,3 @@ def _all_in(names: list[str], fresh: Mapping[str, Pose]) -> bool:
         if name not in fresh:
             return False
     return True
-
-
-def descendants_of(graph: FormationGraph, names: Iterable[str]) -> set[str]:
-    """Robots that follow any of ``names`` directly or through others."""
-    out: set[str] = set()
-    for n in names:
-        out.update(graph.descendants(n))
-    return out

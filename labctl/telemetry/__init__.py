@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import time
-from typing import Callable, Mapping, NamedTuple, Protocol
+from typing import Mapping, NamedTuple, Protocol
 
 from labctl.runtime.control_tick import TickOutput
 from labctl.runtime.ports import PoseFrame
@@ -110,5 +110,3 @@ class TelemetryHub:
     def drop_counts(self) -> dict[str, int]:
         return dict(self.dropped)
 
-
-SampleCallback = Callable[[TelemetrySample], None]
