@@ -103,12 +103,17 @@ def test_heading_crossing_pi_causes_no_jump():
 
 
 def test_follower_uses_only_d_and_alpha():
-    """A follower's command is a function of (d, α) and its own state only."""
-    from labctl.core.control import FollowerADRC
-    from labctl.core.kinematics import PairMeasurement
+    """A follower computes from (d, α) alone: with an onboard measurement and no poses of it or its
+    leader, its command equals the one computed from poses giving the same η."""
+    from labctl.build import build_formation_controller
+    from labctl.core.kinematics import pair_measurement
 
-    law = FollowerADRC(0.1, 0.005)
-    state = law.initial_state((0.01, 0.02))
-    out1 = law.compute(state, PairMeasurement(0.26, 1.5), PairMeasurement(0.25, math.pi / 2))
-    out2 = law.compute(state, PairMeasurement(0.26, 1.5), PairMeasurement(0.25, math.pi / 2))
-    assert out1 == out2
+    profile = load("paper-exp1-adrc")
+    fc = build_formation_controller(profile)
+    poses = profile.initial_poses()
+    eta = pair_measurement(poses["R1"], poses["R2"], profile.geometry.front_point_l)
+    _, from_poses = fc.compute({}, 1.0, {"R1": poses["R1"], "R2": poses["R2"]})
+    _, from_sensor = fc.compute({}, 1.0, {}, pair_measurements={"R1": eta})
+    assert set(from_sensor) == {"R1"}
+    assert from_sensor["R1"].command == from_poses["R1"].command
+    assert from_sensor["R1"].output.e == from_poses["R1"].output.e
