@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,8 +80,10 @@ class RunLog:
 
 
 class RunLogBuilder:
-    """Collects ticks cheaply on the tick path (one tuple per robot per tick), arrays at the end.
+    """Collects ticks cheaply on the tick path, arrays at the end.
 
+    Each robot's row is copied into one flat C array of doubles, so the tick's Python
+    objects are freed at once instead of accumulating (the run's memory stays flat).
     Row layout per robot: pose_measured (3), pose_true (3), then the pairs in ``PAIRS`` order
     (2 each), status code, saturated.
     """
@@ -94,8 +97,8 @@ class RunLogBuilder:
         self.leader_of = leader_of
         self.controller = controller
         self.tick_s = tick_s
-        self.t: list[float] = []
-        self.rows: list[tuple] = []
+        self.t = array("d")
+        self.rows = array("d")
 
     def record(self, out, measured, truth=None, disturbances=None) -> None:
         """Append one tick (a ControlTick TickOutput) with the measured and, if known, true poses."""
@@ -104,7 +107,7 @@ class RunLogBuilder:
         nan3 = (nan, nan, nan)
         no_data = STATUS_CODES["no_data"]
         results, applied = out.results, out.applied
-        append = self.rows.append
+        append = self.rows.extend
         for name in self.names:
             pm = measured.get(name, nan3)
             pt = truth[name] if truth is not None else nan3
@@ -125,14 +128,14 @@ class RunLogBuilder:
 
     def build(self, meta: dict | None = None) -> RunLog:
         n, r = len(self.t), len(self.names)
-        table = np.array(self.rows, dtype=float).reshape(n, r, self.WIDTH) if n else np.zeros((0, r, self.WIDTH))
+        table = np.frombuffer(self.rows, dtype=float).reshape(n, r, self.WIDTH) if n else np.zeros((0, r, self.WIDTH))
         pairs = {key: table[:, :, 6 + 2 * i : 8 + 2 * i].copy() for i, key in enumerate(self.PAIRS)}
         return RunLog(
             names=self.names,
             leader_of=self.leader_of,
             controller=self.controller,
             tick_s=self.tick_s,
-            t=np.array(self.t, dtype=float),
+            t=np.frombuffer(self.t, dtype=float).copy(),
             pose_measured=table[:, :, 0:3].copy(),
             pose_true=table[:, :, 3:6].copy(),
             status=table[:, :, -2].astype(np.int8),

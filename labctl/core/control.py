@@ -212,7 +212,8 @@ class FollowerADRC(_GpioLaw):
             shift_a = wrap_angle(out.reference[1] - previous[1])
             ch_d = (ch_d[0] - shift_d,) + ch_d[1:]
             ch_a = (ch_a[0] - shift_a,) + ch_a[1:]
-        return (*self._advance(ch_d, ch_a, out, u_applied), out.reference)
+        ch_d, ch_a = self._advance(ch_d, ch_a, out, u_applied)
+        return (ch_d, ch_a, out.reference)
 
     def __init__(
         self,

@@ -20,7 +20,7 @@ from labctl.core.control import (
     leader_error,
     saturate_wheels,
 )
-from labctl.core.kinematics import PairMeasurement, Pose, Vector2, wrap_angle
+from labctl.core.kinematics import TWO_PI, PairMeasurement, Pose, Vector2
 from labctl.core.references import FormationSchedule, Trajectory
 from labctl.errors import ConfigurationError
 
@@ -112,6 +112,18 @@ class FormationController:
         self.follower_laws = dict(follower_laws)
         self.geometry = dict(geometry)
         self.l = l
+        self._laws: dict[str, LeaderLaw | FollowerLaw] = {graph.root: leader_law, **self.follower_laws}
+        # per follower, in graph order: what one tick needs, looked up once
+        self._followers = [
+            (name, graph.leader_of[name], self.follower_laws[name], self.schedules[name], self._wheel_limits(name))
+            for name in graph.order[1:]
+        ]
+        self._leader_limits = self._wheel_limits(graph.root)
+
+    def _wheel_limits(self, name: str) -> tuple[float, float, float, WheelGeometry]:
+        """(b/2 [m], 1/r [1/m], wheel speed limit [rad/s], geometry) for the saturation fast path."""
+        g = self.geometry[name]
+        return (0.5 * g.wheel_base, 1.0 / g.wheel_radius, g.wheel_speed_max, g)
 
     def compute(
         self,
@@ -131,40 +143,37 @@ class FormationController:
         state = dict(state)
         results: dict[str, RobotResult] = {}
         l = self.l
-        cos, sin = math.cos, math.sin
-        chis = {name: (p.x + l * cos(p.theta), p.y + l * sin(p.theta)) for name, p in poses.items()}
+        cos, sin, atan2, hypot, pi = math.cos, math.sin, math.atan2, math.hypot, math.pi
         root = self.graph.root
-        if root in poses and (only is None or root in only):
+        leader_pose = poses.get(root)
+        if leader_pose is not None and (only is None or root in only):
             ref = self.trajectory.point(t)
             law = self.leader_law
             if root not in state:
-                state[root] = law.initial_state(leader_error(poses[root], ref, l))
-            out = law.compute(state[root], poses[root], ref)
-            results[root] = self._finish(root, out, chis[root])
-        leader_of = self.graph.leader_of
+                state[root] = law.initial_state(leader_error(leader_pose, ref, l))
+            out = law.compute(state[root], leader_pose, ref)
+            chi = (leader_pose.x + l * cos(leader_pose.theta), leader_pose.y + l * sin(leader_pose.theta))
+            results[root] = _result(out, chi, self._leader_limits)
         given = pair_measurements or {}
-        for name in self.graph.order[1:]:
+        for name, leader, law, schedule, limits in self._followers:
             if only is not None and name not in only:
                 continue
             eta = given.get(name)
             if eta is None:
-                leader = leader_of[name]
-                if name not in chis or leader not in chis:
+                p_i = poses.get(name)
+                p_j = poses.get(leader)
+                if p_i is None or p_j is None:
                     continue
-                ci, cj = chis[name], chis[leader]
-                dx, dy = cj[0] - ci[0], cj[1] - ci[1]
-                eta = PairMeasurement(math.hypot(dx, dy), wrap_angle(poses[name].theta - math.atan2(dy, dx)))
-            eta_ref = self.schedules[name].reference(t)
-            law = self.follower_laws[name]
+                # eq. (3) from the two front points
+                dx = (p_j.x + l * cos(p_j.theta)) - (p_i.x + l * cos(p_i.theta))
+                dy = (p_j.y + l * sin(p_j.theta)) - (p_i.y + l * sin(p_i.theta))
+                eta = PairMeasurement(hypot(dx, dy), (p_i.theta - atan2(dy, dx) + pi) % TWO_PI - pi)
+            eta_ref = schedule.reference(t)
             if name not in state:
                 state[name] = law.initial_state(follower_error(eta, eta_ref), (eta_ref.d, eta_ref.alpha))
             out = law.compute(state[name], eta, eta_ref)
-            results[name] = self._finish(name, out, eta)
+            results[name] = _result(out, (eta[0], eta[1]), limits)
         return state, results
-
-    def _finish(self, name: str, out: ControlOutput, measurement: Vector2) -> RobotResult:
-        command, saturated = saturate_wheels(out.u, self.geometry[name])
-        return RobotResult(out, command, saturated, (measurement[0], measurement[1]))
 
     def update(
         self, state: Mapping[str, object], results: Mapping[str, RobotResult], applied: Mapping[str, Vector2]
@@ -174,8 +183,18 @@ class FormationController:
         Returns a new mapping; the one passed in is not modified.
         """
         new_state = dict(state)
-        root, laws, leader_law = self.graph.root, self.follower_laws, self.leader_law
+        laws = self._laws
+        stop = (0.0, 0.0)
         for name, res in results.items():
-            law = leader_law if name == root else laws[name]
-            new_state[name] = law.update(state[name], res.output, applied.get(name, (0.0, 0.0)))
+            new_state[name] = laws[name].update(state[name], res.output, applied.get(name, stop))
         return new_state
+
+
+def _result(out: ControlOutput, measurement: Vector2, limits: tuple[float, float, float, WheelGeometry]) -> RobotResult:
+    """The robot's result with its command saturated (fast path when both wheels are within the limit)."""
+    half_b, inv_r, w_max, geometry = limits
+    v, omega = out.u
+    if (abs(v) + abs(half_b * omega)) * inv_r <= w_max:  # False for NaN: saturate_wheels stops it
+        return RobotResult(out, out.u, False, measurement)
+    command, saturated = saturate_wheels(out.u, geometry)
+    return RobotResult(out, command, saturated, measurement)

@@ -8,8 +8,7 @@ give the same outputs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, NamedTuple
 
 from labctl.build import build_formation_controller
 from labctl.core.formation import RobotResult
@@ -19,8 +18,7 @@ from labctl.runtime.ports import PoseFrame, RobotCommand
 from labctl.runtime.safety import SafetyEvent, SafetyLimits, SafetySupervisor
 
 
-@dataclass(frozen=True)
-class TickOutput:
+class TickOutput(NamedTuple):
     """Result of one tick: fresh poses used, controller results, applied commands, events."""
 
     tick: int

@@ -109,6 +109,9 @@ class SafetySupervisor:
         self._chains = {r: self._leader_chain(r) for r in self.robots}
         if leader_chain == "direct":
             self._chains = {r: chain[:1] for r, chain in self._chains.items()}
+        g = self.geometry
+        self._wheels = {r: (0.5 * g[r].wheel_base, g[r].wheel_radius, g[r].wheel_speed_max, g[r]) for r in self.robots}
+        self._max_wheel_step = limits.wheel_accel_max * h
 
     def _leader_chain(self, name: str) -> list[str]:
         chain, node = [], self.graph.leader_of[name]
@@ -198,6 +201,7 @@ class SafetySupervisor:
             reasons.setdefault(name, set()).add(reason)
 
         fence = lim.geofence
+        (x_lo, x_hi), (y_lo, y_hi) = fence if fence is not None else ((-math.inf, math.inf), (-math.inf, math.inf))
         chains = self._chains
         for name in self.robots:
             pose = fresh.get(name)
@@ -207,7 +211,8 @@ class SafetySupervisor:
                 and res is not None
                 and res.output.status == STATUS_OK
                 and link_up.get(name, False)
-                and (fence is None or (fence[0][0] <= pose.x <= fence[0][1] and fence[1][0] <= pose.y <= fence[1][1]))
+                and x_lo <= pose.x <= x_hi
+                and y_lo <= pose.y <= y_hi
                 and _all_in(chains[name], fresh)
             ):
                 continue  # the common case: nothing to stop for
@@ -229,12 +234,10 @@ class SafetySupervisor:
                 add(name, SINGULAR)
             elif res.output.status == STATUS_OUT_OF_VIEW and lim.stop_on_out_of_view:
                 add(name, OUT_OF_VIEW)
-        names = [n for n in self.graph.order if n in fresh]
+        located = list(fresh.items())
         d_min = lim.min_distance_m
-        for i, a in enumerate(names):
-            pa = fresh[a]
-            for b in names[i + 1 :]:
-                pb = fresh[b]
+        for i, (a, pa) in enumerate(located):
+            for b, pb in located[i + 1 :]:
                 if abs(pa.x - pb.x) < d_min and abs(pa.y - pb.y) < d_min and math.hypot(pa.x - pb.x, pa.y - pb.y) < d_min:
                     if a in self._chains:
                         add(a, MIN_DISTANCE)
@@ -303,26 +306,26 @@ class SafetySupervisor:
 
     def _limit(self, name: str, command: Vector2) -> Vector2:
         """Wheel-speed limit (keeping direction) and wheel-acceleration limit [rad/s²]."""
-        geom = self.geometry[name]
+        half_b, r, w_max, geom = self._wheels[name]
         v, omega = command
-        half = 0.5 * geom.wheel_base * omega
-        r = geom.wheel_radius
+        half = half_b * omega
         w_r, w_l = (v + half) / r, (v - half) / r
         changed = False
         peak = (abs(v) + abs(half)) / r
-        if peak > geom.wheel_speed_max:
-            scale = geom.wheel_speed_max / peak
+        if peak > w_max:
+            scale = w_max / peak
             w_r, w_l = w_r * scale, w_l * scale
             changed = True
-        prev_r, prev_l = self.state.last_wheels.get(name, (0.0, 0.0))
-        max_step = self.limits.wheel_accel_max * self.h
+        last_wheels = self.state.last_wheels
+        prev_r, prev_l = last_wheels.get(name, (0.0, 0.0))
+        max_step = self._max_wheel_step
         dr, dl = w_r - prev_r, w_l - prev_l
         big = abs(dr) if abs(dr) > abs(dl) else abs(dl)
         if big > max_step:
             scale = max_step / big
             w_r, w_l = prev_r + dr * scale, prev_l + dl * scale
             changed = True
-        self.state.last_wheels[name] = (w_r, w_l)
+        last_wheels[name] = (w_r, w_l)
         return geom.from_wheels(w_r, w_l) if changed else command
 
     def stopped_robots(self) -> dict[str, frozenset[str]]:

@@ -8,7 +8,7 @@ a clock, so a run depends only on the profile and its seed.
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Mapping
 
 import gc
 import math
@@ -40,7 +40,7 @@ class SimulatedLab:
         self.log = RunLogBuilder(self.names, dict(self.tick.graph.leader_of), profile.controller, profile.tick_s)
         self.events: list[SafetyEvent] = []
 
-    def step(self, k: int) -> dict[str, Vector2]:
+    def step(self, k: int) -> Mapping[str, Vector2]:
         """Run tick k; returns the applied commands (v [m/s], ω [rad/s]) per robot."""
         frame = self.world.frame(k)
         out = self.tick.run(k, frame, self.link_up)
@@ -53,7 +53,7 @@ class SimulatedLab:
             self.recorder.write_truth(k, out.time_s, self.world.last_truth, disturbances)
             if len(self._pending) >= self.batch:
                 self.flush()
-        return dict(out.applied)
+        return out.applied
 
     def flush(self) -> None:
         """Hand pending ticks to the recorder."""

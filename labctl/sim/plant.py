@@ -213,15 +213,21 @@ class Plant:
 
     def measure(self) -> dict[str, Pose]:
         """Noisy poses as a motion-capture system reports them; heading wrapped to [-π, π)."""
-        out = {}
+        return self.observe()[1]
+
+    def observe(self) -> tuple[dict[str, Pose], dict[str, Pose]]:
+        """(true poses as ``true_poses``, noisy poses as ``measure``) in one pass."""
+        truth, measured = {}, {}
         pi, two_pi = math.pi, _TWO_PI
         if len(self._noise) < len(self.robots):
             self._refill_noise()
         pop = self._noise.pop
         for name, r in self.robots.items():
+            x, y, theta = r.x, r.y, r.theta
             nx, ny, nt = pop()
-            out[name] = Pose(r.x + nx, r.y + ny, (r.theta + nt + pi) % two_pi - pi)
-        return out
+            truth[name] = Pose(x, y, theta)
+            measured[name] = Pose(x + nx, y + ny, (theta + nt + pi) % two_pi - pi)
+        return truth, measured
 
     def _refill_noise(self) -> None:
         cfg = self.config

@@ -33,8 +33,7 @@ class SimWorld:
             self.plant.apply(self.pending)
             self.plant.advance()
             self.ticks_done += 1
-        self.last_truth = self.plant.true_poses()
-        self.last_measured = self.plant.measure()
+        self.last_truth, self.last_measured = self.plant.observe()
         t = k * self.h
         return PoseFrame(k, t if receive_time is None else receive_time, self.last_measured, capture_time=t)
 
