@@ -6,6 +6,7 @@ reader keeps everything up to the last complete message and says how much was re
 
 from __future__ import annotations
 
+import io
 import json
 import math
 from dataclasses import dataclass, field
@@ -13,14 +14,16 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
-import orjson
-from mcap.records import Message
+from orjson import loads
+from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
 from labctl.core.kinematics import Pose
+from labctl.gcpause import collector_paused
 from labctl.profile import Profile, parse_profile
 from labctl.runlog import STATUS_CODES, RunLog
 from labctl.runtime.ports import PoseFrame
+from labctl.session.mcap_scan import ChunkedLog, scan_messages
 from labctl.session.recorder import (
     FORMAT,
     FORMAT_VERSION,
@@ -55,7 +58,7 @@ class Session:
         f = self.frames.get(tick)
         if f is None:
             return None
-        poses = {b: Pose(*(math.nan if v is None else float(v) for v in p)) for b, p in f["poses"].items()}
+        poses = {b: _pose(p) for b, p in f["poses"].items()}
         return PoseFrame(f["frame_number"], f["receive_time"], poses, f["capture_time"])
 
     def summary_line(self) -> str:
@@ -118,14 +121,33 @@ class Session:
         )
 
 
-def _messages(path: Path) -> Iterator[tuple[str, Message]]:
+def _pose(values: list) -> Pose:
+    """A recorded [x, y, θ] as a Pose; null (a non-finite value when recorded) reads as NaN."""
+    x, y, theta = values
+    if type(x) is float and type(y) is float and type(theta) is float:
+        return Pose(x, y, theta)
+    return Pose(*(math.nan if v is None else float(v) for v in values))
+
+
+def _log_messages(path: Path) -> Iterator[tuple[str, bytes | memoryview]]:
+    """(topic, data) of every message: the fast scanner for labctl's unchunked logs, the
+    generic ``mcap`` reader for a chunked one."""
+    buf = path.read_bytes()
+    scanned = 0
+    try:
+        for topic, _, data in scan_messages(buf):
+            scanned += 1
+            yield topic, data
+        return
+    except ChunkedLog:
+        if scanned:
+            raise
     channels: dict[int, str] = {}
-    with open(path, "rb") as f:
-        for record in StreamReader(f).records:
-            if hasattr(record, "topic") and hasattr(record, "message_encoding"):
-                channels[record.id] = record.topic
-            elif isinstance(record, Message):
-                yield channels.get(record.channel_id, "?"), record
+    for record in StreamReader(io.BytesIO(buf)).records:
+        if isinstance(record, Channel):
+            channels[record.id] = record.topic
+        elif isinstance(record, Message):
+            yield channels.get(record.channel_id, "?"), record.data
 
 
 def read_session(path: str | Path) -> Session:
@@ -165,20 +187,21 @@ def read_session(path: str | Path) -> Session:
     log_path = folder / "log.mcap"
     if not log_path.is_file():
         raise SessionError(f"{folder}: the session has no log.mcap")
-    try:
-        for topic, msg in _messages(log_path):
-            data = orjson.loads(msg.data)
-            if topic == TOPIC_TICK:
-                ticks.append(data)
-            elif topic == TOPIC_FRAME:
-                frames[data["tick"]] = data
-            elif topic == TOPIC_EVENT:
-                events.append(data)
-            elif topic == TOPIC_TRUTH:
-                truth[data["tick"]] = data
-    except Exception as exc:  # any decoding failure ends the readable part; keep what came before
-        truncated = True
-        problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    with collector_paused():
+        try:
+            for topic, data in _log_messages(log_path):
+                record = loads(data)
+                if topic == TOPIC_TICK:
+                    ticks.append(record)
+                elif topic == TOPIC_FRAME:
+                    frames[record["tick"]] = record
+                elif topic == TOPIC_TRUTH:
+                    truth[record["tick"]] = record
+                elif topic == TOPIC_EVENT:
+                    events.append(record)
+        except Exception as exc:  # any decoding failure ends the readable part; keep what came before
+            truncated = True
+            problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
     if not ticks and truncated:
         raise SessionError(f"{log_path}: corrupted log, nothing readable ({problem})")
     return Session(folder, meta, profile, ticks, frames, events, truth, truncated, problem)

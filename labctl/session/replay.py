@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, cast
 
+from labctl.gcpause import collector_paused
 from labctl.profile import Profile
 from labctl.runlog import RunLog, RunLogBuilder
 from labctl.runtime.control_tick import ControlTick
@@ -50,21 +51,22 @@ def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], No
     names = list(tick.graph.order)
     log = RunLogBuilder(names, dict(tick.graph.leader_of), profile.controller, profile.tick_s)
     total = len(session.ticks)
-    for i, rec in enumerate(session.ticks):
-        k = rec["tick"]
-        for kind, reason in rec.get("requests", []):
-            if kind == "estop":
-                tick.supervisor.estop(k, rec["now"], reason)
-            else:
-                tick.supervisor.clear(k, rec["now"], reason)
-        frame = session.frame(k)
-        out = tick.run(k, frame, rec["link_up"], rec["now"], rec.get("extra_stops") or None)
-        if record:
-            log.record(out, frame.poses if frame is not None else {})
-        if on_tick is not None and not on_tick(rec, out, tick):
-            break
-        if progress is not None and (i % 500 == 0 or i == total - 1):
-            progress(i + 1, total)
+    with collector_paused():
+        for i, rec in enumerate(session.ticks):
+            k = rec["tick"]
+            for kind, reason in rec.get("requests", ()):
+                if kind == "estop":
+                    tick.supervisor.estop(k, rec["now"], reason)
+                else:
+                    tick.supervisor.clear(k, rec["now"], reason)
+            frame = session.frame(k)
+            out = tick.run(k, frame, rec["link_up"], rec["now"], rec.get("extra_stops") or None)
+            if record:
+                log.record(out, frame.poses if frame is not None else {})
+            if on_tick is not None and not on_tick(rec, out, tick):
+                break
+            if progress is not None and (i % 500 == 0 or i == total - 1):
+                progress(i + 1, total)
     if not record:
         return None
     return log.build({"profile": profile.name, "front_point_l": profile.geometry.front_point_l, "replay_of": str(session.path)})
@@ -77,11 +79,11 @@ def verify(session: Session, progress: Callable[[int, int], None] | None = None)
 
     def compare(rec: dict, out, tick: ControlTick) -> bool:
         counted[0] += 1
-        mine = set(tick.supervisor.robots)
-        recorded = {n: u for n, u in rec["applied"].items() if n in mine}
-        for name in sorted(set(recorded) | set(out.applied)):
-            r = recorded.get(name)
-            p = out.applied.get(name)
+        recorded, replayed = rec["applied"], out.applied
+        for name in tick.supervisor.robots:  # formation order: the first divergent robot is named
+            r, p = recorded.get(name), replayed.get(name)
+            if r is None and p is None:
+                continue
             counted[1] += 1
             if r is None or p is None or float(r[0]) != p[0] or float(r[1]) != p[1]:
                 found.append(Divergence(rec["tick"], name, None if r is None else (r[0], r[1]), p))

@@ -15,6 +15,7 @@ import math
 from dataclasses import asdict
 
 from labctl.core.kinematics import Vector2
+from labctl.gcpause import collector_paused
 from labctl.profile import Profile
 from labctl.runlog import RunLog, RunLogBuilder
 from labctl.runtime.control_tick import ControlTick
@@ -83,9 +84,7 @@ def simulate(
     """
     lab = SimulatedLab(profile, recorder)
     n = profile.n_ticks()
-    was_enabled = gc.isenabled()
-    gc.disable()  # the run allocates only acyclic data; young collections run every 200 ticks
-    try:
+    with collector_paused():  # young collections run every 200 ticks
         for k in range(n):
             lab.step(k)
             if k % 200 == 0:
@@ -94,8 +93,5 @@ def simulate(
                     progress(k + 1, n)
         if progress is not None:
             progress(n, n)
-    finally:
-        if was_enabled:
-            gc.enable()
     lab.flush()
     return lab.result()
