@@ -5,12 +5,14 @@
 1. The paper's 30 s three-robot experiment 1 (ADRC and PI) simulated end to end, repeated:
    median and p99 wall time and the real-time factor (target: ≥ 100×, ≤ 0.3 s).
 2. Controller compute per tick (every robot's compute + saturation + observer update, no
-   plant) for formations of 3, 30 and 300 robots (a chain of trees): median and p99 per tick.
+   plant) for formations of 3, 30 and 300 robots (a binary tree): median and p99 per tick,
+   with the collector paused inside ticks as the daemon does.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import time
 from pathlib import Path
@@ -20,6 +22,7 @@ import yaml
 
 from labctl.build import build_formation_controller
 from labctl.core.kinematics import Pose
+from labctl.gcpause import collector_paused
 from labctl.profile import parse_profile
 from labctl.sim.experiment import simulate
 
@@ -65,11 +68,13 @@ def bench_controller(n_robots: int, controller: str, ticks: int) -> tuple[float,
     poses = {r.name: Pose(*(rng.uniform(-2, 2, 2)), float(rng.uniform(-math.pi, math.pi))) for r in profile.robots}
     state: dict = {}
     per_tick = []
-    for k in range(ticks):
-        t0 = time.perf_counter()
-        state, results = fc.compute(state, k * profile.tick_s, poses)
-        state = fc.update(state, results, {n: r.command for n, r in results.items()})
-        per_tick.append(time.perf_counter() - t0)
+    with collector_paused():  # as in the daemon: no collection inside a tick, young ones between
+        for k in range(ticks):
+            t0 = time.perf_counter()
+            state, results = fc.compute(state, k * profile.tick_s, poses)
+            state = fc.update(state, results, {n: r.command for n, r in results.items()})
+            per_tick.append(time.perf_counter() - t0)
+            gc.collect(0)
     return _quantiles(per_tick[ticks // 10 :])
 
 

@@ -41,6 +41,7 @@ from labctl.profile import Profile, parse_profile
 from labctl.runtime.assembly import build_drivers
 from labctl.runtime.clock import RealTimeClock, restore_normal_priority, try_realtime_priority
 from labctl.runtime.daemon import EXIT_OK, Daemon
+from labctl.runtime.keepawake import KeepAwakeMode, start_if_wanted
 from labctl.session.recorder import SessionRecorder
 from labctl.telemetry.rerun_sink import RerunTarget, RerunTelemetry
 
@@ -176,19 +177,27 @@ def main() -> None:
     parser.add_argument("--variants", default="off,rerun,recorder,recorder+rerun",
                         help="comma list of off, rerun, recorder, recorder+rerun")
     parser.add_argument("--no-fifo", dest="fifo", action="store_false", help="do not try SCHED_FIFO")
+    parser.add_argument("--keep-cpus-awake", choices=[m.value for m in KeepAwakeMode], default="auto",
+                        help="SCHED_IDLE spinners as `labctl run` starts them (auto: in a VM)")
     args = parser.parse_args()
     args.variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     fifo_ok = try_realtime_priority()
     if fifo_ok:
         restore_normal_priority()
-    with tempfile.TemporaryDirectory(prefix="bench-telemetry-") as tmp:
-        results = asyncio.run(bench(args, Path(tmp)))
+    awake = start_if_wanted(args.keep_cpus_awake)
+    try:
+        with tempfile.TemporaryDirectory(prefix="bench-telemetry-") as tmp:
+            results = asyncio.run(bench(args, Path(tmp)))
+    finally:
+        if awake is not None:
+            awake.stop()
     print(
         f"python {platform.python_version()}, {os.cpu_count()} CPUs, h = 5 ms, "
         f"{args.seconds:g} s per variant in {args.slice:g} s slices, Rerun target: {args.target}"
     )
-    print(f"SCHED_FIFO: {'used' if fifo_ok and args.fifo else 'not used'}")
+    print(f"SCHED_FIFO: {'used' if fifo_ok and args.fifo else 'not used'}; "
+          f"CPUs kept awake: {'yes' if awake is not None else 'no'} (--keep-cpus-awake {args.keep_cpus_awake})")
     print(f"{'variant':<16}{'ticks':>7}{'median µs':>11}{'p99 µs':>9}{'max µs':>9}{'>1 ms':>7}"
           f"{'missed':>8}{'drops':>7}{'writer CPU %':>14}")
     rows = {}

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from labctl.runtime.clock import RealTimeClock, restore_normal_priority, try_realtime_priority
+from labctl.runtime.keepawake import KeepAwakeMode, start_if_wanted
 from labctl.runtime.tick_engine import TickEngine
 
 
@@ -228,6 +229,8 @@ def main() -> None:
     parser.add_argument(
         "--switch-interval", type=float, default=None, help="sys.setswitchinterval [s]"
     )
+    parser.add_argument("--keep-cpus-awake", choices=[m.value for m in KeepAwakeMode], default="auto",
+                        help="SCHED_IDLE spinners as `labctl run` starts them (auto: in a VM), for every variant")
     args = parser.parse_args()
     if args.switch_interval is not None:
         sys.setswitchinterval(args.switch_interval)
@@ -235,9 +238,12 @@ def main() -> None:
     t_start = time.monotonic()
     if load is not None:
         load.start()
+    awake = start_if_wanted(args.keep_cpus_awake)
     try:
         results, fifo_ok, uses_timerfd = asyncio.run(bench(args))
     finally:
+        if awake is not None:
+            awake.stop()
         if load is not None:
             load.stop()
     wall = time.monotonic() - t_start
@@ -248,7 +254,8 @@ def main() -> None:
     )
     print(
         f"SCHED_FIFO: {'permitted, used by engine+fifo' if fifo_ok else 'not permitted'}; "
-        f"waiter: {'timerfd + spin' if uses_timerfd else 'call_at + spin (no timerfd)'}"
+        f"waiter: {'timerfd + spin' if uses_timerfd else 'call_at + spin (no timerfd)'}; "
+        f"CPUs kept awake: {'yes' if awake is not None else 'no'} (--keep-cpus-awake {args.keep_cpus_awake})"
     )
     if load is not None:
         share = 100 * load.cpu_s / wall

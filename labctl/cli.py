@@ -26,6 +26,7 @@ from labctl import __version__
 from labctl.errors import LabctlError, ProfileError
 from labctl.metrics import RobotMetrics, metrics_to_json, profile_metrics
 from labctl.profile import Profile, load_profile, parse_profile
+from labctl.runtime.keepawake import KeepAwakeMode
 from labctl.runlog import RunLog
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Real-time lab control for formations of differential-drive robots.")
@@ -244,6 +245,7 @@ def run(
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick (needs root or CAP_SYS_NICE).")] = True,
     keyboard: Annotated[bool, typer.Option(help="Keys on a terminal: e/space e-stop, c clear, q quit.")] = True,
     rerun: Annotated[Optional[str], typer.Option(help="Live Rerun: spawn | save:PATH.rrd | serve[:HOST:PORT] | connect[:URL] (written off the tick, in a child process).")] = None,
+    keep_cpus_awake: Annotated[KeepAwakeMode, typer.Option(help="SCHED_IDLE spinners so idle vCPUs never halt between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
 ) -> None:
     """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
 
@@ -355,9 +357,12 @@ def run(
 
             shutil.rmtree(secrets, ignore_errors=True)
 
+    awake = _keep_awake(keep_cpus_awake, virtual)
     try:
         outcome = asyncio.run(main())
     finally:
+        if awake is not None:
+            awake.stop()
         if hasattr(clock, "close"):
             clock.close()
     if live:
@@ -396,6 +401,17 @@ def run(
         (run_dir / "profile.resolved.json").write_text(p.model_dump_json(indent=2))
         err_console.print(f"summary: {run_dir / 'summary.json'}")
     raise typer.Exit(outcome.exit_code)
+
+
+def _keep_awake(mode: KeepAwakeMode, virtual: bool):
+    """Start the CPU keep-awake spinners if ``mode`` asks for them on this machine."""
+    from labctl.runtime.keepawake import start_if_wanted
+
+    awake = None if virtual else start_if_wanted(mode)
+    if awake is None:
+        return None
+    err_console.print(f"CPUs {awake.cpus} kept awake by SCHED_IDLE spinners (--keep-cpus-awake {mode.value}; see --help)")
+    return awake
 
 
 def _read_session(ref: str):
@@ -442,6 +458,7 @@ def agent(
     out: Annotated[Path, typer.Option(help="Sessions folder for this agent's own session.")] = Path("sessions"),
     duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick.")] = True,
+    keep_cpus_awake: Annotated[KeepAwakeMode, typer.Option(help="SCHED_IDLE spinners so idle vCPUs never halt between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
 ) -> None:
     """Run one robot's controller (leader or follower) in its own process, on the Zenoh bus."""
     import asyncio
@@ -468,11 +485,14 @@ def agent(
         err_console.print(f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}", highlight=False, markup=False)
 
     clock = RealTimeClock()
+    awake = _keep_awake(keep_cpus_awake, False)
     try:
         outcome, folder = asyncio.run(run_agent(p, robot, clock, out, on_event=event))
     except LabctlError as exc:
         raise _fail(exc) from None
     finally:
+        if awake is not None:
+            awake.stop()
         clock.close()
     err_console.print(f"agent {robot} ended: {outcome.reason} (exit {outcome.exit_code}); session {folder}")
     raise typer.Exit(outcome.exit_code)
