@@ -6,8 +6,9 @@
 Each variant runs the paper's experiment-1 profile through the Daemon on the RealTimeClock for
 ``--seconds`` and prints missed deadlines, ticks later than 1 ms, lateness p99 and max; the
 variants alternate for ``--rounds`` rounds so the machine's bursts of stalls hit them alike.
-``awake`` runs the SCHED_IDLE spinners of ``labctl.runtime.keepawake`` (what ``labctl run
---keep-cpus-awake auto`` does in a VM); ``qos`` holds /dev/cpu_dma_latency at 0 (no deep idle
+``awake`` pins the tick thread to one CPU with a SCHED_IDLE spinner there (what ``labctl run
+--keep-cpu-awake auto`` does in a VM, ``labctl.runtime.keepawake``); ``awake_all`` runs a
+spinner on every CPU instead, the daemon not pinned; ``qos`` holds /dev/cpu_dma_latency at 0 (no deep idle
 states) during the run.
 """
 
@@ -50,7 +51,11 @@ def run_variant(variant: str, seconds: float) -> str:
             os.write(qos_fd, struct.pack("i", 0))
         except OSError as exc:
             return f"{variant:10s} skipped: /dev/cpu_dma_latency: {exc.strerror}"
-    awake = CpuKeepAwake().start() if "awake" in variant else None
+    awake = None
+    if "awake_all" in variant:  # a spinner on every CPU, the daemon not pinned
+        awake = CpuKeepAwake(sorted(os.sched_getaffinity(0)), pin_caller=False).start()
+    elif "awake" in variant:  # what `labctl run --keep-cpu-awake auto` does in a VM
+        awake = CpuKeepAwake().start()
     steal0 = steal_s()
     clock = RealTimeClock()
     try:
@@ -66,7 +71,7 @@ def run_variant(variant: str, seconds: float) -> str:
     s = outcome.stats
     stolen = steal_s() - steal0
     return (
-        f"{variant:11s} fifo={fifo!s:5s} ticks {s.ticks:6d}  missed {s.missed:3d}  late>1ms {s.late_over_threshold:3d}  "
+        f"{variant:15s} fifo={fifo!s:5s} ticks {s.ticks:6d}  missed {s.missed:3d}  late>1ms {s.late_over_threshold:3d}  "
         f"lateness p99 {s.lateness_p99_s * 1e6:6.0f} us  max {s.lateness_max_s * 1e6:6.0f} us  "
         f"steal {stolen * 1e3:5.0f} ms"
     )

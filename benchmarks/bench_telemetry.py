@@ -177,7 +177,7 @@ def main() -> None:
     parser.add_argument("--variants", default="off,rerun,recorder,recorder+rerun",
                         help="comma list of off, rerun, recorder, recorder+rerun")
     parser.add_argument("--no-fifo", dest="fifo", action="store_false", help="do not try SCHED_FIFO")
-    parser.add_argument("--keep-cpus-awake", choices=[m.value for m in KeepAwakeMode], default="auto",
+    parser.add_argument("--keep-cpu-awake", choices=[m.value for m in KeepAwakeMode], default="auto",
                         help="SCHED_IDLE spinners as `labctl run` starts them (auto: in a VM)")
     args = parser.parse_args()
     args.variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -185,7 +185,7 @@ def main() -> None:
     fifo_ok = try_realtime_priority()
     if fifo_ok:
         restore_normal_priority()
-    awake = start_if_wanted(args.keep_cpus_awake)
+    awake = start_if_wanted(args.keep_cpu_awake)
     try:
         with tempfile.TemporaryDirectory(prefix="bench-telemetry-") as tmp:
             results = asyncio.run(bench(args, Path(tmp)))
@@ -197,7 +197,7 @@ def main() -> None:
         f"{args.seconds:g} s per variant in {args.slice:g} s slices, Rerun target: {args.target}"
     )
     print(f"SCHED_FIFO: {'used' if fifo_ok and args.fifo else 'not used'}; "
-          f"CPUs kept awake: {'yes' if awake is not None else 'no'} (--keep-cpus-awake {args.keep_cpus_awake})")
+          f"CPUs kept awake: {'yes' if awake is not None else 'no'} (--keep-cpu-awake {args.keep_cpu_awake})")
     print(f"{'variant':<16}{'ticks':>7}{'median µs':>11}{'p99 µs':>9}{'max µs':>9}{'>1 ms':>7}"
           f"{'missed':>8}{'drops':>7}{'writer CPU %':>14}")
     rows = {}

@@ -229,7 +229,7 @@ def main() -> None:
     parser.add_argument(
         "--switch-interval", type=float, default=None, help="sys.setswitchinterval [s]"
     )
-    parser.add_argument("--keep-cpus-awake", choices=[m.value for m in KeepAwakeMode], default="auto",
+    parser.add_argument("--keep-cpu-awake", choices=[m.value for m in KeepAwakeMode], default="auto",
                         help="SCHED_IDLE spinners as `labctl run` starts them (auto: in a VM), for every variant")
     args = parser.parse_args()
     if args.switch_interval is not None:
@@ -238,7 +238,7 @@ def main() -> None:
     t_start = time.monotonic()
     if load is not None:
         load.start()
-    awake = start_if_wanted(args.keep_cpus_awake)
+    awake = start_if_wanted(args.keep_cpu_awake)
     try:
         results, fifo_ok, uses_timerfd = asyncio.run(bench(args))
     finally:
@@ -255,7 +255,7 @@ def main() -> None:
     print(
         f"SCHED_FIFO: {'permitted, used by engine+fifo' if fifo_ok else 'not permitted'}; "
         f"waiter: {'timerfd + spin' if uses_timerfd else 'call_at + spin (no timerfd)'}; "
-        f"CPUs kept awake: {'yes' if awake is not None else 'no'} (--keep-cpus-awake {args.keep_cpus_awake})"
+        f"CPUs kept awake: {'yes' if awake is not None else 'no'} (--keep-cpu-awake {args.keep_cpu_awake})"
     )
     if load is not None:
         share = 100 * load.cpu_s / wall

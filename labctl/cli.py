@@ -245,7 +245,7 @@ def run(
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick (needs root or CAP_SYS_NICE).")] = True,
     keyboard: Annotated[bool, typer.Option(help="Keys on a terminal: e/space e-stop, c clear, q quit.")] = True,
     rerun: Annotated[Optional[str], typer.Option(help="Live Rerun: spawn | save:PATH.rrd | serve[:HOST:PORT] | connect[:URL] (written off the tick, in a child process).")] = None,
-    keep_cpus_awake: Annotated[KeepAwakeMode, typer.Option(help="SCHED_IDLE spinners so idle vCPUs never halt between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
+    keep_cpu_awake: Annotated[KeepAwakeMode, typer.Option(help="Pin the tick to one CPU with a SCHED_IDLE spinner there, so a virtual CPU never halts between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
 ) -> None:
     """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
 
@@ -357,7 +357,7 @@ def run(
 
             shutil.rmtree(secrets, ignore_errors=True)
 
-    awake = _keep_awake(keep_cpus_awake, virtual)
+    awake = _keep_awake(keep_cpu_awake, virtual)
     try:
         outcome = asyncio.run(main())
     finally:
@@ -404,13 +404,13 @@ def run(
 
 
 def _keep_awake(mode: KeepAwakeMode, virtual: bool):
-    """Start the CPU keep-awake spinners if ``mode`` asks for them on this machine."""
+    """Start the keep-awake spinner (and pin the tick thread) if ``mode`` asks for it on this machine."""
     from labctl.runtime.keepawake import start_if_wanted
 
     awake = None if virtual else start_if_wanted(mode)
     if awake is None:
         return None
-    err_console.print(f"CPUs {awake.cpus} kept awake by SCHED_IDLE spinners (--keep-cpus-awake {mode.value}; see --help)")
+    err_console.print(f"tick pinned to CPU {awake.cpus[0]}, kept awake by a SCHED_IDLE spinner (--keep-cpu-awake {mode.value}; see --help)")
     return awake
 
 
@@ -458,7 +458,7 @@ def agent(
     out: Annotated[Path, typer.Option(help="Sessions folder for this agent's own session.")] = Path("sessions"),
     duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick.")] = True,
-    keep_cpus_awake: Annotated[KeepAwakeMode, typer.Option(help="SCHED_IDLE spinners so idle vCPUs never halt between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
+    keep_cpu_awake: Annotated[KeepAwakeMode, typer.Option(help="Pin the tick to one CPU with a SCHED_IDLE spinner there, so a virtual CPU never halts between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
 ) -> None:
     """Run one robot's controller (leader or follower) in its own process, on the Zenoh bus."""
     import asyncio
@@ -485,7 +485,7 @@ def agent(
         err_console.print(f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}", highlight=False, markup=False)
 
     clock = RealTimeClock()
-    awake = _keep_awake(keep_cpus_awake, False)
+    awake = _keep_awake(keep_cpu_awake, False)
     try:
         outcome, folder = asyncio.run(run_agent(p, robot, clock, out, on_event=event))
     except LabctlError as exc:

@@ -1,4 +1,4 @@
-"""CPU keep-awake spinners: idle policy, one per CPU, pinned, and never outliving their parent."""
+"""CPU keep-awake spinners: idle policy, pinned with the tick thread, never outliving their parent."""
 
 from __future__ import annotations
 
@@ -27,15 +27,25 @@ def _wait_for(predicate, timeout: float = 10.0) -> bool:
     return False
 
 
-def test_one_idle_spinner_pinned_per_cpu_and_all_reaped():
-    cpus = sorted(os.sched_getaffinity(0))
+def test_one_idle_spinner_on_the_tick_cpu_caller_pinned_then_restored():
+    before = os.sched_getaffinity(0)
     with CpuKeepAwake() as awake:
-        assert len(awake.procs) == len(cpus)
-        expected = {proc.pid: {cpu} for proc, cpu in zip(awake.procs, cpus)}
-        assert _wait_for(lambda: all(_policy_and_affinity(pid) == (os.SCHED_IDLE, aff) for pid, aff in expected.items())), [
-            _policy_and_affinity(pid) for pid in expected
-        ]
-        assert all(proc.poll() is None for proc in awake.procs)
+        (cpu,) = awake.cpus
+        assert cpu == max(before)
+        assert os.sched_getaffinity(0) == {cpu}  # the calling (tick) thread runs where the spinner spins
+        (proc,) = awake.procs
+        assert _wait_for(lambda: _policy_and_affinity(proc.pid) == (os.SCHED_IDLE, {cpu})), _policy_and_affinity(proc.pid)
+        assert proc.poll() is None
+    assert proc.returncode is not None
+    assert os.sched_getaffinity(0) == before
+
+
+def test_spinners_on_every_cpu_without_pinning():
+    before = os.sched_getaffinity(0)
+    with CpuKeepAwake(sorted(before), pin_caller=False) as awake:
+        assert os.sched_getaffinity(0) == before
+        expected = {proc.pid: {cpu} for proc, cpu in zip(awake.procs, sorted(before))}
+        assert _wait_for(lambda: all(_policy_and_affinity(pid) == (os.SCHED_IDLE, a) for pid, a in expected.items()))
         procs = list(awake.procs)
     assert all(proc.returncode is not None for proc in procs)
 
@@ -48,7 +58,7 @@ def test_spinners_exit_when_their_parent_is_killed(tmp_path: Path):
         import time
         from pathlib import Path
         from labctl.runtime.keepawake import CpuKeepAwake
-        awake = CpuKeepAwake([0]).start()
+        awake = CpuKeepAwake([0], pin_caller=False).start()
         Path({str(pids_file)!r}).write_text(" ".join(str(p.pid) for p in awake.procs))
         time.sleep(60)
         """
@@ -102,7 +112,7 @@ def _spinners_of(parent: int) -> list[int]:
 def test_cli_run_starts_and_stops_spinners_as_asked(tmp_path: Path, mode: str):
     daemon = subprocess.Popen(
         [sys.executable, "-m", "labctl", "run", "paper-exp1-adrc", "--duration", "1.5", "--out", str(tmp_path),
-         "--no-keyboard", "--no-realtime-priority", "--keep-cpus-awake", mode],
+         "--no-keyboard", "--no-realtime-priority", "--keep-cpu-awake", mode],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "RERUN_ANALYTICS": "0"},
     )
     seen: list[int] = []
@@ -117,6 +127,6 @@ def test_cli_run_starts_and_stops_spinners_as_asked(tmp_path: Path, mode: str):
             daemon.kill()
             daemon.wait()
     assert daemon.returncode == 0, stderr
-    assert ("kept awake by SCHED_IDLE spinners" in stderr) == (mode == "on")
+    assert ("kept awake by a SCHED_IDLE spinner" in stderr) == (mode == "on")
     assert bool(seen) == (mode == "on")
     assert _spinners_of(daemon.pid) == []

@@ -20,7 +20,7 @@ from labctl.core.control import (
     leader_error,
     saturate_wheels,
 )
-from labctl.core.kinematics import TWO_PI, PairMeasurement, Pose, Vector2
+from labctl.core.kinematics import PairMeasurement, Pose, Vector2, wrap_angle
 from labctl.core.references import FormationSchedule, Trajectory
 from labctl.errors import ConfigurationError
 
@@ -143,7 +143,7 @@ class FormationController:
         state = dict(state)
         results: dict[str, RobotResult] = {}
         l = self.l
-        cos, sin, atan2, hypot, pi = math.cos, math.sin, math.atan2, math.hypot, math.pi
+        cos, sin, atan2, hypot = math.cos, math.sin, math.atan2, math.hypot
         root = self.graph.root
         leader_pose = poses.get(root)
         if leader_pose is not None and (only is None or root in only):
@@ -167,7 +167,7 @@ class FormationController:
                 # eq. (3) from the two front points
                 dx = (p_j.x + l * cos(p_j.theta)) - (p_i.x + l * cos(p_i.theta))
                 dy = (p_j.y + l * sin(p_j.theta)) - (p_i.y + l * sin(p_i.theta))
-                eta = PairMeasurement(hypot(dx, dy), (p_i.theta - atan2(dy, dx) + pi) % TWO_PI - pi)
+                eta = PairMeasurement(hypot(dx, dy), wrap_angle(p_i.theta - atan2(dy, dx)))
             eta_ref = schedule.reference(t)
             if name not in state:
                 state[name] = law.initial_state(follower_error(eta, eta_ref), (eta_ref.d, eta_ref.alpha))

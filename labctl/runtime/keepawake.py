@@ -1,20 +1,21 @@
-"""Keep a virtual machine's CPUs from halting between ticks: one SCHED_IDLE spinner per CPU.
+"""Keep the tick's virtual CPU from halting between ticks: a SCHED_IDLE spinner on its CPU.
 
 Why: in a KVM guest, an idle vCPU executes HLT and the host deschedules its thread; the
 next timer interrupt must wait until the host runs that thread again. On a busy host that
-wait is 10–60 ms now and then, so a 5 ms loop that sleeps between ticks misses deadlines in
-bursts although it needs < 1 % of a core. A vCPU that always has something to run never
-halts. The spinners run at SCHED_IDLE (the weakest policy Linux has: any other task,
-including the daemon at SCHED_FIFO or SCHED_OTHER, preempts them at once), so they only
-fill CPU time no other task wants.
+wait is 5–60 ms now and then, so a 5 ms loop that sleeps between ticks misses deadlines in
+bursts although it needs < 2 % of a core. A vCPU that always has something to run never
+halts. The spinner runs at SCHED_IDLE (the weakest policy Linux has: any other task,
+including the daemon at SCHED_FIFO or SCHED_OTHER, preempts it at once), so it only fills
+CPU time no other task wants. The tick thread is pinned to the spinner's CPU; the other CPUs
+stay free to halt, which matters: spinning on *every* vCPU made the host take more time
+from the VM (steal 200–230 ms per minute instead of 0–10) and missed about as many ticks.
 
-On this project's 2-vCPU Firecracker VM (``benchmarks/bench_missed.py``, 60 s runs,
-SCHED_FIFO): missed ticks 20 and 19 without spinners, 3 and 0 with them; lateness p99 124 and
-7 µs without, 2 µs with. On bare metal there is nothing to gain: ``auto`` starts spinners only
-when the CPU reports a hypervisor.
+On this project's 2-vCPU Firecracker VM (``benchmarks/bench_missed.py``, 60 s runs under
+SCHED_FIFO, alternating): missed ticks 0, 2, 2 with the spinner vs 39, 31 without. On bare
+metal there is nothing to gain: ``auto`` starts it only when the CPU reports a hypervisor.
 
-Each spinner pins itself to one CPU and exits when its parent does (PR_SET_PDEATHSIG, and a
-parent check every few milliseconds), so a killed daemon leaves none behind.
+The spinner exits when its parent does (PR_SET_PDEATHSIG, and a parent check every few
+milliseconds), so a killed daemon leaves none behind.
 """
 
 from __future__ import annotations
@@ -59,11 +60,18 @@ def start_if_wanted(mode: KeepAwakeMode | str) -> CpuKeepAwake | None:
 
 
 class CpuKeepAwake:
-    """One SCHED_IDLE spinner process per CPU this process may run on. A context manager."""
+    """A SCHED_IDLE spinner on one CPU, and the calling (tick) thread pinned there. A context manager.
 
-    def __init__(self, cpus: list[int] | None = None) -> None:
-        self.cpus = sorted(os.sched_getaffinity(0)) if cpus is None else list(cpus)
+    ``cpus``: where to spin (default: the highest-numbered CPU this thread may use). With
+    ``pin_caller`` the calling thread — and threads and processes it starts afterwards — runs
+    on the first of them until ``stop``.
+    """
+
+    def __init__(self, cpus: list[int] | None = None, pin_caller: bool = True) -> None:
+        self.cpus = [max(os.sched_getaffinity(0))] if cpus is None else list(cpus)
+        self.pin_caller = pin_caller
         self.procs: list[subprocess.Popen] = []
+        self._caller_affinity: set[int] | None = None
 
     def start(self) -> CpuKeepAwake:
         parent = str(os.getpid())
@@ -76,16 +84,22 @@ class CpuKeepAwake:
                     stderr=subprocess.DEVNULL,
                 )
             )
+        if self.pin_caller:
+            self._caller_affinity = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {self.cpus[0]})
         return self
 
     def stop(self) -> None:
-        """Terminate and reap every spinner."""
+        """Terminate and reap every spinner; the calling thread may run anywhere again."""
         for proc in self.procs:
             if proc.poll() is None:
                 proc.kill()
         for proc in self.procs:
             proc.wait()
         self.procs = []
+        if self._caller_affinity is not None:
+            os.sched_setaffinity(0, self._caller_affinity)
+            self._caller_affinity = None
 
     def __enter__(self) -> CpuKeepAwake:
         return self.start()
