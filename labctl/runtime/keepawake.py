@@ -11,8 +11,9 @@ stay free to halt, which matters: spinning on *every* vCPU made the host take mo
 from the VM (steal 200–230 ms per minute instead of 0–10) and missed about as many ticks.
 
 On this project's 2-vCPU Firecracker VM (``benchmarks/bench_missed.py``, 60 s runs under
-SCHED_FIFO, alternating): missed ticks 0, 2, 2 with the spinner vs 39, 31 without. On bare
-metal there is nothing to gain: ``auto`` starts it only when the CPU reports a hypervisor.
+SCHED_FIFO, alternating): missed ticks 0, 2, 2 with the spinner vs 39, 31 without (an hour
+later, on a busier host: 7, 6 vs 6 — the rest is not halting). On bare metal there is nothing
+to gain: ``auto`` starts it only when the CPU reports a hypervisor.
 
 The spinner exits when its parent does (PR_SET_PDEATHSIG, and a parent check every few
 milliseconds), so a killed daemon leaves none behind.
