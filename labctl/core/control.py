@@ -13,7 +13,7 @@ u = (v [m/s], ω [rad/s]). No controller uses a time derivative of any reference
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from labctl.core.kinematics import (
@@ -38,15 +38,21 @@ paper's α* = π/2 does not flicker in and out with measurement noise."""
 
 @dataclass(frozen=True)
 class WheelGeometry:
-    """Differential-drive geometry: wheel radius r [m], wheel base b [m], wheel speed limit [rad/s]."""
+    """Differential-drive geometry: wheel radius r [m], wheel base b [m], wheel speed limit [rad/s].
+
+    ``half_base`` = b/2 [m] is derived (the tick path uses it for every robot)."""
 
     wheel_radius: float
     wheel_base: float
     wheel_speed_max: float
+    half_base: float = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "half_base", 0.5 * self.wheel_base)
 
     def to_wheels(self, v: float, omega: float) -> tuple[float, float]:
         """(ω_right, ω_left) [rad/s] for body velocities (v [m/s], ω [rad/s])."""
-        half = 0.5 * self.wheel_base * omega
+        half = self.half_base * omega
         return ((v + half) / self.wheel_radius, (v - half) / self.wheel_radius)
 
     def from_wheels(self, w_right: float, w_left: float) -> tuple[float, float]:
@@ -64,7 +70,7 @@ def saturate_wheels(u: Vector2, geometry: WheelGeometry) -> tuple[Vector2, bool]
     if not (math.isfinite(v) and math.isfinite(omega)):
         return (0.0, 0.0), True
     # max(|ω_r|, |ω_l|) = (|v| + |b ω / 2|) / r
-    peak = (abs(v) + abs(0.5 * geometry.wheel_base * omega)) / geometry.wheel_radius
+    peak = (abs(v) + abs(geometry.half_base * omega)) / geometry.wheel_radius
     if peak <= geometry.wheel_speed_max:
         return u, False
     scale = geometry.wheel_speed_max / peak

@@ -115,15 +115,9 @@ class FormationController:
         self._laws: dict[str, LeaderLaw | FollowerLaw] = {graph.root: leader_law, **self.follower_laws}
         # per follower, in graph order: what one tick needs, looked up once
         self._followers = [
-            (name, graph.leader_of[name], self.follower_laws[name], self.schedules[name], self._wheel_limits(name))
+            (name, graph.leader_of[name], self.follower_laws[name], self.schedules[name], self.geometry[name])
             for name in graph.order[1:]
         ]
-        self._leader_limits = self._wheel_limits(graph.root)
-
-    def _wheel_limits(self, name: str) -> tuple[float, float, float, WheelGeometry]:
-        """(b/2 [m], 1/r [1/m], wheel speed limit [rad/s], geometry) for the saturation fast path."""
-        g = self.geometry[name]
-        return (0.5 * g.wheel_base, 1.0 / g.wheel_radius, g.wheel_speed_max, g)
 
     def compute(
         self,
@@ -153,9 +147,9 @@ class FormationController:
                 state[root] = law.initial_state(leader_error(leader_pose, ref, l))
             out = law.compute(state[root], leader_pose, ref)
             chi = (leader_pose.x + l * cos(leader_pose.theta), leader_pose.y + l * sin(leader_pose.theta))
-            results[root] = _result(out, chi, self._leader_limits)
+            results[root] = _result(out, chi, self.geometry[root])
         given = pair_measurements or {}
-        for name, leader, law, schedule, limits in self._followers:
+        for name, leader, law, schedule, geometry in self._followers:
             if only is not None and name not in only:
                 continue
             eta = given.get(name)
@@ -172,7 +166,7 @@ class FormationController:
             if name not in state:
                 state[name] = law.initial_state(follower_error(eta, eta_ref), (eta_ref.d, eta_ref.alpha))
             out = law.compute(state[name], eta, eta_ref)
-            results[name] = _result(out, (eta[0], eta[1]), limits)
+            results[name] = _result(out, (eta[0], eta[1]), geometry)
         return state, results
 
     def update(
@@ -190,11 +184,7 @@ class FormationController:
         return new_state
 
 
-def _result(out: ControlOutput, measurement: Vector2, limits: tuple[float, float, float, WheelGeometry]) -> RobotResult:
-    """The robot's result with its command saturated (fast path when both wheels are within the limit)."""
-    half_b, inv_r, w_max, geometry = limits
-    v, omega = out.u
-    if (abs(v) + abs(half_b * omega)) * inv_r <= w_max:  # False for NaN: saturate_wheels stops it
-        return RobotResult(out, out.u, False, measurement)
+def _result(out: ControlOutput, measurement: Vector2, geometry: WheelGeometry) -> RobotResult:
+    """The robot's result with its command saturated to the wheel-speed limit."""
     command, saturated = saturate_wheels(out.u, geometry)
     return RobotResult(out, command, saturated, measurement)

@@ -109,8 +109,6 @@ class SafetySupervisor:
         self._chains = {r: self._leader_chain(r) for r in self.robots}
         if leader_chain == "direct":
             self._chains = {r: chain[:1] for r, chain in self._chains.items()}
-        g = self.geometry
-        self._wheels = {r: (0.5 * g[r].wheel_base, g[r].wheel_radius, g[r].wheel_speed_max, g[r]) for r in self.robots}
         self._max_wheel_step = limits.wheel_accel_max * h
 
     def _leader_chain(self, name: str) -> list[str]:
@@ -306,9 +304,10 @@ class SafetySupervisor:
 
     def _limit(self, name: str, command: Vector2) -> Vector2:
         """Wheel-speed limit (keeping direction) and wheel-acceleration limit [rad/s²]."""
-        half_b, r, w_max, geom = self._wheels[name]
+        geom = self.geometry[name]
+        r, w_max = geom.wheel_radius, geom.wheel_speed_max
         v, omega = command
-        half = half_b * omega
+        half = geom.half_base * omega
         w_r, w_l = (v + half) / r, (v - half) / r
         changed = False
         peak = (abs(v) + abs(half)) / r
