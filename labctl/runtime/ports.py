@@ -13,6 +13,10 @@ Rules for every adapter:
   from ``send()``.
 * ``stop()`` always goes out when the transport is up (it bypasses any rate limiting and
   is repeated by the daemon every tick while a robot is stopped).
+* Every rejection, drop and failure is counted by cause, never only logged: an adapter may
+  offer ``fault_counts() -> Mapping[str, int]`` (cause → running total since open, never
+  decreasing, non-blocking). The daemon totals them (see :func:`fault_counts_of`) into the
+  end-of-run table, the session and Rerun.
 """
 
 from __future__ import annotations
@@ -112,3 +116,14 @@ class RobotLink(Protocol):
     def health(self) -> LinkHealth: ...
 
     async def close(self) -> None: ...
+
+
+def fault_counts_of(adapter: object) -> dict[str, int]:
+    """An adapter's fault counters by cause (``{}`` when it has none or they cannot be read)."""
+    counts = getattr(adapter, "fault_counts", None)
+    if counts is None:
+        return {}
+    try:
+        return {str(cause): int(n) for cause, n in counts().items()}
+    except Exception:  # a broken adapter must not break the run's accounting
+        return {"fault_counts_unreadable": 1}

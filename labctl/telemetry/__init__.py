@@ -24,7 +24,9 @@ class TelemetrySample(NamedTuple):
     ``compute_s`` is the previous tick's, NaN at k = 0); frame: the raw frame the tick read
     (None if no new frame); link_up per robot; requests: e-stop/clear requests applied at
     this tick as (kind, reason); out: the ControlTick result; extra_stops: stops decided
-    outside the supervisor (robot → reason), e.g. a leader agent lost.
+    outside the supervisor (robot → reason), e.g. a leader agent lost; faults: running
+    fault totals by flat key (``link.R1.dropped_backpressure``, ``pose_source.stale``,
+    ``safety.<cause>``), set about twice a second (None on the other ticks).
     """
 
     tick: int
@@ -37,6 +39,7 @@ class TelemetrySample(NamedTuple):
     requests: tuple[tuple[str, str], ...]
     out: TickOutput
     extra_stops: Mapping[str, str] | None = None
+    faults: Mapping[str, int] | None = None
 
 
 class TelemetryConsumer(Protocol):
