@@ -31,6 +31,19 @@ class DriverError(LabctlError, RuntimeError):
     """A driver failed to open, or was configured with something that cannot work."""
 
 
+class BodyStamp(NamedTuple):
+    """One body's own stamps, for frames whose bodies come from different senders.
+
+    counter: the sender's per-body counter (strictly increasing for a healthy sender);
+    capture_time: on the sender's clock [s] (None if unknown); receive_time: on the daemon's
+    clock [s].
+    """
+
+    counter: int
+    capture_time: float | None
+    receive_time: float
+
+
 class PoseFrame(NamedTuple):
     """One motion-capture frame.
 
@@ -38,12 +51,18 @@ class PoseFrame(NamedTuple):
     capture_time: when the frame was captured, on the source's clock [s] (None if unknown);
     receive_time: when the host received it, on the daemon's clock [s];
     poses: body name → pose [m, m, rad; world frame]. An occluded body is simply absent.
+    stamps: per body, the sender's own counter and times, when they differ per body (they
+    then replace frame_number / capture_time / receive_time for that body's checks);
+    capture_on_daemon_clock: True when capture times are read on the daemon's clock (their
+    age is then ``now − capture_time`` exactly, with no offset estimate).
     """
 
     frame_number: int
     receive_time: float
     poses: Mapping[str, Pose]
     capture_time: float | None = None
+    stamps: Mapping[str, BodyStamp] | None = None
+    capture_on_daemon_clock: bool = False
 
 
 class LinkHealth(NamedTuple):
