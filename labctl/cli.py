@@ -249,8 +249,15 @@ def run(
 ) -> None:
     """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
 
-    SIGINT/SIGTERM stop every robot and exit (130/143); SIGUSR1 latches the e-stop, SIGUSR2 clears it.
+    SIGINT/SIGTERM stop every robot and exit (130/143) in every phase; SIGUSR1 latches the e-stop,
+    SIGUSR2 clears it.
     """
+    _run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake)
+
+
+def _run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake) -> None:
+    """``labctl run`` after argument parsing. Until the daemon's loop takes them over, SIGINT and
+    SIGTERM raise :class:`labctl.runtime.signals.Interrupted` (see ``labctl.__main__``)."""
     import asyncio
 
     from labctl.runtime.assembly import build_drivers, check_drivers
@@ -315,9 +322,9 @@ def run(
         rerun_sink.start()
         consumers.append(rerun_sink)
         err_console.print(f"rerun: {target.describe()}")
-    supervisor = None
     extra: dict = {}
     if p.agents.robots:
+        import shutil
         import tempfile
 
         from labctl.agents.access import install_supervisor_access
@@ -328,11 +335,21 @@ def run(
             if install_supervisor_access(p, context.shared, secrets):
                 err_console.print("access control: on (only the supervisor and named agents may command)")
         except LabctlError as exc:
+            shutil.rmtree(secrets, ignore_errors=True)
             raise _fail(exc) from None
         supervisor = AgentSupervisor(p, context)
+
+        async def close_supervisor() -> None:
+            try:
+                supervisor.publish_control(False, "supervisor: run ended")
+                await supervisor.close()
+            finally:
+                shutil.rmtree(secrets, ignore_errors=True)
+
         extra = dict(
             controlled=central, merge_out=supervisor.merge, preflight_checks=[supervisor.preflight],
             start_at=supervisor.start_at, on_estop=supervisor.publish_estop,
+            open_extra=supervisor.open, close_extra=close_supervisor,
         )
         err_console.print(f"supervisor mode: agents {', '.join(p.agents.robots)} compute their own robots")
     daemon = Daemon(
@@ -341,46 +358,62 @@ def run(
         telemetry=consumers, context=context, **extra,
     )
 
-    async def main():
-        if supervisor is None:
-            return await daemon.run()
-        try:
-            await supervisor.open()
-        except LabctlError as exc:
-            raise _fail(exc) from None
-        try:
-            return await daemon.run()
-        finally:
-            supervisor.publish_control(False, "supervisor: run ended")
-            await supervisor.close()
-            import shutil
-
-            shutil.rmtree(secrets, ignore_errors=True)
-
     awake = _keep_awake(keep_cpu_awake, virtual)
     try:
-        outcome = asyncio.run(main())
+        outcome = asyncio.run(daemon.run())
     finally:
         if awake is not None:
             awake.stop()
         if hasattr(clock, "close"):
             clock.close()
+    from labctl.runtime.signals import signals_deferred
+
+    with signals_deferred() as late_signal:
+        _finish_run(p, outcome, recorder, rerun_sink, folder, mode, dry_run, live)
+    code = outcome.exit_code if late_signal.exit_code is None or outcome.exit_code != 0 else late_signal.exit_code
+    raise typer.Exit(code)
+
+
+RERUN_CLOSE_WAIT_S = 1.0
+"""After a run, the Rerun writer gets this long [s] to finish its file before labctl moves on
+(it goes on finishing by itself; the session is written independently)."""
+
+
+def fault_table(faults: dict[str, int]) -> Table:
+    """Fault counters of a run, one row per counter (link, pose source, safety, telemetry)."""
+    table = Table(title="Faults (counted, by cause)", title_justify="left")
+    table.add_column("where")
+    table.add_column("cause")
+    table.add_column("count", justify="right")
+    for key, n in sorted(faults.items()):
+        group, _, rest = key.partition(".")
+        where, cause = group, rest
+        if group in ("link", "telemetry") and "." in rest:
+            name, cause = rest.rsplit(".", 1)
+            where = f"{group} {name}"
+        table.add_row(escape(where), escape(cause), str(n))
+    return table
+
+
+def _finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: str, dry_run: bool, live: bool) -> None:
+    """Report how a run ended and finalise its session (signals deferred meanwhile)."""
     if live:
         err_console.file.write("\n")
-    if rerun_sink is not None:
-        rerun_sink.wait_closed(5.0)
-    err_console.print(f"run ended: {outcome.reason} (exit {outcome.exit_code}) after {outcome.wall_s:.2f} s")
+    if rerun_sink is not None and not rerun_sink.wait_closed(RERUN_CLOSE_WAIT_S):
+        err_console.print(f"rerun: the writer is still finishing after {RERUN_CLOSE_WAIT_S:g} s; it goes on by itself")
+    err_console.print(f"run ended: {outcome.reason} (exit {outcome.exit_code}) after {outcome.wall_s:.2f} s", markup=False)
     if outcome.stats is not None:
         console.print(_tick_table(outcome.stats))
-    if outcome.rejections:
-        err_console.print("rejected: " + ", ".join(f"{k} ×{v}" for k, v in outcome.rejections.items()), markup=False)
-    if outcome.telemetry_drops and any(outcome.telemetry_drops.values()):
-        err_console.print(f"telemetry drops: {outcome.telemetry_drops}")
+    if outcome.faults:
+        console.print(fault_table(outcome.faults))
+    else:
+        err_console.print("faults: none counted")
     metrics = profile_metrics(outcome.log, p) if outcome.log is not None else []
     recorder.finalize(
         exit_code=outcome.exit_code, reason=outcome.reason,
         ticks_stats=None if outcome.stats is None else asdict(outcome.stats),
         rejections=outcome.rejections, telemetry_drops=outcome.telemetry_drops, metrics=_metrics_brief(metrics),
+        faults=outcome.faults,
     )
     if outcome.log is not None:
         run_dir = folder
@@ -395,12 +428,12 @@ def run(
             "ticks": None if outcome.stats is None else asdict(outcome.stats),
             "events": [asdict(e) for e in outcome.events],
             "rejections": outcome.rejections,
+            "faults": outcome.faults,
             "robots": metrics_to_json(metrics),
         }
         (run_dir / "summary.json").write_text(json.dumps(record, indent=2))
         (run_dir / "profile.resolved.json").write_text(p.model_dump_json(indent=2))
         err_console.print(f"summary: {run_dir / 'summary.json'}")
-    raise typer.Exit(outcome.exit_code)
 
 
 def _keep_awake(mode: KeepAwakeMode, virtual: bool):

@@ -7,10 +7,18 @@ Lifecycle of :meth:`Daemon.run`:
    say what is missing (→ exit 3);
 3. tick at ``t0 + k·h`` until the duration ends (exit 0), SIGINT (130), SIGTERM (143), or an
    exception in the tick or any task (exit 4);
-4. whatever happened: a stop command to every robot, links closed, the run log flushed.
+4. whatever happened: a stop command to every robot, links and pose source closed
+   concurrently under one deadline (:data:`SHUTDOWN_BUDGET_S`), the run log flushed.
+
+SIGINT/SIGTERM are honoured in every phase: opening and pre-flight are raced against the
+stop request and cancelled at once (a driver stuck in ``open`` cannot hold the process),
+the tick loop stops at the next tick boundary, and closing never waits past its budget.
 
 Nothing in a tick waits on I/O: the tick reads the newest frame, computes, and queues one
-command per robot on its link; printing, keyboard and signals run in other tasks.
+command per robot on its link; printing, keyboard and signals run in other tasks. Fault
+counters of every adapter (``fault_counts()``), the supervisor's rejections and telemetry
+drops are totalled off the tick (:meth:`Daemon.fault_counts`) about twice a second into the
+telemetry samples and at the end into :attr:`RunOutcome.faults`.
 """
 
 from __future__ import annotations
@@ -23,7 +31,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
+from typing import Awaitable, Callable, Mapping
 
 from labctl.errors import ProfileError
 from labctl.profile import Profile
@@ -31,7 +39,7 @@ from labctl.runlog import RunLog, RunLogBuilder
 from labctl.runtime.clock import Clock
 from labctl.runtime.assembly import estop_watchers
 from labctl.runtime.control_tick import ControlTick, TickOutput
-from labctl.runtime.ports import PoseFrame, PoseSource, RobotCommand, RobotLink
+from labctl.runtime.ports import PoseFrame, PoseSource, RobotCommand, RobotLink, fault_counts_of
 from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import SafetyEvent
 from labctl.runtime.tick_engine import TickEngine, TickStatsSnapshot
@@ -43,7 +51,13 @@ EXIT_FAULT = 4
 EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
 
-CLOSE_TIMEOUT_S = 2.0
+SHUTDOWN_BUDGET_S = 1.5
+"""Closing every link, the pose source and the run's extra resources together takes at most
+this long [s]; whatever has not closed by then is abandoned and named in the outcome (the
+robots already got their stop command). It leaves room inside the 2 s a stopped run has to
+exit in for the session to be finalised."""
+FAULTS_EVERY_S = 0.5
+"""Fault totals are gathered off the tick and attached to a telemetry sample this often [s]."""
 DRAIN_EVERY_TICKS = 4
 """Telemetry consumers get a slice right after every 4th tick (20 ms at 5 ms), when the most
 time is left before the next deadline; the hub's own loop is only a backstop."""
@@ -61,6 +75,9 @@ class RunOutcome:
     rejections: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
     telemetry_drops: dict[str, int] = field(default_factory=dict)
+    faults: dict[str, int] = field(default_factory=dict)
+    """Every fault counter of the run by flat key (``link.R1.<cause>``, ``pose_source.<cause>``,
+    ``safety.<cause>``, ``telemetry.<consumer>.dropped``); zero counts left out."""
 
 
 @dataclass(frozen=True)
@@ -124,6 +141,8 @@ class Daemon:
         preflight_checks: list[Callable[[], str | None]] | None = None,
         on_estop: Callable[[bool, str], None] | None = None,
         start_at: Callable[[], float | None] | None = None,
+        open_extra: Callable[[], Awaitable[None]] | None = None,
+        close_extra: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         """``controlled``: robots this daemon commands (default all; an agent: its own robot);
         ``extra_stops(k)``: stops decided outside the supervisor (e.g. leader agent lost);
@@ -131,7 +150,9 @@ class Daemon:
         ``merge_out``: completes a tick's output for recording (the supervisor adds its agents');
         ``preflight_checks``: more pre-flight conditions (None = ok, else what is missing);
         ``on_estop(active, reason)``: told of local e-stop/clear requests (to publish them);
-        ``start_at()``: called after pre-flight, returns the clock time of tick 0 (None: now)."""
+        ``start_at()``: called after pre-flight, returns the clock time of tick 0 (None: now);
+        ``open_extra()`` / ``close_extra()``: more resources opened after the drivers (inside the
+        signal-honouring open phase) and closed with them (inside the shutdown budget)."""
         self.profile = profile
         self.clock = clock
         self.source = source
@@ -148,6 +169,8 @@ class Daemon:
         self.preflight_checks = list(preflight_checks or [])
         self.on_estop = on_estop
         self.start_at = start_at
+        self.open_extra = open_extra
+        self.close_extra = close_extra
         self.telemetry = TelemetryHub(list(telemetry or []))
         self.context = context
         self._estop_watchers: list = []
@@ -171,6 +194,8 @@ class Daemon:
         self._requests: list[tuple[str, str]] = []
         self._engine: TickEngine | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._faults_every = max(1, int(round(FAULTS_EVERY_S / self.tick.h)))
+        self._faults_pending: dict[str, int] | None = None
 
     # -- control from outside the tick (signals, keyboard, tests) -------------------------
     def request_stop(self, reason: str, exit_code: int = EXIT_OK) -> None:
@@ -238,17 +263,37 @@ class Daemon:
             self.events.extend(out.events)
             self._pending_events.extend(out.events)
         self._last_out = out
+        faults, self._faults_pending = self._faults_pending, None
         self.telemetry.push(
-            TelemetrySample(k, out.time_s, now, lateness_s, time.perf_counter() - started, frame, link_up, requests, out, extra)
+            TelemetrySample(
+                k, out.time_s, now, lateness_s, time.perf_counter() - started, frame, link_up, requests, out, extra, faults
+            )
         )
         if k % DRAIN_EVERY_TICKS == 0:
-            self._loop.call_soon(self._between_ticks)
+            self._loop.call_soon(self._between_ticks, k)
 
-    def _between_ticks(self) -> None:
-        """Right after a tick: telemetry slice, then a young-generation GC (automatic GC is off
-        while ticking so a collection never lands inside a tick)."""
+    def _between_ticks(self, k: int) -> None:
+        """Right after a tick: fault totals (every ``FAULTS_EVERY_S``, for the next sample),
+        telemetry slice, then a young-generation GC (automatic GC is off while ticking so a
+        collection never lands inside a tick)."""
+        if k % self._faults_every < DRAIN_EVERY_TICKS:
+            self._faults_pending = self.fault_counts()
         self.telemetry.drain_once()
         gc.collect(0)
+
+    def fault_counts(self) -> dict[str, int]:
+        """Every fault counter so far by flat key; zero counts left out. Never raises."""
+        totals: dict[str, int] = {}
+        for name, link in self.links.items():
+            for cause, n in fault_counts_of(link).items():
+                totals[f"link.{name}.{cause}"] = n
+        for cause, n in fault_counts_of(self.source).items():
+            totals[f"pose_source.{cause}"] = n
+        for cause, n in self.tick.supervisor.rejection_counts().items():
+            totals[f"safety.{cause}"] = n
+        for consumer, n in self.telemetry.drop_counts().items():
+            totals[f"telemetry.{consumer}.dropped"] = n
+        return {key: n for key, n in totals.items() if n}
 
     # -- lifecycle ---------------------------------------------------------------------
     async def _open(self) -> str | None:
@@ -258,9 +303,27 @@ class Daemon:
                 await link.open()
             if self.context is not None:
                 self._estop_watchers = estop_watchers(self.context)
+            if self.open_extra is not None:
+                await self.open_extra()
         except Exception as exc:  # any driver failure at open is a pre-flight failure, reported by name
             return f"could not open drivers: {exc}"
         return None
+
+    async def _unless_stopped(self, phase: Awaitable[str | None]) -> str | None:
+        """Run an opening phase unless a stop (signal, keyboard) is requested first: then the
+        phase is cancelled at once and the stop's reason is returned (exit code already set)."""
+        work = asyncio.ensure_future(phase)
+        stopped = asyncio.ensure_future(self._stop.wait())
+        try:
+            await asyncio.wait({work, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopped.cancel()
+        if work.done():
+            return work.result()
+        work.cancel()
+        with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError, Exception):
+            await asyncio.wait_for(work, 0.2)
+        return self._stop_reason[1] if self._stop_reason is not None else "stopped"
 
     async def _preflight(self) -> str | None:
         deadline = time.monotonic() + self.profile.drivers.preflight_timeout_s
@@ -293,14 +356,29 @@ class Daemon:
                 link.stop(command)
 
     async def _close_all(self) -> list[str]:
+        """Close links, pose source and extras concurrently; at most ``SHUTDOWN_BUDGET_S``."""
+        closers = {f"link {name}": link.close for name, link in self.links.items()}
+        closers["pose source"] = self.source.close
+        if self.close_extra is not None:
+            closers["extra"] = self.close_extra
+        tasks: dict[asyncio.Task, str] = {}
         problems = []
-        for name, link in self.links.items():
+        for what, close in closers.items():
             try:
-                await asyncio.wait_for(link.close(), CLOSE_TIMEOUT_S)
-            except Exception as exc:  # closing must go on for the other links whatever one does
-                problems.append(f"{name}: {exc!r}")
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.source.close(), CLOSE_TIMEOUT_S)
+                tasks[asyncio.ensure_future(close())] = what
+            except Exception as exc:  # closing must go on for the others whatever one does
+                problems.append(f"{what}: {exc!r}")
+        if not tasks:
+            return problems
+        done, pending = await asyncio.wait(tasks, timeout=SHUTDOWN_BUDGET_S)
+        for task in pending:
+            task.cancel()
+            problems.append(f"{tasks[task]}: did not close within {SHUTDOWN_BUDGET_S:g} s (abandoned)")
+        for task in done:
+            if not task.cancelled() and task.exception() is not None:
+                problems.append(f"{tasks[task]}: {task.exception()!r}")
+        if pending:
+            await asyncio.wait(pending, timeout=0.1)
         return problems
 
     def _install_signals(self, loop: asyncio.AbstractEventLoop) -> list[int]:
@@ -393,6 +471,15 @@ class Daemon:
             loop.remove_reader(fd)
             termios.tcsetattr(fd, termios.TCSADRAIN, old)
 
+    async def _join_engine(self, engine_task: asyncio.Task) -> None:
+        """After a stop request the engine ends at its next tick boundary; one still asleep
+        (e.g. waiting for an agreed start time) is cancelled after a few periods."""
+        await asyncio.wait({engine_task}, timeout=max(0.1, 20 * self.tick.h))
+        if not engine_task.done():
+            engine_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await engine_task
+
     async def run(self, duration_s: float | None = None) -> RunOutcome:
         """Run until the duration [s] (default: the profile's) ends or something stops it."""
         wall0 = time.monotonic()
@@ -406,11 +493,12 @@ class Daemon:
         ticking_since = wall0
         gc_was_enabled = False
         try:
-            problem = await self._open()
+            problem = await self._unless_stopped(self._open())
             if problem is None:
-                problem = await self._preflight()
+                problem = await self._unless_stopped(self._preflight())
             if problem is not None:
-                self._stop_reason = (EXIT_PREFLIGHT, problem)
+                if self._stop_reason is None:
+                    self._stop_reason = (EXIT_PREFLIGHT, problem)
             else:
                 self._engine = TickEngine(self.clock, self.tick.h, self._on_tick)
                 ticking_since = time.monotonic()
@@ -428,14 +516,17 @@ class Daemon:
                 gc_was_enabled = gc.isenabled()
                 gc.disable()
                 engine_task = asyncio.create_task(self._engine.run(n_ticks, self._stop, t0))
-                watched = {engine_task, *helpers}
+                stopped = asyncio.ensure_future(self._stop.wait())
+                watched = {engine_task, stopped, *helpers}
                 done, _ = await asyncio.wait(watched, return_when=asyncio.FIRST_COMPLETED)
+                stopped.cancel()
                 if engine_task not in done:
-                    failed = next(iter(done))
-                    exc = failed.exception()
-                    self.request_stop(f"task failed: {exc!r}", EXIT_FAULT)
-                    await engine_task
-                engine_task.result()
+                    failed = next((t for t in done if t is not stopped), None)
+                    if failed is not None:
+                        self.request_stop(f"task failed: {failed.exception()!r}", EXIT_FAULT)
+                    await self._join_engine(engine_task)
+                if not engine_task.cancelled():
+                    engine_task.result()
                 if self._stop_reason is None:
                     self._stop_reason = (EXIT_OK, f"duration of {duration:g} s completed")
         except asyncio.CancelledError:
@@ -485,4 +576,5 @@ class Daemon:
             self.tick.supervisor.rejection_counts(),
             time.monotonic() - wall0,
             self.telemetry.drop_counts(),
+            self.fault_counts(),
         )
