@@ -1,6 +1,6 @@
 """Play a recorded session back into Rerun: at 1× (real time), faster, or all at once.
 
-Uses the live telemetry's layout and writer (labctl.telemetry.rerun_sink), so a played-back
+Uses the live telemetry's layout and writer (labctl.telemetry.rerun), so a played-back
 session looks exactly like the live view. This runs in the CLI process, never in a daemon.
 """
 
@@ -21,7 +21,7 @@ def parse_target(text: str):
     """``spawn`` | ``save:PATH.rrd`` | ``serve[:HOST:PORT]`` | ``connect[:URL]`` → RerunTarget."""
     from pydantic import ValidationError
 
-    from labctl.telemetry.rerun_sink import RerunTarget
+    from labctl.telemetry.rerun.target import RerunTarget
 
     mode, _, rest = text.partition(":")
     try:
@@ -46,12 +46,12 @@ def play_to_rerun(session: Session, target_text: str, speed: float, console=None
     import rerun as rr
 
     from labctl.runtime.safety import SafetyEvent
-    from labctl.telemetry.rerun_sink import (
+    from labctl.telemetry.rerun import (
         RerunWriter,
         RunLayout,
-        _sinks,
         event_tuple,
         make_blueprint,
+        make_sinks,
         rows_from_runlog,
         write_in_blocks,
     )
@@ -62,7 +62,7 @@ def play_to_rerun(session: Session, target_text: str, speed: float, console=None
     log = session.to_runlog()
     profile = session.profile
     stream = rr.RecordingStream(application_id="labctl", recording_id=None)
-    sinks, uri = _sinks(target)
+    sinks, uri = make_sinks(target)
     if sinks:
         stream.set_sinks(*sinks)
     if uri and console is not None:

@@ -1,0 +1,73 @@
+"""Live Rerun telemetry and replay of a recorded run into Rerun, with the same entity paths.
+
+Shape::
+
+    tick ─► TelemetryHub queue ─► RerunTelemetry.consume  (process.py; daemon process, asyncio loop)
+                                     │ packs each sample into one row of floats and writes
+                                     │ length-prefixed frames to a non-blocking socket
+                                     ▼
+                              writer process  (child.py: ``python -c ... writer_process_main``)
+                                     │ coalesces rows for ``flush_s``, then RerunWriter.write (writer.py):
+                                     │ a few record batches / send_columns per flush
+                                     ▼
+                              rerun.RecordingStream ─► viewer (spawn / connect / serve) and/or .rrd
+
+Why a process: in rerun-sdk 0.41 one ``send_columns`` costs 100–250 µs of Python + Rust with
+the GIL held, and ``connect_grpc`` / ``spawn`` block for 5–11 s when no viewer answers. Done in
+the daemon's loop (or in a thread of it, which holds the same GIL), a flush of ~40 entities
+delays ticks by milliseconds. The daemon process never imports rerun: ``consume`` costs one
+``array('d')`` pack and one ``send`` per batch, and a writer that is slow, stuck connecting or
+dead only makes frames pile up in a bounded buffer and then drop (counted), never blocks.
+
+The writer outlives ``close()`` by a bounded time so a saved ``.rrd`` is completed even when
+the daemon exits right after (and when the daemon is SIGKILLed, the writer sees EOF and still
+finishes the file). :meth:`RerunTelemetry.wait_closed` waits for it.
+
+Entity paths (``R`` a robot; the leader's series are χ, followers' are d, α)::
+
+    arena/geofence, arena/reference              static: arena rectangle, leader's χ*(t) [m]
+    arena/robots/R                               axle midpoint (x, y) [m; world frame]
+    arena/front_points/R                         front point χ = (x + l cos θ, y + l sin θ) [m]
+    arena/reference_point                        the leader's χ*(k·h) [m]
+    arena/links/R                                arrow follower χ → leader χ [m]
+    arena/trails/R                               recent χ as a line strip
+    formation/R/{d, d_ref, alpha, alpha_ref}     follower: d, d* [m]; α, α* [rad]
+    tracking/R/{chi_x, chi_x_ref, chi_y, chi_y_ref}   leader: χ, χ* [m]
+    errors/R/{e_x, e_y} | errors/R/{e_d, e_alpha}     leader χ − χ* [m] | follower d − d* [m], α − α* [rad]
+    commands/R/{v, omega}                        applied (v [m/s], ω [rad/s])
+    estimates/R/{z_x, z_y} | estimates/R/{z_d, z_alpha}   disturbance estimates Φ̂ per channel
+    timing/{lateness_ms, compute_ms, telemetry_drops}
+    faults/<key, dots as slashes>                fault totals (``TelemetrySample.faults``, ~2 Hz),
+                                                 e.g. faults/link/R1/dropped_backpressure
+    events                                       safety events (TextLog) at their tick
+    formation_graph                              static: who follows whom (GraphNodes/GraphEdges)
+    run                                          static: profile, controller, robots (TextDocument)
+
+Time lines: ``tick`` (sequence k) and ``control_time`` (duration k·h [s]).
+
+Modules: target (where to), layout (rows, packing), blueprint, writer (rows → stream, RunLog
+replay), wire (messages on the socket), child (the writer process), process (RerunTelemetry).
+"""
+
+from __future__ import annotations
+
+from labctl.telemetry.rerun.blueprint import make_blueprint
+from labctl.telemetry.rerun.child import make_sinks, writer_process_main
+from labctl.telemetry.rerun.layout import RunLayout, event_tuple, rows_from_runlog
+from labctl.telemetry.rerun.process import RerunTelemetry
+from labctl.telemetry.rerun.target import RerunTarget
+from labctl.telemetry.rerun.writer import RerunWriter, log_runlog, write_in_blocks
+
+__all__ = [
+    "RerunTarget",
+    "RerunTelemetry",
+    "RerunWriter",
+    "RunLayout",
+    "event_tuple",
+    "log_runlog",
+    "make_blueprint",
+    "make_sinks",
+    "rows_from_runlog",
+    "write_in_blocks",
+    "writer_process_main",
+]

@@ -1,0 +1,187 @@
+"""The Rerun writer process: ``python -c "...child import writer_process_main..." FD``.
+
+It reads the daemon's messages (:mod:`.wire`) from its end of the socket pair, coalesces
+them for ``flush_s``, writes them with :class:`RerunWriter` into a ``rr.RecordingStream``
+whose sinks (:func:`make_sinks`) are attached in a thread (spawn / connect can block for
+seconds), and at close or EOF flushes and disconnects, each bounded, under a watchdog.
+It runs in its own session: a Ctrl-C at the terminal must not cut its final flush, and it
+outlives a SIGKILLed daemon long enough to finish a saved ``.rrd``.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from labctl.telemetry.rerun import wire
+from labctl.telemetry.rerun.blueprint import make_blueprint
+from labctl.telemetry.rerun.target import RerunTarget
+from labctl.telemetry.rerun.writer import RerunWriter
+
+ENTRY = "import sys; from labctl.telemetry.rerun.child import writer_process_main; writer_process_main(sys.argv[1:])"
+"""The ``python -c`` code that runs the writer process."""
+
+
+def make_sinks(target: RerunTarget) -> tuple[list, Optional[str]]:
+    """The SDK sinks for a target and the gRPC server's uri (serve mode; else None)."""
+    import rerun as rr
+
+    sinks: list = []
+    uri = None
+    if target.mode == "spawn":
+        rr.spawn(port=target.port, connect=False)
+        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{target.port}/proxy"))
+    elif target.mode == "connect":
+        sinks.append(rr.GrpcSink(target.url))
+    elif target.mode == "serve":
+        server = rr.GrpcServerSink(target.host, target.port, server_memory_limit=target.server_memory_limit)
+        uri = server.uri
+        sinks.append(server)
+    if target.path is not None:
+        Path(target.path).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(target.path)))
+    return sinks, uri
+
+
+ATTACH_WAIT_S = 1.0
+"""At shutdown the writer waits this long [s] for its sinks to attach (a file sink takes
+milliseconds; a viewer that does not answer is given up on)."""
+
+
+class _Writer:
+    """The writer process's state: its socket, the stream, the RerunWriter."""
+
+    def __init__(self, sock: socket.socket, config: wire.WriterConfig) -> None:
+        import rerun as rr
+
+        self.sock = sock
+        self.config = config
+        self.send_lock = threading.Lock()
+        self.stream = rr.RecordingStream(config.application_id, recording_id=config.recording_id)
+        if config.recording_name:
+            self.stream.send_recording_name(config.recording_name)
+        self.writer = RerunWriter(self.stream, config.layout)
+        self.blueprint = make_blueprint(config.layout)
+
+    def report(self, text: str, uri: Optional[str] = None) -> None:
+        try:
+            with self.send_lock:
+                self.sock.sendall(wire.encode_status(text, uri), socket.MSG_NOSIGNAL)
+        except OSError:
+            pass
+
+    def attach(self) -> None:
+        """Attach the sinks (may block for seconds: spawn, connect); the stream buffers meanwhile."""
+        target = self.config.target
+        try:
+            sinks, uri = make_sinks(target)
+            self.stream.set_sinks(*sinks, default_blueprint=self.blueprint)
+        except Exception as exc:  # any SDK failure: report it, keep draining the socket
+            self.report(f"failed: {target.describe()}: {type(exc).__name__}: {exc}")
+            return
+        self.report(f"streaming to {target.describe()}", uri)
+
+    def run(self, frames: wire.FrameReader, early: Sequence[Any] = ()) -> None:
+        """Every ``flush_s``: take whatever the socket holds and write it; on close/EOF, finish.
+
+        The writer polls instead of waiting on the socket, so the daemon's ``send`` never wakes
+        a process (a wake-up can preempt the sender on a busy CPU) and each flush is one block.
+        """
+        try:
+            os.nice(10)  # best effort: telemetry yields the CPU to the control loop
+        except OSError:
+            pass
+        self.attacher = threading.Thread(target=self.attach, name="rerun-attach", daemon=True)
+        self.attacher.start()
+        self.writer.log_static()
+        width = self.config.layout.width
+        flush_s = self.config.flush_s
+        next_flush = time.monotonic() + flush_s
+        messages, done = list(early), False  # frames that came in the same read as the config
+        while True:
+            rows: list[np.ndarray] = []
+            events: list[tuple] = []
+            faults: list[tuple] = []
+            for msg in messages:
+                if msg[0] == "rows":
+                    _, n, raw, evs, fts = msg
+                    rows.append(np.frombuffer(raw, dtype=np.float64).reshape(n, width))
+                    events.extend(evs)
+                    faults.extend(fts)
+                elif msg[0] == "close":
+                    done = True
+            if rows or events or faults:
+                self.writer.write(np.concatenate(rows) if rows else np.empty((0, width)), events, faults)
+            if done:
+                break
+            time.sleep(max(0.0, next_flush - time.monotonic()))
+            next_flush = max(next_flush + flush_s, time.monotonic())
+            messages, done = self._receive(frames)
+        self.shutdown()
+
+    def _receive(self, frames: wire.FrameReader) -> tuple[list[Any], bool]:
+        """Everything the socket holds now, without waiting; (frames, EOF seen)."""
+        messages: list[Any] = []
+        while True:
+            try:
+                data = self.sock.recv(1 << 20, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return messages, False
+            except OSError:
+                return messages, True
+            if not data:
+                return messages, True
+            messages.extend(frames.feed(data))
+
+    def shutdown(self) -> None:
+        """Flush and disconnect, each bounded; a watchdog ends the process if the SDK hangs."""
+        watchdog = threading.Timer(self.config.watchdog_s, os._exit, (3,))
+        watchdog.daemon = True
+        watchdog.start()
+        # the sinks must be attached before flushing, or a short run's data never reaches the .rrd
+        attacher = getattr(self, "attacher", None)
+        if attacher is not None:
+            attacher.join(min(ATTACH_WAIT_S, self.config.watchdog_s / 2))
+        try:
+            self.stream.flush(timeout_sec=self.config.flush_timeout_s)
+        except Exception:  # a viewer that never answered: what it did not get is dropped
+            pass
+        t = threading.Thread(target=self.stream.disconnect, name="rerun-disconnect", daemon=True)
+        t.start()
+        t.join(self.config.disconnect_timeout_s)
+
+
+def writer_process_main(argv: Optional[Sequence[str]] = None) -> None:
+    """Entry of the writer process: ``argv[0]`` is the fd of its end of the socket pair."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    sock = socket.socket(fileno=int(args[0]))
+    sock.setblocking(True)
+    frames = wire.FrameReader()
+    config: Optional[wire.WriterConfig] = None
+    early: list[Any] = []
+    while config is None:
+        data = sock.recv(1 << 20)
+        if not data:
+            os._exit(0)
+        for msg in frames.feed(data):
+            if config is None and msg[0] == "config":
+                config = msg[1]
+            elif config is not None:
+                early.append(msg)
+    code = 0
+    try:
+        _Writer(sock, config).run(frames, early)
+    except BaseException:  # report whatever stopped the writer, then leave without teardown
+        traceback.print_exc()
+        code = 2
+    finally:
+        sys.stderr.flush()
+        os._exit(code)  # skip interpreter teardown: the stream is flushed and disconnected (bounded)
