@@ -20,10 +20,25 @@ if ! .venv/bin/python -c "import labctl, pytest, hypothesis" 2>/dev/null || [ "$
     .venv/bin/python -m pip install --quiet -e ".[test]"
 fi
 # System tools the tests use: socat (a pty pair stands in for /dev/rfcommN) and cc (C codec).
-if ! command -v socat >/dev/null 2>&1; then
-    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
-        apt-get update -qq && apt-get install -y -qq socat >/dev/null
-    else
-        echo "warning: socat not found; serial-link tests will be skipped (apt-get install socat)" >&2
+# Optional for the simulator and the daemon: a failed install (no root, apt busy, no network)
+# warns and goes on; the tests that need a missing tool skip and say why, except under CI=true,
+# where the suite refuses to start without them (tests/conftest.py).
+install_system_tool() {
+    local tool="$1" package="$2" attempt
+    command -v "$tool" >/dev/null 2>&1 && return 0
+    if [ "$(id -u)" != "0" ] || ! command -v apt-get >/dev/null 2>&1; then
+        echo "warning: $tool not found; tests that need it will be skipped (apt-get install $package)" >&2
+        return 0
     fi
-fi
+    for attempt in 1 2 3; do
+        if apt-get -o DPkg::Lock::Timeout=20 update -qq >/dev/null 2>&1 \
+            && apt-get -o DPkg::Lock::Timeout=20 install -y -qq "$package" >/dev/null 2>&1; then
+            return 0
+        fi
+        echo "warning: apt-get install $package failed (attempt $attempt of 3; apt busy or offline?)" >&2
+        sleep $((attempt * ${LABCTL_APT_RETRY_S:-2}))
+    done
+    echo "warning: $tool not installed; tests that need it will be skipped (apt-get install $package)" >&2
+    return 0
+}
+install_system_tool socat socat

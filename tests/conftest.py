@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 import socket
 import subprocess
 from pathlib import Path
@@ -13,6 +15,17 @@ from labctl.profile import Profile, parse_profile
 
 REPO = Path(__file__).resolve().parent.parent
 PROFILES = REPO / "profiles"
+SYSTEM_TOOLS = {"socat": "a pty pair stands in for /dev/rfcommN", "cc": "builds the C codec harness"}
+
+
+def pytest_sessionstart(session) -> None:
+    """Under CI=true every test must run: a missing system tool stops the suite (elsewhere the
+    tests that need it skip and say why)."""
+    if os.environ.get("CI") != "true":
+        return
+    missing = [f"{tool} ({why})" for tool, why in SYSTEM_TOOLS.items() if shutil.which(tool) is None]
+    if missing:
+        pytest.exit("CI=true but these system tools are missing: " + "; ".join(missing), returncode=3)
 
 
 def profile_dict(name: str) -> dict:
