@@ -332,7 +332,7 @@ def test_bad_pose_payloads_are_dropped_and_counted(endpoint, caplog):
                 "bad field 'x'": 3,
                 "non-finite pose": 6,
                 "missing field 'x'": 3,
-                "unknown body 'R9'": 3,
+                "unknown body": 3,
                 "pose key is not labctl/<lab>/pose/<body>": 3,
             }
         finally:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 from typing import NamedTuple
 
@@ -53,11 +54,31 @@ class PayloadError(LabctlError, ValueError):
         self.cause = cause
 
 
+MAX_PAYLOAD_BYTES = 4096
+"""Largest pose, status or command payload decoded [bytes]; a valid one is under 300. Larger
+samples are dropped unread (cause ``oversized``) so a flood costs a length check each."""
+
+_NOT_A_KEY = re.compile(r"[^a-z0-9]+")
+
+
+def cause_key(cause: str) -> str:
+    """A drop cause as a flat counter key: ``"bad field 'x'"`` → ``bad_field_x``."""
+    return _NOT_A_KEY.sub("_", cause.lower()).strip("_") or "unknown"
+
+
+def check_size(n_bytes: int) -> None:
+    """PayloadError("oversized") for a payload longer than ``MAX_PAYLOAD_BYTES``."""
+    if n_bytes > MAX_PAYLOAD_BYTES:
+        raise PayloadError("oversized", f"{n_bytes} bytes > {MAX_PAYLOAD_BYTES}")
+
+
 def _object(payload: bytes) -> dict:
     try:
         value = json.loads(payload)
     except (UnicodeDecodeError, ValueError) as exc:
         raise PayloadError("not JSON", str(exc)) from None
+    except RecursionError:
+        raise PayloadError("not JSON", "nested too deeply") from None
     if not isinstance(value, dict):
         raise PayloadError("not a JSON object", type(value).__name__)
     return value

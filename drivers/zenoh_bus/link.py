@@ -9,7 +9,14 @@
   (``rx``), or, from a robot that sends no ``rx``, the gaps in ``seq_ack``.
 * The robot's liveliness token ``.../alive`` is watched (with history, so a token declared
   before ``open`` is seen): its disappearance — the robot process died or was cut off —
-  takes the link down at once; so does no status for ``status_timeout_s``.
+  takes the link down at once; so does no status for ``status_timeout_s``, and so does a
+  command left unacknowledged for ``status_timeout_s`` while statuses still come (a robot
+  that stopped reading its commands).
+* Faults are counted by cause (:meth:`ZenohLink.fault_counts`): dropped statuses
+  (``status_<cause>``, oversized ones unread), put errors, puts slower than ``SLOW_PUT_S``,
+  the link going down (``down_<why>``) and a close that had to be abandoned.
+* ``close`` sends a reliable final stop and undeclares in a thread it waits for at most
+  ``CLOSE_STOP_TIMEOUT_S`` (then the session is marked stuck and abandoned).
 
 Zenoh's callbacks run on Zenoh's threads and only write plain attributes (atomic under the
 GIL); ``health`` reads them. Transport times use ``time.monotonic`` (CLOCK_MONOTONIC, the same
@@ -27,11 +34,16 @@ from labctl.runtime.ports import DriverError, LinkHealth, RobotCommand
 
 from . import codec
 from .options import ZenohLinkOptions
-from .session import _clean, pool_of
+from .session import CallTimedOut, _clean, bounded_call, pool_of
 
 log = logging.getLogger(__name__)
 
 _RING = 1024  # send times kept for round-trip matching (5 s of commands at 200 Hz)
+SLOW_PUT_S = 0.002
+"""A ``cmd`` put taking longer than this [s] is counted (``slow_put``): Zenoh's DROP waits up to
+1 ms for queue space before it drops, so a slower put means the transport is backing up."""
+CLOSE_STOP_TIMEOUT_S = 0.2
+"""Longest wait [s] for the final stop and the undeclarations at ``close``."""
 
 
 class ZenohLink:
@@ -70,6 +82,8 @@ class ZenohLink:
         self.put_errors = 0
         self.dropped: dict[str, int] = {}
         self.sent = 0
+        self.faults: dict[str, int] = {}
+        self._up = False
 
     # -- lifecycle -----------------------------------------------------------------------
     async def open(self) -> None:
@@ -96,7 +110,9 @@ class ZenohLink:
                 session.liveliness().declare_subscriber(self.alive_key, self._on_alive, history=True)
             )
         except zenoh.ZError as exc:
-            self._undeclare()
+            self._undeclare([*self._subscribers, self._publisher, self._twist_publisher])
+            self._subscribers = []
+            self._publisher = self._twist_publisher = None
             await pool.release(self.options)
             raise DriverError(f"zenoh link to {self.robot}: cannot declare its keys: {_clean(exc)}") from None
         self._session = session
@@ -107,31 +123,62 @@ class ZenohLink:
             return
         self._open = False
         session = self._session
+        entities = [*self._subscribers, self._publisher, self._twist_publisher]
+        twist = self._twist_publisher
+        self._subscribers = []
+        self._publisher = self._twist_publisher = None
+        self._session = None
+        pool = pool_of(self._shared)
+        if pool.is_stuck(session):
+            self._count("close_skipped_stuck_session")
+        else:
+            final = self._command_bytes(self._seq + 1, -1, 0.0, 0.0, 0.0, 0.0, True)
+            try:
+                await bounded_call(
+                    lambda: self._final_stop(session, final, twist, entities), CLOSE_STOP_TIMEOUT_S,
+                    f"final stop to {self.robot}",
+                )
+            except CallTimedOut as exc:
+                self._count("close_timed_out")
+                pool.mark_stuck(session)
+                log.warning("zenoh link %s: %s", self.robot, exc)
+        await pool.release(self.options)
+
+    def _final_stop(self, session: zenoh.Session, payload: bytes, twist, entities: list) -> None:
+        """Blocking (a bounded thread): the reliable final stop, then undeclare everything."""
         try:
             session.put(
                 self.cmd_key,
-                self._command_bytes(self._seq + 1, -1, 0.0, 0.0, 0.0, 0.0, True),
+                payload,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 priority=zenoh.Priority.REAL_TIME,
                 express=True,
             )
-            if self._twist_publisher is not None:
-                self._twist_publisher.put(codec.encode_twist((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+            if twist is not None:
+                twist.put(codec.encode_twist((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
         except zenoh.ZError:
-            pass
-        self._undeclare()
-        self._session = None
-        await pool_of(self._shared).release(self.options)
+            self._count("final_stop_failed")
+        self._undeclare(entities)
 
-    def _undeclare(self) -> None:
-        for entity in [*self._subscribers, self._publisher, self._twist_publisher]:
+    def _undeclare(self, entities: list) -> None:
+        for entity in entities:
             if entity is not None:
                 try:
                     entity.undeclare()
                 except zenoh.ZError:
                     pass
-        self._subscribers = []
-        self._publisher = self._twist_publisher = None
+
+    def _count(self, cause: str) -> None:
+        self.faults[cause] = self.faults.get(cause, 0) + 1
+
+    def fault_counts(self) -> dict[str, int]:
+        """Faults by cause since open (running totals; never blocks)."""
+        out = {f"status_{codec.cause_key(cause)}": n for cause, n in dict(self.dropped).items()}
+        for cause, n in dict(self.faults).items():
+            out[cause] = out.get(cause, 0) + n
+        if self.put_errors:
+            out["put_error"] = self.put_errors
+        return out
 
     # -- the tick path (never blocks) ----------------------------------------------------
     def send(self, command: RobotCommand) -> None:
@@ -161,6 +208,8 @@ class ZenohLink:
         except zenoh.ZError:
             self.put_errors += 1
             return
+        if time.monotonic() - t > SLOW_PUT_S:
+            self._count("slow_put")
         self.sent += 1
 
     def health(self) -> LinkHealth:
@@ -174,20 +223,42 @@ class ZenohLink:
                 if self.alive_changed_at is not None
                 else f"waiting for the robot's liveliness token {self.alive_key}"
             )
-            return LinkHealth(False, detail, self.round_trip_s, self.sent, self.lost, extra)
+            return self._down("liveliness_lost", detail, extra)
         timeout = opts.status_timeout_s
         if timeout is not None:
             at = self.last_status_at
             if at is None:
-                return LinkHealth(False, f"no status yet on {self.status_key}", None, self.sent, self.lost, extra)
-            age = time.monotonic() - at
+                return self._down("no_status", f"no status yet on {self.status_key}", extra)
+            now = time.monotonic()
+            age = now - at
             if age > timeout:
                 detail = f"no status on {self.status_key} for {age:.2f} s (timeout {timeout} s)"
-                return LinkHealth(False, detail, self.round_trip_s, self.sent, self.lost, extra)
+                return self._down("status_timeout", detail, extra)
             status = self.last_status
+            unacked = self._unacked_for(status.seq_ack, now)
+            if unacked > timeout:
+                detail = f"robot acknowledged no command for {unacked:.2f} s (timeout {timeout} s): it stopped reading"
+                return self._down("commands_unacknowledged", detail, extra)
             extra["battery_v"] = status.battery_v
             extra["status_age_s"] = age
+        self._up = True
         return LinkHealth(True, "ok", self.round_trip_s, self.sent, self.lost, extra)
+
+    def _down(self, cause: str, detail: str, extra: dict) -> LinkHealth:
+        if self._up:  # count transitions from up, not every tick spent down
+            self._up = False
+            self._count(f"down_{cause}")
+        return LinkHealth(False, detail, self.round_trip_s, self.sent, self.lost, extra)
+
+    def _unacked_for(self, seq_ack: int, now: float) -> float:
+        """How long [s] the oldest command after ``seq_ack`` has waited (0 when all are acked)."""
+        seq = self._seq
+        if seq <= seq_ack:
+            return 0.0
+        if seq - seq_ack >= _RING:
+            return now - self._sent_t[(seq - _RING + 1) % _RING]
+        slot = (seq_ack + 1) % _RING
+        return now - self._sent_t[slot] if self._sent_seq[slot] == seq_ack + 1 else 0.0
 
     # -- Zenoh callbacks (Zenoh's threads) -----------------------------------------------
     def _drop(self, cause: str) -> None:
@@ -200,6 +271,7 @@ class ZenohLink:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         try:
+            codec.check_size(len(sample.payload))
             status = codec.decode_status(sample.payload.to_bytes())
         except codec.PayloadError as exc:
             self._drop(exc.cause)

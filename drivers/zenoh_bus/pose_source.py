@@ -11,9 +11,13 @@ it). Frame fields:
 * ``capture_time``: None — bodies come from different senders whose clocks may differ; a
   mixed frame has no single capture time (per-body capture times are in ``capture_times``).
 
-Dropped and counted (``dropped``, by cause; each cause logged once), never raised: payloads
-that are not JSON objects, missing or mistyped fields, NaN/inf poses, keys with no body or
-nested below a body, and bodies the profile does not name (unless ``accept_unknown_bodies``).
+Dropped and counted (``dropped``, by cause; each cause logged once; ``fault_counts()`` gives
+the same as flat keys), never raised: payloads over ``codec.MAX_PAYLOAD_BYTES`` (unread),
+payloads that are not JSON objects, missing or mistyped fields, NaN/inf poses, keys with no
+body or nested below a body, bodies the profile does not name (unless
+``accept_unknown_bodies``; the name is logged, the count is one cause) and, with unknown
+bodies accepted, bodies beyond ``MAX_BODIES``. Every structure the callback fills is bounded
+by the number of bodies, so a flood of samples costs time per sample, never memory.
 """
 
 from __future__ import annotations
@@ -28,9 +32,14 @@ from labctl.runtime.ports import DriverError, PoseFrame
 
 from . import codec
 from .options import ZenohPoseSourceOptions
-from .session import _clean, pool_of
+from .session import CallTimedOut, _clean, bounded_call, pool_of
 
 log = logging.getLogger(__name__)
+
+CLOSE_UNDECLARE_TIMEOUT_S = 0.2
+"""Longest wait [s] for the subscriber's undeclaration at ``close``."""
+MAX_BODIES = 256
+"""Most bodies one source tracks [-]; further names are dropped (``too many bodies``)."""
 
 
 class ZenohPoseSource:
@@ -52,6 +61,7 @@ class ZenohPoseSource:
         self._seen: set[str] = set()
         self.capture_times: dict[str, float | None] = {}
         self._subscriber = None
+        self._session = None
         self._started = False
         self.frames = 0
         self.received = 0
@@ -67,6 +77,7 @@ class ZenohPoseSource:
         except zenoh.ZError as exc:
             await pool.release(self.options)
             raise DriverError(f"zenoh pose source: cannot subscribe to {self.selector}: {_clean(exc)}") from None
+        self._session = session
         self._started = True
 
     def latest(self) -> PoseFrame | None:
@@ -81,18 +92,27 @@ class ZenohPoseSource:
     def bodies(self) -> set[str]:
         return set(self._seen)
 
+    def fault_counts(self) -> dict[str, int]:
+        """Dropped samples by cause since start (flat keys; running totals; never blocks)."""
+        return {codec.cause_key(cause): n for cause, n in dict(self.dropped).items()}
+
     async def close(self) -> None:
         if not self._started:
             return
         self._started = False
-        try:
-            self._subscriber.undeclare()
-        except zenoh.ZError:
-            pass
-        self._subscriber = None
+        subscriber, self._subscriber = self._subscriber, None
+        pool = pool_of(self._shared)
+        session, self._session = self._session, None
+        if not pool.is_stuck(session):
+            try:
+                await bounded_call(lambda: _undeclare(subscriber), CLOSE_UNDECLARE_TIMEOUT_S, "pose unsubscribe")
+            except CallTimedOut as exc:
+                self.dropped["close_timed_out"] = self.dropped.get("close_timed_out", 0) + 1
+                pool.mark_stuck(session)
+                log.warning("zenoh pose source: %s", exc)
         with self._lock:
             self._pending = {}
-        await pool_of(self._shared).release(self.options)
+        await pool.release(self.options)
 
     # -- Zenoh callback (Zenoh's thread) -------------------------------------------------
     def _drop(self, cause: str, key: str) -> None:
@@ -110,9 +130,13 @@ class ZenohPoseSource:
             self._drop("pose key is not labctl/<lab>/pose/<body>", key)
             return
         if self.expected_bodies is not None and body not in self.expected_bodies:
-            self._drop(f"unknown body {body!r}", key)
+            self._drop("unknown body", key)
+            return
+        if body not in self._seen and len(self._seen) >= MAX_BODIES:
+            self._drop("too many bodies", key)
             return
         try:
+            codec.check_size(len(sample.payload))
             decoded = codec.decode_pose(sample.payload.to_bytes())
         except codec.PayloadError as exc:
             self._drop(exc.cause, key)
@@ -124,3 +148,10 @@ class ZenohPoseSource:
             self._seen.add(body)
         self.capture_times[body] = decoded.capture_time
         self.received += 1
+
+
+def _undeclare(entity) -> None:
+    try:
+        entity.undeclare()
+    except zenoh.ZError:
+        pass

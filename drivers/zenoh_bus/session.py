@@ -5,15 +5,24 @@ Every driver of one run asks the pool in ``DriverContext.shared["zenoh_sessions"
 session: drivers with equal session settings share one Zenoh session, which closes when the
 last of them releases it. Each pooled session also carries the lab's :class:`EstopWatcher`,
 declared as soon as the session opens so no e-stop sample is missed.
+
+Blocking Zenoh calls made while a run opens or closes (``zenoh.open``, ``Session.close``, a
+reliable final put) run through :func:`bounded_call`: a daemon thread the event loop awaits for
+at most a deadline, then abandons. ``Session.close`` waits up to 10 s for a peer that stopped
+reading ("close operation timed out"); an abandoned call finishes (or not) in its thread and
+never delays the loop, the run's shutdown or the process's exit.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+import logging
 import re
+import threading
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import zenoh
 
@@ -23,6 +32,72 @@ from .estop import EstopWatcher
 from .options import SESSION_POOL_KEY, ZenohSessionOptions
 
 _RUST_LOCATION = re.compile(r" at /\S+?\.rs:\d+\.?")
+
+log = logging.getLogger(__name__)
+
+OPEN_TIMEOUT_S = 20.0
+"""Longest wait for ``zenoh.open`` [s] (a client retries an absent router; Zenoh bounds it too)."""
+CLOSE_TIMEOUT_S = 0.5
+"""Longest wait for ``Session.close`` [s]; a healthy one takes ~1 ms on loopback."""
+
+T = TypeVar("T")
+
+
+class CallTimedOut(DriverError):
+    """A blocking Zenoh call did not return within its deadline (its thread was abandoned)."""
+
+
+async def bounded_call(
+    fn: Callable[[], T], timeout_s: float, what: str, on_late: Callable[[T], None] | None = None
+) -> T:
+    """``fn()`` in a daemon thread; its result or exception, or :class:`CallTimedOut` after
+    ``timeout_s`` [s]. An abandoned call runs on in its thread; ``on_late(result)`` is then
+    called there if it returns (e.g. to close a session that opened too late)."""
+    loop = asyncio.get_running_loop()
+    future: asyncio.Future = loop.create_future()
+    abandoned = threading.Event()
+
+    def late(value) -> None:
+        if on_late is not None:
+            with contextlib.suppress(Exception):  # nothing is left to report it to
+                on_late(value)
+
+    def settle(error: BaseException | None, value) -> None:
+        if abandoned.is_set():  # timed out while this was on its way to the loop
+            if error is None:
+                threading.Thread(target=late, args=(value,), daemon=True).start()
+            return
+        if error is None:
+            future.set_result(value)
+        else:
+            future.set_exception(error)
+
+    def work() -> None:
+        error: BaseException | None = None
+        value = None
+        try:
+            value = fn()
+        except Exception as exc:  # forwarded to the awaiting task, which translates it
+            error = exc
+        if abandoned.is_set():
+            if error is None:
+                late(value)
+            return
+        try:
+            loop.call_soon_threadsafe(settle, error, value)
+        except RuntimeError:  # the loop closed meanwhile: nobody waits for the result
+            if error is None:
+                late(value)
+
+    threading.Thread(target=work, name=f"zenoh {what}", daemon=True).start()
+    try:
+        return await asyncio.wait_for(asyncio.shield(future), timeout_s)
+    except asyncio.TimeoutError:
+        abandoned.set()
+        raise CallTimedOut(f"zenoh {what} did not return within {timeout_s:g} s (left to finish in a thread)") from None
+    except asyncio.CancelledError:
+        abandoned.set()
+        raise
 
 
 def _clean(exc: BaseException) -> str:
@@ -113,13 +188,17 @@ class _Entry:
     session: zenoh.Session
     users: int = 0
     estops: dict[str, EstopWatcher] = field(default_factory=dict)
+    stuck: bool = False
 
 
 class SessionPool:
     """The run's Zenoh sessions, keyed by their settings, reference-counted.
 
     ``acquire``/``release`` run on the daemon's event loop (never inside the tick); the
-    blocking ``zenoh.open``/``close`` run in a worker thread.
+    blocking ``zenoh.open``/``close`` run in :func:`bounded_call` threads (``OPEN_TIMEOUT_S``,
+    ``CLOSE_TIMEOUT_S``). A session one of whose bounded calls was abandoned is *stuck*
+    (:meth:`is_stuck`): its users skip further blocking calls on it, and its close is started
+    and not awaited. ``faults`` counts abandoned calls by cause.
     """
 
     def __init__(self) -> None:
@@ -127,13 +206,32 @@ class SessionPool:
         self._lock = asyncio.Lock()
         self.overlay: dict[str, Any] = {}
         """Config inserted into every session this pool opens (authentication, access control)."""
+        self.faults: dict[str, int] = {}
+
+    def count(self, cause: str) -> None:
+        self.faults[cause] = self.faults.get(cause, 0) + 1
+
+    def is_stuck(self, session: zenoh.Session | None) -> bool:
+        return any(e.stuck for e in self._entries.values() if e.session is session)
+
+    def mark_stuck(self, session: zenoh.Session | None) -> None:
+        for entry in self._entries.values():
+            if entry.session is session:
+                entry.stuck = True
 
     async def acquire(self, options: ZenohSessionOptions) -> zenoh.Session:
         key = options.session_key()
         async with self._lock:
             entry = self._entries.get(key)
             if entry is None:
-                session = await asyncio.to_thread(open_session_from, options, self.overlay)
+                overlay = self.overlay
+                try:
+                    session = await bounded_call(
+                        lambda: open_session_from(options, overlay), OPEN_TIMEOUT_S, "open", _close_quietly
+                    )
+                except CallTimedOut as exc:
+                    self.count("session_open_timed_out")
+                    raise DriverError(f"{exc} ({options.mode}, listen {list(options.listen)}, connect {list(options.connect)})") from None
                 entry = self._entries[key] = _Entry(session)
             if options.lab not in entry.estops:
                 entry.estops[options.lab] = EstopWatcher(entry.session, options.lab)
@@ -150,9 +248,18 @@ class SessionPool:
             if entry.users > 0:
                 return
             del self._entries[key]
-            for watcher in entry.estops.values():
-                watcher.close()
-            await asyncio.to_thread(entry.session.close)
+            if entry.stuck:  # its peers stopped reading: start the close, do not wait for it
+                self.count("session_close_abandoned")
+                threading.Thread(target=_close_entry_quietly, args=(entry,), name="zenoh close", daemon=True).start()
+                return
+            try:
+                await bounded_call(lambda: _close_entry(entry), CLOSE_TIMEOUT_S, "session close")
+            except CallTimedOut as exc:
+                self.count("session_close_abandoned")
+                log.warning("%s", exc)
+            except zenoh.ZError as exc:
+                self.count("session_close_error")
+                log.warning("zenoh session close failed: %s", _clean(exc))
 
     def estop_watchers(self) -> list[EstopWatcher]:
         """Every e-stop watcher of the open sessions (one per session and lab)."""
@@ -160,6 +267,26 @@ class SessionPool:
 
     def open_sessions(self) -> int:
         return len(self._entries)
+
+
+def _close_entry(entry: _Entry) -> None:
+    for watcher in entry.estops.values():
+        watcher.close()
+    entry.session.close()
+
+
+def _close_entry_quietly(entry: _Entry) -> None:
+    try:
+        _close_entry(entry)
+    except zenoh.ZError as exc:
+        log.debug("zenoh: abandoned session close failed: %s", _clean(exc))
+
+
+def _close_quietly(session: zenoh.Session) -> None:
+    try:
+        session.close()
+    except zenoh.ZError as exc:
+        log.debug("zenoh: late session close failed: %s", _clean(exc))
 
 
 def pool_of(shared: dict[str, Any]) -> SessionPool:
