@@ -448,15 +448,30 @@ def _keep_awake(mode: KeepAwakeMode, virtual: bool):
 
 
 def _read_session(ref: str):
-    from labctl.session.reader import read_session
+    """A session read back; a damaged one with nothing to use is exit 1, a path that is not a
+    session (or one from a newer labctl) exit 2 — both one message, no traceback."""
+    from labctl.session.reader import SessionDamaged, read_session
 
     try:
         session = read_session(ref)
+    except SessionDamaged as exc:
+        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
+        raise typer.Exit(1) from None  # the session's data is unusable: the run's record fails, not the input
     except LabctlError as exc:
         raise _fail(exc) from None
     if session.truncated:
         err_console.print(f"[yellow]warning:[/] {escape(str(session.path))}: {escape(session.summary_line())}")
     return session
+
+
+def _faults_line(faults: dict[str, int], top: int = 5) -> str:
+    """``N faults: cause ×n, ...`` (largest first), or '' without any."""
+    total = sum(faults.values())
+    if not total:
+        return ""
+    shown = [f"{cause} ×{n}" for cause, n in list(faults.items())[:top] if n]
+    more = len([n for n in faults.values() if n]) - len(shown)
+    return f"{total} faults recorded: " + ", ".join(shown) + (f", and {more} more causes" if more > 0 else "")
 
 
 def _apply_sets(profile: Profile, sets: list[str], controller: str | None) -> Profile:
@@ -587,6 +602,15 @@ def replay(
     agents = s.meta.get("agents") or []
     if agents:
         err_console.print(f"robots with agents ({', '.join(agents)}) are verified from the agents' own sessions")
+    faults = _faults_line(s.faults)
+    err_console.print(f"session {s.state}: {s.meta.get('reason', 'no reason recorded')}" + (f"; {faults}" if faults else "; no faults recorded"),
+                      markup=False, highlight=False)
+    if s.truncated:
+        recorded = s.recorded_ticks
+        err_console.print(
+            f"replayed the readable part only: {result.ticks} ticks ({s.duration_s:.2f} s)"
+            + (f" of {recorded} recorded" if recorded else "") + f"; {s.problem}", markup=False, highlight=False,
+        )
     if result.identical:
         err_console.print(
             f"replay reproduces all {result.commands} commands of {result.ticks} ticks bit for bit "
@@ -614,8 +638,13 @@ def report(
         metrics = profile_metrics(log, s.profile)
         runs.append((label, log))
         rows.append((label, metrics))
-        metrics_json.append({"session": str(s.path), "label": label, "truncated": s.truncated,
-                             "readable_ticks": len(s.ticks), "robots": metrics_to_json(metrics)})
+        faults = s.faults
+        metrics_json.append({"session": str(s.path), "label": label, "state": s.state, "truncated": s.truncated,
+                             "problem": s.problem, "readable_ticks": len(s.ticks), "recorded_ticks": s.recorded_ticks,
+                             "duration_s": s.duration_s, "faults_total": sum(faults.values()), "faults": faults,
+                             "robots": metrics_to_json(metrics)})
+        if faults:
+            err_console.print(f"{label}: {_faults_line(faults)}", markup=False, highlight=False)
     target = out or (loaded[0].path / "report")
     paths = write_figures(runs, target)
     (target / "metrics.json").write_text(json.dumps(metrics_json, indent=2))
@@ -625,22 +654,34 @@ def report(
 
 @app.command("sessions")
 def sessions_list(root: Annotated[Path, typer.Argument(help="Sessions folder.")] = Path("sessions")) -> None:
-    """List recorded sessions: when, profile, robots, controller, duration and result."""
-    from labctl.session.reader import list_sessions
+    """List every session folder: when, profile, robots, controller, duration (from the log), faults and
+    how the run ended (completed, interrupted, fault, preflight failed, unfinished, or damaged and why)."""
+    from labctl.session.listing import list_sessions
 
+    try:
+        listed = list_sessions(root)
+    except LabctlError as exc:
+        raise _fail(exc) from None
     table = Table(title=escape(f"Sessions in {root}"), header_style="bold")
-    for col in ("session", "kind", "profile", "robots", "controller", "duration [s]", "result"):
-        table.add_column(escape(col))
-    for folder, meta, problem in list_sessions(root):
-        if meta is None:
-            table.add_row(folder.name, "", "", "", "", "", problem)
-            continue
-        duration = meta.get("recorded_duration_s")
-        status = meta.get("status")
-        result = meta.get("reason", "") if status == "completed" else "incomplete (killed or running)"
+    for col in ("session", "kind", "profile", "robots", "controller", "duration [s]", "ticks", "faults", "state", "detail"):
+        table.add_column(escape(col), justify="right" if col in ("duration [s]", "ticks") else "left")
+    for item in listed:
+        meta = item.meta or {}
+        extent = item.extent
+        duration = item.duration_s
+        faults = item.faults
+        total = sum(faults.values())
+        top = next(iter(faults.items()), None)
+        if item.problems:
+            readable = "" if extent is None else f" — readable: {extent.ticks} ticks, {extent.messages} messages"
+            detail = "; ".join(item.problems) + readable
+        else:
+            detail = str(meta.get("reason", ""))
         table.add_row(
-            folder.name, str(meta.get("kind", "")), str(meta.get("profile", "")), ", ".join(meta.get("robots", [])),
-            str(meta.get("controller", "")), "?" if duration is None else f"{duration:.2f}", escape(str(result)),
+            escape(item.folder.name), escape(str(meta.get("kind", ""))), escape(str(meta.get("profile", ""))),
+            escape(", ".join(meta.get("robots") or [])), escape(str(meta.get("controller", ""))),
+            "?" if duration is None else f"{duration:.2f}", "?" if extent is None else str(extent.ticks),
+            "—" if not total else escape(f"{total} ({top[0]} {top[1]})"), escape(item.state), escape(detail),
         )
     console.print(table)
 

@@ -1,13 +1,15 @@
-"""Reading sessions back, tolerant of runs that were killed: never modifies the files.
+"""Reading sessions back, tolerant of runs that were killed and of damaged files: never modifies them.
 
 A log cut short (SIGKILL, power loss) has no MCAP footer and may end inside a record; the
-reader keeps everything up to the last complete message and says how much was readable.
+reader keeps everything up to the last complete, well-formed message and says how much was
+readable. session.json and profile.json are read bounded and type-checked (labctl.session.files);
+every record is checked for the fields and types the tools use before it is kept, so a damaged
+or hand-edited log ends the readable part instead of crashing a replay.
 """
 
 from __future__ import annotations
 
 import io
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,19 +22,39 @@ from mcap.stream_reader import StreamReader
 
 from labctl.core.kinematics import Pose
 from labctl.gcpause import collector_paused
-from labctl.profile import Profile, parse_profile
+from labctl.profile import Profile
 from labctl.runlog import STATUS_CODES, RunLog
 from labctl.runtime.ports import PoseFrame
+from labctl.session.files import LOG_FILE, META_FILE, SessionDamaged, read_meta, read_profile
 from labctl.session.mcap_scan import ChunkedLog, scan_messages
 from labctl.session.recorder import (
-    FORMAT,
-    FORMAT_VERSION,
+    STATUS_RECORDING,
     TOPIC_EVENT,
     TOPIC_FRAME,
     TOPIC_TICK,
     TOPIC_TRUTH,
     SessionError,
+    status_of,
 )
+
+__all__ = ["Session", "SessionDamaged", "SessionError", "read_session", "session_state", "faults_of"]
+
+
+def session_state(meta: dict[str, Any]) -> str:
+    """How the session's run ended, from its (checked) session.json: ``completed``,
+    ``interrupted``, ``fault``, ``preflight failed``, ``diverged``, or ``unfinished (recording)``."""
+    status = meta.get("status")
+    if status == STATUS_RECORDING:
+        return "unfinished (recording)"
+    if "exit_code" in meta:
+        return status_of(meta["exit_code"])
+    return str(status or "unknown")
+
+
+def faults_of(meta: dict[str, Any]) -> dict[str, int]:
+    """The fault counts recorded in session.json (cause → count), largest first."""
+    faults = meta.get("faults") or {}
+    return dict(sorted(faults.items(), key=lambda kv: (-kv[1], kv[0])))
 
 
 @dataclass
@@ -51,7 +73,21 @@ class Session:
 
     @property
     def duration_s(self) -> float:
-        return 0.0 if not self.ticks else (self.ticks[-1]["tick"] + 1) * self.profile.tick_s
+        """Control time [s] the readable ticks span: first to last recorded tick, plus one tick."""
+        return 0.0 if not self.ticks else (self.ticks[-1]["tick"] - self.ticks[0]["tick"] + 1) * self.profile.tick_s
+
+    @property
+    def recorded_ticks(self) -> int | None:
+        """Ticks the recorder says it wrote (None if the session was never finalised)."""
+        return None if self.meta.get("status") == STATUS_RECORDING else self.meta.get("ticks")
+
+    @property
+    def state(self) -> str:
+        return session_state(self.meta)
+
+    @property
+    def faults(self) -> dict[str, int]:
+        return faults_of(self.meta)
 
     def frame(self, tick: int) -> PoseFrame | None:
         """The pose frame tick ``tick`` read, as the daemon saw it (None if none)."""
@@ -63,6 +99,9 @@ class Session:
 
     def summary_line(self) -> str:
         readable = f"{len(self.ticks)} ticks ({self.duration_s:.2f} s)"
+        recorded = self.recorded_ticks
+        if recorded is not None and recorded > len(self.ticks):
+            readable += f" of {recorded} recorded ({recorded * self.profile.tick_s:.2f} s)"
         if self.truncated:
             return f"truncated log: readable up to tick {self.ticks[-1]['tick'] if self.ticks else '-'}, {readable}; {self.problem}"
         return readable
@@ -150,47 +189,105 @@ def _log_messages(path: Path) -> Iterator[tuple[str, bytes | memoryview]]:
             yield channels.get(record.channel_id, "?"), record.data
 
 
-def read_session(path: str | Path) -> Session:
-    """Read a session folder; SessionError (naming what is wrong) if it is not a readable session.
+def _num(v: object) -> bool:
+    return type(v) is float or type(v) is int
 
-    Every message is decoded, so damage anywhere in the log is found and reported.
+
+def _vec(v: object, n: int) -> bool:
+    """A recorded vector of ``n`` numbers or nulls (a non-finite value when recorded)."""
+    return type(v) is list and len(v) == n and all(x is None or type(x) is float or type(x) is int for x in v)
+
+
+def _pairs_of_numbers(v: object) -> bool:
+    return type(v) is dict and all(type(p) is list and len(p) == 2 and _num(p[0]) and _num(p[1]) for p in v.values())
+
+
+_ROBOT_VECTORS = ("u", "e", "z_hat", "meas", "ref")
+
+
+def _malformed(topic: str, rec: object) -> str:
+    """What is wrong with a decoded record, as the tools use it ('' if nothing)."""
+    if type(rec) is not dict or type(rec.get("tick")) is not int:
+        return "not a record with an integer tick"
+    if topic == TOPIC_TICK:
+        if not (_num(rec.get("t")) and _num(rec.get("now"))):
+            return "t/now are not numbers"
+        if type(rec.get("link_up")) is not dict or not _pairs_of_numbers(rec.get("applied")):
+            return "link_up/applied are malformed"
+        requests, stops = rec.get("requests", []), rec.get("extra_stops")
+        if type(requests) is not list or not all(type(r) is list and len(r) == 2 for r in requests):
+            return "requests are malformed"
+        if stops is not None and type(stops) is not dict:
+            return "extra_stops is malformed"
+        robots = rec.get("robots")
+        if type(robots) is not dict:
+            return "robots is malformed"
+        for name, r in robots.items():
+            if type(r) is not dict or not all(_vec(r.get(k), 2) for k in _ROBOT_VECTORS):
+                return f"robot {name!r} is malformed"
+            if type(r.get("status")) is not str or type(r.get("sat")) is not bool:
+                return f"robot {name!r} status/sat are malformed"
+    elif topic == TOPIC_FRAME:
+        poses = rec.get("poses")
+        if type(rec.get("frame_number")) is not int or not _num(rec.get("receive_time")):
+            return "frame_number/receive_time are malformed"
+        if not (rec.get("capture_time") is None or _num(rec.get("capture_time"))):
+            return "capture_time is malformed"
+        if type(poses) is not dict or not all(_vec(p, 3) for p in poses.values()):
+            return "poses are malformed"
+    elif topic == TOPIC_TRUTH:
+        poses, dist = rec.get("poses"), rec.get("disturbances")
+        if type(poses) is not dict or not all(_vec(p, 3) for p in poses.values()):
+            return "poses are malformed"
+        if type(dist) is not dict or not all(_vec(d, 2) for d in dist.values()):
+            return "disturbances are malformed"
+    elif topic == TOPIC_EVENT:
+        if not (_num(rec.get("time_s")) and type(rec.get("kind")) is str and type(rec.get("reason")) is str):
+            return "time_s/kind/reason are malformed"
+        if not (rec.get("robot") is None or type(rec.get("robot")) is str):
+            return "robot is malformed"
+    return ""
+
+
+class _Malformed(ValueError):
+    """A decoded record does not have the fields and types the tools use."""
+
+
+def read_session(path: str | Path) -> Session:
+    """Read a session folder. SessionError (exit 2) if it is not a labctl session or was written
+    by a newer labctl; SessionDamaged (exit 1) if its files are missing, unreadable or hold no
+    tick — each naming the file and, for the log, how much was readable.
+
+    Every message is decoded and checked, so damage anywhere in the log is found and reported.
     """
     folder = Path(path)
-    if folder.is_file() and folder.name in ("log.mcap", "session.json"):
+    if folder.is_file() and folder.name in (LOG_FILE, META_FILE):
         folder = folder.parent
-    meta_path = folder / "session.json"
     if not folder.is_dir():
         raise SessionError(f"{folder}: no such session folder")
-    if not meta_path.is_file():
-        raise SessionError(f"{folder}: not a labctl session (no session.json)")
+    if not (folder / META_FILE).exists() and not (folder / LOG_FILE).exists():
+        raise SessionError(f"{folder}: not a labctl session (no {META_FILE}, no {LOG_FILE})")
     try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise SessionError(f"{meta_path}: unreadable session metadata ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise SessionError(f"{meta_path}: not a labctl session (format is {meta.get('format') if isinstance(meta, dict) else meta!r})")
-    version = meta.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise SessionError(
-            f"{folder}: session format version {version!r} was written by a newer labctl; "
-            f"this labctl {meta.get('versions', {}).get('labctl', '?')} reads format versions up to {FORMAT_VERSION} — upgrade labctl"
-        )
-    try:
-        profile = parse_profile(json.loads((folder / "profile.json").read_text()), str(folder / "profile.json"))
-    except (OSError, ValueError) as exc:
-        raise SessionError(f"{folder}: the recorded profile cannot be read ({exc})") from None
+        meta = read_meta(folder)
+        profile = read_profile(folder)
+    except SessionDamaged as exc:
+        raise SessionDamaged(f"{folder}: damaged session: {exc}") from None
+    log_path = folder / LOG_FILE
+    if not log_path.is_file():
+        raise SessionDamaged(f"{folder}: damaged session: {LOG_FILE} is missing")
     ticks: list[dict[str, Any]] = []
     frames: dict[int, dict[str, Any]] = {}
     events: list[dict[str, Any]] = []
     truth: dict[int, dict[str, Any]] = {}
     truncated, problem = False, ""
-    log_path = folder / "log.mcap"
-    if not log_path.is_file():
-        raise SessionError(f"{folder}: the session has no log.mcap")
+    finalized = meta.get("status") != STATUS_RECORDING
     with collector_paused():
         try:
             for topic, data in _log_messages(log_path):
                 record = loads(data)
+                wrong = _malformed(topic, record)
+                if wrong:
+                    raise _Malformed(f"{topic} record after tick {ticks[-1]['tick'] if ticks else '-'}: {wrong}")
                 if topic == TOPIC_TICK:
                     ticks.append(record)
                 elif topic == TOPIC_FRAME:
@@ -202,23 +299,12 @@ def read_session(path: str | Path) -> Session:
         except Exception as exc:  # any decoding failure ends the readable part; keep what came before
             truncated = True
             problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-    if not ticks and truncated:
-        raise SessionError(f"{log_path}: corrupted log, nothing readable ({problem})")
+    if not ticks:
+        if truncated:
+            raise SessionDamaged(f"{log_path}: corrupted log, nothing readable ({problem})")
+        raise SessionDamaged(f"{log_path}: the log holds no ticks (run {session_state(meta)}: {meta.get('reason', 'no reason recorded')})")
+    if not truncated and finalized and type(meta.get("ticks")) is int and meta["ticks"] > len(ticks):
+        truncated, problem = True, f"session.json says {meta['ticks']} ticks were recorded, the log holds {len(ticks)}"
+    if not finalized and truncated:
+        problem = f"session never finalised (killed or still running); {problem}"
     return Session(folder, meta, profile, ticks, frames, events, truth, truncated, problem)
-
-
-def list_sessions(root: str | Path) -> list[tuple[Path, dict[str, Any] | None, str]]:
-    """Session folders under ``root`` (newest last) with their metadata, or the reason they are unreadable."""
-    root = Path(root)
-    out = []
-    if not root.is_dir():
-        return out
-    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-        meta_path = folder / "session.json"
-        if not meta_path.is_file():
-            continue
-        try:
-            out.append((folder, json.loads(meta_path.read_text()), ""))
-        except (OSError, ValueError) as exc:
-            out.append((folder, None, f"unreadable: {exc}"))
-    return out

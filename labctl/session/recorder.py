@@ -23,6 +23,13 @@ Floats are written by orjson (shortest round-trip repr; NaN and ±inf become nul
 as NaN). Crash safety: messages are written unchunked and the file is flushed after every batch the
 telemetry hub hands over (every ~20 ms), so a SIGKILL loses at most the last batch. JSON
 floats round-trip exactly, so a replay can reproduce commands bit for bit.
+
+Failure safety: a write error (disk full, file gone) never reaches the tick — the recorder
+stops writing, keeps what is on disk, says so once on stderr, counts the ticks it could not
+write and records the error in session.json. ``finalize`` works after any run (one that
+faulted, failed pre-flight or recorded nothing) and records how it ended: ``status`` is
+``completed`` (exit 0), ``diverged`` (1), ``preflight failed`` (3), ``fault`` (4) or
+``interrupted`` (SIGINT 130, SIGTERM 143); a session never finalised stays ``recording``.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import json
 import math
 import os
 import platform
+import struct
 import sys
 from pathlib import Path
 from typing import Any, Mapping
@@ -110,6 +118,23 @@ class SessionError(LabctlError, ValueError):
     """A session folder cannot be written or read; the message says what and how much was readable."""
 
 
+STATUS_BY_EXIT = {0: "completed", 1: "diverged", 2: "bad input", 3: "preflight failed", 4: "fault",
+                  130: "interrupted", 143: "interrupted"}
+STATUS_RECORDING = "recording"
+
+
+def status_of(exit_code: object) -> str:
+    """How a run ended, by its exit code: ``completed``, ``interrupted``, ``fault``, ..."""
+    if type(exit_code) is not int:
+        return "ended"
+    return STATUS_BY_EXIT.get(exit_code, f"ended (exit {exit_code})")
+
+
+_WRITE_ERRORS = (OSError, ValueError, TypeError, OverflowError, struct.error)
+"""What writing a record can raise: the file (OSError; ValueError once closed), orjson
+(JSONEncodeError is a TypeError) and the MCAP framing (struct.error, OverflowError)."""
+
+
 def versions() -> dict[str, str]:
     """Versions of what shaped a run's numbers."""
     import numpy
@@ -135,15 +160,28 @@ def _write_json_atomically(path: Path, data: Mapping[str, Any]) -> None:
 
 
 def new_session_dir(root: Path, profile_name: str) -> Path:
-    """A fresh folder ``root/<UTC time>-<profile>`` (suffixed if it exists)."""
+    """A fresh folder ``root/<UTC time>-<profile>`` (suffixed if it exists), always directly in ``root``.
+
+    SessionError for a name that is not one safe path component (``/``, NUL, ``..``) or whose
+    folder would resolve outside ``root`` (a symlink); OSError if ``root`` cannot be created.
+    """
+    root = Path(root)
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    base = root / f"{stamp}-{profile_name}"
-    path, n = base, 1
-    while path.exists():
-        n += 1
-        path = Path(f"{base}-{n}")
-    path.mkdir(parents=True)
-    return path
+    leaf = f"{stamp}-{profile_name}"
+    if not profile_name or "/" in profile_name or "\x00" in profile_name or profile_name in (".", ".."):
+        raise SessionError(f"session name {profile_name!r}: not a safe folder name (no '/', NUL, '.' or '..')")
+    root.mkdir(parents=True, exist_ok=True)
+    inside = root.resolve()
+    n = 1
+    while True:
+        path = root / (leaf if n == 1 else f"{leaf}-{n}")
+        if path.resolve().parent != inside:
+            raise SessionError(f"session name {profile_name!r}: its folder {path} would leave {root}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            n += 1
 
 
 class SessionRecorder:
@@ -163,7 +201,11 @@ class SessionRecorder:
         self.dropped = 0
         self.ticks = 0
         self.frames = 0
+        self.first_tick: int | None = None
         self.last_tick: int | None = None
+        self.write_error = ""
+        self.lost = 0
+        self.finalize_error = ""
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
             (self.folder / "profile.json").write_text(profile.model_dump_json(indent=2))
@@ -201,11 +243,39 @@ class SessionRecorder:
         )
 
     def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
-        """Write a batch (frames, ticks, events), then flush to the OS."""
+        """Write a batch (frames, ticks, events), then flush to the OS; never raises (see ``write_error``)."""
         self.dropped += dropped
-        for s in samples:
-            self._write_sample(s)
-        self._file.flush()
+        if self.write_error:
+            self.lost += len(samples)
+            return
+        written = 0
+        try:
+            for s in samples:
+                self._write_sample(s)
+                written += 1
+            self._file.flush()
+        except _WRITE_ERRORS as exc:
+            self._failed(exc, len(samples) - written)
+
+    def _failed(self, exc: BaseException, lost: int) -> None:
+        """Stop writing after the first write error; keep what is on disk; say so once."""
+        self.lost += lost
+        if self.write_error:
+            return
+        self.write_error = f"{type(exc).__name__}: {exc}"
+        sys.stderr.write(f"session: recording stopped, {self.folder / 'log.mcap'}: {self.write_error}\n")
+        sys.stderr.flush()
+        self.meta["recorder_error"] = self.write_error
+        try:
+            _write_json_atomically(self.folder / "session.json", self.meta)
+        except OSError:
+            pass  # the same disk; finalize tries again and reports it
+
+    def fault_counts(self) -> dict[str, int]:
+        """Recorder faults by cause: telemetry samples dropped before the recorder, ticks not
+        written after a write error, write errors (0 or 1: writing stops at the first)."""
+        return {"recorder.dropped": self.dropped, "recorder.lost": self.lost,
+                "recorder.write_error": int(bool(self.write_error))}
 
     def _write_sample(self, s: TelemetrySample) -> None:
         out = s.out
@@ -243,34 +313,70 @@ class SessionRecorder:
                 "tick": e.tick, "time_s": e.time_s, "kind": e.kind, "robot": e.robot, "reason": e.reason,
             })
         self.ticks += 1
+        if self.first_tick is None:
+            self.first_tick = s.tick
         self.last_tick = s.tick
 
     def write_truth(self, tick: int, t: float, poses: Mapping[str, Any], disturbances: Mapping[str, Any]) -> None:
-        """Simulation ground truth for a tick (not available in the lab)."""
-        self._put(TOPIC_TRUTH, tick, t, {
-            "tick": tick,
-            "poses": {n: [p[0], p[1], p[2]] for n, p in poses.items()},
-            "disturbances": {n: [d[0], d[1]] for n, d in disturbances.items()},
-        })
+        """Simulation ground truth for a tick (not available in the lab); never raises."""
+        if self.write_error:
+            return
+        try:
+            self._put(TOPIC_TRUTH, tick, t, {
+                "tick": tick,
+                "poses": {n: [p[0], p[1], p[2]] for n, p in poses.items()},
+                "disturbances": {n: [d[0], d[1]] for n, d in disturbances.items()},
+            })
+        except _WRITE_ERRORS as exc:
+            self._failed(exc, 0)
 
     def close(self) -> None:
-        """Close the log: writes the MCAP summary and footer (idempotent)."""
+        """Close the log: writes the MCAP summary and footer (idempotent; never raises — a
+        failure is kept in ``write_error``, and what was flushed before stays readable)."""
         if self._closed:
             return
         self._closed = True
-        self._writer.finish()
-        self._file.close()
+        try:
+            if not self.write_error:
+                self._writer.finish()
+        except _WRITE_ERRORS as exc:
+            self._failed(exc, 0)
+        finally:
+            try:
+                self._file.close()
+            except OSError as exc:
+                self._failed(exc, 0)
 
-    def finalize(self, **result: Any) -> None:
-        """Close the log and record in session.json how the run ended (exit code, reason, metrics)."""
+    def finalize(self, *, faults: Mapping[str, int] | None = None, **result: Any) -> None:
+        """Close the log and record in session.json how the run ended (exit code, reason, metrics).
+
+        ``faults``: fault counts by cause (flat keys such as ``link.R1.dropped_backpressure``),
+        stored with the recorder's own non-zero counts under ``faults``. Safe after any run and
+        more than once; never raises: if session.json cannot be written, the error is kept in
+        ``finalize_error`` and said on stderr (the log stays readable, the session lists as
+        unfinished).
+        """
         self.close()
+        counts = {str(k): int(v) for k, v in (faults or {}).items()}
+        counts.update({k: v for k, v in self.fault_counts().items() if v})
+        tick_s = self.profile.tick_s
         self.meta.update(
-            status="completed",
+            status=status_of(result.get("exit_code")),
             ticks=self.ticks,
             frames=self.frames,
+            first_tick=self.first_tick,
             last_tick=self.last_tick,
-            recorded_duration_s=None if self.last_tick is None else (self.last_tick + 1) * self.profile.tick_s,
+            recorded_duration_s=None if self.last_tick is None else (self.last_tick - self.first_tick + 1) * tick_s,
             recorder_drops=self.dropped,
+            faults=dict(sorted(counts.items())),
+            finalized_utc=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             **result,
         )
-        _write_json_atomically(self.folder / "session.json", self.meta)
+        if self.write_error:
+            self.meta.update(recorder_error=self.write_error, recorder_lost_ticks=self.lost)
+        try:
+            _write_json_atomically(self.folder / "session.json", self.meta)
+        except (OSError, TypeError, ValueError) as exc:
+            self.finalize_error = f"{type(exc).__name__}: {exc}"
+            sys.stderr.write(f"session: could not finalise {self.folder / 'session.json'}: {self.finalize_error}\n")
+            sys.stderr.flush()
