@@ -188,9 +188,9 @@ def test_bad_frames_are_rejected_counted_and_never_crash():
     outcome, links, _ = _run(profile, script, nan_ticks={20: "R2", 21: "R2"}, backwards_ticks={40})
     assert outcome.exit_code == EXIT_OK
     counts = outcome.rejections
-    assert counts["non-finite pose of 'R2'"] == 2
-    assert counts["unknown body 'wand'"] == 1
-    assert counts["frame counter did not increase"] == 1
+    assert counts["R2.non_finite"] == 2
+    assert counts["unknown_body"] == 1
+    assert all(counts[f"{r}.counter_not_advancing"] == 1 for r in ("R1", "R2", "R3"))
     reports = [e for e in outcome.events if e.kind == "reject"]
     assert len(reports) == len({e.reason for e in reports})  # once per cause
 

@@ -4,6 +4,19 @@ Tick k at control time t = k·h [s]: the newest pose frame goes through the safe
 supervisor's checks, every controller computes, the supervisor decides the applied
 commands, observers and integrators advance with what was applied. The same inputs always
 give the same outputs.
+
+Reference clock. The references (the leader's trajectory χ*(τ), the followers' formation
+schedules η*(τ)) are evaluated at the reference time τ [s], not at t. τ advances with t
+only while the pacing robot — the formation's leader, or this tick's first robot when it
+does not control the leader (an agent) — is moving: over the ticks from k to the next
+tick k', τ grows by (k' − k)·h when the pacing robot moved on tick k, and stays put when
+the supervisor stopped it (any reason, resume hold included). So a stopped leader's
+reference waits where the leader stopped and picks up from there when it resumes, with
+every follower's schedule keeping its relation to the leader's path: nothing has run away
+that the robots must chase. In a run without stops τ = t exactly (bit for bit), and τ is a
+function of the recorded inputs, so replay reproduces it. A follower stopped while its
+leader keeps moving still has to catch up on resume (limited by the wheel-speed and
+wheel-acceleration limits).
 """
 
 from __future__ import annotations
@@ -19,7 +32,9 @@ from labctl.runtime.safety import SafetyEvent, SafetyLimits, SafetySupervisor
 
 
 class TickOutput(NamedTuple):
-    """Result of one tick: fresh poses used, controller results, applied commands, events."""
+    """Result of one tick: fresh poses used, controller results, applied commands, events;
+    ref_time_s: the reference time τ [s] the controllers used; stopped: robots the supervisor
+    holds stopped after this tick, with their reasons (empty while in the resume hold)."""
 
     tick: int
     time_s: float
@@ -27,6 +42,8 @@ class TickOutput(NamedTuple):
     results: Mapping[str, RobotResult]
     applied: Mapping[str, Vector2]
     events: list[SafetyEvent]
+    ref_time_s: float | None = None
+    stopped: Mapping[str, frozenset[str]] = {}
 
 
 def safety_limits(profile: Profile) -> SafetyLimits:
@@ -60,6 +77,19 @@ class ControlTick:
             safety_limits(profile), self.graph, self.controller.geometry, self.h, controlled, leader_chain
         )
         self.state: dict[str, object] = {}
+        robots = self.supervisor.robots
+        self.pace = self.graph.root if self.graph.root in robots or not robots else robots[0]
+        self._ref_ticks = 0
+        self._last_k: int | None = None
+        self._pace_moved = False
+
+    def ref_time(self, k: int) -> float:
+        """The reference time τ [s] tick k uses (advances the reference clock to tick k)."""
+        last = self._last_k
+        if last is not None and self._pace_moved and k > last:
+            self._ref_ticks += k - last
+        self._last_k = k
+        return self._ref_ticks * self.h
 
     def run(
         self,
@@ -72,11 +102,15 @@ class ControlTick:
         """Tick k. ``now`` [s] is the daemon clock for staleness (default: the control time k·h)."""
         t = k * self.h
         now = t if now is None else now
-        fresh = self.supervisor.ingest(frame, k, now)
-        self.state, results = self.controller.compute(self.state, t, fresh, only=self.controlled)
-        applied = self.supervisor.decide(k, now, fresh, results, link_up, extra_stops)
+        tau = self.ref_time(k)
+        sup = self.supervisor
+        fresh = sup.ingest(frame, k, now)
+        self.state, results = self.controller.compute(self.state, tau, fresh, only=self.controlled)
+        applied = sup.decide(k, now, fresh, results, link_up, extra_stops)
         self.state = self.controller.update(self.state, results, applied)
-        return TickOutput(k, t, fresh, results, applied, self.supervisor.drain_events())
+        stopped = sup.state.stopped
+        self._pace_moved = self.pace in applied and self.pace not in stopped
+        return TickOutput(k, t, fresh, results, applied, sup.drain_events(), tau, dict(stopped) if stopped else {})
 
     def command(self, name: str, k: int, applied: Vector2) -> RobotCommand:
         """The wire-level command for one robot: (v, ω) and wheel speeds [rad/s]."""

@@ -2,18 +2,28 @@
 
 Per tick k (control time t = k·h [s]):
 
-1. ``ingest(frame, now)`` checks the newest pose frame: a frame whose counter or times go
-   backwards is rejected whole; per body, NaN/inf poses, unknown bodies and jumps faster
-   than physics allows (``max_body_speed_mps``, ``max_body_turn_rate_rad_s`` since the last
-   accepted pose) are rejected. Every rejection is counted per cause and reported once per
-   cause as an event.
+1. ``ingest(frame, now)`` checks the newest pose frame per body (:mod:`.pose_checks`):
+   NaN/inf poses, unknown bodies, counters or capture times that do not advance, samples
+   older than ``stale_pose_s`` (capture time on the source's clock, judged against the
+   quickest delivery seen: see :mod:`.pose_checks`, *Age*) and jumps faster than physics
+   allows are rejected; a body that went stale resumes only after ``resume_samples``
+   consecutive good samples. Every rejection is counted as ``<body>.<cause>``
+   (:meth:`SafetySupervisor.rejection_counts`) and reported once per key as an event.
 2. ``decide(k, results, link_up)`` turns controller commands into applied commands: a robot
    is stopped while any reason holds — e-stop (latched), stale pose of itself or of any robot
-   up its leader chain, geofence, minimum distance, near-singular or out-of-view formation,
-   link down, no controller output. Moving robots get wheel-speed and wheel-acceleration
-   limits. Geofence and minimum-distance stops latch until ``clear``; with
-   ``resume: manual`` every stop latches. A robot resumes only after ``resume_hold_s``
-   without any reason.
+   up its leader chain, its leader stopped for any reason (``leader_stopped``, below),
+   geofence, minimum distance, near-singular or out-of-view formation, link down, no
+   controller output. Moving robots get wheel-speed and wheel-acceleration limits.
+   Geofence and minimum-distance stops latch until ``clear``; with ``resume: manual``
+   every stop latches. A robot resumes only after ``resume_hold_s`` without any reason.
+
+Followers of a stopped robot stop: robots are decided in formation order, and a robot whose
+leader (controlled by this supervisor) has any stop reason this tick gets ``leader_stopped``,
+so a stop runs down the whole chain below it. The reason goes when the leader's reasons go
+(not when its resume hold ends), so a leader and its followers wait out their holds together
+and resume on the same tick. A leader this supervisor does not control (an agent's, with
+``leader_chain: direct``) is known stopped only through ``extra_stops`` (reason
+:data:`LEADER_STOPPED`) or through its stale pose.
 
 Every stop, resume and rejection is a :class:`SafetyEvent` with its tick and reason.
 """
@@ -26,12 +36,14 @@ from typing import Iterable, Mapping
 
 from labctl.core.control import STATUS_OK, STATUS_OUT_OF_VIEW, STATUS_SINGULAR, WheelGeometry
 from labctl.core.formation import FormationGraph, RobotResult
-from labctl.core.kinematics import TWO_PI, Pose, Vector2
+from labctl.core.kinematics import Pose, Vector2
+from labctl.runtime.pose_checks import PoseGate
 from labctl.runtime.ports import PoseFrame
 
 ESTOP = "estop"
 STALE = "stale_pose"
 STALE_LEADER = "stale_leader"
+LEADER_STOPPED = "leader_stopped"
 GEOFENCE = "geofence"
 MIN_DISTANCE = "min_distance"
 LINK_DOWN = "link_down"
@@ -43,7 +55,10 @@ LATCHING = frozenset({ESTOP, GEOFENCE, MIN_DISTANCE})
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Limits in SI units. geofence: ((x_min, x_max), (y_min, y_max)) [m] or None."""
+    """Limits in SI units. geofence: ((x_min, x_max), (y_min, y_max)) [m] or None.
+
+    resume_samples: consecutive good samples a stale body needs to resume; offset_window_s:
+    receive-time window [s] of the capture-clock offset minimum (see :mod:`.pose_checks`)."""
 
     stale_pose_s: float = 0.05
     max_body_speed_mps: float = 3.0
@@ -54,6 +69,8 @@ class SafetyLimits:
     stop_on_out_of_view: bool = True
     resume: str = "auto"
     resume_hold_s: float = 0.2
+    resume_samples: int = 3
+    offset_window_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -71,14 +88,10 @@ class SafetyEvent:
 class SafetyState:
     """What the supervisor remembers between ticks."""
 
-    tracks: dict[str, tuple[Pose, float]] = field(default_factory=dict)
-    last_frame_number: int | None = None
-    last_frame_time: float | None = None
     latched: dict[str, set[str]] = field(default_factory=dict)
     stopped: dict[str, frozenset[str]] = field(default_factory=dict)
     clear_since: dict[str, float] = field(default_factory=dict)
     last_wheels: dict[str, tuple[float, float]] = field(default_factory=dict)
-    rejections: dict[str, int] = field(default_factory=dict)
     estop_reason: str | None = None
 
 
@@ -110,6 +123,11 @@ class SafetySupervisor:
         if leader_chain == "direct":
             self._chains = {r: chain[:1] for r, chain in self._chains.items()}
         self._max_wheel_step = limits.wheel_accel_max * h
+        self._leader = {r: graph.leader_of[r] for r in self.robots}
+        self.poses = PoseGate(
+            graph.order, h, limits.stale_pose_s, limits.max_body_speed_mps, limits.max_body_turn_rate_rad_s,
+            limits.resume_samples, limits.offset_window_s,
+        )
 
     def _leader_chain(self, name: str) -> list[str]:
         chain, node = [], self.graph.leader_of[name]
@@ -123,51 +141,15 @@ class SafetySupervisor:
         out, self.events = self.events, []
         return out
 
-    def _reject(self, tick: int, now: float, cause: str, robot: str | None = None) -> None:
-        counts = self.state.rejections
-        counts[cause] = counts.get(cause, 0) + 1
-        if counts[cause] == 1:
-            self.events.append(SafetyEvent(tick, now, "reject", robot, cause))
-
     def ingest(self, frame: PoseFrame | None, tick: int, now: float) -> dict[str, Pose]:
-        """Accept the frame's valid poses; return every robot's pose that is fresh at ``now`` [s]."""
-        st = self.state
-        tracks = st.tracks
-        if frame is not None:
-            ft = frame.capture_time if frame.capture_time is not None else frame.receive_time
-            if st.last_frame_number is not None and frame.frame_number <= st.last_frame_number:
-                self._reject(tick, now, "frame counter did not increase")
-            elif st.last_frame_time is not None and ft < st.last_frame_time:
-                self._reject(tick, now, "frame timestamp went backwards")
-            else:
-                st.last_frame_number = frame.frame_number
-                st.last_frame_time = ft
-                received = frame.receive_time
-                known = self.known
-                isfinite, hypot = math.isfinite, math.hypot
-                v_max = self.limits.max_body_speed_mps
-                w_max = self.limits.max_body_turn_rate_rad_s
-                for body, pose in frame.poses.items():
-                    if body not in known:
-                        self._reject(tick, now, f"unknown body {body!r}")
-                        continue
-                    x, y, theta = pose
-                    if not (isfinite(x) and isfinite(y) and isfinite(theta)):
-                        self._reject(tick, now, f"non-finite pose of {body!r}", body)
-                        continue
-                    track = tracks.get(body)
-                    if track is not None:
-                        last, seen = track
-                        dt = received - seen
-                        if dt < self.h:
-                            dt = self.h
-                        turn = (theta - last[2] + math.pi) % TWO_PI - math.pi
-                        if hypot(x - last[0], y - last[1]) > v_max * dt or abs(turn) > w_max * dt:
-                            self._reject(tick, now, f"pose jump of {body!r}", body)
-                            continue
-                    tracks[body] = (pose if type(pose) is Pose else Pose(float(x), float(y), float(theta)), received)
-        horizon = now - self.limits.stale_pose_s - 1e-12
-        return {name: pose for name, (pose, seen) in tracks.items() if seen >= horizon}
+        """Check the frame's samples per body; return every robot's pose fresh at ``now`` [s]."""
+        poses = self.poses
+        fresh = poses.ingest(frame, now)
+        if poses.first_seen:
+            for body, key in poses.first_seen:
+                self.events.append(SafetyEvent(tick, now, "reject", body, key))
+            poses.first_seen.clear()
+        return fresh
 
     def estop(self, tick: int, now: float, reason: str) -> None:
         """Latch the e-stop for every robot."""
@@ -265,9 +247,15 @@ class SafetySupervisor:
                     conditions.setdefault(name, set()).add(reason)
         applied: dict[str, Vector2] = {}
         manual = lim.resume == "manual"
+        halted: set[str] = set()  # robots with a stop reason this tick (their followers stop)
+        leader_of = self._leader
         for name in self.robots:
             latched = st.latched[name]
             now_reasons = conditions.get(name)
+            if halted and leader_of[name] in halted:
+                if now_reasons is None:
+                    now_reasons = conditions[name] = set()
+                now_reasons.add(LEADER_STOPPED)
             if now_reasons is None and not latched:
                 if name not in st.stopped:
                     applied[name] = self._limit(name, results[name].command)
@@ -281,6 +269,7 @@ class SafetySupervisor:
                 active = frozenset(now_reasons | latched)
             was = st.stopped.get(name)
             if active:
+                halted.add(name)
                 st.clear_since.pop(name, None)
                 if was != active:
                     new = sorted(active - (was or frozenset()))
@@ -332,7 +321,12 @@ class SafetySupervisor:
         return dict(self.state.stopped)
 
     def rejection_counts(self) -> dict[str, int]:
-        return dict(self.state.rejections)
+        """Rejected pose samples by ``<body>.<cause>`` (``unknown_body`` alone): running totals."""
+        return dict(self.poses.counts)
+
+    def fault_counts(self) -> dict[str, int]:
+        """The ``fault_counts`` contract of :mod:`labctl.runtime.ports`: the rejection counts."""
+        return dict(self.poses.counts)
 
 
 def _all_in(names: list[str], fresh: Mapping[str, Pose]) -> bool:

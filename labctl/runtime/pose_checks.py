@@ -1,0 +1,236 @@
+"""Per-body pose acceptance: which samples of a pose frame the safety supervisor believes.
+
+Pure: no clock, no I/O; every time comes in as an argument [s].
+
+A *sample* is one body's pose in one frame with its stamps: counter n, capture time c on the
+sender's clock [s] (None: unknown) and receive time r on the daemon's clock [s]. A frame's
+``frame_number`` / ``capture_time`` / ``receive_time`` stamp all its bodies, unless
+``PoseFrame.stamps`` gives a body its own (bodies sent by different senders).
+
+Checks, in order; the first that fails rejects the sample and is counted as
+``<body>.<cause>`` (``unknown_body`` for bodies of no robot):
+
+* ``non_finite`` — x, y or θ is NaN or infinite;
+* ``counter_not_advancing`` — n is not above the counter of the body's last good sample;
+* ``capture_not_advancing`` — c is not after the last good sample's capture time;
+* ``capture_ahead`` — since the last good sample, c advanced more than r did, by more than
+  ``stale_pose_s`` (a capture clock does not run ahead of real time);
+* ``too_old`` — the sample was older than ``stale_pose_s`` when it arrived (see *Age*);
+* ``pose_jump`` — it moved faster than ``max_body_speed_mps`` or turned faster than
+  ``max_body_turn_rate_rad_s`` since the previous good sample of the track, over
+  dt = the difference of capture times (receive times without them), at least one tick h.
+
+*Age.* Capture times are on the sender's clock, whose offset to the daemon's clock is
+unknown. Per body the gate keeps the offsets o = r − c [s] of good samples and their minimum
+o_min over the last ``offset_window_s`` of receive time (4 buckets; the newest bucket is
+kept however old, so a stale period does not erase the reference). o_min is the offset of
+the quickest delivery seen, so a sample arrives o − o_min [s] old and was captured at
+m = c + o_min = r − (o − o_min) on the daemon's clock. A sample with o − o_min >
+``stale_pose_s`` is ``too_old``; an accepted pose is fresh at tick time t while
+t − m ≤ ``stale_pose_s``. The window lets o_min follow slow drift between the clocks
+(100 ppm is 0.5 ms over 5 s). A sample without a capture time has c = r (o = 0: the
+daemon's receive time is all there is); a frame with ``capture_on_daemon_clock`` has
+o_min = 0, so its age is exactly r − c.
+
+*Resume.* A body seen for the first time is accepted at once (start-up). A body whose track
+has gone stale (no fresh pose at t) resumes only after ``resume_samples`` consecutive good
+samples, each jump-checked against the previous one of the streak — never against the last
+pose before the stale period, which after a long enough gap would let any old track pass.
+Counters and capture times must still advance past the last good sample, so a replayed
+old track never comes back. Any rejected sample restarts the streak.
+
+A flood of implausible samples therefore keeps a body stale: its robot stops (safe), and
+every sample is counted by cause.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, Mapping
+
+from labctl.core.kinematics import TWO_PI, Pose
+from labctl.runtime.ports import PoseFrame
+
+NON_FINITE = "non_finite"
+COUNTER_NOT_ADVANCING = "counter_not_advancing"
+CAPTURE_NOT_ADVANCING = "capture_not_advancing"
+CAPTURE_AHEAD = "capture_ahead"
+TOO_OLD = "too_old"
+POSE_JUMP = "pose_jump"
+UNKNOWN_BODY = "unknown_body"
+CAUSES = (NON_FINITE, COUNTER_NOT_ADVANCING, CAPTURE_NOT_ADVANCING, CAPTURE_AHEAD, TOO_OLD, POSE_JUMP)
+
+_BUCKETS = 4
+
+
+class BodyTrack:
+    """One body's accepted pose and what the checks remember about its samples.
+
+    pose / mapped: the last accepted pose and its capture time on the daemon clock [s];
+    counter / capture / receive: stamps of the last good sample; prev_pose / prev_capture:
+    the jump reference (None: none); streak: good samples since the track went stale.
+    """
+
+    __slots__ = (
+        "pose", "mapped", "counter", "capture", "receive", "prev_pose", "prev_capture",
+        "recovering", "streak", "bucket_start", "buckets", "o_min",
+    )
+
+    def __init__(self) -> None:
+        self.pose: Pose | None = None
+        self.mapped = -math.inf
+        self.counter: int | None = None
+        self.capture = -math.inf
+        self.receive = -math.inf
+        self.prev_pose: Pose | None = None
+        self.prev_capture = -math.inf
+        self.recovering = False
+        self.streak = 0
+        self.bucket_start = -math.inf
+        self.buckets: list[float] = []
+        self.o_min = math.inf
+
+    def note_offset(self, o: float, r: float, window_s: float) -> None:
+        """Add the offset o = r − c [s] of a good sample received at r [s] to the minimum filter."""
+        span = window_s / _BUCKETS
+        buckets = self.buckets
+        if buckets and r - self.bucket_start < span:
+            if o < buckets[-1]:
+                buckets[-1] = o
+                if o < self.o_min:
+                    self.o_min = o
+            return
+        buckets.append(o)
+        self.bucket_start = r
+        if len(buckets) > _BUCKETS:
+            del buckets[0]
+            self.o_min = min(buckets)
+        elif o < self.o_min:
+            self.o_min = o
+
+
+class PoseGate:
+    """Checks samples per body (see the module docstring) and keeps every body's track."""
+
+    def __init__(
+        self,
+        known: Iterable[str],
+        h: float,
+        stale_pose_s: float,
+        max_body_speed_mps: float,
+        max_body_turn_rate_rad_s: float,
+        resume_samples: int = 3,
+        offset_window_s: float = 5.0,
+    ) -> None:
+        self.known = frozenset(known)
+        self.h = h
+        self.stale = stale_pose_s
+        self.v_max = max_body_speed_mps
+        self.w_max = max_body_turn_rate_rad_s
+        self.resume_samples = max(int(resume_samples), 1)
+        self.window = offset_window_s
+        self.tracks: dict[str, BodyTrack] = {}
+        self.counts: dict[str, int] = {}
+        self.first_seen: list[tuple[str | None, str]] = []
+        """(body, key) of every rejection key counted for the first time (drained by the supervisor)."""
+
+    def _reject(self, body: str | None, cause: str) -> None:
+        key = cause if body is None else f"{body}.{cause}"
+        counts = self.counts
+        n = counts.get(key, 0) + 1
+        counts[key] = n
+        if n == 1:
+            self.first_seen.append((body, key))
+
+    def ingest(self, frame: PoseFrame | None, now: float) -> dict[str, Pose]:
+        """Check the frame's samples; return every body's pose that is fresh at ``now`` [s]."""
+        tracks = self.tracks
+        stale = self.stale
+        if frame is not None:
+            stamps = frame.stamps
+            on_daemon_clock = frame.capture_on_daemon_clock
+            known = self.known
+            isfinite = math.isfinite
+            for body, pose in frame.poses.items():
+                if body not in known:
+                    self._reject(None, UNKNOWN_BODY)
+                    continue
+                x, y, theta = pose
+                if not (isfinite(x) and isfinite(y) and isfinite(theta)):
+                    self._reject(body, NON_FINITE)
+                    continue
+                stamp = stamps.get(body) if stamps is not None else None
+                if stamp is None:
+                    n, c, r = frame.frame_number, frame.capture_time, frame.receive_time
+                else:
+                    n, c, r = stamp
+                has_capture = c is not None
+                if not has_capture:
+                    c = r
+                tr = tracks.get(body)
+                if tr is None:
+                    tr = tracks[body] = BodyTrack()
+                elif tr.counter is not None:
+                    if n <= tr.counter:
+                        self._reject(body, COUNTER_NOT_ADVANCING)
+                        tr.streak = 0
+                        continue
+                    if has_capture and c <= tr.capture:
+                        self._reject(body, CAPTURE_NOT_ADVANCING)
+                        tr.streak = 0
+                        continue
+                    if (c - tr.capture) - (r - tr.receive) > stale:
+                        self._reject(body, CAPTURE_AHEAD)
+                        tr.streak = 0
+                        continue
+                o = r - c
+                o_min = 0.0 if on_daemon_clock else (tr.o_min if tr.o_min <= o else o)
+                if o - o_min > stale:
+                    self._reject(body, TOO_OLD)
+                    tr.streak = 0
+                    continue
+                if not tr.recovering and tr.pose is not None and now - tr.mapped > stale + 1e-12:
+                    tr.recovering = True  # stale: the old track is no jump reference any more
+                    tr.streak = 0
+                    tr.prev_pose = None
+                if tr.recovering and tr.streak == 0:
+                    tr.prev_pose = None
+                prev = tr.prev_pose
+                if prev is not None:
+                    dt = c - tr.prev_capture
+                    if dt < self.h:
+                        dt = self.h
+                    turn = (theta - prev[2] + math.pi) % TWO_PI - math.pi
+                    if math.hypot(x - prev[0], y - prev[1]) > self.v_max * dt or abs(turn) > self.w_max * dt:
+                        self._reject(body, POSE_JUMP)
+                        tr.streak = 0
+                        continue
+                if type(pose) is not Pose:
+                    pose = Pose(float(x), float(y), float(theta))
+                tr.counter, tr.capture, tr.receive = n, c, r
+                tr.prev_pose, tr.prev_capture = pose, c
+                if not on_daemon_clock:
+                    tr.note_offset(o, r, self.window)
+                mapped = c + o_min
+                if tr.recovering:
+                    tr.streak += 1
+                    if tr.streak < self.resume_samples:
+                        continue
+                    tr.recovering = False
+                    tr.streak = 0
+                tr.pose, tr.mapped = pose, mapped
+        horizon = now - stale - 1e-12
+        return {name: tr.pose for name, tr in tracks.items() if tr.mapped >= horizon and not tr.recovering}  # type: ignore[misc]
+
+    def rejections_by_body(self) -> dict[str, dict[str, int]]:
+        """Rejection counts per body, then per cause (unknown bodies under ``None``'s key '')."""
+        out: dict[str, dict[str, int]] = {}
+        for key, n in self.counts.items():
+            body, _, cause = key.rpartition(".")
+            out.setdefault(body, {})[cause] = n
+        return out
+
+
+def pose_ages(tracks: Mapping[str, BodyTrack], now: float) -> dict[str, float]:
+    """Age [s] at ``now`` of every body's accepted pose (for status lines and tests)."""
+    return {name: now - tr.mapped for name, tr in tracks.items() if tr.pose is not None}
