@@ -9,7 +9,9 @@ it). Frame fields:
   Zenoh's callback thread), of the oldest sample in the frame — conservative for the
   stale-pose rule, and strictly increasing from frame to frame;
 * ``capture_time``: None — bodies come from different senders whose clocks may differ; a
-  mixed frame has no single capture time (per-body capture times are in ``capture_times``).
+  mixed frame has no single capture time (per-body capture times are in ``capture_times``);
+* ``stamps``: per body, the sender's frame counter, capture time and the arrival time, for
+  the safety supervisor's per-body freshness checks.
 
 Dropped and counted (``dropped``, by cause; each cause logged once; ``fault_counts()`` gives
 the same as flat keys), never raised: payloads over ``codec.MAX_PAYLOAD_BYTES`` (unread),
@@ -28,7 +30,7 @@ import threading
 import zenoh
 
 from labctl.core.kinematics import Pose
-from labctl.runtime.ports import DriverError, PoseFrame
+from labctl.runtime.ports import BodyStamp, DriverError, PoseFrame
 
 from . import codec
 from .options import ZenohPoseSourceOptions
@@ -57,7 +59,7 @@ class ZenohPoseSource:
         self.selector = codec.pose_selector(options.lab)
         self._prefix = codec.pose_key(options.lab, "")
         self._lock = threading.Lock()
-        self._pending: dict[str, tuple[Pose, float]] = {}
+        self._pending: dict[str, tuple[Pose, BodyStamp]] = {}
         self._seen: set[str] = set()
         self.capture_times: dict[str, float | None] = {}
         self._subscriber = None
@@ -86,8 +88,9 @@ class ZenohPoseSource:
         with self._lock:
             pending, self._pending = self._pending, {}
         self.frames += 1
-        receive = min(t for _, t in pending.values())
-        return PoseFrame(self.frames, receive, {body: pose for body, (pose, _) in pending.items()}, None)
+        receive = min(s.receive_time for _, s in pending.values())
+        poses = {body: pose for body, (pose, _) in pending.items()}
+        return PoseFrame(self.frames, receive, poses, None, {body: s for body, (_, s) in pending.items()})
 
     def bodies(self) -> set[str]:
         return set(self._seen)
@@ -143,7 +146,7 @@ class ZenohPoseSource:
             return
         now = self.clock.now()
         with self._lock:
-            self._pending[body] = (decoded.pose, now)
+            self._pending[body] = (decoded.pose, BodyStamp(decoded.frame, decoded.capture_time, now))
         if body not in self._seen:
             self._seen.add(body)
         self.capture_times[body] = decoded.capture_time
