@@ -24,7 +24,7 @@ from labctl.core.kinematics import Pose
 from labctl.gcpause import collector_paused
 from labctl.profile import Profile
 from labctl.runlog import STATUS_CODES, RunLog
-from labctl.runtime.ports import PoseFrame
+from labctl.runtime.ports import BodyStamp, PoseFrame
 from labctl.session.files import LOG_FILE, META_FILE, SessionDamaged, read_meta, read_profile
 from labctl.session.mcap_scan import ChunkedLog, scan_messages
 from labctl.session.recorder import (
@@ -95,7 +95,12 @@ class Session:
         if f is None:
             return None
         poses = {b: _pose(p) for b, p in f["poses"].items()}
-        return PoseFrame(f["frame_number"], f["receive_time"], poses, f["capture_time"])
+        stamps = f.get("stamps")
+        if stamps is not None:
+            stamps = {b: BodyStamp(int(n), c, r) for b, (n, c, r) in stamps.items()}
+        return PoseFrame(
+            f["frame_number"], f["receive_time"], poses, f["capture_time"], stamps, bool(f.get("capture_on_daemon_clock"))
+        )
 
     def summary_line(self) -> str:
         readable = f"{len(self.ticks)} ticks ({self.duration_s:.2f} s)"
@@ -235,6 +240,12 @@ def _malformed(topic: str, rec: object) -> str:
             return "capture_time is malformed"
         if type(poses) is not dict or not all(_vec(p, 3) for p in poses.values()):
             return "poses are malformed"
+        stamps = rec.get("stamps")
+        if stamps is not None and not (type(stamps) is dict and all(
+            type(v) is list and len(v) == 3 and type(v[0]) is int and (v[1] is None or _num(v[1])) and _num(v[2])
+            for v in stamps.values()
+        )):
+            return "stamps are malformed"
     elif topic == TOPIC_TRUTH:
         poses, dist = rec.get("poses"), rec.get("disturbances")
         if type(poses) is not dict or not all(_vec(p, 3) for p in poses.values()):

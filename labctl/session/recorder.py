@@ -11,7 +11,8 @@ Layout of a session folder::
 Topics of ``log.mcap`` (log_time = control time k·h in ns):
 
 * ``/labctl/frame`` — the raw pose frame a tick read: tick, frame_number, receive_time [s],
-  capture_time [s or null], poses {body: [x m, y m, θ rad]} (after body→robot renaming);
+  capture_time [s or null], poses {body: [x m, y m, θ rad]} (after body→robot renaming),
+  optionally stamps {body: [counter, capture s or null, receive s]} and capture_on_daemon_clock;
 * ``/labctl/tick`` — tick, t [s], now [s, daemon clock], lateness and compute [s], link_up,
   e-stop requests applied, applied commands {robot: [v m/s, ω rad/s]} and per robot the
   controller's raw command u, error e, estimate z_hat, measurement, reference, status and
@@ -72,6 +73,8 @@ SCHEMAS: dict[str, dict] = {
             "receive_time": _NUM,
             "capture_time": {"type": ["number", "null"]},
             "poses": {"type": "object", "additionalProperties": {"type": "array", "items": _NUM}},
+            "stamps": {"type": "object", "additionalProperties": {"type": "array", "minItems": 3, "maxItems": 3}},
+            "capture_on_daemon_clock": {"type": "boolean"},
         },
     },
     TOPIC_TICK: {
@@ -281,13 +284,18 @@ class SessionRecorder:
         out = s.out
         frame = s.frame
         if frame is not None:
-            self._put(TOPIC_FRAME, s.tick, s.time_s, {
+            record = {
                 "tick": s.tick,
                 "frame_number": frame.frame_number,
                 "receive_time": frame.receive_time,
                 "capture_time": frame.capture_time,
                 "poses": {b: [p[0], p[1], p[2]] for b, p in frame.poses.items()},
-            })
+            }
+            if frame.stamps:  # per-body sender stamps [counter, capture s or null, receive s]
+                record["stamps"] = {b: [st[0], st[1], st[2]] for b, st in frame.stamps.items()}
+            if frame.capture_on_daemon_clock:
+                record["capture_on_daemon_clock"] = True
+            self._put(TOPIC_FRAME, s.tick, s.time_s, record)
             self.frames += 1
         robots = {}
         for name, res in out.results.items():
