@@ -217,8 +217,10 @@ class Daemon:
         frame = self.source.latest()
         if frame is None or not self._rename:
             return frame
-        poses = {self._body_to_robot.get(body, body): pose for body, pose in frame.poses.items()}
-        return PoseFrame(frame.frame_number, frame.receive_time, poses, frame.capture_time)
+        rename = self._body_to_robot
+        poses = {rename.get(body, body): pose for body, pose in frame.poses.items()}
+        stamps = None if frame.stamps is None else {rename.get(b, b): st for b, st in frame.stamps.items()}
+        return frame._replace(poses=poses, stamps=stamps)
 
     def _on_tick(self, k: int, lateness_s: float) -> None:
         started = time.perf_counter()
