@@ -7,6 +7,14 @@ to the robot's own link (any driver). On the bus (labctl.agents.bus) it declares
 token, publishes its telemetry every tick, follows the supervisor's start/stop, and stops its
 robot when its leader's agent is gone or silent longer than ``agents.leader_timeout_s``.
 It writes its own session, which ``labctl replay`` verifies bit for bit like any other.
+
+Joining a running experiment (an agent restarted mid-run): the agent asks the supervisor's
+queryable on ``labctl/<lab>/control`` for the experiment's start time (every
+``CONTROL_QUERY_PERIOD_S`` until it has one), so its ticks keep the common index
+``k = (t − start)/h``. While its controller has no state for its robot (observers initialised
+from fresh poses) the robot is held stopped (``agent_joining``); its followers' agents hold
+theirs while it reports that reason (``leader_agent_joining``). Both then resume through the
+safety supervisor's normal rule (``resume_hold_s`` of all clear).
 """
 
 from __future__ import annotations
@@ -14,7 +22,7 @@ from __future__ import annotations
 import asyncio
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from labctl.agents.bus import (
     undeclare_all,
@@ -35,6 +43,12 @@ from labctl.telemetry import TelemetrySample
 
 LEADER_AGENT_LOST = "leader_agent_lost"
 NOT_STARTED = "waiting_for_supervisor_start"
+JOINING = "agent_joining"
+LEADER_JOINING = "leader_agent_joining"
+UNDECLARE_TIMEOUT_S = 0.2
+"""Longest wait [s] for the bus entities' undeclaration at close."""
+CONTROL_QUERY_PERIOD_S = 0.5
+"""How often [s] an agent without a start time asks the supervisor's control queryable."""
 
 
 def bus_options(profile: Profile, supervisor: bool = False):
@@ -75,6 +89,10 @@ class AgentNode:
         self.started = not profile.agents.wait_for_start
         self.start_unix: float | None = None
         self.stop_requested: str | None = None
+        self.joining = False
+        """True for an agent that started ticking after the experiment's start (restarted mid-run)."""
+        self.has_state: Callable[[], bool] = lambda: True
+        """Whether the controller has state for this robot (set by run_agent)."""
         self._session = None
         self._declared: list[Any] = []
         self._last_tick: dict[str, int] = {}
@@ -93,6 +111,29 @@ class AgentNode:
                 s.liveliness().declare_subscriber(agent_alive_key(self.lab, self.leader), self._on_leader_alive, history=True)
             )
             self._declared.append(s.declare_subscriber(agent_telemetry_key(self.lab, self.leader), self._on_leader_telemetry))
+
+    def query_control(self) -> None:
+        """Ask the supervisor's control queryable for the experiment's state (the reply comes
+        on Zenoh's thread; never blocks: a full queue drops the query, the next one follows)."""
+        import zenoh
+
+        session = self._session
+        if session is None:
+            return
+        try:
+            session.get(
+                control_key(self.lab), self._on_control_reply, timeout=CONTROL_QUERY_PERIOD_S,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+        except zenoh.ZError:
+            self.drops.drop("control query failed")
+
+    def _on_control_reply(self, reply) -> None:
+        sample = reply.ok
+        if sample is None:
+            self.drops.drop("control query answered with an error")
+            return
+        self._on_control(sample)
 
     def _on_control(self, sample) -> None:
         import orjson
@@ -117,7 +158,10 @@ class AgentNode:
         self.leader_alive = sample.kind == zenoh.SampleKind.PUT
 
     def _on_leader_telemetry(self, sample) -> None:
-        local = self._session.new_timestamp().get_time_as_ntp64().as_nanos()
+        session = self._session
+        if session is None:  # a sample that raced the close
+            return
+        local = session.new_timestamp().get_time_as_ntp64().as_nanos()
         report = decode_telemetry(
             bytes(sample.payload), self.leader, {self.leader}, self._last_tick, local,
             self.profile.agents.future_tolerance_s, self.drops,
@@ -136,25 +180,61 @@ class AgentNode:
             silent = seen is None or time.monotonic() - seen > self.profile.agents.leader_timeout_s
             if not self.leader_alive or silent:
                 return {self.robot: LEADER_AGENT_LOST}
+            report = self.leader_report
+            if report is not None and JOINING in (report.data.get("stopped") or ()):
+                return {self.robot: LEADER_JOINING}
+        if self.joining:
+            if not self.has_state():
+                return {self.robot: JOINING}
+            self.joining = False
         return None
 
     # TelemetryConsumer: publish each tick off the tick path
     def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
-        if self._session is None:
+        session = self._session
+        if session is None:
             return
         for s in samples:
-            hlc = self._session.new_timestamp().get_time_as_ntp64().as_nanos()
+            hlc = session.new_timestamp().get_time_as_ntp64().as_nanos()
             self._publisher.put(encode_telemetry(self.robot, hlc, s))
 
-    def close(self) -> None:
-        undeclare_all(self._declared)
+    async def close(self) -> None:
+        """Undeclare (bounded: a stuck session is left to its pool) and release the session."""
+        from labctl.drivers.zenoh_bus.session import CallTimedOut, bounded_call, pool_of
 
-    async def release(self) -> None:
-        from labctl.drivers.zenoh_bus.session import pool_of
+        declared, self._declared = list(self._declared), []
+        session, self._session = self._session, None
+        if session is None:
+            return
+        pool = pool_of(self.context.shared)
+        if not pool.is_stuck(session):
+            try:
+                await bounded_call(lambda: undeclare_all(declared), UNDECLARE_TIMEOUT_S, "agent undeclare")
+            except CallTimedOut:
+                self.drops.drop("undeclare timed out at close")
+                pool.mark_stuck(session)
+        await pool.release(self.options)
 
-        if self._session is not None:
-            self._session = None
-            await pool_of(self.context.shared).release(self.options)
+
+async def _wait_for_start(node: AgentNode, timeout_s: float) -> None:
+    """Until the start time is known (from the control key or the supervisor's queryable) or
+    ``timeout_s`` [s] passed; asks the queryable every ``CONTROL_QUERY_PERIOD_S``."""
+    deadline = time.monotonic() + timeout_s
+    next_query = 0.0
+    while node.start_unix is None and time.monotonic() < deadline:
+        if time.monotonic() >= next_query:
+            node.query_control()
+            next_query = time.monotonic() + CONTROL_QUERY_PERIOD_S
+        await asyncio.sleep(0.01)
+
+
+def _tick_zero(node: AgentNode, tick_s: float) -> float:
+    """Tick 0 of the experiment on this process's monotonic clock [s]; marks a late join
+    (tick 0 more than a tick ago) so the robot is held until its controller has state."""
+    start = time.monotonic() + (node.start_unix - time.time())
+    if start < time.monotonic() - tick_s:
+        node.joining = True
+    return start
 
 
 async def run_agent(profile: Profile, robot: str, clock, session_root: Path, status=None, on_event=None) -> tuple[RunOutcome, Path]:
@@ -176,18 +256,15 @@ async def run_agent(profile: Profile, robot: str, clock, session_root: Path, sta
         telemetry=[recorder, node], context=context, status=status, on_event=on_event,
         tick_hooks=[lambda k: daemon.request_stop(f"supervisor: {node.stop_requested}") if node.stop_requested else None],
     )
-    await node.open()
-    if profile.agents.wait_for_start:
-        deadline = time.monotonic() + 3 * profile.drivers.preflight_timeout_s
-        while node.start_unix is None and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
-        if node.start_unix is not None:
-            start_unix = node.start_unix
-            daemon.start_at = lambda: time.monotonic() + (start_unix - time.time())
+    node.has_state = lambda: robot in daemon.tick.state
     try:
+        await node.open()
+        if profile.agents.wait_for_start:
+            await _wait_for_start(node, 3 * profile.drivers.preflight_timeout_s)
+            if node.start_unix is not None:
+                daemon.start_at = lambda: _tick_zero(node, profile.tick_s)
         outcome = await daemon.run()
     finally:
-        node.close()
-        await node.release()
+        await node.close()
     recorder.finalize(exit_code=outcome.exit_code, reason=outcome.reason, bus_drops=node.drops.counts)
     return outcome, folder

@@ -5,6 +5,9 @@ telemetry into the same session recording (and Rerun view) as a central run, own
 (published on ``labctl/<lab>/estop`` so every agent latches it) and the start/stop of the
 experiment (``labctl/<lab>/control``), and reports which agents are alive. Robots without an
 agent are still controlled centrally by the supervisor itself.
+
+The newest control message is also served by a queryable on ``labctl/<lab>/control``, so an
+agent restarted during the run learns the common start time and rejoins (KEYS.md).
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from typing import Any
 
 import orjson
 
-from labctl.agents.agent import bus_options
+from labctl.agents.agent import UNDECLARE_TIMEOUT_S, bus_options
 from labctl.agents.bus import undeclare_all, AgentReport, DropCounter, agent_alive_key, agent_telemetry_key, control_key, decode_telemetry
 from labctl.core.control import ControlOutput
 from labctl.core.formation import RobotResult
@@ -46,6 +49,8 @@ class AgentSupervisor:
         self._session = None
         self._declared: list[Any] = []
         self._events: list[tuple[str, str | None, str]] = []
+        self._control = orjson.dumps({"run": False, "reason": "supervisor: not started yet", "by": "supervisor"})
+        self.control_queries = 0
 
     async def open(self) -> None:
         from labctl.drivers.zenoh_bus.session import pool_of
@@ -56,6 +61,17 @@ class AgentSupervisor:
             s.liveliness().declare_subscriber(agent_alive_key(self.lab, "*"), self._on_alive, history=True)
         )
         self._declared.append(s.declare_subscriber(agent_telemetry_key(self.lab, "*"), self._on_telemetry))
+        self._declared.append(s.declare_queryable(control_key(self.lab), self._on_control_query))
+
+    def _on_control_query(self, query) -> None:
+        """Answer with the newest control message (Zenoh's thread; one small reply)."""
+        import zenoh
+
+        self.control_queries += 1
+        try:
+            query.reply(control_key(self.lab), self._control)
+        except zenoh.ZError:
+            self.drops.drop("control query reply failed")
 
     @staticmethod
     def _robot_of(key: str) -> str:
@@ -80,8 +96,11 @@ class AgentSupervisor:
                 self._events.append(("agent_lost", robot, "liveliness token dropped (agent died or cut off)"))
 
     def _on_telemetry(self, sample) -> None:
+        session = self._session
+        if session is None:  # a sample that raced the close
+            return
         robot = self._robot_of(sample.key_expr)
-        local = self._session.new_timestamp().get_time_as_ntp64().as_nanos()
+        local = session.new_timestamp().get_time_as_ntp64().as_nanos()
         report = decode_telemetry(
             bytes(sample.payload), robot, set(self.agents), self._last_tick, local,
             self.profile.agents.future_tolerance_s, self.drops,
@@ -98,22 +117,36 @@ class AgentSupervisor:
         return None if not missing else f"agents not alive: {', '.join(missing)}"
 
     def publish_control(self, run: bool, reason: str) -> None:
-        if self._session is not None:
-            self._session.put(control_key(self.lab), orjson.dumps({"run": run, "reason": reason, "by": "supervisor"}))
+        session = self._session
+        if session is not None:
+            self._control = orjson.dumps({"run": run, "reason": reason, "by": "supervisor"})
+            self._put(session, control_key(self.lab), self._control)
             self.started = self.started or run
 
+    def _put(self, session, key: str, payload: bytes) -> None:
+        """One put that never blocks the loop (DROP: a peer that stops reading loses it)."""
+        import zenoh
+
+        try:
+            session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP)
+        except zenoh.ZError:
+            self.drops.drop(f"put on {key} failed")
+
     def publish_estop(self, active: bool, reason: str) -> None:
-        if self._session is not None:
+        session = self._session
+        if session is not None:
             payload = orjson.dumps({"active": active, "reason": reason, "by": "supervisor"})
-            self._session.put(f"labctl/{self.lab}/estop", payload)
+            self._put(session, f"labctl/{self.lab}/estop", payload)
 
     def start_at(self, lead_s: float = 1.0) -> float:
         """After pre-flight (every agent alive): publish the experiment start ``lead_s`` ahead as
         Unix time; return it on this process's monotonic clock (the supervisor's tick 0)."""
         start_unix = time.time() + lead_s
-        if self._session is not None:
-            payload = {"run": True, "start_unix": start_unix, "reason": "supervisor: all agents alive", "by": "supervisor"}
-            self._session.put(control_key(self.lab), orjson.dumps(payload))
+        payload = {"run": True, "start_unix": start_unix, "reason": "supervisor: all agents alive", "by": "supervisor"}
+        self._control = orjson.dumps(payload)
+        session = self._session
+        if session is not None:
+            self._put(session, control_key(self.lab), self._control)
         self.started = True
         return time.monotonic() + lead_s
 
@@ -153,9 +186,18 @@ class AgentSupervisor:
         return f"agents alive: {', '.join(alive) or 'none'} of {', '.join(self.agents)}"
 
     async def close(self) -> None:
-        from labctl.drivers.zenoh_bus.session import pool_of
+        """Undeclare (bounded: a stuck session is left to its pool) and release the session."""
+        from labctl.drivers.zenoh_bus.session import CallTimedOut, bounded_call, pool_of
 
-        undeclare_all(self._declared)
-        if self._session is not None:
-            self._session = None
-            await pool_of(self.context.shared).release(self.options)
+        declared, self._declared = list(self._declared), []
+        session, self._session = self._session, None
+        if session is None:
+            return
+        pool = pool_of(self.context.shared)
+        if not pool.is_stuck(session):
+            try:
+                await bounded_call(lambda: undeclare_all(declared), UNDECLARE_TIMEOUT_S, "supervisor undeclare")
+            except CallTimedOut:
+                self.drops.drop("undeclare timed out at close")
+                pool.mark_stuck(session)
+        await pool.release(self.options)
