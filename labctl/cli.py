@@ -52,18 +52,22 @@ def bundled_profiles() -> dict[str, Path]:
 def resolve_profile(ref: str) -> Profile:
     """A profile from a file path or the name of a built-in profile."""
     path = Path(ref)
-    if path.suffix in (".yaml", ".yml") or path.exists():
+    try:
+        exists = path.exists()
+    except (OSError, ValueError) as exc:
+        raise ProfileError(f"profile {ref[:80]!r}: not a usable path ({getattr(exc, 'strerror', None) or exc})") from None
+    if path.suffix in (".yaml", ".yml") or exists:
         return load_profile(path)
     builtin = bundled_profiles()
     if ref in builtin:
         return load_profile(builtin[ref])
     raise ProfileError(
-        f"profile {ref!r}: no such file and no built-in profile of that name; built-in: {', '.join(sorted(builtin))}"
+        f"profile {ref[:80]!r}: no such file and no built-in profile of that name; built-in: {', '.join(sorted(builtin))}"
     )
 
 
 def _fail(exc: LabctlError) -> typer.Exit:
-    err_console.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False)
+    err_console.print(f"[bold red]error:[/] {escape(str(exc))}", markup=True, highlight=False)
     return typer.Exit(EXIT_BAD_INPUT)
 
 
@@ -475,27 +479,32 @@ def _faults_line(faults: dict[str, int], top: int = 5) -> str:
 
 
 def _apply_sets(profile: Profile, sets: list[str], controller: str | None) -> Profile:
-    """Profile with ``key.path=value`` overrides (values in YAML) and optionally another controller."""
-    import yaml
+    """Profile with ``key.path=value`` overrides (values in YAML, list items by index, e.g.
+    ``robots.1.formation.0.d=0.3``) and optionally another controller; validated like a file."""
+    from labctl.profile_loading import load_yaml_text
 
     data = profile.model_dump(mode="json")
     for item in sets:
+        shown = repr(item if len(item) <= 80 else item[:77] + "...")
         if "=" not in item:
-            raise ProfileError(f"--set {item!r}: expected key.path=value, e.g. follower_gains.wbar=[2,2]")
+            raise ProfileError(f"--set {shown}: expected key.path=value, e.g. follower_gains.wbar=[2,2]")
         key, raw = item.split("=", 1)
-        node = data
         parts = key.strip().split(".")
-        for part in parts[:-1]:
-            if not isinstance(node, dict) or part not in node:
-                raise ProfileError(f"--set {item!r}: the profile has no field {key!r}")
-            node = node[part]
-        try:
-            node[parts[-1]] = yaml.safe_load(raw)
-        except yaml.YAMLError as exc:
-            raise ProfileError(f"--set {item!r}: value is not valid YAML ({exc})") from None
+        node: object = data
+        for depth, part in enumerate(parts):
+            last = depth == len(parts) - 1
+            if isinstance(node, dict) and (part in node or (last and part)):
+                slot: object = part
+            elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
+                slot = int(part)
+            else:
+                raise ProfileError(f"--set {shown}: the profile has no field {'.'.join(parts[: depth + 1])!r}")
+            if not last:
+                node = node[slot]  # type: ignore[index]
+        node[slot] = load_yaml_text(raw, f"--set {key.strip()}")  # type: ignore[index]
     if controller is not None:
         data["controller"] = controller
-    data["name"] = f"{profile.name}-what-if"
+    data["name"] = f"{profile.name[:56]}-what-if"
     return parse_profile(data, "what-if profile (--set/--controller)")
 
 
@@ -699,16 +708,14 @@ def check(profile: Annotated[str, typer.Argument(help="Profile file or built-in 
     console.print_json(p.model_dump_json())
     graph = p.graph()
     console.print(f"[bold]formation[/] (leader {graph.root}, tracks {p.robot(graph.root).trajectory.kind}):")
-
-    def show(name: str, depth: int) -> None:
-        console.print("  " * depth + ("└─ " if depth else "") + name)
-        for child in graph.children[name]:
-            show(child, depth + 1)
-
-    show(graph.root, 1)
+    stack = [(graph.root, 1)]  # depth first, without recursion: a formation may be a 500-robot chain
+    while stack:
+        name, depth = stack.pop()
+        console.print("  " * min(depth, 40) + ("└─ " if depth else "") + name, markup=False)
+        stack.extend((child, depth + 1) for child in reversed(graph.children[name]))
     console.print(f"[bold]pose source[/]: {p.drivers.pose_source.driver}")
     for name in graph.order:
-        console.print(f"[bold]link[/] {name}: {p.link_section(name).driver} (body {p.body_of(name)!r})")
+        console.print(f"[bold]link[/] {name}: {p.link_section(name).driver} (body {escape(repr(p.body_of(name)))})")
 
 
 @profile_app.command("schema")

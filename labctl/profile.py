@@ -11,24 +11,25 @@ import math
 from pathlib import Path
 from typing import Annotated, Literal, Optional, Union
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from labctl.core.control import WheelGeometry
 from labctl.core.formation import FormationGraph
 from labctl.core.kinematics import Pose
 from labctl.core.references import Circle, FormationSchedule, Lemniscate, Polyline, Trajectory
 from labctl.errors import ConfigurationError, ProfileError
+from labctl.profile_loading import load_yaml_text, read_profile_text
+from labctl.profile_sections import (  # GeofenceSpec, LinkSection: re-exported with the other sections
+    AgentsSpec, DriverSection, DriversSpec, GeofenceSpec, LinkSection, SafetySpec, describe_error,
+)
+from labctl.profile_types import (
+    MAX_DURATION_S, MAX_ROBOT_TICKS, MAX_ROBOTS, MIN_TICK_S, Angle, Bandwidth, Coordinate, Fraction, Gain, Period,
+    Point, ProfileName, RobotName, Seed, StrictModel as _Model, Text, bounded, positive,
+)
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-PositivePair = tuple[PositiveFloat, PositiveFloat]
-Point = tuple[FiniteFloat, FiniteFloat]
-
-
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+Seconds = positive(MAX_DURATION_S)
+GainPair = tuple[Gain, Gain]
 
 
 class CircleSpec(_Model):
@@ -36,9 +37,9 @@ class CircleSpec(_Model):
 
     kind: Literal["circle"] = "circle"
     center: Point = (0.0, 0.0)
-    radius: PositiveFloat = 0.5
-    period_s: PositiveFloat = 30.0
-    phase_rad: FiniteFloat = 0.0
+    radius: positive(1000.0) = 0.5
+    period_s: Period = 30.0
+    phase_rad: Angle = 0.0
     clockwise: bool = False
 
     def build(self) -> Trajectory:
@@ -50,8 +51,8 @@ class LemniscateSpec(_Model):
 
     kind: Literal["lemniscate"] = "lemniscate"
     center: Point = (0.0, 0.0)
-    size: PositiveFloat = 0.5
-    period_s: PositiveFloat = 40.0
+    size: positive(1000.0) = 0.5
+    period_s: Period = 40.0
 
     def build(self) -> Trajectory:
         return Lemniscate(self.center, self.size, self.period_s)
@@ -61,8 +62,8 @@ class PolylineSpec(_Model):
     """Constant ``speed_mps`` along straight segments through ``waypoints`` [m]."""
 
     kind: Literal["polyline"] = "polyline"
-    waypoints: list[Point] = Field(min_length=2)
-    speed_mps: PositiveFloat = 0.1
+    waypoints: list[Point] = Field(min_length=2, max_length=1000)
+    speed_mps: positive(10.0) = 0.1
     loop: bool = False
 
     def build(self) -> Trajectory:
@@ -75,33 +76,33 @@ TrajectorySpec = Annotated[Union[CircleSpec, LemniscateSpec, PolylineSpec], Fiel
 class FormationSegment(_Model):
     """From ``from_s`` [s] on, hold distance ``d`` [m] and formation angle ``alpha`` [rad] (eq. 3)."""
 
-    from_s: NonNegativeFloat = 0.0
-    d: PositiveFloat
-    alpha: FiniteFloat
+    from_s: bounded(0.0, MAX_DURATION_S) = 0.0
+    d: positive(100.0)
+    alpha: Angle
 
 
 class AdrcGains(_Model):
     """Observer (ζ, ω [rad/s]) per channel (eqs. 13, 23) and control W̄ [rad/s]^½ (eqs. 16, 27)."""
 
-    zeta: PositivePair
-    omega: PositivePair
-    wbar: PositivePair = (1.2, 1.2)
+    zeta: GainPair
+    omega: tuple[Bandwidth, Bandwidth]
+    wbar: GainPair = (1.2, 1.2)
     extended_states: int = Field(default=1, ge=1, le=4)
 
 
 class PiGains(_Model):
     """PI baseline: W̄ per channel; K_P = 2 W_PI, K_I = W_PI², W_PI = W̄²/2 (section 4.1)."""
 
-    wbar: PositivePair = (1.2, 1.2)
+    wbar: GainPair = (1.2, 1.2)
 
 
 class RobotGeometrySpec(_Model):
     """Front point l [m], wheel radius [m], wheel base [m], wheel speed limit [rad/s]."""
 
-    front_point_l: PositiveFloat = 0.1
-    wheel_radius: PositiveFloat = 0.045
-    wheel_base: PositiveFloat = 0.25
-    wheel_speed_max: PositiveFloat = 30.0
+    front_point_l: positive(1.0) = 0.1
+    wheel_radius: positive(1.0) = 0.045
+    wheel_base: positive(10.0) = 0.25
+    wheel_speed_max: positive(1000.0) = 30.0
 
     def wheels(self) -> WheelGeometry:
         return WheelGeometry(self.wheel_radius, self.wheel_base, self.wheel_speed_max)
@@ -114,11 +115,11 @@ class RobotSpec(_Model):
     its reference heading along it and each follower at its first formation set-point.
     """
 
-    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_\-]+$")
-    follows: Optional[str] = None
+    name: RobotName
+    follows: Optional[RobotName] = None
     trajectory: Optional[TrajectorySpec] = None
-    formation: Optional[list[FormationSegment]] = None
-    initial_pose: Optional[tuple[FiniteFloat, FiniteFloat, FiniteFloat]] = None
+    formation: Optional[list[FormationSegment]] = Field(default=None, max_length=100)
+    initial_pose: Optional[tuple[Coordinate, Coordinate, Angle]] = None
 
     @model_validator(mode="after")
     def _role(self) -> "RobotSpec":
@@ -136,10 +137,10 @@ class RobotSpec(_Model):
 class SlipSpec(_Model):
     """Wheel slip fractions of v [-] and their sinusoidal modulation (see labctl.sim.plant)."""
 
-    longitudinal: NonNegativeFloat = 0.0
-    lateral: FiniteFloat = 0.0
-    variation: NonNegativeFloat = 0.0
-    period_s: PositiveFloat = 6.0
+    longitudinal: Fraction = 0.0
+    lateral: bounded(-1.0, 1.0) = 0.0
+    variation: Fraction = 0.0
+    period_s: Period = 6.0
 
 
 class SlopeSpec(_Model):
@@ -148,9 +149,9 @@ class SlopeSpec(_Model):
     x: Point
     y: Point
     angle_deg: Annotated[float, Field(gt=0.0, lt=45.0)] = 10.0
-    downhill_deg: FiniteFloat = 0.0
-    drift_gain_mps: PositiveFloat = 0.25
-    edge_m: NonNegativeFloat = 0.05
+    downhill_deg: bounded(-360.0, 360.0) = 0.0
+    drift_gain_mps: positive(10.0) = 0.25
+    edge_m: bounded(0.0, 10.0) = 0.05
 
     @model_validator(mode="after")
     def _ordered(self) -> "SlopeSpec":
@@ -163,137 +164,48 @@ class PlantSpec(_Model):
     """Simulated plant (eq. 1 with slip, slopes, noise, motor lag, command delay)."""
 
     substeps: int = Field(default=2, ge=1, le=100)
-    motor_time_constant_s: NonNegativeFloat = 0.02
+    motor_time_constant_s: bounded(0.0, 10.0) = 0.02
     command_delay_ticks: int = Field(default=0, ge=0, le=200)
-    position_noise_m: NonNegativeFloat = 0.0005
-    heading_noise_rad: NonNegativeFloat = 0.002
+    position_noise_m: bounded(0.0, 1.0) = 0.0005
+    heading_noise_rad: bounded(0.0, math.pi) = 0.002
     slip: SlipSpec = SlipSpec()
-    slopes: list[SlopeSpec] = []
+    slopes: list[SlopeSpec] = Field(default=[], max_length=100)
 
 
 class MetricsSpec(_Model):
     """Metric windows [[t0, t1] s] and settling bands (position and distance [m], angle [rad])."""
 
-    windows_s: list[tuple[NonNegativeFloat, NonNegativeFloat]] = [(0.0, 30.0), (5.0, 15.0), (20.0, 30.0)]
-    position_band_m: PositiveFloat = 0.01
-    distance_band_m: PositiveFloat = 0.01
-    angle_band_rad: PositiveFloat = 0.05
+    windows_s: list[tuple[bounded(0.0, MAX_DURATION_S), bounded(0.0, MAX_DURATION_S)]] = Field(
+        default=[(0.0, 30.0), (5.0, 15.0), (20.0, 30.0)], min_length=1, max_length=32
+    )
+    position_band_m: positive(100.0) = 0.01
+    distance_band_m: positive(100.0) = 0.01
+    angle_band_rad: positive(2 * math.pi) = 0.05
 
-
-class GeofenceSpec(_Model):
-    """The arena rectangle [m]; a robot outside it is stopped (latched)."""
-
-    x: Point = (-2.5, 2.5)
-    y: Point = (-2.0, 2.0)
-
-    @model_validator(mode="after")
-    def _ordered(self) -> "GeofenceSpec":
-        if self.x[0] >= self.x[1] or self.y[0] >= self.y[1]:
-            raise ValueError(f"geofence needs x=[min, max], y=[min, max] with min < max, got x={self.x}, y={self.y}")
-        return self
-
-
-class SafetySpec(_Model):
-    """Safety supervisor limits (labctl.runtime.safety). SI units.
-
-    stale_pose_s: a body without a fresh frame for this long stops its robot and its followers;
-    max_body_speed_mps / max_body_turn_rate_rad_s: faster apparent motion is a rejected jump;
-    wheel_accel_max [rad/s²]; min_distance_m between robot centres; resume: 'auto' (after
-    resume_hold_s all clear) or 'manual' (every stop latches until cleared).
-    """
-
-    stale_pose_s: PositiveFloat = 0.05
-    max_body_speed_mps: PositiveFloat = 3.0
-    max_body_turn_rate_rad_s: PositiveFloat = 30.0
-    wheel_accel_max: PositiveFloat = 400.0
-    geofence: Optional[GeofenceSpec] = GeofenceSpec()
-    min_distance_m: NonNegativeFloat = 0.1
-    stop_on_out_of_view: bool = True
-    resume: Literal["auto", "manual"] = "auto"
-    resume_hold_s: NonNegativeFloat = 0.2
-
-
-class DriverSection(BaseModel):
-    """One driver's section: ``driver`` names it (entry point); the other fields are its options,
-    validated by the driver's own model when the run is assembled."""
-
-    model_config = ConfigDict(extra="allow", frozen=True)
-    driver: str = Field(min_length=1)
-
-
-class LinkSection(DriverSection):
-    """A robot link: ``robot`` names the robot it drives."""
-
-    robot: str
-
-
-class DriversSpec(_Model):
-    """Which pose source and robot links a run uses (default: the simulated lab).
-
-    ``bodies`` maps robot names to motion-capture body names where they differ;
-    ``preflight_timeout_s`` bounds the wait for every body and link before anything moves.
-    """
-
-    pose_source: DriverSection = DriverSection(driver="sim")
-    default_link: DriverSection = DriverSection(driver="sim")
-    links: list[LinkSection] = []
-    bodies: dict[str, str] = {}
-    preflight_timeout_s: PositiveFloat = 5.0
-
-
-class AgentsSpec(_Model):
-    """Decentralised runs: robots whose controller runs in ``labctl agent`` (one process each).
-
-    bus / supervisor_bus: the agents' and the supervisor's Zenoh session settings (mode,
-    listen, connect, multicast_scouting, gossip_scouting, lab — drivers/zenoh_bus/options.py;
-    typically the supervisor a router that listens, agents clients that connect); drivers:
-    the pose source and links agents use (default: the profile's ``drivers``); lab: the
-    ``<lab>`` key chunk;
-    access_control: Zenoh authentication and access control for the lab's keys
-    (docs/zenoh-access-control.md); leader_timeout_s: a follower's agent stops its robot when its leader's agent has been
-    silent this long [s] or its liveliness token is gone; wait_for_start: agents hold their
-    robots until the supervisor starts the experiment; future_tolerance_s: messages stamped
-    further ahead than this [s] of the receiver's clock are dropped.
-    """
-
-    robots: list[str] = []
-    lab: str = "lab"
-    bus: dict[str, object] = {}
-    supervisor_bus: dict[str, object] = {}
-    drivers: Optional[DriversSpec] = None
-    leader_timeout_s: PositiveFloat = 0.1
-    wait_for_start: bool = True
-    future_tolerance_s: PositiveFloat = 0.5
-    access_control: Optional[dict[str, object]] = None
-
-    @field_validator("access_control")
+    @field_validator("windows_s")
     @classmethod
-    def _access(cls, v: Optional[dict]) -> Optional[dict]:
-        if v is not None:
-            from labctl.agents.access import parse_access_control
-
-            try:
-                parse_access_control(v, "agents.access_control")
-            except ValueError as exc:
-                raise ValueError(str(exc)) from None
-        return v
+    def _ordered(cls, windows: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        for i, (t0, t1) in enumerate(windows):
+            if not t0 < t1:
+                raise ValueError(f"window [{i}] = [{t0}, {t1}] s: expected [t0, t1] with t0 < t1")
+        return windows
 
 
 class Profile(_Model):
     """A whole experiment. ``controller`` picks the ADRC (paper) or the PI baseline for every robot."""
 
-    name: str = Field(min_length=1)
-    description: str = ""
+    name: ProfileName
+    description: Text = ""
     tick_s: PositiveFloat = 0.005
-    duration_s: PositiveFloat = 30.0
-    seed: int = 0
+    duration_s: Seconds = 30.0
+    seed: Seed = 0
     controller: Literal["adrc", "pi"] = "adrc"
     geometry: RobotGeometrySpec = RobotGeometrySpec()
     leader_gains: AdrcGains = AdrcGains(zeta=(7.0, 7.0), omega=(40.0, 40.0))
     follower_gains: AdrcGains = AdrcGains(zeta=(4.0, 4.0), omega=(30.0, 30.0))
     pi_gains: PiGains = PiGains()
-    singular_margin: PositiveFloat = 0.05
-    robots: list[RobotSpec] = Field(min_length=1)
+    singular_margin: positive(1.0) = 0.05
+    robots: list[RobotSpec] = Field(min_length=1, max_length=MAX_ROBOTS)
     plant: PlantSpec = PlantSpec()
     safety: SafetySpec = SafetySpec()
     drivers: DriversSpec = DriversSpec()
@@ -303,8 +215,8 @@ class Profile(_Model):
     @field_validator("tick_s")
     @classmethod
     def _tick(cls, v: float) -> float:
-        if v > 0.1:
-            raise ValueError(f"tick_s = {v} s is longer than 0.1 s; expected a control tick like 0.005")
+        if not MIN_TICK_S <= v <= 0.1:
+            raise ValueError(f"tick_s = {v} s: expected a control tick in [{MIN_TICK_S}, 0.1] s, like 0.005")
         return v
 
     @model_validator(mode="after")
@@ -317,6 +229,7 @@ class Profile(_Model):
             FormationGraph({r.name: r.follows for r in self.robots})
         except ConfigurationError as exc:
             raise ValueError(f"robots: {exc}") from None
+        self._check_size()
         self._check_drivers(names)
         self._check_limits()
         l = self.geometry.front_point_l
@@ -334,6 +247,19 @@ class Profile(_Model):
                         f"(|l/d + cos alpha| < {self.singular_margin}); expected a formation away from cos alpha = -l/d"
                     )
         return self
+
+    def _check_size(self) -> None:
+        ticks = self.duration_s / self.tick_s
+        if ticks * len(self.robots) > MAX_ROBOT_TICKS:
+            raise ValueError(
+                f"duration_s = {self.duration_s} s at tick_s = {self.tick_s} s is {ticks:.0f} ticks x {len(self.robots)} "
+                f"robots; expected at most {MAX_ROBOT_TICKS} robot-ticks (the run log's size)"
+            )
+        leader = next(i for i, r in enumerate(self.robots) if r.follows is None)
+        try:
+            self.robots[leader].trajectory.build()  # type: ignore[union-attr]
+        except ConfigurationError as exc:
+            raise ValueError(f"robots[{leader}] ({self.robots[leader].name}).trajectory: {exc}") from None
 
     def _check_drivers(self, names: list[str]) -> None:
         seen: set[str] = set()
@@ -441,40 +367,23 @@ class Profile(_Model):
         return poses
 
 
-def _describe(error: dict) -> str:
-    loc = ".".join(str(p) for p in error["loc"]) or "profile"
-    msg = error["msg"].removeprefix("Value error, ")
-    if error["type"] in ("value_error", "assertion_error"):
-        return msg if loc == "profile" else f"{loc}: {msg}"
-    value = error.get("input")
-    shown = repr(value)
-    if len(shown) > 80:
-        shown = shown[:77] + "..."
-    return f"{loc} = {shown}: {msg}"
+MAX_LISTED_ERRORS = 20
 
 
 def parse_profile(data: object, source: str = "<profile>") -> Profile:
-    """Validate a profile mapping; raises ProfileError listing every problem."""
+    """Validate a profile mapping; raises ProfileError listing the problems (the first 20)."""
     if not isinstance(data, dict):
         raise ProfileError(f"{source}: expected a mapping of profile fields at the top level, got {type(data).__name__}")
     try:
         return Profile.model_validate(data)
     except ValidationError as exc:
-        lines = [_describe(e) for e in exc.errors()]
+        errors = exc.errors()
+        lines = [describe_error(e) for e in errors[:MAX_LISTED_ERRORS]]
+        if len(errors) > MAX_LISTED_ERRORS:
+            lines.append(f"... and {len(errors) - MAX_LISTED_ERRORS} more")
         raise ProfileError(f"{source}: invalid profile\n  " + "\n  ".join(lines)) from None
 
 
 def load_profile(path: str | Path) -> Profile:
-    """Read and validate a YAML profile file."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ProfileError(f"{path}: no such profile file") from None
-    except OSError as exc:
-        raise ProfileError(f"{path}: cannot read profile ({exc.strerror})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ProfileError(f"{path}: not valid YAML: {exc}") from None
-    return parse_profile(data, str(path))
+    """Read and validate a YAML profile file, under the limits of :mod:`labctl.profile_loading`."""
+    return parse_profile(load_yaml_text(read_profile_text(path), str(path)), str(path))
