@@ -20,7 +20,7 @@ from tests.conftest import PROFILES, free_port, stop_processes
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
 
 
-def _profile(tmp_path, port):
+def _profile(tmp_path, port, duration_s=16.0):
     data = yaml.safe_load((PROFILES / "zenoh-agents-exp1-adrc.yaml").read_text())
     listen, connect = [f"tcp/127.0.0.1:{port}"], [f"tcp/127.0.0.1:{port}"]
     for key in ("pose_source", "default_link"):
@@ -28,7 +28,7 @@ def _profile(tmp_path, port):
         data["agents"]["drivers"][key]["connect"] = connect
     data["agents"]["supervisor_bus"]["listen"] = listen
     data["agents"]["bus"]["connect"] = connect
-    data["duration_s"] = 16.0
+    data["duration_s"] = duration_s
     data["metrics"]["windows_s"] = [[4.0, 9.0]]
     path = tmp_path / "agents.yaml"
     path.write_text(yaml.safe_dump(data))
