@@ -227,3 +227,61 @@ def test_target_validation():
     t = RerunTarget(mode="serve", port=9877, path=Path("x.rrd"))
     assert "9877" in t.describe() and "x.rrd" in t.describe()
     assert RerunTarget(mode="connect").url == "rerun+http://127.0.0.1:9876/proxy"
+
+
+class _WithFaults(RerunTelemetry):
+    """The live sink, fed samples whose fault totals grow every 50 ticks (as the daemon sets them)."""
+
+    def consume(self, samples, dropped):
+        def faults(k):
+            if k % 50:
+                return None
+            n = k // 50
+            totals = {"link.R1.dropped_backpressure": 2 * n, "pose_source.stale": n}
+            if n >= 3:
+                totals["safety.geofence"] = 1  # a key that appears during the run
+            return totals
+
+        super().consume([s._replace(faults=faults(s.tick)) for s in samples], dropped)
+
+
+def test_fault_totals_are_scalar_series_under_faults(tmp_path):
+    profile = _profile(duration_s=1.0)
+    path = tmp_path / "faults.rrd"
+    sink = _WithFaults(profile, RerunTarget(mode="save", path=path), queue_length=100_000)
+    sink.start()
+    outcome, _ = _run(profile, sink)
+    assert outcome.exit_code == EXIT_OK
+    assert sink.wait_closed(30) and sink.writer_exit_code == 0
+    assert _verify(path).returncode == 0
+    data = _read(path)
+    ticks = range(0, 200, 50)
+    assert data["/faults/link/R1/dropped_backpressure"] == {k: float(2 * (k // 50)) for k in ticks}
+    assert data["/faults/pose_source/stale"] == {k: float(k // 50) for k in ticks}
+    assert data["/faults/safety/geofence"] == {150: 1.0}
+    assert not any(p.startswith("/faults") and k % 50 for p in data for k in data[p])
+
+
+def test_blueprint_has_one_faults_time_series_view():
+    import rerun.blueprint as rrb
+
+    from labctl.telemetry.rerun import RunLayout, make_blueprint
+
+    def views(node):
+        for child in getattr(node, "contents", None) or []:
+            if isinstance(child, rrb.View):
+                yield child
+            else:
+                yield from views(child)
+
+    found = [v for v in views(make_blueprint(RunLayout.from_profile(_profile())).root_container) if v.name == "faults"]
+    assert len(found) == 1 and isinstance(found[0], rrb.TimeSeriesView)
+    assert found[0].contents == ["+ /faults/**"]
+
+
+def test_fault_keys_become_safe_entity_paths():
+    from labctl.telemetry.rerun.layout import fault_entity
+
+    assert fault_entity("link.R1.dropped_backpressure") == "faults/link/R1/dropped_backpressure"
+    assert fault_entity("safety.reject: nan pose") == "faults/safety/reject__nan_pose"
+    assert fault_entity("..") == "faults/_"

@@ -42,11 +42,12 @@ class RerunTelemetry:
     attaches its sinks (spawn/connect can take seconds) while already accepting rows, which
     the SDK buffers until a sink is attached. ``consume`` packs the batch and sends it without
     blocking; when the writer cannot keep up, frames wait in a bounded buffer
-    (``max_pending_bytes``) and beyond it are dropped and counted (``send_drops``). A writer
-    that takes nothing for ``stall_s`` while frames wait is reported stalled (it may be
-    stopped or stuck in the SDK). ``close()`` hands over what is left within ``close_wait_s``
+    (``max_pending_bytes``, beyond the kernel's ``socket_buffer_bytes`` each way) and beyond it
+    are dropped and counted (``send_drops``). A writer that takes nothing for ``stall_s``
+    while frames wait is reported stalled (it may be stopped or stuck in the SDK).
+    ``close()`` hands over what is left within ``close_wait_s`` (it runs on the daemon's loop)
     and returns; the writer then finishes on its own within ``flush_timeout_s +
-    disconnect_timeout_s`` (hard cap ``watchdog_s``).
+    disconnect_timeout_s`` (hard cap ``watchdog_s``); :meth:`wait_closed` waits for that.
 
     Fault counters (:meth:`fault_counts`): ``dropped_hub``, ``dropped_send`` (samples),
     ``writer_stalls``, ``writer_deaths``, ``writer_garbage``, ``writer_start_failed``,
@@ -66,7 +67,8 @@ class RerunTelemetry:
         queue_length: Optional[int] = None,
         flush_s: float = 0.2,
         max_pending_bytes: int = 8 * 1024 * 1024,
-        close_wait_s: float = 0.25,
+        socket_buffer_bytes: int = 4 * 1024 * 1024,
+        close_wait_s: float = 0.01,
         stall_s: float = 2.0,
         flush_timeout_s: float = 2.0,
         disconnect_timeout_s: float = 6.0,
@@ -89,6 +91,7 @@ class RerunTelemetry:
             watchdog_s=watchdog_s,
         )
         self.max_pending_bytes = max_pending_bytes
+        self.socket_buffer_bytes = socket_buffer_bytes
         self.close_wait_s = close_wait_s
         self.stall_s = stall_s
         self.python = python
@@ -134,8 +137,8 @@ class RerunTelemetry:
         parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             for sock in (parent, child):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.socket_buffer_bytes)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.socket_buffer_bytes)
         except OSError:
             pass
         try:
@@ -283,7 +286,8 @@ class RerunTelemetry:
                     self.server_uri = uri
 
     def close(self) -> None:
-        """Hand the rest to the writer within ``close_wait_s`` and return (the writer finishes)."""
+        """Hand the rest to the writer and return: on the daemon's loop, so a writer that does not
+        take it within ``close_wait_s`` loses it (counted); the writer finishes by itself."""
         if self._closed:
             return
         self._closed = True
@@ -300,19 +304,12 @@ class RerunTelemetry:
                 select.select([], [sock], [], left)
         self._poll()
         if self._out:
-            self.status = f"closed with {sum(n for _, n in self._pending)} samples not handed to the writer"
+            self.status += f"; closed with {sum(n for _, n in self._pending)} samples not handed to the writer"
             self._drop_pending()
         try:
             sock.shutdown(socket.SHUT_WR)
         except OSError:
             pass
-        if self._proc is not None:
-            left = deadline - time.monotonic()
-            if left > 0:
-                try:
-                    self._proc.wait(left)
-                except subprocess.TimeoutExpired:
-                    pass
         sock.close()
         self._sock = None
 
