@@ -3,7 +3,8 @@
 They stand at the hardware boundary only; everything above them is the real daemon.
 
 * :class:`ScriptedPoseSource` — frames from a function of the tick index, with dropped
-  frames, frames delayed by whole ticks, NaN poses and backwards timestamps on chosen ticks.
+  frames, frames delayed by whole ticks, NaN poses and backwards timestamps on chosen ticks
+  (``fault_counts``: ``dropped`` scripted drops, ``superseded`` frames replaced unread).
 * :class:`RecordingLink` — keeps every command it was given (``commands``, ``stops``), and
   can go unhealthy from a chosen tick or refuse to open.
 """
@@ -46,6 +47,8 @@ class ScriptedPoseSource:
         self._latest: PoseFrame | None = None
         self._seen: set[str] = set()
         self.frames_made = 0
+        self.dropped = 0
+        self.superseded = 0
 
     async def start(self) -> None:
         self._seen = set(self.script(0))
@@ -63,8 +66,12 @@ class ScriptedPoseSource:
     def on_tick(self, k: int) -> None:
         if not self.drop(k):
             self._pipeline.append(self._frame(k))
+        else:
+            self.dropped += 1
         while len(self._pipeline) > self.delay_ticks:
             frame = self._pipeline.popleft()
+            if self._latest is not None:
+                self.superseded += 1
             self._latest = frame
             self._seen.update(frame.poses)
 
@@ -74,6 +81,9 @@ class ScriptedPoseSource:
 
     def bodies(self) -> set[str]:
         return set(self._seen)
+
+    def fault_counts(self) -> dict[str, int]:
+        return {"dropped": self.dropped, "superseded": self.superseded}
 
     async def close(self) -> None:
         self._pipeline.clear()

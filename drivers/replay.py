@@ -3,8 +3,11 @@
 Use it to exercise links and dashboards without robots moving in closed loop: the frames are
 the recorded ones, whatever the robots do now. Frame k of the recording is due when the
 clock has advanced (k_rec · h) / speed since ``start``; ``latest()`` returns the newest due
-frame, re-stamped with the current clock time as its receive time (capture times and frame
-numbers are kept, so the safety checks see a monotonic stream).
+frame, re-stamped on the daemon's clock: receive time = now, capture time = its due time
+(``capture_on_daemon_clock``, so its age is how late it was picked up, at any speed), frame
+numbers kept (plus the frames of earlier loops), per-body stamps of the recording dropped
+(their sender clocks belong to the recorded run). ``fault_counts``: ``skipped_behind``
+(due frames passed over because a newer one was due too).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ class ReplayPoseSource:
         self._next = 0
         self._offset_frames = 0
         self._seen: set[str] = set()
+        self.skipped_behind = 0
 
     async def start(self) -> None:
         from labctl.session.reader import read_session
@@ -74,10 +78,14 @@ class ReplayPoseSource:
         i = bisect.bisect_right(self._due, elapsed) - 1
         if i < self._next:
             return None
+        self.skipped_behind += i - self._next
         self._next = i + 1
         f = self._frames[i]
-        capture = None if f.capture_time is None else f.capture_time + self._t0
-        return PoseFrame(f.frame_number + self._offset_frames, self.clock.now(), f.poses, capture)
+        due = self._t0 + self._due[i]
+        return PoseFrame(f.frame_number + self._offset_frames, self.clock.now(), f.poses, due, None, True)
+
+    def fault_counts(self) -> dict[str, int]:
+        return {"skipped_behind": self.skipped_behind}
 
     def bodies(self) -> set[str]:
         return set(self._seen)

@@ -40,7 +40,12 @@ def shared_world(context: DriverContext) -> SimWorld:
 
 
 class SimPoseSource:
-    """Pose frames from the simulated world, advanced to tick k by ``on_tick(k)``."""
+    """Pose frames from the simulated world, advanced to tick k by ``on_tick(k)``.
+
+    The simulated mocap captures when the tick asks, so a frame's capture time is its
+    receive time on the daemon's clock (``capture_on_daemon_clock``): a late tick does not
+    make a simulated pose look old. ``fault_counts``: ``superseded`` (frames replaced before
+    the daemon read them)."""
 
     name = "sim"
 
@@ -49,12 +54,19 @@ class SimPoseSource:
         self.clock = clock
         self._frame: PoseFrame | None = None
         self._seen: set[str] = set()
+        self.superseded = 0
 
     async def start(self) -> None:
         self._seen = set(self.world.plant.names)
 
     def on_tick(self, k: int) -> None:
-        self._frame = self.world.frame(k, self.clock.now())
+        if self._frame is not None:
+            self.superseded += 1
+        now = self.clock.now()
+        self._frame = self.world.frame(k, now)._replace(capture_time=now, capture_on_daemon_clock=True)
+
+    def fault_counts(self) -> dict[str, int]:
+        return {"superseded": self.superseded}
 
     def latest(self) -> PoseFrame | None:
         frame, self._frame = self._frame, None
@@ -68,13 +80,15 @@ class SimPoseSource:
 
 
 class SimLink:
-    """A robot in the simulated world; always healthy while open."""
+    """A robot in the simulated world; always healthy while open. ``fault_counts``:
+    ``dropped_closed`` (commands sent while the link was not open)."""
 
     def __init__(self, world: SimWorld, robot: str) -> None:
         self.world = world
         self.robot = robot
         self._open = False
         self.sent = 0
+        self.dropped_closed = 0
 
     async def open(self) -> None:
         self._open = True
@@ -83,6 +97,11 @@ class SimLink:
         if self._open:
             self.world.apply({self.robot: (command.v, command.omega)})
             self.sent += 1
+        else:
+            self.dropped_closed += 1
+
+    def fault_counts(self) -> dict[str, int]:
+        return {"dropped_closed": self.dropped_closed}
 
     def stop(self, command: RobotCommand) -> None:
         self.world.apply({self.robot: (0.0, 0.0)})
