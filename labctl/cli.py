@@ -618,7 +618,7 @@ def replay(
         recorded = s.recorded_ticks
         err_console.print(
             f"replayed the readable part only: {result.ticks} ticks ({s.duration_s:.2f} s)"
-            + (f" of {recorded} recorded" if recorded else "") + f"; {s.problem}", markup=False, highlight=False,
+            + (f" of {recorded} recorded" if recorded else "") + " (see the warning above)", markup=False, highlight=False,
         )
     if result.identical:
         err_console.print(
@@ -666,6 +666,7 @@ def sessions_list(root: Annotated[Path, typer.Argument(help="Sessions folder.")]
     """List every session folder: when, profile, robots, controller, duration (from the log), faults and
     how the run ended (completed, interrupted, fault, preflight failed, unfinished, or damaged and why)."""
     from labctl.session.listing import list_sessions
+    from labctl.session.reader import session_state
 
     try:
         listed = list_sessions(root)
@@ -683,7 +684,8 @@ def sessions_list(root: Annotated[Path, typer.Argument(help="Sessions folder.")]
         top = next(iter(faults.items()), None)
         if item.problems:
             readable = "" if extent is None else f" — readable: {extent.ticks} ticks, {extent.messages} messages"
-            detail = "; ".join(item.problems) + readable
+            ended = f"; run {session_state(meta)}: {meta.get('reason', 'no reason recorded')}" if item.meta else ""
+            detail = "; ".join(item.problems) + readable + ended
         else:
             detail = str(meta.get("reason", ""))
         table.add_row(

@@ -99,3 +99,31 @@ def test_a_chunked_log_falls_back_to_the_reference_reader(tmp_path):
     path.write_bytes(buf)
     got = [(t, bytes(d)) for t, d in _log_messages(path)]
     assert got == [(t, d) for t, _, d in _reference(buf)]
+
+
+def test_the_extent_of_a_log_is_measured_without_decoding(unchunked):
+    from labctl.session.mcap_scan import MAGIC, scan_extent
+
+    whole = scan_extent(unchunked, "/a")
+    assert (whole.messages, whole.ticks, whole.first_ns, whole.last_ns, whole.damage) == (600, 300, 0, 299 * 5_000_000, "")
+    assert whole.duration_s(0.005) == pytest.approx(1.5) and whole.duration_s(None) == pytest.approx(1.5)
+    cut = scan_extent(unchunked[: len(unchunked) // 2], "/a")
+    assert 0 < cut.ticks < 300 and ("runs past the end" in cut.damage or "inside a record" in cut.damage)
+    magic = scan_extent(MAGIC, "/a")
+    assert magic.ticks == 0 and magic.duration_s(0.005) == 0.0 and "without its data end record" in magic.damage
+    assert "not an MCAP file" in scan_extent(b"garbage", "/a").damage
+
+
+@settings(max_examples=60, deadline=None)
+@given(cut=st.floats(0.0, 1.0), flip=st.integers(0, 10**9), byte=st.integers(0, 255))
+def test_the_extent_of_any_damaged_log_is_a_result_never_an_exception(unchunked, cut, flip, byte):
+    from labctl.session.mcap_scan import scan_extent
+
+    buf = bytearray(unchunked[: int(cut * len(unchunked))])
+    if buf:
+        buf[flip % len(buf)] = byte
+    try:
+        extent = scan_extent(bytes(buf), "/a")
+    except ChunkedLog:  # a byte turned into a chunk opcode: the caller's generic-reader fallback
+        return
+    assert 0 <= extent.ticks <= 300 and extent.ticks <= extent.messages

@@ -194,3 +194,79 @@ def test_replay_pose_source_feeds_the_recorded_frames(sim_session):
     recorded = read_session(folder)
     assert outcome.log.pose_measured[10, 0, 0] == recorded.frame(10).poses["R3"].x
     assert all(isinstance(link, RecordingLink) and link.commands for link in links.values())
+
+
+def test_a_session_without_faults_keeps_the_old_finalize_call(sim_session):
+    folder, _ = sim_session
+    meta = json.loads((folder / "session.json").read_text())
+    assert meta["status"] == "completed" and meta["faults"] == {} and meta["first_tick"] == 0
+    assert meta["recorded_duration_s"] == pytest.approx(30.0)
+
+
+@pytest.mark.parametrize("code, status", [(0, "completed"), (1, "diverged"), (3, "preflight failed"), (4, "fault"),
+                                          (130, "interrupted"), (143, "interrupted"), (7, "ended (exit 7)"), (None, "ended")])
+def test_the_recorded_status_follows_the_exit_code(code, status):
+    from labctl.session.recorder import status_of
+
+    assert status_of(code) == status
+
+
+def test_faults_are_recorded_and_shown_by_sessions_replay_and_report(tmp_path):
+    profile = load("paper-exp1-adrc", duration_s=1.0)
+    folder = tmp_path / "root" / "faulty"
+    recorder = SessionRecorder(folder, profile, "run")
+    simulate(profile, recorder=recorder)
+    faults = {"link.R1.dropped_backpressure": 9, "pose_source.stale": 3, "safety.frame counter did not increase": 0}
+    recorder.finalize(exit_code=130, reason="SIGINT", faults=faults)
+    meta = json.loads((folder / "session.json").read_text())
+    assert meta["status"] == "interrupted" and meta["faults"] == faults
+    proc = _labctl("sessions", str(folder.parent))
+    assert proc.returncode == 0, proc.stderr
+    line = next(row for row in proc.stdout.splitlines() if "faulty" in row)
+    assert "12 (link.R1.dropped_backpressure 9)" in line and "interrupted" in line and "1.00" in line
+    proc = _labctl("replay", str(folder), "-q")
+    assert proc.returncode == 0, proc.stderr
+    assert "session interrupted: SIGINT; 12 faults recorded: link.R1.dropped_backpressure ×9, pose_source.stale ×3" in proc.stderr
+    proc = _labctl("report", str(folder), "--out", str(tmp_path / "rep"))
+    assert proc.returncode == 0, proc.stderr
+    (entry,) = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    assert entry["faults_total"] == 12 and entry["faults"]["pose_source.stale"] == 3 and entry["state"] == "interrupted"
+    assert entry["duration_s"] == pytest.approx(1.0)
+
+
+def test_a_record_of_the_wrong_shape_ends_the_readable_part(tmp_path):
+    from labctl.session.recorder import TOPIC_TICK
+
+    profile = load("paper-exp1-adrc", duration_s=1.0)
+    folder = tmp_path / "odd"
+    recorder = SessionRecorder(folder, profile, "sim")
+    simulate(profile, recorder=recorder)
+    recorder._put(TOPIC_TICK, 200, 1.0, {"tick": 200, "t": 1.0, "now": 1.0, "link_up": {}, "applied": {"R1": "fast"}, "robots": {}})
+    recorder.finalize(exit_code=0, reason="test")
+    session = read_session(folder)
+    assert session.truncated and "malformed" in session.problem and len(session.ticks) == 200
+    proc = _labctl("replay", str(folder), "-q")
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert "replayed the readable part only: 200 ticks" in proc.stderr
+
+
+def test_session_files_are_read_bounded_and_type_checked(tmp_path):
+    from labctl.session.files import SessionDamaged, read_json_file, read_meta
+
+    cases = {
+        "huge.json": b" " * (5 << 20),
+        "deep.json": b"[" * 100_000 + b"]" * 100_000,
+        "digits.json": b"1" * 5000,
+        "binary.json": b"\x00\xff\xfe" * 10,
+        "empty.json": b"",
+    }
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(SessionDamaged, match=name):
+            read_json_file(tmp_path / name)
+    base = json.loads(json.dumps({"format": "labctl-session", "format_version": 1, "status": "completed"}))
+    for field, value, says in [("robots", "R1", "a list of names"), ("ticks", -1, "whole number"), ("faults", {"x": "3"}, "cause: count"),
+                               ("tick_s", 0, "period > 0"), ("exit_code", True, "whole number"), ("reason", 5, "text")]:
+        (tmp_path / "session.json").write_text(json.dumps({**base, field: value}))
+        with pytest.raises(SessionDamaged, match=f"field '{field}'.*{says}"):
+            read_meta(tmp_path)

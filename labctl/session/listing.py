@@ -70,6 +70,9 @@ def inspect_session(folder: Path) -> SessionListing:
     except SessionDamaged as exc:
         problems.append(str(exc))
     finalized = meta is not None and meta.get("status") != STATUS_RECORDING
+    if meta is not None and meta.get("recorder_error"):
+        lost = meta.get("recorder_lost_ticks")
+        problems.append(f"recording stopped: {meta['recorder_error']}" + (f" ({lost} ticks not written)" if lost else ""))
     if extent is not None:
         if extent.damage and (finalized or extent.damage.startswith("not an MCAP file")):
             problems.append(f"{LOG_FILE}: {extent.damage}")

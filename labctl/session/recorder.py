@@ -251,14 +251,14 @@ class SessionRecorder:
         if self.write_error:
             self.lost += len(samples)
             return
-        written = 0
+        before = (self.ticks, self.frames, self.first_tick, self.last_tick)
         try:
             for s in samples:
                 self._write_sample(s)
-                written += 1
             self._file.flush()
-        except _WRITE_ERRORS as exc:
-            self._failed(exc, len(samples) - written)
+        except _WRITE_ERRORS as exc:  # the batch did not reach the disk: count it lost, not written
+            self.ticks, self.frames, self.first_tick, self.last_tick = before
+            self._failed(exc, len(samples))
 
     def _failed(self, exc: BaseException, lost: int) -> None:
         """Stop writing after the first write error; keep what is on disk; say so once."""
