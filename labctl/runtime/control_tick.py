@@ -34,7 +34,7 @@ from labctl.runtime.safety import SafetyEvent, SafetyLimits, SafetySupervisor
 class TickOutput(NamedTuple):
     """Result of one tick: fresh poses used, controller results, applied commands, events;
     ref_time_s: the reference time τ [s] the controllers used; stopped: robots the supervisor
-    holds stopped after this tick, with their reasons (empty while in the resume hold)."""
+    holds stopped after this tick (resume hold included), with the reasons of their stop."""
 
     tick: int
     time_s: float
