@@ -14,7 +14,8 @@ Behaviour:
   group); the child asks the kernel for SIGKILL when its parent thread goes away
   (``PR_SET_PDEATHSIG``), so it can never outlive the daemon.
 * Frames are written non-blocking; when the pipe is full the frame is dropped (the counter
-  still advances, so the parent sees the gap). A closed pipe (parent gone) ends the child.
+  still advances, so the parent sees the gap), and so is a frame over ``wire.MAX_RECORD_BYTES``
+  (with a WARNING status the first time). A closed pipe (parent gone) ends the child.
 * Each body's pose is converted here (metres, yaw with the configured axis convention) so
   the parent only unpacks numbers. An occluded body is sent with NaN components; if
   ``rigidBodies`` raises (libmotioncapture's VICON backend throws "Unknown rigid body!" for
@@ -60,9 +61,15 @@ class _Writer:
     def __init__(self, fd: int) -> None:
         self.fd = fd
         self.dropped = 0
+        self.oversized = 0
         os.set_blocking(fd, False)
 
     def frame(self, record: bytes) -> None:
+        if len(record) > wire.MAX_RECORD_BYTES:  # the parent would take it for garbage
+            self.oversized += 1
+            if self.oversized == 1:
+                self.status(wire.WARNING, f"frame of {len(record)} bytes over {wire.MAX_RECORD_BYTES} dropped")
+            return
         try:
             if len(record) <= 4096:
                 os.write(self.fd, record)

@@ -39,6 +39,16 @@ VRPN in whatever the server sends (metres by convention). ``position_scale`` mul
 into metres. Yaw comes from the quaternion (w, x, y, z) about ``up_axis`` (see
 :mod:`.geometry`), plus ``yaw_offset_rad``. motioncapture carries no timestamps, so
 ``capture_time`` is None and the daemon's stale-pose rule works on ``receive_time``.
+
+Faults (each counted, :meth:`MocapPoseSource.fault_counts`): a child that stops answering
+(SIGSTOP, a hung library) or never connects is restarted after ``frame_timeout_s`` /
+``connect_timeout_s`` (``child_silent``); one that dies gives EOF at once (``child_deaths``);
+garbage or a record over ``wire.MAX_RECORD_BYTES`` restarts it (``decode_errors``,
+``oversized``); a flood costs the reader one header unpack per superseded frame (only the
+newest frame of a read is decoded in full) and the child's own drops (``dropped_in_child``).
+Meanwhile no frame is published, so the bodies go stale and the daemon stops their robots.
+The reader's buffer holds at most one record (``MAX_RECORD_BYTES``) plus one read; ``close()``
+ends within ``CLOSE_BUDGET_S`` whatever the child does, and the child dies with its parent.
 """
 
 from __future__ import annotations
@@ -46,6 +56,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import importlib.util
+import itertools
 import json
 import logging
 import math
@@ -55,130 +66,23 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Literal, Optional, Union
-
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, model_validator
+from typing import Mapping, Optional
 
 from labctl.core.kinematics import Pose
 from labctl.drivers.mocap import wire
+from labctl.drivers.mocap.options import MocapSourceOptions
 from labctl.errors import LabctlError
 from labctl.runtime.ports import DriverError, LinkHealth, PoseFrame
 from labctl.runtime.registry import DriverContext, DriverPlugin
 
 log = logging.getLogger(__name__)
 
-System = Literal["vicon", "optitrack", "qualisys", "vrpn", "mock"]
-
-#: Backend keys libmotioncapture 1.1 reads from its config dict, by system, with their type.
-#: (``hostname`` has its own option; "enable_pointclout" is libmotioncapture's own spelling.)
-BACKEND_KEYS: dict[str, dict[str, type]] = {
-    "vicon": {"enable_objects": bool, "enable_pointclout": bool, "enable_pointcloud": bool},
-    "optitrack": {"interface_ip": str, "port_command": int},
-    "qualisys": {"port": int, "enable_objects": bool, "enable_pointcloud": bool, "enable_pointclout": bool},
-    "vrpn": {},
-    "mock": {"rigid_bodies": str, "pointcloud": str, "frequency": int},
-}
-#: We never use point clouds: ask the backends not to stream them (overridable in ``config``).
-_DEFAULTS: dict[str, dict[str, str]] = {
-    "vicon": {"enable_pointclout": "0", "enable_pointcloud": "0"},
-    "qualisys": {"enable_pointclout": "0", "enable_pointcloud": "0"},
-}
-
-ConfigValue = Union[StrictBool, StrictInt, StrictFloat, str]
-MockBody = tuple[float, float, float, float, float, float, float]
-
 CHILD_MODULE = "labctl.drivers.mocap.child"
+CLOSE_BUDGET_S = 1.4
+"""``close()`` returns within this [s] whatever the child and the reader thread do."""
+_KILL_WAIT_S = 0.3
 _BACKOFF_RESET_AFTER_S = 1.0
 _LOG_TAIL_BYTES = 2000
-
-
-class MocapSourceOptions(BaseModel):
-    """``drivers.pose_source`` for motion capture through libmotioncapture.
-
-    system: which backend; hostname: the server ("host[:port]" for VICON, default port 801;
-    ignored by mock); config: further backend keys (``BACKEND_KEYS``), passed as strings;
-    mock_bodies: for ``system: mock``, static bodies name → (x, y, z [m], qw, qx, qy, qz),
-    NaN for an occluded body; mock_frequency_hz: the mock's frame rate;
-    up_axis / yaw_offset_rad / position_scale: see :mod:`labctl.drivers.mocap.geometry`;
-    connect_timeout_s: a child that gives no frame this long after it started is restarted;
-    frame_timeout_s: a child whose frames stop this long is restarted;
-    restart_backoff_initial_s / _max_s: restart delay, doubling after each failed child,
-    back to the initial one after a child that streamed for a second;
-    terminate_timeout_s: SIGTERM → SIGKILL grace at close (the daemon allows 2 s in all).
-    """
-
-    model_config = ConfigDict(extra="forbid")
-    driver: Literal["mocap"] = "mocap"
-    system: System
-    hostname: str = "localhost"
-    config: dict[str, ConfigValue] = {}
-    mock_bodies: dict[str, MockBody] = {}
-    mock_frequency_hz: int = Field(100, gt=0, le=10_000)
-    up_axis: Literal["z", "y"] = "z"
-    yaw_offset_rad: float = Field(0.0, allow_inf_nan=False)
-    position_scale: float = Field(1.0, gt=0.0, allow_inf_nan=False)
-    connect_timeout_s: float = Field(10.0, gt=0.0, allow_inf_nan=False)
-    frame_timeout_s: float = Field(0.5, gt=0.0, allow_inf_nan=False)
-    restart_backoff_initial_s: float = Field(0.5, gt=0.0, allow_inf_nan=False)
-    restart_backoff_max_s: float = Field(10.0, gt=0.0, allow_inf_nan=False)
-    terminate_timeout_s: float = Field(0.5, gt=0.0, le=1.5, allow_inf_nan=False)
-
-    @model_validator(mode="after")
-    def _consistent(self) -> "MocapSourceOptions":
-        if self.restart_backoff_max_s < self.restart_backoff_initial_s:
-            raise ValueError(
-                f"restart_backoff_max_s = {self.restart_backoff_max_s} must be >= "
-                f"restart_backoff_initial_s = {self.restart_backoff_initial_s}"
-            )
-        if self.system != "mock" and not self.hostname.strip():
-            raise ValueError(f"hostname must name the {self.system} server, got {self.hostname!r}")
-        known = BACKEND_KEYS[self.system]
-        for key, value in self.config.items():
-            if key == "hostname":
-                raise ValueError("config.hostname: use the hostname option instead")
-            if key not in known:
-                listed = ", ".join(sorted(known)) or "none"
-                raise ValueError(
-                    f"config.{key} = {value!r} is not read by the {self.system} backend; known keys: {listed}"
-                )
-            _check_value(f"config.{key}", value, known[key])
-        if self.system != "mock" and self.mock_bodies:
-            raise ValueError(f"mock_bodies is only for system 'mock', not {self.system!r}")
-        if self.mock_bodies and "rigid_bodies" in self.config:
-            raise ValueError("give the mock's bodies either as mock_bodies or as config.rigid_bodies, not both")
-        for name in self.mock_bodies:
-            if not name or len(name) > 99 or any(c in name for c in "();,") or name != name.strip():
-                raise ValueError(
-                    f"mock_bodies name {name!r}: 1-99 characters, no '(', ')', ';', ',' or surrounding spaces"
-                )
-        return self
-
-    def backend_config(self) -> dict[str, str]:
-        """The string dict handed to ``motioncapture.connect``."""
-        cfg = dict(_DEFAULTS.get(self.system, {}))
-        if self.system == "mock":
-            cfg["frequency"] = str(self.mock_frequency_hz)
-            if self.mock_bodies:
-                cfg["rigid_bodies"] = ";".join(
-                    f"{name}({','.join(repr(float(v)) for v in values)})" for name, values in self.mock_bodies.items()
-                )
-        else:
-            cfg["hostname"] = self.hostname.strip()
-        for key, value in self.config.items():
-            cfg[key] = ("1" if value else "0") if isinstance(value, bool) else str(value)
-        return cfg
-
-
-def _check_value(where: str, value: ConfigValue, kind: type) -> None:
-    if kind is bool:
-        if not isinstance(value, bool) and str(value).lower() not in ("0", "1", "true", "false"):
-            raise ValueError(f"{where} = {value!r}: expected true/false")
-    elif kind is int:
-        integer = isinstance(value, int) or (isinstance(value, str) and value.strip().lstrip("-").isdigit())
-        if isinstance(value, bool) or not integer:
-            raise ValueError(f"{where} = {value!r}: expected an integer")
-        if where.endswith("frequency") and int(value) <= 0:
-            raise ValueError(f"{where} = {value!r}: expected a positive integer [Hz]")
 
 
 class _ChildEnded(LabctlError):
@@ -203,7 +107,8 @@ class MocapPoseSource:
     "connected", "streaming", "restarting", "failed", "closed"), :attr:`status` (a sentence),
     :attr:`restarts`, :attr:`last_error`, :meth:`health`.
     Counters: ``frames_received``, ``frames_dropped`` (gaps in the child's counter),
-    ``occluded`` (body → frames it was absent from with NaN), ``rejected`` (cause → count).
+    ``occluded`` (body → frames it was absent from with NaN), ``rejected`` (cause → count),
+    ``faults`` (cause → count; :meth:`fault_counts`).
 
     Frame numbers continue across restarts (``offset + child counter``), so they stay strictly
     increasing for the daemon's stale-frame check.
@@ -238,6 +143,7 @@ class MocapPoseSource:
         self.frames_dropped = 0
         self.occluded: collections.Counter[str] = collections.Counter()
         self.rejected: collections.Counter[str] = collections.Counter()
+        self.faults: collections.Counter[str] = collections.Counter()
         self.latencies: collections.deque[float] = collections.deque(maxlen=65536)
         self.restart_delays: list[float] = []
 
@@ -282,8 +188,21 @@ class MocapPoseSource:
         await asyncio.to_thread(self._shutdown)
 
     # -- health ----------------------------------------------------------------------------
+    def fault_counts(self) -> Mapping[str, int]:
+        """Running totals by cause: ``dropped_in_child`` (frames the child dropped on a full
+        pipe), ``decode_errors``, ``oversized`` (records), ``child_deaths``, ``child_silent``
+        (no frame within the timeouts: stopped, hung, never connected), ``child_errors``
+        (connect or frame loop failed, as the child said), ``child_warnings``, ``restarts``,
+        ``occluded`` (body-frames with a NaN pose)."""
+        counts = dict(self.faults)
+        counts["dropped_in_child"] = self.frames_dropped
+        counts["restarts"] = self.restarts
+        counts["occluded"] = sum(self.occluded.values())
+        return counts
+
     def health(self) -> LinkHealth:
-        lat = sorted(self.latencies)[len(self.latencies) // 2] if self.latencies else None
+        recent = list(itertools.islice(reversed(self.latencies), 1024))
+        lat = sorted(recent)[len(recent) // 2] if recent else None
         return LinkHealth(
             self.state == "streaming",
             self.status,
@@ -401,7 +320,9 @@ class MocapPoseSource:
                     what = f"no frame for frame_timeout_s = {opts.frame_timeout_s:g} s"
                 remaining = deadline - time.monotonic()
                 if remaining <= 0.0:
-                    raise _ChildEnded(f"{what} (state {self.state})", streamed_s=streamed())
+                    self.faults["child_silent"] += 1
+                    stopped = " — the child is stopped (SIGSTOP?)" if _stopped(proc.pid) else ""
+                    raise _ChildEnded(f"{what} (state {self.state}){stopped}", streamed_s=streamed())
                 for fd, _event in poller.poll(math.ceil(remaining * 1000.0)):
                     if fd == self._wake_r:
                         return
@@ -418,7 +339,10 @@ class MocapPoseSource:
                     if chunk is None:
                         continue
                     if not chunk:
-                        rc = _wait(proc, 1.0)
+                        if self._stop.is_set():
+                            return  # close() ended it
+                        self.faults["child_deaths"] += 1
+                        rc = _wait(proc, 0.5)
                         said = child_error or (self.log_tail().splitlines() or [""])[-1]
                         raise _ChildEnded(
                             f"child exited ({_describe_rc(rc)})" + (f": {said}" if said else ""),
@@ -427,17 +351,12 @@ class MocapPoseSource:
                         )
                     reader.feed(chunk)
                     try:
-                        records = [wire.decode_payload(p) for p in reader.payloads()]
+                        newest, said = self._take(reader.payloads(), t_mono)
                     except wire.WireError as exc:
+                        self.faults["oversized" if isinstance(exc, wire.OversizedRecord) else "decode_errors"] += 1
                         self._reject(f"undecodable record from child: {exc}")
                         raise _ChildEnded(f"undecodable record from child: {exc}", streamed_s=streamed()) from None
-                    newest = None
-                    for rec in records:
-                        if isinstance(rec, wire.FrameRecord):
-                            newest = rec
-                            self._count_frame(rec, t_mono)
-                        else:
-                            child_error = self._on_status(rec) or child_error
+                    child_error = said or child_error
                     if newest is not None:
                         self._publish(newest, receive_time)
                         last_frame = t_mono
@@ -449,6 +368,23 @@ class MocapPoseSource:
         finally:
             os.close(data_fd)
 
+    def _take(self, payloads: list[bytes], t_mono: float) -> tuple[wire.FrameRecord | None, str | None]:
+        """Count every frame of one read, decode only the newest in full (a flood costs one
+        header unpack per superseded frame); (newest frame, the child's last error message)."""
+        last = max((i for i, p in enumerate(payloads) if p[:1] == wire.FRAME), default=-1)
+        newest, said = None, None
+        for i, payload in enumerate(payloads):
+            if i < last and payload[:1] == wire.FRAME:
+                self._count_frame(*wire.frame_header(payload), t_mono)
+                continue
+            rec = wire.decode_payload(payload)
+            if isinstance(rec, wire.FrameRecord):
+                newest = rec
+                self._count_frame(rec.counter, rec.child_time, t_mono)
+            else:
+                said = self._on_status(rec) or said
+        return newest, said
+
     def _on_status(self, rec: wire.StatusRecord) -> str | None:
         if rec.state == wire.CONNECTING:
             self.state, self.status = "connecting", rec.message
@@ -457,18 +393,20 @@ class MocapPoseSource:
             self.state, self.status = "connected", f"{rec.message}; waiting for frames"
             self._first_report.set()
         elif rec.state == wire.WARNING:
+            self.faults["child_warnings"] += 1
             self._reject(rec.message)
         elif rec.state in (wire.FATAL, wire.ERROR):
+            self.faults["child_errors"] += 1
             return rec.message
         return None
 
-    def _count_frame(self, rec: wire.FrameRecord, t_mono: float) -> None:
+    def _count_frame(self, counter: int, child_time: float, t_mono: float) -> None:
         self.frames_received += 1
-        gap = rec.counter - self._last_counter - 1
+        gap = counter - self._last_counter - 1
         if gap > 0:
             self.frames_dropped += gap
-        self._last_counter = rec.counter
-        self.latencies.append(t_mono - rec.child_time)
+        self._last_counter = counter
+        self.latencies.append(t_mono - child_time)
 
     def _publish(self, rec: wire.FrameRecord, receive_time: float) -> None:
         poses = {}
@@ -504,7 +442,8 @@ class MocapPoseSource:
         return bool(ready) or self._stop.is_set()
 
     def _reap(self) -> None:
-        """End the current child: SIGTERM, then SIGKILL after terminate_timeout_s; always wait."""
+        """End the current child: SIGTERM, then SIGKILL after terminate_timeout_s; bounded waits
+        (a SIGKILLed child that is not gone after ``_KILL_WAIT_S`` is left to the kernel)."""
         proc, self._proc = self._proc, None
         if proc is None:
             return
@@ -512,7 +451,7 @@ class MocapPoseSource:
             proc.terminate()
             if _wait(proc, self.options.terminate_timeout_s) is None:
                 proc.kill()
-                proc.wait()
+                _wait(proc, _KILL_WAIT_S)
         if proc.stdout is not None:
             try:
                 chunk = _read(proc.stdout.fileno())
@@ -522,15 +461,22 @@ class MocapPoseSource:
                 proc.stdout.close()
 
     def _shutdown(self) -> None:
+        """Stop the supervisor and its child within ``CLOSE_BUDGET_S``: the child gets SIGTERM at
+        once (the thread may be between reads), SIGKILL after ``terminate_timeout_s``."""
+        started = time.monotonic()
         self._stop.set()
         if self._wake_w >= 0:
             try:
                 os.write(self._wake_w, b"x")
             except OSError:
                 pass
+        proc = self._proc
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
         thread = self._thread
         if thread is not None:
-            thread.join(self.options.terminate_timeout_s + 1.0)
+            thread.join(max(0.0, min(self.options.terminate_timeout_s + _KILL_WAIT_S + 0.1, CLOSE_BUDGET_S - 0.2)
+                            - (time.monotonic() - started)))
         if thread is None or not thread.is_alive():
             self._reap()  # no-op when the thread already did it
             for fd in (self._wake_r, self._wake_w):
@@ -559,6 +505,15 @@ def _wait(proc: subprocess.Popen, timeout: float) -> Optional[int]:
         return proc.wait(timeout)
     except subprocess.TimeoutExpired:
         return None
+
+
+def _stopped(pid: int) -> bool:
+    """True when process ``pid`` is stopped by a signal (Linux ``/proc``; False elsewhere)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
+    except (OSError, IndexError):
+        return False
 
 
 def _describe_rc(rc: int | None) -> str:

@@ -23,7 +23,7 @@ is its type:
   configuration that cannot work; the parent does not restart), ERROR (connection failed
   or lost; the parent restarts the child).
 
-A frame of up to ``PIPE_BUF`` (4096) bytes is written atomically by one ``write`` on a pipe,
+Records are at most ``MAX_RECORD_BYTES``. A frame of up to ``PIPE_BUF`` (4096) bytes is written atomically by one ``write`` on a pipe,
 so a non-blocking writer either sends the whole frame or none of it.
 """
 
@@ -51,11 +51,17 @@ ERROR = 5
 STATE_NAMES = {CONNECTING: "connecting", CONNECTED: "connected", WARNING: "warning", FATAL: "fatal", ERROR: "error"}
 
 MAX_NAME_BYTES = 255
-MAX_RECORD_BYTES = 1 << 20
+MAX_RECORD_BYTES = 64 * 1024
+"""Largest record [bytes] either side accepts (a frame of ~2000 bodies with 8-byte names); the
+child drops a larger frame, the parent takes a larger length prefix for garbage."""
 
 
 class WireError(LabctlError, ValueError):
     """A record that does not decode (the parent counts it and restarts the child)."""
+
+
+class OversizedRecord(WireError):
+    """A length prefix over ``MAX_RECORD_BYTES`` (or zero)."""
 
 
 class FrameRecord(NamedTuple):
@@ -85,6 +91,14 @@ def encode_status(state: int, message: str = "") -> bytes:
     """One status record (length prefix included)."""
     payload = _STATUS_HEAD.pack(STATUS, state) + message.encode("utf-8", "replace")[:4000]
     return _LEN.pack(len(payload)) + payload
+
+
+def frame_header(payload: bytes | memoryview) -> tuple[int, float]:
+    """(counter, child_time) of a frame payload without decoding its bodies; WireError if short."""
+    if len(payload) < _FRAME_HEAD.size or bytes(payload[:1]) != FRAME:
+        raise WireError(f"frame record of {len(payload)} bytes has no frame header")
+    _, counter, child_time, _ = _FRAME_HEAD.unpack_from(payload, 0)
+    return counter, child_time
 
 
 def decode_payload(payload: bytes | memoryview) -> FrameRecord | StatusRecord:
@@ -140,7 +154,7 @@ class RecordReader:
         while len(buf) - at >= _LEN.size:
             (n,) = _LEN.unpack_from(buf, at)
             if n == 0 or n > MAX_RECORD_BYTES:
-                raise WireError(f"record length {n} outside 1..{MAX_RECORD_BYTES}")
+                raise OversizedRecord(f"record length {n} outside 1..{MAX_RECORD_BYTES}")
             if len(buf) - at - _LEN.size < n:
                 break
             start = at + _LEN.size
