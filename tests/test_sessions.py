@@ -270,3 +270,17 @@ def test_session_files_are_read_bounded_and_type_checked(tmp_path):
         (tmp_path / "session.json").write_text(json.dumps({**base, field: value}))
         with pytest.raises(SessionDamaged, match=f"field '{field}'.*{says}"):
             read_meta(tmp_path)
+
+
+def test_session_fields_a_replay_uses_must_agree_with_the_profile(sim_session, tmp_path):
+    import shutil
+
+    folder, _ = sim_session
+    for field, value, says in [("controlled", ["R9"], "R9"), ("leader_chain", "sideways", "'full' or 'direct'")]:
+        bad = tmp_path / field
+        shutil.copytree(folder, bad)
+        meta = json.loads((bad / "session.json").read_text())
+        meta[field] = value
+        (bad / "session.json").write_text(json.dumps(meta))
+        proc = _labctl("replay", str(bad), "-q")
+        assert proc.returncode == 1 and says in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

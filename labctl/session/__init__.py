@@ -1,1 +1,2 @@
-"""Sessions: recording, reading, replay."""
+"""Sessions: recording (recorder), reading back without trusting the files (files, reader),
+listing a sessions folder damaged folders included (listing), replay and playback."""

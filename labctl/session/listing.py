@@ -19,6 +19,8 @@ from labctl.session.recorder import STATUS_RECORDING, SessionError
 
 STATE_DAMAGED = "damaged"
 STATE_NOT_A_SESSION = "not a session"
+STATE_FOREIGN = "not readable here"
+"""session.json of another format, or of a newer labctl (the detail says which)."""
 
 
 @dataclass
@@ -54,10 +56,14 @@ def inspect_session(folder: Path) -> SessionListing:
         return SessionListing(folder, None, STATE_NOT_A_SESSION, [f"no {', '.join(names)}"])
     problems: list[str] = []
     meta = None
+    foreign = False
     try:
         meta = read_meta(folder)
-    except SessionError as exc:  # SessionDamaged, a foreign format or a newer labctl
+    except SessionDamaged as exc:
         problems.append(str(exc))
+    except SessionError as exc:  # another format, or a newer labctl's
+        problems.append(str(exc))
+        foreign = True
     tick_s = meta.get("tick_s") if meta is not None else None
     try:
         profile = read_profile(folder)
@@ -80,7 +86,8 @@ def inspect_session(folder: Path) -> SessionListing:
         if type(recorded) is int and recorded > extent.ticks:
             problems.append(f"{LOG_FILE} holds {extent.ticks} of the {recorded} ticks session.json says were recorded")
     if problems:
-        return SessionListing(folder, meta, STATE_DAMAGED, problems, extent, tick_s)
+        state = STATE_FOREIGN if foreign and len(problems) == 1 else STATE_DAMAGED
+        return SessionListing(folder, meta, state, problems, extent, tick_s)
     return SessionListing(folder, meta, session_state(meta), [], extent, tick_s)
 
 

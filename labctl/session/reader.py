@@ -260,6 +260,17 @@ def _malformed(topic: str, rec: object) -> str:
     return ""
 
 
+def _check_against_profile(meta: dict[str, Any], profile: Profile) -> None:
+    """The fields a replay uses must agree with the recorded profile."""
+    robots = set(profile.graph().order)
+    for key in ("controlled", "agents"):
+        unknown = [r for r in meta.get(key) or [] if r not in robots]
+        if unknown:
+            raise SessionDamaged(f"{META_FILE}: field {key!r} names {unknown}, which the recorded profile does not have")
+    if meta.get("leader_chain", "full") not in ("full", "direct"):
+        raise SessionDamaged(f"{META_FILE}: field 'leader_chain' is {meta['leader_chain']!r}, expected 'full' or 'direct'")
+
+
 class _Malformed(ValueError):
     """A decoded record does not have the fields and types the tools use."""
 
@@ -281,6 +292,7 @@ def read_session(path: str | Path) -> Session:
     try:
         meta = read_meta(folder)
         profile = read_profile(folder)
+        _check_against_profile(meta, profile)
     except SessionDamaged as exc:
         raise SessionDamaged(f"{folder}: damaged session: {exc}") from None
     log_path = folder / LOG_FILE
