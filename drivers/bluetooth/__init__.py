@@ -13,7 +13,7 @@ from labctl.drivers.bluetooth.link import BluetoothLink, BluetoothLinkOptions, c
 ROBOT_LINK = DriverPlugin(
     BluetoothLinkOptions,
     create,
-    "robot over Bluetooth SPP serial (/dev/rfcommN), labctl protocol v1",
+    "robot over Bluetooth SPP serial (/dev/rfcommN), labctl protocol v2",
 )
 
 __all__ = ["ROBOT_LINK", "BluetoothLink", "BluetoothLinkOptions"]

@@ -1,9 +1,10 @@
-"""The Bluetooth serial robot protocol, version 1 (``PROTOCOL.md`` beside this file): pure codec.
+"""The Bluetooth serial robot protocol, version 2 (``PROTOCOL.md`` beside this file): pure codec.
 
 Builders (``make_command`` …) return the bytes of one framed message, COBS-stuffed and
 0x00-terminated, ready to write; ``StreamDecoder.feed`` takes arbitrary chunks of a byte
 stream and returns the valid frames in them, counting what it drops by cause. No I/O here.
-The C twin is ``c/labctl_proto.{h,c}``.
+Every frame carries the session epoch (``epoch``, u32; 0 = none) and a u32 sequence. The
+robot's rules for accepting frames are in ``session.py``. The C twin is ``c/labctl_proto.{h,c}``.
 """
 
 from __future__ import annotations
@@ -16,20 +17,22 @@ from typing import NamedTuple
 
 from labctl.errors import LabctlError
 
-VERSION = 1
+VERSION = 2
 BROADCAST_ID = 255
-HEADER = struct.Struct("<BBBHIB")  # version, type, robot id, sequence, sender time [µs], payload length
+HEADER = struct.Struct("<BBBIIIB")  # version, type, robot id, sequence, sender time [µs], epoch, payload length
 CRC = struct.Struct("<H")
 MAX_PAYLOAD = 32
-MIN_FRAME = HEADER.size + CRC.size  # 12
-MAX_FRAME = HEADER.size + MAX_PAYLOAD + CRC.size  # 44
-MAX_ENCODED = MAX_FRAME + 1  # COBS adds one code byte per 254 bytes: 45 (delimiter not included)
+MIN_FRAME = HEADER.size + CRC.size  # 18
+MAX_FRAME = HEADER.size + MAX_PAYLOAD + CRC.size  # 50
+MAX_ENCODED = MAX_FRAME + 1  # COBS adds one code byte per 254 bytes: 51 (delimiter not included)
+MAX_WIRE = MAX_ENCODED + 1  # one frame on the wire, with its delimiter: 52
 WATCHDOG_S = 0.200  # a robot's motors stop when no COMMAND was accepted for this long
 STATUS_PERIOD_S = 0.050  # robots send STATUS at 20 Hz (and at once in answer to a HEARTBEAT)
 HEARTBEAT_IDLE_S = 0.050  # the host sends a HEARTBEAT after this long without sending anything
 
 COMMAND_PAYLOAD = struct.Struct("<ff")  # wheel_left, wheel_right [rad/s]
-STATUS_PAYLOAD = struct.Struct("<HIHHiiHB")
+RESUME_PAYLOAD = struct.Struct("<I")  # the robot's challenge, echoed
+STATUS_PAYLOAD = struct.Struct("<IIHHiiHBI")
 
 FLAG_LATCHED_STOP = 0x01
 FLAG_WATCHDOG_STOP = 0x02
@@ -52,7 +55,7 @@ PAYLOAD_SIZE = {
     FrameType.COMMAND: COMMAND_PAYLOAD.size,
     FrameType.HEARTBEAT: 0,
     FrameType.STOP: 0,
-    FrameType.RESUME: 0,
+    FrameType.RESUME: RESUME_PAYLOAD.size,
     FrameType.STATUS: STATUS_PAYLOAD.size,
 }
 _SIZES = {int(t): n for t, n in PAYLOAD_SIZE.items()}
@@ -71,19 +74,21 @@ class FrameError(ProtocolError):
 
 
 class Frame(NamedTuple):
-    """One decoded frame: type, robot id, sequence (u16), sender time [µs mod 2³²], raw payload."""
+    """One decoded frame: type, robot id, sequence (u32), sender time [µs mod 2³²], session
+    epoch (u32, 0 = none), raw payload."""
 
     type: int
     robot_id: int
     seq: int
     time_us: int
+    epoch: int
     payload: bytes = b""
     version: int = VERSION
 
 
 class Status(NamedTuple):
     """A robot's STATUS payload (see PROTOCOL.md): acknowledgement, counters, encoders [counts],
-    battery [mV], flags (``FLAG_*``)."""
+    battery [mV], flags (``FLAG_*``), and the challenge a RESUME must echo."""
 
     seq_ack: int
     ack_age_us: int
@@ -93,6 +98,7 @@ class Status(NamedTuple):
     encoder_right: int
     battery_mv: int
     flags: int = 0
+    challenge: int = 0
 
 
 # -- COBS --------------------------------------------------------------------------------
@@ -142,22 +148,24 @@ def crc16(data: bytes) -> int:
     return binascii.crc_hqx(data, 0xFFFF)
 
 
-def pack_frame(type: int, robot_id: int, seq: int, time_us: int, payload: bytes = b"", version: int = VERSION) -> bytes:
+def pack_frame(
+    type: int, robot_id: int, seq: int, time_us: int, epoch: int, payload: bytes = b"", version: int = VERSION
+) -> bytes:
     """The unstuffed frame: header, payload and CRC (for tests and tools; see :func:`encode_frame`)."""
     if len(payload) > MAX_PAYLOAD:
         raise ProtocolError(f"payload of {len(payload)} bytes exceeds the maximum of {MAX_PAYLOAD}")
     try:
-        body = HEADER.pack(version, type, robot_id, seq, time_us, len(payload)) + payload
+        body = HEADER.pack(version, type, robot_id, seq, time_us, epoch, len(payload)) + payload
     except struct.error as exc:
         raise ProtocolError(
-            f"header out of range (type={type}, robot_id={robot_id}, seq={seq}, time_us={time_us}): {exc}"
+            f"header out of range (type={type}, robot_id={robot_id}, seq={seq}, time_us={time_us}, epoch={epoch}): {exc}"
         ) from None
     return body + CRC.pack(crc16(body))
 
 
-def encode_frame(type: int, robot_id: int, seq: int, time_us: int, payload: bytes = b"") -> bytes:
+def encode_frame(type: int, robot_id: int, seq: int, time_us: int, epoch: int, payload: bytes = b"") -> bytes:
     """One frame ready for the wire: COBS-stuffed and 0x00-terminated."""
-    return cobs_encode(pack_frame(type, robot_id, seq, time_us, payload)) + b"\x00"
+    return cobs_encode(pack_frame(type, robot_id, seq, time_us, epoch, payload)) + b"\x00"
 
 
 def unpack_frame(raw: bytes) -> Frame:
@@ -169,7 +177,7 @@ def unpack_frame(raw: bytes) -> Frame:
     (crc,) = CRC.unpack_from(raw, n - 2)
     if crc16(body) != crc:
         raise FrameError("crc", f"CRC 0x{crc:04x} != computed 0x{crc16(body):04x}")
-    version, type, robot_id, seq, time_us, length = HEADER.unpack_from(raw)
+    version, type, robot_id, seq, time_us, epoch, length = HEADER.unpack_from(raw)
     if version != VERSION:
         raise FrameError("version", f"protocol version {version}, expected {VERSION}")
     if length > MAX_PAYLOAD:
@@ -181,7 +189,7 @@ def unpack_frame(raw: bytes) -> Frame:
         raise FrameError("type", f"unknown frame type 0x{type:02x}")
     if length != expected:
         raise FrameError("length", f"type 0x{type:02x} takes {expected} payload bytes, got {length}")
-    return Frame(type, robot_id, seq, time_us, bytes(raw[HEADER.size : n - 2]), version)
+    return Frame(type, robot_id, seq, time_us, epoch, bytes(raw[HEADER.size : n - 2]), version)
 
 
 def decode_frame(encoded: bytes) -> Frame:
@@ -194,7 +202,7 @@ def decode_frame(encoded: bytes) -> Frame:
 # -- builders (bytes for the wire) -------------------------------------------------------
 
 
-def make_command(robot_id: int, seq: int, time_us: int, wheel_left: float, wheel_right: float) -> bytes:
+def make_command(robot_id: int, seq: int, time_us: int, epoch: int, wheel_left: float, wheel_right: float) -> bytes:
     """COMMAND: wheel speeds [rad/s] (float32). Non-finite speeds are refused here."""
     if not (math.isfinite(wheel_left) and math.isfinite(wheel_right)):
         raise ProtocolError(f"wheel speeds must be finite, got ({wheel_left}, {wheel_right})")
@@ -202,27 +210,32 @@ def make_command(robot_id: int, seq: int, time_us: int, wheel_left: float, wheel
         payload = COMMAND_PAYLOAD.pack(wheel_left, wheel_right)
     except OverflowError:
         raise ProtocolError(f"wheel speeds ({wheel_left}, {wheel_right}) do not fit a float32") from None
-    return encode_frame(FrameType.COMMAND, robot_id, seq, time_us, payload)
+    return encode_frame(FrameType.COMMAND, robot_id, seq, time_us, epoch, payload)
 
 
-def make_heartbeat(robot_id: int, seq: int, time_us: int) -> bytes:
-    return encode_frame(FrameType.HEARTBEAT, robot_id, seq, time_us)
+def make_heartbeat(robot_id: int, seq: int, time_us: int, epoch: int) -> bytes:
+    return encode_frame(FrameType.HEARTBEAT, robot_id, seq, time_us, epoch)
 
 
-def make_stop(robot_id: int, seq: int, time_us: int) -> bytes:
-    return encode_frame(FrameType.STOP, robot_id, seq, time_us)
+def make_stop(robot_id: int, seq: int, time_us: int, epoch: int) -> bytes:
+    return encode_frame(FrameType.STOP, robot_id, seq, time_us, epoch)
 
 
-def make_resume(robot_id: int, seq: int, time_us: int) -> bytes:
-    return encode_frame(FrameType.RESUME, robot_id, seq, time_us)
+def make_resume(robot_id: int, seq: int, time_us: int, epoch: int, challenge: int) -> bytes:
+    """RESUME echoing the robot's ``challenge`` (u32) from its latest STATUS."""
+    try:
+        payload = RESUME_PAYLOAD.pack(challenge)
+    except struct.error as exc:
+        raise ProtocolError(f"challenge out of range {challenge}: {exc}") from None
+    return encode_frame(FrameType.RESUME, robot_id, seq, time_us, epoch, payload)
 
 
-def make_status(robot_id: int, seq: int, time_us: int, status: Status) -> bytes:
+def make_status(robot_id: int, seq: int, time_us: int, epoch: int, status: Status) -> bytes:
     try:
         payload = STATUS_PAYLOAD.pack(*status)
     except struct.error as exc:
         raise ProtocolError(f"status out of range {status}: {exc}") from None
-    return encode_frame(FrameType.STATUS, robot_id, seq, time_us, payload)
+    return encode_frame(FrameType.STATUS, robot_id, seq, time_us, epoch, payload)
 
 
 def parse_command(frame: Frame) -> tuple[float, float]:
@@ -230,13 +243,18 @@ def parse_command(frame: Frame) -> tuple[float, float]:
     return COMMAND_PAYLOAD.unpack(frame.payload)
 
 
+def parse_resume(frame: Frame) -> int:
+    """The challenge a RESUME frame echoes."""
+    return RESUME_PAYLOAD.unpack(frame.payload)[0]
+
+
 def parse_status(frame: Frame) -> Status:
     return Status(*STATUS_PAYLOAD.unpack(frame.payload))
 
 
 def seq_newer(seq: int, last: int) -> bool:
-    """True if u16 ``seq`` comes after ``last`` (serial-number arithmetic, half window)."""
-    return 0 < ((seq - last) & 0xFFFF) < 0x8000
+    """True if u32 ``seq`` comes after ``last`` (serial-number arithmetic, half window)."""
+    return 0 < ((seq - last) & 0xFFFFFFFF) < 0x80000000
 
 
 # -- stream decoding ---------------------------------------------------------------------

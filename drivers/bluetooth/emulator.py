@@ -7,9 +7,10 @@ and point a :class:`BluetoothLink` at the other::
         [--x 0 --y 0 --theta 0] [--print-hz 10] [--receipt-log FILE] \\
         [--zenoh-pose-key labctl/lab/pose/R1 --zenoh-listen tcp/127.0.0.1:7447]
 
-:class:`EmulatedRobot` is the firmware's behaviour without I/O (watchdog, latched STOP,
-sequence window, STATUS), integrating its motion with :class:`labctl.sim.plant.Plant` at a
-fixed step; :func:`run` is the I/O loop around it. The emulator reopens its port when it
+:class:`EmulatedRobot` is the firmware's behaviour without I/O (the acceptance rules of
+:class:`~labctl.drivers.bluetooth.session.RobotSession`, the watchdog, STATUS), integrating its
+motion with :class:`labctl.sim.plant.Plant` at a fixed step; :func:`run` is the I/O loop
+around it. The emulator reopens its port when it
 disappears (the robot keeps its pose; the watchdog stops it meanwhile). It prints JSON
 lines on stdout: ``{"event": ...}`` on open/loss, the pose at ``--print-hz``, and a final
 summary on SIGTERM/SIGINT.
@@ -21,6 +22,7 @@ import argparse
 import json
 import math
 import os
+import secrets
 import selectors
 import signal
 import sys
@@ -30,9 +32,8 @@ from typing import Any, Callable, TextIO
 from labctl.core.control import WheelGeometry
 from labctl.core.kinematics import Pose
 from labctl.drivers.bluetooth import codec
+from labctl.drivers.bluetooth.session import Action, RobotSession
 from labctl.sim.plant import Plant, PlantConfig
-
-ROBOT_CAUSES = ("robot_id", "stale", "rejected")
 
 
 def clock_us(now: float) -> int:
@@ -53,6 +54,7 @@ class EmulatedRobot:
         counts_per_rev: int = 2048,
         battery_mv: int = 7400,
         on_command: Callable[[codec.Frame, float], None] | None = None,
+        random_u32: Callable[[], int] = lambda: secrets.randbits(32),
     ) -> None:
         self.robot_id = robot_id
         self.name = name
@@ -66,16 +68,14 @@ class EmulatedRobot:
             {name: (pose, geometry)},
         )
         self.decoder = codec.StreamDecoder()
-        self.dropped = dict.fromkeys(ROBOT_CAUSES, 0)
-        self.latched = True  # the robot boots latched: nothing moves before a RESUME
+        self.random_u32 = random_u32
+        # boots latched with no session: nothing moves before a STOP and a fresh RESUME
+        self.session = RobotSession(robot_id, geometry.wheel_speed_max * 1.001, random_u32())
         self.watchdog_stop = False
         self.rejected = False
         self.target = (0.0, 0.0)  # (left, right) [rad/s]
-        self.last_command_seq: int | None = None
         self.last_command_at: float | None = None
-        self.seq_ack = 0
         self.ack_at: float | None = None
-        self.rx_count = 0
         self.commands_applied = 0
         self.watchdog_trips = 0
         self.watchdog_delay_s: float | None = None  # last trip: step time − last accepted COMMAND [s]
@@ -93,41 +93,33 @@ class EmulatedRobot:
         return replies
 
     def _handle(self, frame: codec.Frame, now: float) -> bytes | None:
-        t = frame.type
-        if frame.robot_id != self.robot_id and not (frame.robot_id == codec.BROADCAST_ID and t == codec.FrameType.STOP):
-            self.dropped["robot_id"] += 1
-            return None
-        if t == codec.FrameType.STATUS:
-            return None
-        self.rx_count = (self.rx_count + 1) & 0xFFFF
-        self.seq_ack, self.ack_at = frame.seq, now
-        if t == codec.FrameType.STOP:
-            self.latched = True
+        session = self.session
+        acked = session.rx_count
+        decision = session.handle(frame, clock_us(now), self.random_u32())
+        if session.rx_count != acked:
+            self.ack_at = now
+        action = decision.action
+        if action == Action.STOP:
             self.target = (0.0, 0.0)
-        elif t == codec.FrameType.RESUME:
-            self.latched = False
-            self.last_command_seq = frame.seq
-        elif t == codec.FrameType.HEARTBEAT:
-            return self.status_frame(now)
-        elif t == codec.FrameType.COMMAND and not self.latched:
-            if self.last_command_seq is not None and not codec.seq_newer(frame.seq, self.last_command_seq):
-                self.dropped["stale"] += 1
-                return None
-            left, right = codec.parse_command(frame)
-            limit = self.geometry.wheel_speed_max * 1.001
-            self.last_command_seq = frame.seq
-            if not (math.isfinite(left) and math.isfinite(right) and abs(left) <= limit and abs(right) <= limit):
-                self.dropped["rejected"] += 1
-                self.rejected = True
-                self.target = (0.0, 0.0)
-                return None
-            self.target = (left, right)
+        elif action == Action.REJECT:
+            self.rejected = True
+            self.target = (0.0, 0.0)
+        elif action == Action.DRIVE:
+            self.target = session.target
             self.last_command_at = now
             self.watchdog_stop = False
             self.commands_applied += 1
             if self.on_command is not None:
                 self.on_command(frame, now)
-        return None
+        return self.status_frame(now) if decision.answer else None
+
+    @property
+    def latched(self) -> bool:
+        return self.session.latched
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        return self.session.dropped
 
     # -- time --------------------------------------------------------------------------
     def step(self, now: float) -> None:
@@ -162,11 +154,15 @@ class EmulatedRobot:
         return min(self.decoder.dropped + sum(self.dropped.values()), 0xFFFF)
 
     def status_frame(self, now: float) -> bytes:
+        session = self.session
         age = 0 if self.ack_at is None else min(int((now - self.ack_at) * 1e6), 0xFFFFFFFF)
         left, right = self.encoders()
-        status = codec.Status(self.seq_ack, age, self.rx_count, self.rx_dropped, left, right, self.battery_mv, self.flags)
-        seq, self._seq = self._seq, (self._seq + 1) & 0xFFFF
-        return codec.make_status(self.robot_id, seq, clock_us(now), status)
+        status = codec.Status(
+            session.seq_ack, age, session.rx_count, self.rx_dropped, left, right, self.battery_mv, self.flags,
+            session.challenge,
+        )
+        seq, self._seq = self._seq, (self._seq + 1) & 0xFFFFFFFF
+        return codec.make_status(self.robot_id, seq, clock_us(now), session.epoch, status)
 
     def pose(self) -> Pose:
         return self.plant.true_poses()[self.name]
@@ -187,7 +183,8 @@ class EmulatedRobot:
             "watchdog_stop": self.watchdog_stop,
             "watchdog_trips": self.watchdog_trips,
             "watchdog_delay_s": self.watchdog_delay_s,
-            "rx_count": self.rx_count,
+            "rx_count": self.session.rx_count,
+            "epoch": self.session.epoch,
             "commands_applied": self.commands_applied,
             "dropped": {**self.decoder.errors, **self.dropped},
         }

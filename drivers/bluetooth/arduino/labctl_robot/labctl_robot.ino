@@ -1,19 +1,23 @@
 /*
  * labctl robot firmware for an ESP32 (Arduino core 3.x): Bluetooth SPP <-> two DC motors.
  *
- * Speaks the labctl serial protocol v1 (../../PROTOCOL.md) with the C codec in ../../c/.
+ * Speaks the labctl serial protocol v2 (../../PROTOCOL.md) with the C codec in ../../c/.
  * Before building, copy the codec next to this sketch (the Arduino builder only compiles
  * files in the sketch folder):
  *     cp ../../c/labctl_proto.h ../../c/labctl_proto.c .
  *     arduino-cli compile --fqbn esp32:esp32:esp32 .
  * Pair from Linux:  bluetoothctl pair <MAC>;  rfcomm bind 0 <MAC> 1   ->  /dev/rfcomm0
  *
- * Behaviour (as the spec fixes it): boots latched; STOP latches, RESUME clears; the motors
- * stop when no COMMAND was accepted for LP_WATCHDOG_MS; STATUS at 20 Hz and in answer to a
- * HEARTBEAT. Wheel speed control: feed-forward plus a proportional term on encoder speed.
+ * Behaviour (as the spec fixes it): boots latched with no session; lp_session_handle() applies
+ * the acceptance rules (a STOP latches and may open a session, a RESUME must echo the current
+ * challenge, frames of another session, out of order or late are dropped); the motors stop
+ * when no COMMAND was accepted for LP_WATCHDOG_MS; STATUS at 20 Hz and at once when the rules
+ * ask for it. Challenges come from esp_random() (a hardware RNG while the radio is on).
+ * Wheel speed control: feed-forward plus a proportional term on encoder speed.
  */
 #include <Arduino.h>
 #include <BluetoothSerial.h>
+#include <esp_random.h>
 #include <math.h>
 
 #include "labctl_proto.h"
@@ -36,12 +40,11 @@ static const uint32_t CONTROL_PERIOD_US = 5000;
 
 BluetoothSerial SerialBT;
 static lp_decoder decoder;
+static lp_session session;
 static volatile int32_t enc_left = 0, enc_right = 0;
 
-static bool latched = true, watchdog_stop = false, rejected = false;
-static bool have_window = false;
-static uint16_t window_seq = 0, seq_ack = 0, rx_count = 0, tx_seq = 0;
-static uint32_t robot_dropped = 0;  // robot_id, stale, rejected
+static bool watchdog_stop = false, rejected = false;
+static uint32_t tx_seq = 0;
 static uint32_t last_command_us = 0, ack_us = 0, last_status_us = 0, last_control_us = 0;
 static float target_left = 0.0f, target_right = 0.0f;
 static int32_t prev_left = 0, prev_right = 0;
@@ -66,70 +69,49 @@ static uint16_t battery_mv() { return (uint16_t)(analogReadMilliVolts(PIN_BATTER
 static void send_status(uint32_t now) {
   lp_status s;
   uint8_t out[LP_MAX_WIRE];
-  uint32_t dropped = lp_decoder_dropped(&decoder) + robot_dropped;
+  uint32_t dropped = lp_decoder_dropped(&decoder);
+  for (int i = 0; i < LP_R_COUNT; ++i) dropped += session.dropped[i];
   uint16_t mv = battery_mv();
   noInterrupts();
   s.encoder_left = enc_left;
   s.encoder_right = enc_right;
   interrupts();
-  s.seq_ack = seq_ack;
+  s.seq_ack = session.seq_ack;
   s.ack_age_us = now - ack_us;
-  s.rx_count = rx_count;
+  s.rx_count = session.rx_count;
   s.rx_dropped = dropped > 0xFFFFu ? 0xFFFFu : (uint16_t)dropped;
   s.battery_mv = mv;
-  s.flags = (latched ? LP_FLAG_LATCHED_STOP : 0) | (watchdog_stop ? LP_FLAG_WATCHDOG_STOP : 0) |
+  s.flags = (session.latched ? LP_FLAG_LATCHED_STOP : 0) | (watchdog_stop ? LP_FLAG_WATCHDOG_STOP : 0) |
             (mv < LOW_BATTERY_MV ? LP_FLAG_LOW_BATTERY : 0) | (rejected ? LP_FLAG_REJECTED : 0);
-  size_t n = lp_make_status(ROBOT_ID, tx_seq++, now, &s, out, sizeof out);
+  s.challenge = session.challenge;
+  size_t n = lp_make_status(ROBOT_ID, tx_seq++, now, session.epoch, &s, out, sizeof out);
   if (SerialBT.hasClient()) SerialBT.write(out, n);
   last_status_us = now;
 }
 
 static void handle(const lp_frame *f, uint32_t now) {
-  if (f->robot_id != ROBOT_ID && !(f->robot_id == LP_BROADCAST_ID && f->type == LP_STOP)) {
-    robot_dropped++;
-    return;
-  }
-  if (f->type == LP_STATUS) return;
-  rx_count++;
-  seq_ack = f->seq;
-  ack_us = now;
-  switch (f->type) {
-    case LP_STOP:
-      latched = true;
+  int cause, answer;
+  uint16_t acked = session.rx_count;
+  int action = lp_session_handle(&session, f, now, esp_random(), &cause, &answer);
+  if (session.rx_count != acked) ack_us = now;
+  switch (action) {
+    case LP_A_STOP:
       motors_off();
       break;
-    case LP_RESUME:
-      latched = false;
-      have_window = true;
-      window_seq = f->seq;
+    case LP_A_REJECT:
+      rejected = true;
+      motors_off();
       break;
-    case LP_HEARTBEAT:
-      send_status(now);
-      break;
-    case LP_COMMAND: {
-      if (latched) break;
-      if (have_window && !lp_seq_newer(f->seq, window_seq)) {
-        robot_dropped++;  // stale or duplicated
-        break;
-      }
-      have_window = true;
-      window_seq = f->seq;
-      float left, right;
-      lp_parse_command(f, &left, &right);
-      const float limit = WHEEL_SPEED_MAX * 1.001f;
-      if (!isfinite(left) || !isfinite(right) || fabsf(left) > limit || fabsf(right) > limit) {
-        robot_dropped++;
-        rejected = true;
-        motors_off();
-        break;
-      }
-      target_left = left;
-      target_right = right;
+    case LP_A_DRIVE:
+      target_left = session.left;
+      target_right = session.right;
       last_command_us = now;
       watchdog_stop = false;
       break;
-    }
+    default:
+      break;
   }
+  if (answer) send_status(now);
 }
 
 static void control(uint32_t now) {
@@ -145,7 +127,7 @@ static void control(uint32_t now) {
   float speed_left = (float)(l - prev_left) * k, speed_right = (float)(r - prev_right) * k;
   prev_left = l;
   prev_right = r;
-  if (latched || (target_left == 0.0f && target_right == 0.0f)) {
+  if (session.latched || (target_left == 0.0f && target_right == 0.0f)) {
     motors_off();
     return;
   }
@@ -166,7 +148,8 @@ void setup() {
   attachInterrupt(digitalPinToInterrupt(PIN_ENC_LEFT_A), on_left, RISING);
   attachInterrupt(digitalPinToInterrupt(PIN_ENC_RIGHT_A), on_right, RISING);
   lp_decoder_init(&decoder);
-  SerialBT.begin(BT_NAME);
+  SerialBT.begin(BT_NAME);  // the radio is on: esp_random() is a true RNG from here
+  lp_session_init(&session, ROBOT_ID, WHEEL_SPEED_MAX * 1.001f, esp_random());
 }
 
 void loop() {
