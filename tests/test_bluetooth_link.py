@@ -319,19 +319,24 @@ def test_bad_frames_reaching_the_robot_are_dropped_counted_and_never_move_it(pai
     import serial
 
     emu = emulators(pair.robot, 1)
+    epoch = 0x0BADF00D
+
+    def header(version: int, type: int, length: int) -> bytes:
+        return bytes([version, type, 1, 9, 0, 0, 0]) + bytes(4) + epoch.to_bytes(4, "little") + bytes([length])
+
     bad = [
         b"garbage\x00",  # cobs
         b"\x01" * 300 + b"\x00",  # overrun
         codec.cobs_encode(b"\x01\x02") + b"\x00",  # short
-        _stuffed_with_crc(bytes([2, FrameType.COMMAND, 1, 9, 0, 0, 0, 0, 0, 8]) + bytes(8)),  # version
-        _stuffed_with_crc(bytes([1, FrameType.COMMAND, 1, 9, 0, 0, 0, 0, 0, 250]) + bytes(8)),  # oversized
-        _stuffed_with_crc(bytes([1, FrameType.COMMAND, 1, 9, 0, 0, 0, 0, 0, 4]) + bytes(4)),  # length
-        _stuffed_with_crc(bytes([1, 0x55, 1, 9, 0, 0, 0, 0, 0, 0])),  # type
-        _flip(codec.make_command(1, 10, 0, 5.0, 5.0), 12),  # crc
-        codec.make_command(2, 11, 0, 5.0, 5.0),  # robot_id
+        _stuffed_with_crc(header(1, FrameType.COMMAND, 8) + bytes(8)),  # version (a v1 robot's host)
+        _stuffed_with_crc(header(2, FrameType.COMMAND, 250) + bytes(8)),  # oversized
+        _stuffed_with_crc(header(2, FrameType.COMMAND, 4) + bytes(4)),  # length
+        _stuffed_with_crc(header(2, 0x55, 0)),  # type
+        _flip(codec.make_command(1, 10, 0, epoch, 5.0, 5.0), 12),  # crc
+        codec.make_command(2, 11, 0, epoch, 5.0, 5.0),  # robot_id
     ]
     with serial.Serial(str(pair.host), 115200, timeout=0.05) as port:
-        port.write(b"\x00" + codec.make_resume(1, 1, 0) + b"".join(bad) + codec.make_heartbeat(1, 12, 0))
+        port.write(b"\x00" + codec.make_stop(1, 1, 0, epoch) + b"".join(bad) + codec.make_heartbeat(1, 12, 0, epoch))
         decoder = codec.StreamDecoder()
         deadline = time.monotonic() + 10
         status = None
@@ -358,12 +363,16 @@ def test_link_counts_bad_frames_from_the_robot(pair):
         try:
             decoder = codec.StreamDecoder()
             received = await await_for(lambda: decoder.feed(_read_all(fd)), 10, "the link's first frame")
-            assert received[0].type == FrameType.STOP and received[0].robot_id == 4
-            status = codec.Status(received[0].seq, 500, 1, 0, 10, 20, 7400, codec.FLAG_LATCHED_STOP)
-            os.write(fd, b"noise\x00" + _flip(codec.make_status(4, 0, 0, status), 5) + codec.make_status(5, 0, 0, status))
+            stop = received[0]
+            assert stop.type == FrameType.STOP and stop.robot_id == 4 and stop.epoch == link.epoch != 0
+            status = codec.Status(stop.seq, 500, 1, 0, 10, 20, 7400, codec.FLAG_LATCHED_STOP, 1234)
+            os.write(fd, b"noise\x00" + _flip(codec.make_status(4, 0, 0, stop.epoch, status), 5)
+                     + codec.make_status(5, 0, 0, stop.epoch, status)
+                     + codec.make_status(4, 0, 0, stop.epoch ^ 1, status))  # another session's
             await asyncio.sleep(0.05)
             assert not link.health().up
-            os.write(fd, codec.make_status(4, 1, 0, status))
+            newest = decoder.feed(_read_all(fd))[-1]  # a robot acknowledges what it has read
+            os.write(fd, codec.make_status(4, 1, 0, stop.epoch, status._replace(seq_ack=newest.seq, ack_age_us=0)))
             return await await_for(lambda: health_if(link, up=True), 10, "the link to come up")
         finally:
             await link.close()
@@ -373,6 +382,7 @@ def test_link_counts_bad_frames_from_the_robot(pair):
     finally:
         os.close(fd)
     assert health.extra["rx_cobs"] == 1 and health.extra["rx_crc"] == 1 and health.extra["wrong_robot"] == 1
+    assert health.extra["foreign_session"] == 1
     assert health.extra["encoder_right"] == 20 and health.extra["battery_v"] == 7.4
     assert "latched stop" in health.detail
     assert health.round_trip_s is not None and health.round_trip_s >= 0.0

@@ -4,7 +4,7 @@ Run it on one end of a pty pair (``socat -d -d pty,raw,echo=0,link=A pty,raw,ech
 and point a :class:`BluetoothLink` at the other::
 
     python -m labctl.drivers.bluetooth.emulator --port B --robot-id 1 --name R1 \\
-        [--x 0 --y 0 --theta 0] [--print-hz 10] [--receipt-log FILE] \\
+        [--x 0 --y 0 --theta 0] [--print-hz 10] [--receipt-log FILE] [--deaf-after-s S] \\
         [--zenoh-pose-key labctl/lab/pose/R1 --zenoh-listen tcp/127.0.0.1:7447]
 
 :class:`EmulatedRobot` is the firmware's behaviour without I/O (the acceptance rules of
@@ -268,6 +268,7 @@ def run(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     next_print = now + (1.0 / args.print_hz if args.print_hz > 0 else math.inf)
     next_pose = now + (1.0 / args.pose_hz if zpose else math.inf)
     next_open = now
+    deaf_at = now + args.deaf_after_s if args.deaf_after_s > 0 else math.inf
 
     def write(data: bytes) -> None:
         try:
@@ -287,7 +288,7 @@ def run(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
                     _emit(out, {"event": "open", "port": args.port, "pts": os.path.realpath(args.port)})
             deadline = min(next_step, next_status, next_print, next_pose, next_open if port is None else math.inf)
             timeout = max(0.0, deadline - now)
-            if port is not None:
+            if port is not None and now < deaf_at:
                 events = selector.select(timeout)
                 if events:
                     try:
@@ -349,6 +350,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--counts-per-rev", type=int, default=2048)
     p.add_argument("--battery-mv", type=int, default=7400)
     p.add_argument("--print-hz", type=float, default=0.0, help="print the pose as JSON lines at this rate")
+    p.add_argument("--deaf-after-s", type=float, default=0.0,
+                   help="stop reading the port this long after start (STATUS still goes out): a link without credits")
     p.add_argument("--receipt-log", default="", help="file: one line 'seq host_time_us receipt_us' per applied COMMAND")
     p.add_argument("--zenoh-pose-key", default="", help="publish the pose on this key (e.g. labctl/lab/pose/R1)")
     p.add_argument("--zenoh-listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")
