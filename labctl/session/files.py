@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -32,18 +33,36 @@ class SessionDamaged(SessionError):
     """A session folder whose files are missing, unreadable or inconsistent; says what is readable."""
 
 
+def _read_regular(path: Path, limit: int | None) -> bytes:
+    """Up to ``limit`` bytes (all if None) of a regular file — never a FIFO or device, which
+    could block or never end; SessionDamaged naming the file and why it cannot be read."""
+    require_regular(path)
+    try:
+        with open(path, "rb") as f:
+            return f.read() if limit is None else f.read(limit)
+    except OSError as exc:
+        raise SessionDamaged(f"{path.name} cannot be read ({exc.strerror or exc})") from None
+
+
+def require_regular(path: Path) -> None:
+    """SessionDamaged unless ``path`` is a regular file (naming what it is instead)."""
+    name = path.name
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise SessionDamaged(f"{name} is missing") from None
+    except OSError as exc:
+        raise SessionDamaged(f"{name} cannot be read ({exc.strerror or exc})") from None
+    if stat.S_ISDIR(mode):
+        raise SessionDamaged(f"{name} is a folder, not a file")
+    if not stat.S_ISREG(mode):
+        raise SessionDamaged(f"{name} is not a regular file (a device, pipe or socket)")
+
+
 def read_json_file(path: Path, limit: int = JSON_LIMIT_BYTES) -> Any:
     """The JSON value in ``path``; SessionDamaged naming the file and why it cannot be read."""
     name = path.name
-    try:
-        with open(path, "rb") as f:
-            raw = f.read(limit + 1)
-    except FileNotFoundError:
-        raise SessionDamaged(f"{name} is missing") from None
-    except IsADirectoryError:
-        raise SessionDamaged(f"{name} is a folder, not a file") from None
-    except OSError as exc:
-        raise SessionDamaged(f"{name} cannot be read ({exc.strerror or exc})") from None
+    raw = _read_regular(path, limit + 1)
     if len(raw) > limit:
         raise SessionDamaged(f"{name} is larger than {limit >> 20} MiB: not a labctl file")
     if not raw:
@@ -148,18 +167,15 @@ def read_profile(folder: Path) -> Profile:
         raise SessionDamaged(f"the recorded profile cannot be used ({exc})") from None
 
 
+def read_log_bytes(folder: Path) -> bytes:
+    """The whole of log.mcap (a regular file); SessionDamaged if missing or unreadable."""
+    return _read_regular(folder / LOG_FILE, None)
+
+
 def log_extent(folder: Path) -> LogExtent:
     """How much log.mcap holds (ticks, their first/last log time, where damage starts);
     SessionDamaged if the file is missing or cannot be read at all."""
-    path = folder / LOG_FILE
-    try:
-        buf = path.read_bytes()
-    except FileNotFoundError:
-        raise SessionDamaged(f"{LOG_FILE} is missing") from None
-    except IsADirectoryError:
-        raise SessionDamaged(f"{LOG_FILE} is a folder, not a file") from None
-    except OSError as exc:
-        raise SessionDamaged(f"{LOG_FILE} cannot be read ({exc.strerror or exc})") from None
+    buf = read_log_bytes(folder)
     if not buf:
         return LogExtent(0, 0, 0, None, None, "log is empty (0 bytes)")
     try:

@@ -109,7 +109,7 @@ class LogExtent:
         (estimated from the spacing of the ticks when not known); 0 without ticks."""
         if self.first_ns is None or self.last_ns is None:
             return 0.0
-        span = (self.last_ns - self.first_ns) / 1e9
+        span = max(self.last_ns - self.first_ns, 0) / 1e9
         if tick_s is None:
             tick_s = span / (self.ticks - 1) if self.ticks > 1 else 0.0
         return span + tick_s

@@ -25,7 +25,7 @@ from labctl.gcpause import collector_paused
 from labctl.profile import Profile
 from labctl.runlog import STATUS_CODES, RunLog
 from labctl.runtime.ports import BodyStamp, PoseFrame
-from labctl.session.files import LOG_FILE, META_FILE, SessionDamaged, read_meta, read_profile
+from labctl.session.files import LOG_FILE, META_FILE, SessionDamaged, read_log_bytes, read_meta, read_profile, require_regular
 from labctl.session.mcap_scan import ChunkedLog, scan_messages
 from labctl.session.recorder import (
     STATUS_RECORDING,
@@ -74,7 +74,7 @@ class Session:
     @property
     def duration_s(self) -> float:
         """Control time [s] the readable ticks span: first to last recorded tick, plus one tick."""
-        return 0.0 if not self.ticks else (self.ticks[-1]["tick"] - self.ticks[0]["tick"] + 1) * self.profile.tick_s
+        return 0.0 if not self.ticks else (max(self.ticks[-1]["tick"] - self.ticks[0]["tick"], 0) + 1) * self.profile.tick_s
 
     @property
     def recorded_ticks(self) -> int | None:
@@ -176,7 +176,7 @@ def _pose(values: list) -> Pose:
 def _log_messages(path: Path) -> Iterator[tuple[str, bytes | memoryview]]:
     """(topic, data) of every message: the fast scanner for labctl's unchunked logs, the
     generic ``mcap`` reader for a chunked one."""
-    buf = path.read_bytes()
+    buf = read_log_bytes(path.parent) if path.name == LOG_FILE else path.read_bytes()
     scanned = 0
     try:
         for topic, _, data in scan_messages(buf):
@@ -296,8 +296,10 @@ def read_session(path: str | Path) -> Session:
     except SessionDamaged as exc:
         raise SessionDamaged(f"{folder}: damaged session: {exc}") from None
     log_path = folder / LOG_FILE
-    if not log_path.is_file():
-        raise SessionDamaged(f"{folder}: damaged session: {LOG_FILE} is missing")
+    try:
+        require_regular(log_path)
+    except SessionDamaged as exc:
+        raise SessionDamaged(f"{folder}: damaged session: {exc}") from None
     ticks: list[dict[str, Any]] = []
     frames: dict[int, dict[str, Any]] = {}
     events: list[dict[str, Any]] = []

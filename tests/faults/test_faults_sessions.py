@@ -31,7 +31,7 @@ DURATION_S = 3.0
 TICKS = 600
 
 
-def _labctl(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
+def _labctl(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "labctl", *args], capture_output=True, text=True, timeout=timeout, env=ENV)
 
 
@@ -98,6 +98,11 @@ def damaged_root(sim_folder, tmp_path_factory) -> Path:
     (_copy(sim_folder, root, "h-no-profile") / "profile.json").unlink()
     (_copy(sim_folder, root, "i-no-log") / "log.mcap").unlink()
     (root / "j-empty-folder").mkdir()
+    os.mkfifo(_copy(sim_folder, root, "k-meta-fifo") / "session.json.fifo")
+    os.replace(root / "k-meta-fifo" / "session.json.fifo", root / "k-meta-fifo" / "session.json")
+    log = _copy(sim_folder, root, "l-log-fifo") / "log.mcap"
+    log.unlink()
+    os.mkfifo(log)  # nobody ever writes it: reading it would block forever
     return root
 
 
@@ -110,7 +115,7 @@ def listing(damaged_root) -> dict[str, list[str]]:
 
 
 def test_every_folder_is_listed_damaged_ones_with_what_is_readable(listing):
-    assert len(listing) == 10
+    assert len(listing) == 12
     intact = _row(listing, "a-intact")
     assert intact["state"] == "completed" and float(intact["duration"]) == pytest.approx(DURATION_S)
     for name, says in [
@@ -121,6 +126,8 @@ def test_every_folder_is_listed_damaged_ones_with_what_is_readable(listing):
         ("g-meta-binary", "not UTF-8"),
         ("h-no-profile", "profile.json is missing"),
         ("i-no-log", "log.mcap is missing"),
+        ("k-meta-fifo", "session.json is not a regular file"),
+        ("l-log-fifo", "log.mcap is not a regular file"),
     ]:
         row = _row(listing, name)
         assert row["state"] == "damaged" and says in row["detail"], row
@@ -154,6 +161,8 @@ def test_replay_of_a_cut_log_says_how_much_it_replayed(damaged_root):
     ("e-no-meta", "session.json is missing"),
     ("h-no-profile", "profile.json is missing"),
     ("i-no-log", "log.mcap is missing"),
+    ("k-meta-fifo", "session.json is not a regular file"),
+    ("l-log-fifo", "log.mcap is not a regular file"),
 ])
 def test_replay_of_an_unusable_session_is_exit_1_with_a_message(damaged_root, name, says):
     proc = _labctl("replay", str(damaged_root / name), "-q")
