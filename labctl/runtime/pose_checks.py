@@ -28,7 +28,9 @@ the quickest delivery seen, so a sample arrives o − o_min [s] old and was capt
 m = c + o_min = r − (o − o_min) on the daemon's clock. A sample with o − o_min >
 ``stale_pose_s`` is ``too_old``; an accepted pose is fresh at tick time t while
 t − m ≤ ``stale_pose_s``. The window lets o_min follow slow drift between the clocks
-(100 ppm is 0.5 ms over 5 s). A sample without a capture time has c = r (o = 0: the
+(100 ppm is 0.5 ms over 5 s); o_min rises at most ``MAX_OFFSET_RISE`` = 5·10⁻⁴ s per second
+of receive time, so a delay line that lengthens its delay step by step gains at most
+0.5 ms/s (a sender's clock drifts less than 10⁻⁴ s/s). A sample without a capture time has c = r (o = 0: the
 daemon's receive time is all there is); a frame with ``capture_on_daemon_clock`` has
 o_min = 0, so its age is exactly r − c.
 
@@ -61,6 +63,8 @@ UNKNOWN_BODY = "unknown_body"
 CAUSES = (NON_FINITE, COUNTER_NOT_ADVANCING, CAPTURE_NOT_ADVANCING, CAPTURE_AHEAD, TOO_OLD, POSE_JUMP)
 
 _BUCKETS = 4
+MAX_OFFSET_RISE = 5e-4
+"""Fastest rise of the offset minimum o_min [s per s of receive time]."""
 
 
 class BodyTrack:
@@ -73,7 +77,7 @@ class BodyTrack:
 
     __slots__ = (
         "pose", "mapped", "counter", "capture", "receive", "prev_pose", "prev_capture",
-        "recovering", "streak", "bucket_start", "buckets", "o_min",
+        "recovering", "streak", "bucket_start", "buckets", "o_min", "o_min_at",
     )
 
     def __init__(self) -> None:
@@ -89,6 +93,7 @@ class BodyTrack:
         self.bucket_start = -math.inf
         self.buckets: list[float] = []
         self.o_min = math.inf
+        self.o_min_at = -math.inf
 
     def note_offset(self, o: float, r: float, window_s: float) -> None:
         """Add the offset o = r − c [s] of a good sample received at r [s] to the minimum filter."""
@@ -99,14 +104,20 @@ class BodyTrack:
                 buckets[-1] = o
                 if o < self.o_min:
                     self.o_min = o
+                    self.o_min_at = r
             return
         buckets.append(o)
         self.bucket_start = r
         if len(buckets) > _BUCKETS:
             del buckets[0]
-            self.o_min = min(buckets)
+            lowest = min(buckets)
+            if lowest > self.o_min:
+                lowest = min(lowest, self.o_min + MAX_OFFSET_RISE * (r - self.o_min_at))
+            self.o_min = lowest
+            self.o_min_at = r
         elif o < self.o_min:
             self.o_min = o
+            self.o_min_at = r
 
 
 class PoseGate:
