@@ -81,6 +81,9 @@ CHILD_MODULE = "labctl.drivers.mocap.child"
 CLOSE_BUDGET_S = 1.4
 """``close()`` returns within this [s] whatever the child and the reader thread do."""
 _KILL_WAIT_S = 0.3
+FAULT_CAUSES = ("decode_errors", "oversized", "child_deaths", "child_silent", "child_errors", "child_warnings")
+"""Causes counted in ``MocapPoseSource.faults`` (:meth:`~MocapPoseSource.fault_counts` adds the
+child's dropped frames, the restarts and the occluded body-frames)."""
 _BACKOFF_RESET_AFTER_S = 1.0
 _LOG_TAIL_BYTES = 2000
 
@@ -194,7 +197,7 @@ class MocapPoseSource:
         (no frame within the timeouts: stopped, hung, never connected), ``child_errors``
         (connect or frame loop failed, as the child said), ``child_warnings``, ``restarts``,
         ``occluded`` (body-frames with a NaN pose)."""
-        counts = dict(self.faults)
+        counts = {cause: self.faults[cause] for cause in FAULT_CAUSES}
         counts["dropped_in_child"] = self.frames_dropped
         counts["restarts"] = self.restarts
         counts["occluded"] = sum(self.occluded.values())
