@@ -190,6 +190,7 @@ def test_commands_move_the_robot_and_poses_come_back(endpoint, spawn_robot):
                 link.send(forward(k))
                 k += 1
                 tracker.drain()
+                link.health()  # every tick, as the daemon does (it drains the statuses)
                 await asyncio.sleep(0.005)
             end = tracker.poses["R1"]
             assert abs(end.y - start.y) < 1e-3 and abs(end.theta) < 1e-3  # straight along its heading
@@ -222,11 +223,12 @@ def test_watchdog_stops_the_robot_when_commands_stop(endpoint, spawn_robot):
             await wait_for(lambda: link.health().up, 15.0, "the robot")
             for k in range(60):  # 0.3 s of commands: it drives
                 link.send(forward(k, v=0.2, omega=0.5))
+                link.health()
                 await asyncio.sleep(0.005)
-            await wait_for(lambda: link.last_status.stopped is False, 2.0, "the robot to drive")
+            await wait_for(lambda: (link.health(), link.last_status.stopped is False)[1], 2.0, "the robot to drive")
             last_command = time.monotonic()
             # No stop command: the robot's own watchdog (0.25 s) must stop it.
-            waited = await wait_for(lambda: link.last_status.stopped, 3.0, "the watchdog to stop the robot")
+            waited = await wait_for(lambda: (link.health(), link.last_status.stopped)[1], 3.0, "the watchdog to stop the robot")
             print(f"\nwatchdog: stopped status {time.monotonic() - last_command:.3f} s after the last command")
             assert waited > 0.0
             await asyncio.sleep(0.3)  # the motors' lag (20 ms) has long settled
@@ -236,7 +238,9 @@ def test_watchdog_stops_the_robot_when_commands_stop(endpoint, spawn_robot):
             tracker.drain()
             later = tracker.poses["R1"]
             assert math.dist(at_rest[:2], later[:2]) < 1e-4 and abs(later.theta - at_rest.theta) < 1e-4
-            assert link.health().up  # stopped is not down: the robot is alive and reporting
+            # stopped is not down: the robot is alive and reporting (the first look after a pause
+            # counts status age from the previous look, so give it a heartbeat or two)
+            await wait_for(lambda: link.health().up, 2.0, "the stopped robot's link to be up")
         finally:
             await source.close()
             await link.close()
@@ -253,6 +257,7 @@ def test_killed_robot_process_is_seen_through_liveliness(endpoint, spawn_robot):
             await wait_for(lambda: link.health().up, 15.0, "the robot")
             for k in range(20):
                 link.send(forward(k, v=0.0))
+                link.health()
                 await asyncio.sleep(0.005)
             killed_at = time.monotonic()
             proc.send_signal(signal.SIGKILL)
@@ -306,9 +311,9 @@ def test_bad_pose_payloads_are_dropped_and_counted(endpoint, caplog):
                     assert time.monotonic() < deadline, "no pose arrived"
                     put("R2", codec.encode_pose(frame, 1.0, 2.0, 0.5))
                     await asyncio.sleep(0.02)
+                    tracker.drain()
 
             await sentinel(1)
-            tracker.drain()
             bad = [
                 ("R1", b"\xff\xfe not json"),
                 ("R1", b"[1, 2]"),
@@ -323,7 +328,6 @@ def test_bad_pose_payloads_are_dropped_and_counted(endpoint, caplog):
                 for body, payload in bad:
                     put(body, payload)
             await sentinel(2)
-            tracker.drain()
             assert tracker.poses == {"R2": (1.0, 2.0, 0.5)}
             assert source.bodies() == {"R2"}
             assert source.dropped == {
@@ -366,13 +370,13 @@ def test_bad_commands_and_statuses_are_dropped_and_counted(endpoint, spawn_robot
             ]
             for payload in garbage:
                 session.put(link.cmd_key, payload)
-            await wait_for(lambda: link.last_status.rejected == len(garbage), 5.0, "the robot to count the garbage")
+            await wait_for(lambda: (link.health(), link.last_status.rejected == len(garbage))[1], 5.0, "the robot to count the garbage")
             assert link.last_status.stopped  # garbage never moves a robot
             session.put(link.status_key, b"not a status")
             session.put(link.status_key, b'{"seq_ack": 1}')
-            await wait_for(lambda: sum(link.dropped.values()) == 2, 5.0, "the link to count bad statuses")
+            await wait_for(lambda: (link.health(), sum(link.dropped.values()) == 2)[1], 5.0, "the link to count bad statuses")
             link.send(forward(0))  # still obeys valid commands afterwards
-            await wait_for(lambda: link.last_status.rx == 1 and not link.last_status.stopped, 5.0, "a valid command")
+            await wait_for(lambda: (link.health(), link.last_status.rx == 1 and not link.last_status.stopped)[1], 5.0, "a valid command")
             assert proc.poll() is None and link.health().up
         finally:
             await link.close()

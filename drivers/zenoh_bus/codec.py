@@ -72,7 +72,14 @@ def check_size(n_bytes: int) -> None:
         raise PayloadError("oversized", f"{n_bytes} bytes > {MAX_PAYLOAD_BYTES}")
 
 
+MAX_BRACKETS = 32
+"""More ``[``/``{`` than this in a payload [-] is refused before parsing (``nested too deeply``);
+a valid one has one or two."""
+
+
 def _object(payload: bytes) -> dict:
+    if payload.count(b"[") + payload.count(b"{") > MAX_BRACKETS:
+        raise PayloadError("nested too deeply")
     try:
         value = json.loads(payload)
     except (UnicodeDecodeError, ValueError) as exc:

@@ -4,8 +4,11 @@
   through a declared publisher (congestion control DROP, priority REAL_TIME, express): the put
   hands the bytes to Zenoh's transmission queue and returns; it never waits on the network.
   With ``ros2_cmd_vel_namespace`` the same command also goes out as a CDR Twist.
-* The robot's ``status`` samples acknowledge commands (``seq_ack``): round trip = now − the
-  send time of that seq; lost commands = seqs acknowledged minus commands the robot counted
+* The robot's ``status`` samples acknowledge commands (``seq_ack``). They wait in a bounded
+  ring inside Zenoh (``STATUS_RING``; no Python runs per arriving sample, so a flood on the
+  key never contends with the tick) that ``health()`` drains, ``STATUS_DRAIN_MAX`` at most per
+  call. Round trip = arrival (Zenoh's stamp on arrival, ``session.arrival_time``) − the send
+  time of that seq; lost commands = seqs acknowledged minus commands the robot counted
   (``rx``), or, from a robot that sends no ``rx``, the gaps in ``seq_ack``.
 * The robot's liveliness token ``.../alive`` is watched (with history, so a token declared
   before ``open`` is seen): its disappearance — the robot process died or was cut off —
@@ -18,8 +21,8 @@
 * ``close`` sends a reliable final stop and undeclares in a thread it waits for at most
   ``CLOSE_STOP_TIMEOUT_S`` (then the session is marked stuck and abandoned).
 
-Zenoh's callbacks run on Zenoh's threads and only write plain attributes (atomic under the
-GIL); ``health`` reads them. Transport times use ``time.monotonic`` (CLOCK_MONOTONIC, the same
+The liveliness callback runs on Zenoh's threads and only writes plain attributes (atomic
+under the GIL); ``health`` reads them. Transport times use ``time.monotonic`` (CLOCK_MONOTONIC, the same
 axis as the robot process on one host), not the daemon's injected clock.
 """
 
@@ -34,7 +37,7 @@ from labctl.runtime.ports import DriverError, LinkHealth, RobotCommand
 
 from . import codec
 from .options import ZenohLinkOptions
-from .session import CallTimedOut, _clean, bounded_call, pool_of
+from .session import CallTimedOut, _clean, arrival_time, bounded_call, pool_of
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +45,11 @@ _RING = 1024  # send times kept for round-trip matching (5 s of commands at 200 
 SLOW_PUT_S = 0.002
 """A ``cmd`` put taking longer than this [s] is counted (``slow_put``): Zenoh's DROP waits up to
 1 ms for queue space before it drops, so a slower put means the transport is backing up."""
+STATUS_RING = 64
+"""Status samples Zenoh holds between two ``health()`` calls [-] (the newest are kept)."""
+STATUS_DRAIN_MAX = 32
+"""Status samples decoded per ``health()`` call [-], the newest; more waiting is a flood
+(``status_backlog``)."""
 CLOSE_STOP_TIMEOUT_S = 0.2
 """Longest wait [s] for the final stop and the undeclarations at ``close``."""
 
@@ -65,6 +73,8 @@ class ZenohLink:
         self._publisher = None
         self._twist_publisher = None
         self._subscribers: list = []
+        self._status_sub = None
+        self._drained_at = 0.0
         self._open = False
         self._seq = 0
         self._sent_seq = [-1] * _RING
@@ -105,7 +115,8 @@ class ZenohLink:
                     priority=zenoh.Priority.REAL_TIME,
                     express=True,
                 )
-            self._subscribers.append(session.declare_subscriber(self.status_key, self._on_status))
+            self._status_sub = session.declare_subscriber(self.status_key, zenoh.handlers.RingChannel(STATUS_RING))
+            self._subscribers.append(self._status_sub)
             self._subscribers.append(
                 session.liveliness().declare_subscriber(self.alive_key, self._on_alive, history=True)
             )
@@ -116,6 +127,7 @@ class ZenohLink:
             await pool.release(self.options)
             raise DriverError(f"zenoh link to {self.robot}: cannot declare its keys: {_clean(exc)}") from None
         self._session = session
+        self._drained_at = time.monotonic()
         self._open = True
 
     async def close(self) -> None:
@@ -126,7 +138,7 @@ class ZenohLink:
         entities = [*self._subscribers, self._publisher, self._twist_publisher]
         twist = self._twist_publisher
         self._subscribers = []
-        self._publisher = self._twist_publisher = None
+        self._publisher = self._twist_publisher = self._status_sub = None
         self._session = None
         pool = pool_of(self._shared)
         if pool.is_stuck(session):
@@ -213,6 +225,7 @@ class ZenohLink:
         self.sent += 1
 
     def health(self) -> LinkHealth:
+        self._drain_status()
         extra = {"alive": 1.0 if self.alive else 0.0, "acked": float(self.acked)}
         if not self._open:
             return LinkHealth(False, "closed", self.round_trip_s, self.sent, self.lost, extra)
@@ -260,14 +273,42 @@ class ZenohLink:
         slot = (seq_ack + 1) % _RING
         return now - self._sent_t[slot] if self._sent_seq[slot] == seq_ack + 1 else 0.0
 
-    # -- Zenoh callbacks (Zenoh's threads) -----------------------------------------------
+    def _drain_status(self) -> None:
+        """Handle the waiting statuses, oldest first, at most the newest ``STATUS_DRAIN_MAX``
+        (never blocks), each at its arrival time (``session.arrival_time``: Zenoh's stamp on
+        arrival, kept between the last emptying drain and now)."""
+        subscriber = self._status_sub
+        if subscriber is None:
+            return
+        started = time.monotonic()
+        wall = time.time()
+        since = self._drained_at
+        waiting: list[zenoh.Sample] = []
+        emptied = False
+        try:
+            for _ in range(STATUS_RING):
+                sample = subscriber.try_recv()
+                if sample is None:
+                    emptied = True
+                    break
+                waiting.append(sample)
+        except zenoh.ZError:  # the session is closing
+            return
+        if len(waiting) > STATUS_DRAIN_MAX or not emptied:
+            self._count("status_backlog")
+        for sample in waiting[-STATUS_DRAIN_MAX:]:
+            self._on_status(sample, arrival_time(sample, started, wall, since))
+        if emptied:
+            self._drained_at = started
+
+    # -- status handling (the drain) and Zenoh callbacks (Zenoh's threads) -----------------
     def _drop(self, cause: str) -> None:
         count = self.dropped.get(cause, 0) + 1
         self.dropped[cause] = count
         if count == 1:
             log.warning("zenoh link %s: dropped a status sample (%s); counting further ones", self.robot, cause)
 
-    def _on_status(self, sample: zenoh.Sample) -> None:
+    def _on_status(self, sample: zenoh.Sample, now: float) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         try:
@@ -276,14 +317,13 @@ class ZenohLink:
         except codec.PayloadError as exc:
             self._drop(exc.cause)
             return
-        now = time.monotonic()
         last = self.last_status
         last_ack = last.seq_ack if last is not None else 0
         ack = status.seq_ack
         if ack > last_ack:
             slot = ack % _RING
             if self._sent_seq[slot] == ack:
-                self.round_trip_s = now - self._sent_t[slot]
+                self.round_trip_s = max(now - self._sent_t[slot], 0.0)
                 self.acked += 1
             if status.rx > 0:
                 self._count_lost(ack, status.rx)

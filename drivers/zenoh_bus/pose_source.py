@@ -5,27 +5,34 @@ that sent one (a body that sent nothing is absent, and the daemon's stale-pose r
 it). Frame fields:
 
 * ``frame_number``: a local counter, +1 per frame handed out;
-* ``receive_time``: the *arrival* time, on the injected clock (``context.clock.now()`` read in
-  Zenoh's callback thread), of the oldest sample in the frame — conservative for the
-  stale-pose rule, and strictly increasing from frame to frame;
+* ``receive_time``: the *arrival* time, on the injected clock, of the oldest sample in the
+  frame — from the Zenoh timestamp its session put on the sample as it arrived
+  (:func:`session.arrival_time`), kept between the previous emptying drain and this one, so
+  it is never later than the sample was seen;
 * ``capture_time``: None — bodies come from different senders whose clocks may differ; a
   mixed frame has no single capture time (per-body capture times are in ``capture_times``);
 * ``stamps``: per body, the sender's frame counter, capture time and the arrival time, for
   the safety supervisor's per-body freshness checks.
+
+Samples wait in a bounded ring inside Zenoh (``RING_CAPACITY``, the newest kept; no Python
+code runs per arriving sample, so a flood never contends for the interpreter with the tick).
+``latest()`` and ``bodies()`` drain it without blocking and decode, per body, newest first
+until one is valid, at most ``DECODE_MAX`` payloads per call (beyond that, or a ring that was
+full, is counted as ``backlog``: a flood, which may deny service but never stalls the tick).
 
 Dropped and counted (``dropped``, by cause; each cause logged once; ``fault_counts()`` gives
 the same as flat keys), never raised: payloads over ``codec.MAX_PAYLOAD_BYTES`` (unread),
 payloads that are not JSON objects, missing or mistyped fields, NaN/inf poses, keys with no
 body or nested below a body, bodies the profile does not name (unless
 ``accept_unknown_bodies``; the name is logged, the count is one cause) and, with unknown
-bodies accepted, bodies beyond ``MAX_BODIES``. Every structure the callback fills is bounded
-by the number of bodies, so a flood of samples costs time per sample, never memory.
+bodies accepted, bodies beyond ``MAX_BODIES``. Every structure the drain fills is bounded by
+the number of bodies or the ring, so a flood costs bounded work per call.
 """
 
 from __future__ import annotations
 
 import logging
-import threading
+import time
 
 import zenoh
 
@@ -34,12 +41,18 @@ from labctl.runtime.ports import BodyStamp, DriverError, PoseFrame
 
 from . import codec
 from .options import ZenohPoseSourceOptions
-from .session import CallTimedOut, _clean, bounded_call, pool_of
+from .session import CallTimedOut, _clean, arrival_time, bounded_call, pool_of
 
 log = logging.getLogger(__name__)
 
 CLOSE_UNDECLARE_TIMEOUT_S = 0.2
 """Longest wait [s] for the subscriber's undeclaration at ``close``."""
+RING_CAPACITY = 256
+"""Samples held by Zenoh between two drains [-] (the newest are kept); a drain takes them all
+(~1 µs each, key checks only)."""
+DECODE_MAX = 64
+"""Payloads decoded per drain [-] (~5 µs each), newest first per body: a valid one ends its
+body's search; a flood of invalid ones costs at most this much of a tick (``backlog``)."""
 MAX_BODIES = 256
 """Most bodies one source tracks [-]; further names are dropped (``too many bodies``)."""
 
@@ -58,13 +71,13 @@ class ZenohPoseSource:
         self.expected_bodies = None if expected_bodies is None else set(expected_bodies)
         self.selector = codec.pose_selector(options.lab)
         self._prefix = codec.pose_key(options.lab, "")
-        self._lock = threading.Lock()
         self._pending: dict[str, tuple[Pose, BodyStamp]] = {}
         self._seen: set[str] = set()
         self.capture_times: dict[str, float | None] = {}
         self._subscriber = None
         self._session = None
         self._started = False
+        self._drained_at = 0.0
         self.frames = 0
         self.received = 0
         self.dropped: dict[str, int] = {}
@@ -75,24 +88,26 @@ class ZenohPoseSource:
         pool = pool_of(self._shared)
         session = await pool.acquire(self.options)
         try:
-            self._subscriber = session.declare_subscriber(self.selector, self._on_sample)
+            self._subscriber = session.declare_subscriber(self.selector, zenoh.handlers.RingChannel(RING_CAPACITY))
         except zenoh.ZError as exc:
             await pool.release(self.options)
             raise DriverError(f"zenoh pose source: cannot subscribe to {self.selector}: {_clean(exc)}") from None
         self._session = session
+        self._drained_at = self.clock.now()
         self._started = True
 
     def latest(self) -> PoseFrame | None:
+        self._drain()
         if not self._pending:
             return None
-        with self._lock:
-            pending, self._pending = self._pending, {}
+        pending, self._pending = self._pending, {}
         self.frames += 1
         receive = min(s.receive_time for _, s in pending.values())
         poses = {body: pose for body, (pose, _) in pending.items()}
         return PoseFrame(self.frames, receive, poses, None, {body: s for body, (_, s) in pending.items()})
 
     def bodies(self) -> set[str]:
+        self._drain()
         return set(self._seen)
 
     def fault_counts(self) -> dict[str, int]:
@@ -113,44 +128,85 @@ class ZenohPoseSource:
                 self.dropped["close_timed_out"] = self.dropped.get("close_timed_out", 0) + 1
                 pool.mark_stuck(session)
                 log.warning("zenoh pose source: %s", exc)
-        with self._lock:
-            self._pending = {}
+        self._pending = {}
         await pool.release(self.options)
 
-    # -- Zenoh callback (Zenoh's thread) -------------------------------------------------
+    # -- the drain (the caller's thread; never blocks) ------------------------------------
+    def _drain(self) -> None:
+        """Take what waits in the ring (at most ``RING_CAPACITY`` samples, cheap key checks
+        only), then decode newest first per body until one is valid (at most ``DECODE_MAX``
+        decodes in all). Every sample arrived after the start of the last drain that emptied
+        the ring (``_drained_at``) and before this one: its receive time is in between."""
+        subscriber = self._subscriber
+        if subscriber is None:
+            return
+        started = self.clock.now()
+        wall = time.time()
+        since = self._drained_at
+        waiting: dict[str, list[zenoh.Sample]] = {}
+        emptied = False
+        try:
+            for _ in range(RING_CAPACITY):
+                sample = subscriber.try_recv()
+                if sample is None:
+                    emptied = True
+                    break
+                body = self._body_of(sample)
+                if body is not None:
+                    waiting.setdefault(body, []).append(sample)
+        except zenoh.ZError:  # the session is closing
+            return
+        budget = DECODE_MAX
+        for body, samples in waiting.items():
+            for sample in reversed(samples):
+                if budget == 0:
+                    self._drop("backlog", self.selector)
+                    return
+                budget -= 1
+                if self._accept(body, sample, arrival_time(sample, started, wall, since)):
+                    break
+        if emptied:
+            self._drained_at = started
+        else:
+            self._drop("backlog", self.selector)
+
     def _drop(self, cause: str, key: str) -> None:
         count = self.dropped.get(cause, 0) + 1
         self.dropped[cause] = count
         if count == 1:
             log.warning("zenoh pose source: dropped a sample on %s (%s); counting further ones", key, cause)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _body_of(self, sample: zenoh.Sample) -> str | None:
+        """The sample's body, or None (counted) for a key or body this source does not take."""
         if sample.kind != zenoh.SampleKind.PUT:
-            return
+            return None
         key = str(sample.key_expr)
         body = key[len(self._prefix) :] if key.startswith(self._prefix) else ""
         if not body or "/" in body:
             self._drop("pose key is not labctl/<lab>/pose/<body>", key)
-            return
+            return None
         if self.expected_bodies is not None and body not in self.expected_bodies:
             self._drop("unknown body", key)
-            return
+            return None
         if body not in self._seen and len(self._seen) >= MAX_BODIES:
             self._drop("too many bodies", key)
-            return
+            return None
+        return body
+
+    def _accept(self, body: str, sample: zenoh.Sample, arrived: float) -> bool:
+        """Decode one body's sample into the pending frame; False (counted) when it is invalid."""
         try:
             codec.check_size(len(sample.payload))
             decoded = codec.decode_pose(sample.payload.to_bytes())
         except codec.PayloadError as exc:
-            self._drop(exc.cause, key)
-            return
-        now = self.clock.now()
-        with self._lock:
-            self._pending[body] = (decoded.pose, BodyStamp(decoded.frame, decoded.capture_time, now))
+            self._drop(exc.cause, str(sample.key_expr))
+            return False
+        self._pending[body] = (decoded.pose, BodyStamp(decoded.frame, decoded.capture_time, arrived))
         if body not in self._seen:
             self._seen.add(body)
         self.capture_times[body] = decoded.capture_time
         self.received += 1
+        return True
 
 
 def _undeclare(entity) -> None:

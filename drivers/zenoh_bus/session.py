@@ -160,9 +160,24 @@ def open_session(
 
 
 def open_session_from(options: ZenohSessionOptions, overlay: dict[str, Any] | None = None) -> zenoh.Session:
+    """A driver session: as ``open_session``, with timestamping on, so every sample that arrives
+    without a timestamp is stamped (in Zenoh, on arrival) for :func:`arrival_time`."""
     return open_session(
-        options.mode, options.listen, options.connect, options.multicast_scouting, options.gossip_scouting, overlay
+        options.mode, options.listen, options.connect, options.multicast_scouting, options.gossip_scouting,
+        {"timestamping/enabled": True, **(overlay or {})},
     )
+
+
+def arrival_time(sample: zenoh.Sample, now: float, wall_now: float, after: float) -> float:
+    """When ``sample`` arrived [s, on the axis of ``now``], from its Zenoh timestamp (Unix time;
+    ``wall_now`` = ``time.time()`` read with ``now``), clamped into ``[after, now]`` — the span
+    in which it is known to have arrived (``after``: when the ring was last emptied). A sample
+    stamped by a remote clock, or not at all, is kept inside that span; never later than seen."""
+    stamp = sample.timestamp
+    if stamp is None:
+        return after
+    t = now - (wall_now - stamp.get_time_as_ntp64().as_secs_f64())
+    return after if t < after else now if t > now else t
 
 
 def _culprit(message: str, listen, connect) -> tuple[str, str] | None:
