@@ -400,7 +400,18 @@ def fault_table(faults: dict[str, int]) -> Table:
 
 
 def _finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: str, dry_run: bool, live: bool) -> None:
-    """Report how a run ended and finalise its session (signals deferred meanwhile)."""
+    """Finalise the run's session first (whatever fails after it), then report how it ended
+    (signals deferred meanwhile)."""
+    metrics: list[RobotMetrics] = []
+    try:
+        metrics = profile_metrics(outcome.log, p) if outcome.log is not None else []
+    finally:
+        recorder.finalize(
+            exit_code=outcome.exit_code, reason=outcome.reason,
+            ticks_stats=None if outcome.stats is None else asdict(outcome.stats),
+            rejections=outcome.rejections, telemetry_drops=outcome.telemetry_drops, metrics=_metrics_brief(metrics),
+            faults=outcome.faults,
+        )
     if live:
         err_console.file.write("\n")
     if rerun_sink is not None and not rerun_sink.wait_closed(RERUN_CLOSE_WAIT_S):
@@ -412,13 +423,6 @@ def _finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: s
         console.print(fault_table(outcome.faults))
     else:
         err_console.print("faults: none counted")
-    metrics = profile_metrics(outcome.log, p) if outcome.log is not None else []
-    recorder.finalize(
-        exit_code=outcome.exit_code, reason=outcome.reason,
-        ticks_stats=None if outcome.stats is None else asdict(outcome.stats),
-        rejections=outcome.rejections, telemetry_drops=outcome.telemetry_drops, metrics=_metrics_brief(metrics),
-        faults=outcome.faults,
-    )
     if outcome.log is not None:
         run_dir = folder
         outcome.log.save_npz(run_dir / "runlog.npz")

@@ -276,7 +276,7 @@ def test_labctl_run_reports_fault_totals_in_the_table_and_the_session(tmp_path):
     finally:
         stop_processes([proc])
     assert proc.returncode == 0, err
-    assert "Faults" in stdout and "unknown body 'R9'" in stdout, stdout
+    assert "Faults" in stdout and "unknown_body" in stdout, stdout
     meta = json.loads((_session(out) / "session.json").read_text())
-    key = "safety.unknown body 'R9'"
+    key = "safety.unknown_body"
     assert meta["faults"][key] >= 150, meta["faults"]  # ~200 frames in 1 s, each rejected
