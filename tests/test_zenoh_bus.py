@@ -457,3 +457,44 @@ def test_estop_from_another_peer_is_polled_without_blocking(endpoint):
         assert estop_watchers(DriverContext(None, None, shared)) == []
 
     asyncio.run(scenario())
+
+
+# -- bounded blocking calls, callbacks after close ---------------------------------------------
+def test_a_blocking_call_is_abandoned_at_its_deadline_and_cleaned_up_late():
+    from labctl.drivers.zenoh_bus.session import CallTimedOut, bounded_call
+
+    late: list = []
+
+    async def scenario():
+        started = time.monotonic()
+        with pytest.raises(CallTimedOut, match="did not return within 0.1 s"):
+            await bounded_call(lambda: (time.sleep(0.5), "opened")[1], 0.1, "slow open", late.append)
+        waited = time.monotonic() - started
+        assert waited < 0.4  # the loop got control back at the deadline, not when the call returned
+        assert await bounded_call(lambda: 42, 1.0, "quick") == 42
+        with pytest.raises(ZeroDivisionError):
+            await bounded_call(lambda: 1 / 0, 1.0, "failing")
+        await asyncio.sleep(0.6)
+
+    asyncio.run(scenario())
+    assert late == ["opened"]  # what the abandoned call returned was handed to its clean-up
+
+
+def test_agent_callbacks_after_close_are_ignored():
+    from labctl.agents.agent import AgentNode
+    from labctl.agents.supervisor import AgentSupervisor
+    from tests.conftest import load
+
+    profile = load("zenoh-agents-exp1-adrc")
+    context = DriverContext(profile, MonotonicClock())
+
+    class Sample:
+        key_expr = "labctl/lab/agent/R2/telemetry"
+        payload = b"{}"
+
+    supervisor = AgentSupervisor(profile, context)
+    supervisor._on_telemetry(Sample())  # the session is gone (closed or never opened): no AttributeError
+    node = AgentNode(profile, "R1", context)
+    node._on_leader_telemetry(Sample())
+    node.consume([], 0)
+    assert supervisor.reports == {} and node.leader_report is None
