@@ -100,11 +100,12 @@ def test_without_credentials_no_robot_moves_and_no_estop_clears(tmp_path, monkey
         assert tool.returncode != 0
         assert not [s for w in estops for s in w.poll()]
         # positive control: the supervisor's own commands do move it
-        for seq in range(100, 200):
+        seq, deadline = 100, time.monotonic() + 20  # until it has moved (a busy machine may take longer)
+        while poses[-1]["x"] <= 0.05 and time.monotonic() < deadline:
             cmd = {"seq": seq, "tick": seq, "t": 0.0, "v": 0.3, "omega": 0.0, "wheel_right": 6.7, "wheel_left": 6.7, "stop": False}
             session.put("labctl/lab/robot/R1/cmd", orjson.dumps(cmd))
+            seq += 1
             time.sleep(0.005)
-        time.sleep(0.3)
         assert poses[-1]["x"] > 0.05
     finally:
         robot.terminate()

@@ -261,10 +261,10 @@ def test_killed_robot_process_is_seen_through_liveliness(endpoint, spawn_robot):
                 await asyncio.sleep(0.005)
             killed_at = time.monotonic()
             proc.send_signal(signal.SIGKILL)
-            await wait_for(lambda: not link.health().up, 2.0, "the link to go down", step=0.0002)
+            await wait_for(lambda: not link.health().up, 5.0, "the link to go down", step=0.0002)
             detected = time.monotonic() - killed_at
             print(f"\nliveliness: SIGKILL to health down in {detected * 1e3:.1f} ms")
-            assert detected < 1.0
+            assert detected < 3.0  # ~10 ms on an idle machine: the status timeout (5 s here) did not do it
             assert "liveliness token" in link.health().detail
             proc.wait(timeout=5)
         finally:
@@ -468,13 +468,15 @@ def test_a_blocking_call_is_abandoned_at_its_deadline_and_cleaned_up_late():
     async def scenario():
         started = time.monotonic()
         with pytest.raises(CallTimedOut, match="did not return within 0.1 s"):
-            await bounded_call(lambda: (time.sleep(0.5), "opened")[1], 0.1, "slow open", late.append)
+            await bounded_call(lambda: (time.sleep(2.0), "opened")[1], 0.1, "slow open", late.append)
         waited = time.monotonic() - started
-        assert waited < 0.4  # the loop got control back at the deadline, not when the call returned
+        assert waited < 1.5  # the loop got control back at the deadline, not when the call returned
         assert await bounded_call(lambda: 42, 1.0, "quick") == 42
         with pytest.raises(ZeroDivisionError):
             await bounded_call(lambda: 1 / 0, 1.0, "failing")
-        await asyncio.sleep(0.6)
+        deadline = time.monotonic() + 10.0
+        while not late and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
 
     asyncio.run(scenario())
     assert late == ["opened"]  # what the abandoned call returned was handed to its clean-up
