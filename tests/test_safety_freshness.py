@@ -240,6 +240,20 @@ def test_the_reference_clock_pauses_while_the_leader_is_stopped_and_equals_t_oth
     assert taus[499] == pytest.approx((499 - (100 + hold)) * H, abs=1e-12)
 
 
+def test_the_formation_waits_for_a_stopped_follower():
+    tick = _tick()
+    taus = []
+    for k in range(300):
+        link_up = {"R1": True, "R2": not 100 <= k < 150, "R3": True}
+        out = tick.run(k, _frame(tick, k), link_up)
+        taus.append(out.ref_time_s)
+        if k == 120:
+            assert out.applied["R3"] != (0.0, 0.0)  # the leader is not stopped: its reference waits
+    hold = round(tick.profile.safety.resume_hold_s / H)
+    assert taus[100] == taus[150 + hold] == 100 * H
+    assert taus[299] == pytest.approx((299 - (50 + hold)) * H, abs=1e-12)
+
+
 def test_missed_ticks_advance_the_reference_clock_by_the_ticks_that_passed():
     tick = _tick()
     link_up = {"R1": True, "R2": True, "R3": True}

@@ -5,18 +5,19 @@ supervisor's checks, every controller computes, the supervisor decides the appli
 commands, observers and integrators advance with what was applied. The same inputs always
 give the same outputs.
 
-Reference clock. The references (the leader's trajectory χ*(τ), the followers' formation
-schedules η*(τ)) are evaluated at the reference time τ [s], not at t. τ advances with t
-only while the pacing robot — the formation's leader, or this tick's first robot when it
-does not control the leader (an agent) — is moving: over the ticks from k to the next
-tick k', τ grows by (k' − k)·h when the pacing robot moved on tick k, and stays put when
-the supervisor stopped it (any reason, resume hold included). So a stopped leader's
-reference waits where the leader stopped and picks up from there when it resumes, with
-every follower's schedule keeping its relation to the leader's path: nothing has run away
-that the robots must chase. In a run without stops τ = t exactly (bit for bit), and τ is a
-function of the recorded inputs, so replay reproduces it. A follower stopped while its
-leader keeps moving still has to catch up on resume (limited by the wheel-speed and
-wheel-acceleration limits).
+Reference clock: the formation waits for its stopped robots. The references (the leader's
+trajectory χ*(τ), the followers' formation schedules η*(τ)) are evaluated at the reference
+time τ [s], not at t. τ advances with t only while no robot this tick commands is stopped:
+from tick k to the next tick k', τ grows by (k' − k)·h when no robot was stopped on tick k
+(for any reason, resume hold included) and stays put otherwise. A stopped leader's reference
+therefore waits where the leader stopped; when a follower stops, the leader's reference
+halts and the leader comes to rest on it under its own control law (not a hard stop) while
+the follower's own followers stop. When everything resumes, τ picks up where it paused: no
+reference has run away for anyone to chase, and every schedule keeps its relation to the
+leader's path (the α* step at τ = 15 s of the paper's experiments comes 15 s of motion after
+the start, however long the stops). In a run without stops τ = t exactly (bit for bit); τ is
+a function of the recorded inputs, so replay reproduces it. An agent (one robot) keeps its
+own τ, paused while its own robot is stopped; agents do not share τ.
 """
 
 from __future__ import annotations
@@ -77,16 +78,14 @@ class ControlTick:
             safety_limits(profile), self.graph, self.controller.geometry, self.h, controlled, leader_chain
         )
         self.state: dict[str, object] = {}
-        robots = self.supervisor.robots
-        self.pace = self.graph.root if self.graph.root in robots or not robots else robots[0]
         self._ref_ticks = 0
         self._last_k: int | None = None
-        self._pace_moved = False
+        self._all_moved = False
 
     def ref_time(self, k: int) -> float:
         """The reference time τ [s] tick k uses (advances the reference clock to tick k)."""
         last = self._last_k
-        if last is not None and self._pace_moved and k > last:
+        if last is not None and self._all_moved and k > last:
             self._ref_ticks += k - last
         self._last_k = k
         return self._ref_ticks * self.h
@@ -109,7 +108,7 @@ class ControlTick:
         applied = sup.decide(k, now, fresh, results, link_up, extra_stops)
         self.state = self.controller.update(self.state, results, applied)
         stopped = sup.state.stopped
-        self._pace_moved = self.pace in applied and self.pace not in stopped
+        self._all_moved = not stopped
         return TickOutput(k, t, fresh, results, applied, sup.drain_events(), tau, dict(stopped) if stopped else {})
 
     def command(self, name: str, k: int, applied: Vector2) -> RobotCommand:
