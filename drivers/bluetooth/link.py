@@ -10,7 +10,7 @@ write backlog; the link reopens the port with back-off after it disappears or st
 
 Nothing here blocks or starves the event loop: every buffer is bounded (``max_write_buffer``),
 and a far end that stops reading (writes still queued after ``max_backlog_s``, or a STATUS
-showing the robot that far behind) makes the link drop its backlog, close the port at once
+showing the robot ``max_ack_lag_s`` behind) makes the link drop its backlog, close the port at once
 (abort, never a drain) and reconnect; it is down until the robot answers the new session.
 Every drop is counted by cause (:meth:`BluetoothLink.fault_counts`).
 """
@@ -47,7 +47,7 @@ LINK_CAUSES = (
     "unexpected",  # valid frames of a type a robot does not send
     *STATUS_CAUSES,  # STATUS of another session, replayed, or acknowledging a frame never sent
     "write_stall",  # trips: bytes still in the write buffer after max_backlog_s
-    "ack_stall",  # trips: a STATUS showed the robot max_backlog_s behind our writes
+    "ack_stall",  # trips: a STATUS showed the robot max_ack_lag_s behind our writes
     "backlog_bytes_dropped",  # bytes thrown away by those trips and by close()
     "resume_refused",  # the robot stayed latched after our RESUME (stale challenge): resumed again
     "frames_lost",  # frames sent and never received, from the robot's rx_count
@@ -65,9 +65,10 @@ class BluetoothLinkOptions(BaseModel):
     back-off bounds when the port is gone or stalls [s]; open_timeout_s: bound on opening the
     port [s]; max_write_buffer: bytes queued in the transport beyond which commands are dropped
     (a stale command is never sent late; STOPs get a few frames more); max_backlog_s: how long
-    written frames may wait for the far end [s] — bytes still in the transport's buffer after
-    this long, or a STATUS showing the robot had not received a frame sent this long before,
-    mark the link down, drop the backlog and reconnect.
+    written bytes may wait in the host's write buffer for the far end to take them [s];
+    max_ack_lag_s: how far behind our writes a STATUS may show the robot [s] (by default the
+    robot's watchdog: a command older than that is useless to it). Past either bound the link
+    is down, its backlog dropped, and it reconnects (a new session).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -82,6 +83,7 @@ class BluetoothLinkOptions(BaseModel):
     open_timeout_s: PositiveFloat = 5.0
     max_write_buffer: int = Field(default=512, ge=0, le=1 << 20)
     max_backlog_s: float = Field(default=0.05, gt=0.0, le=10.0)
+    max_ack_lag_s: float = Field(default=codec.WATCHDOG_S, gt=0.0, le=10.0)
 
     @model_validator(mode="after")
     def _backoff(self) -> "BluetoothLinkOptions":
@@ -401,7 +403,7 @@ class BluetoothLink:
         # a robot that rebooted counts from 0 again
         self.counters["robot_dropped"] += now_dropped - last if last is not None and now_dropped >= last else now_dropped
         self._robot_dropped_last = now_dropped
-        if result.ack_lag_s > self.options.max_backlog_s:
+        if result.ack_lag_s > self.options.max_ack_lag_s:
             self._trip(
                 "ack_stall",
                 f"the robot had not received a frame sent {result.ack_lag_s:.3f} s before its STATUS "
