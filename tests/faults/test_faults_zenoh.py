@@ -33,9 +33,10 @@ from labctl.runtime.daemon import Daemon
 from labctl.runtime.ports import RobotCommand, fault_counts_of
 from tests.conftest import PROFILES, free_port, stop_processes
 
-STALL_BOUND_S = 0.1
+STALL_BOUND_S = 0.5
 """The loop's largest gap allowed [s]: a blocking Zenoh call (a 5 s BLOCK put, a 10 s close) or a
-spinning loop gives seconds; an idle machine gives ~2 ms (printed). Wide for a busy machine."""
+spinning loop gives seconds; an idle machine gives under 10 ms (printed), a machine with two
+busy loops beside the test up to ~0.1 s (its own scheduling). Gaps over 20 ms must be rare."""
 CLOSE_BOUND_S = 2.0
 
 
@@ -45,6 +46,7 @@ class LoopProbe:
     def __init__(self) -> None:
         self.max_gap = 0.0
         self.over_20ms = 0
+        self.wakeups = 0
         self._task: asyncio.Task | None = None
 
     async def _run(self) -> None:
@@ -56,6 +58,11 @@ class LoopProbe:
             last = now
             self.max_gap = max(self.max_gap, gap)
             self.over_20ms += gap > 0.02
+            self.wakeups += 1
+
+    def assert_no_stall(self) -> None:
+        assert self.max_gap < STALL_BOUND_S, f"the event loop stalled for {self.max_gap:.3f} s"
+        assert self.over_20ms <= max(5, self.wakeups // 100), f"{self.over_20ms} gaps over 20 ms in {self.wakeups}"
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run())
@@ -131,7 +138,7 @@ def test_a_robot_that_stops_reading_or_dies_is_stopped_and_nothing_stalls(fault)
         result["closed_in"] = time.monotonic() - result["stop_at"]
         await probe.stop()
         result.update(
-            outcome=outcome, rows=recorder.rows, max_gap=probe.max_gap, over_20ms=probe.over_20ms,
+            outcome=outcome, rows=recorder.rows, max_gap=probe.max_gap, over_20ms=probe.over_20ms, probe=probe,
             faults=fault_counts_of(links["R1"]), sessions=pool_of(context.shared).open_sessions(),
         )
         clock.close()
@@ -154,7 +161,7 @@ def test_a_robot_that_stops_reading_or_dies_is_stopped_and_nothing_stalls(fault)
     assert all(up["R3"] and up["R2"] for _, up in late)
     moving = [applied for applied, _ in late if applied["R3"] != (0.0, 0.0) and applied["R2"] != (0.0, 0.0)]
     assert len(moving) > 0.8 * len(late)  # the other robots kept being commanded, tick after tick
-    assert result["max_gap"] < STALL_BOUND_S
+    result["probe"].assert_no_stall()
     assert result["closed_in"] < CLOSE_BOUND_S
     assert result["sessions"] == 0
     cause = "down_liveliness_lost" if fault == "SIGKILL" else "down_status_timeout"
@@ -258,7 +265,7 @@ def test_a_flood_of_garbage_and_oversized_samples_is_bounded_and_counted(tmp_pat
         await source.close()
         await link.close()
         result.update(
-            closed_in=time.monotonic() - t, worst_tick=worst_tick, max_gap=probe.max_gap, ticks=k,
+            closed_in=time.monotonic() - t, worst_tick=worst_tick, max_gap=probe.max_gap, ticks=k, probe=probe,
             down_ticks=down_ticks, poses=poses, link=link.fault_counts(), source=source.fault_counts(),
             seen=len(source.bodies()), causes=len(source.dropped),
         )
@@ -275,7 +282,8 @@ def test_a_flood_of_garbage_and_oversized_samples_is_bounded_and_counted(tmp_pat
           f"{result['worst_tick'] * 1e3:.1f} ms over {result['ticks']} ticks, link down on {result['down_ticks']} ticks; "
           f"link {result['link']}; source {result['source']}; close {result['closed_in']:.3f} s")
     assert sent > 100
-    assert result["max_gap"] < STALL_BOUND_S and result["worst_tick"] < STALL_BOUND_S
+    result["probe"].assert_no_stall()
+    assert result["worst_tick"] < STALL_BOUND_S
     assert result["link"].get("status_oversized", 0) > 0 and result["link"].get("status_not_json", 0) > 0
     assert result["source"].get("oversized", 0) > 0 and result["source"].get("not_json", 0) > 0
     assert result["source"].get("unknown_body", 0) > 0 and result["source"].get("non_finite_pose", 0) > 0
@@ -283,3 +291,48 @@ def test_a_flood_of_garbage_and_oversized_samples_is_bounded_and_counted(tmp_pat
     assert result["poses"] > 0  # the real robot's poses still came through
     assert result["down_ticks"] < 0.5 * result["ticks"]  # garbage does not take the link down
     assert result["closed_in"] < CLOSE_BOUND_S
+
+
+def test_closing_over_a_peer_that_stopped_reading_is_bounded():
+    """Zenoh's own ``Session.close`` waits 10 s ("close operation timed out") once a stopped
+    peer's queue is full; the link's close and the pool's release must not."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    pinned = dict(listen=[endpoint], multicast_scouting=False, gossip_scouting=False)
+    robot = _robot(endpoint, "R1", (0.0, 0.0, 0.0))
+    result: dict = {}
+
+    async def scenario():
+        shared: dict = {}
+        link = ZenohLink("R1", ZenohLinkOptions(**pinned), shared)
+        await link.open()
+        deadline = time.monotonic() + 30
+        while not link.health().up:
+            assert time.monotonic() < deadline, "the robot never came up"
+            await asyncio.sleep(0.01)
+        robot.send_signal(signal.SIGSTOP)
+        probe = LoopProbe()
+        probe.start()
+        k, end = 0, time.monotonic() + 3.0
+        while time.monotonic() < end:  # a fast tick into a peer that reads nothing: its queue fills
+            link.send(RobotCommand(k, k * 0.001, 0.1, 0.0, 2.2, 2.2))
+            link.health()
+            k += 1
+            await asyncio.sleep(0.001)
+        started = time.monotonic()
+        await link.close()
+        result.update(closed_in=time.monotonic() - started, pool=dict(pool_of(shared).faults),
+                      link=link.fault_counts(), sent=k, open=pool_of(shared).open_sessions())
+        await probe.stop()
+        result["probe"] = probe
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        robot.send_signal(signal.SIGKILL)
+        stop_processes([robot])
+    print(f"\nclose over a stopped peer after {result['sent']} commands: {result['closed_in']:.3f} s; "
+          f"pool {result['pool']}; link {result['link']}; loop max gap {result['probe'].max_gap * 1e3:.1f} ms")
+    assert result["closed_in"] < CLOSE_BOUND_S
+    assert result["open"] == 0
+    assert result["link"].get("down_status_timeout", 0) >= 1
+    result["probe"].assert_no_stall()
