@@ -166,6 +166,8 @@ def test_a_robot_that_stops_reading_or_dies_is_stopped_and_nothing_stalls(fault)
     assert result["sessions"] == 0
     cause = "down_liveliness_lost" if fault == "SIGKILL" else "down_status_timeout"
     assert result["faults"].get(cause, 0) + result["faults"].get("down_liveliness_lost", 0) >= 1
+    totals = result["outcome"].faults  # point 8: the daemon's end-of-run totals carry the link's causes
+    assert any(key.startswith("link.R1.down_") for key in totals), totals
 
 
 def test_sigterm_ends_a_run_within_2_s_while_a_robot_is_stopped(tmp_path):
