@@ -14,7 +14,8 @@ It declares its liveliness token ``labctl/<lab>/robot/<robot>/alive``, takes com
 Watchdog: no valid command for ``--watchdog`` seconds (0.25 s, KEYS.md) → wheels commanded to
 zero and ``stopped: true``. A ``stop: true`` command stops it too. Undecodable or non-finite
 commands are counted by cause (first of each cause reported on stderr) and ignored.
-SIGTERM/SIGINT: a final stopped status, token undeclared, session closed, exit 0.
+SIGTERM/SIGINT: a final stopped status, token undeclared, session closed (waited for at most
+0.5 s), exit 0.
 
 ``--stats-out PATH`` writes, at exit, a JSON summary: counters, the one-way command latency
 ``t_receive − t`` of every command [s] (valid on one host: both ends use CLOCK_MONOTONIC),
@@ -40,7 +41,7 @@ from labctl.runtime.ports import DriverError
 from labctl.sim.plant import Plant, PlantConfig
 
 from . import codec
-from .session import add_auth_arguments, auth_overlay, open_session
+from .session import CLOSE_TIMEOUT_S, _close_quietly, add_auth_arguments, auth_overlay, open_session
 
 WATCHDOG_S = 0.25
 
@@ -200,7 +201,9 @@ class RobotProcess:
                 except zenoh.ZError:
                     pass
             self._status_pub = None
-            session.close()
+            closer = threading.Thread(target=_close_quietly, args=(session,), daemon=True)
+            closer.start()
+            closer.join(CLOSE_TIMEOUT_S)  # Zenoh waits 10 s for a host that stopped reading: do not
         summary = {
             "robot": self.name,
             "rx": self.rx,
