@@ -150,3 +150,26 @@ def test_impossible_length_is_a_wire_error():
     reader.feed(b"\xff\xff\xff\xff")
     with pytest.raises(wire.WireError, match="length"):
         reader.payloads()
+
+
+@pytest.mark.parametrize("n", [0, wire.MAX_RECORD_BYTES + 1, 0xFFFFFFFF])
+def test_a_length_outside_the_record_bound_is_an_oversized_record(n):
+    reader = wire.RecordReader()
+    reader.feed(n.to_bytes(4, "little") + b"F")
+    with pytest.raises(wire.OversizedRecord):
+        reader.payloads()
+
+
+def test_the_reader_buffers_at_most_one_record_bound():
+    reader = wire.RecordReader()
+    reader.feed(wire.MAX_RECORD_BYTES.to_bytes(4, "little") + b"F" * (wire.MAX_RECORD_BYTES - 1))
+    assert reader.payloads() == [] and reader.pending == 4 + wire.MAX_RECORD_BYTES - 1
+    reader.feed(b"F")
+    assert len(reader.payloads()[0]) == wire.MAX_RECORD_BYTES and reader.pending == 0
+
+
+def test_frame_header_reads_counter_and_time_without_the_bodies():
+    payload = wire.encode_frame(41, 2.25, [("a", 1.0, 2.0, 3.0)])[4:]
+    assert wire.frame_header(payload) == (41, 2.25)
+    with pytest.raises(wire.WireError):
+        wire.frame_header(b"S\x01")

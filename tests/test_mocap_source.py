@@ -318,3 +318,19 @@ def test_package_import_does_not_import_motioncapture_or_pydantic():
     code = "import sys, labctl.drivers.mocap; print('motioncapture' in sys.modules, 'pydantic' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]
+
+
+def test_fault_counts_name_every_cause_and_count_occlusions(sources):
+    source = make(sources)
+
+    async def run():
+        await source.start()
+        await collect(source, 5)
+
+    asyncio.run(run())
+    counts = source.fault_counts()
+    assert set(counts) == {"decode_errors", "oversized", "child_deaths", "child_silent", "child_errors",
+                           "child_warnings", "dropped_in_child", "restarts", "occluded"}
+    assert counts["occluded"] >= 5  # the NaN body of every published frame
+    assert all(isinstance(v, int) and v >= 0 for v in counts.values())
+    assert counts["decode_errors"] == counts["child_deaths"] == counts["restarts"] == 0

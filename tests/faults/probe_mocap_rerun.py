@@ -1,25 +1,34 @@
 """An event-loop beat probe for the mocap and Rerun fault tests.
 
 A task sleeps ``period_s`` over and over and records, per wake-up, how much longer than asked
-the loop took to come back. Time the main thread spent runnable but waiting for a CPU (the
-kernel's run-queue delay, ``/proc/thread-self/schedstat`` field 2) is subtracted: that is the
-busy machine, not the daemon. What remains is the loop being held (a blocking call, a thread
-holding the GIL, a long callback) — the stall the tests bound.
+the loop took to come back. Time the process's threads spent runnable but waiting for a CPU
+(the kernel's run-queue delay, field 2 of ``/proc/self/task/*/schedstat``) is subtracted:
+that is the busy machine, not the daemon — including a thread descheduled while it holds the
+GIL the loop waits for. What remains is the loop being held (a blocking call, a thread busy
+with the GIL, a long callback) — the stall the tests bound. ``max_gap_s`` keeps the raw figure.
 """
 
 from __future__ import annotations
 
 import asyncio
+import os
 import time
 
 
 def runqueue_wait_s() -> float:
-    """Time this thread has spent runnable but waiting for a CPU, since it started [s]."""
+    """Time this process's threads have spent runnable but waiting for a CPU, in total [s]."""
+    total = 0
     try:
-        with open("/proc/thread-self/schedstat") as f:
-            return int(f.read().split()[1]) * 1e-9
-    except (OSError, IndexError, ValueError):
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
         return 0.0
+    for tid in tasks:
+        try:
+            with open(f"/proc/self/task/{tid}/schedstat") as f:
+                total += int(f.read().split()[1])
+        except (OSError, IndexError, ValueError):
+            continue  # a thread that just ended
+    return total * 1e-9
 
 
 class LoopProbe:
@@ -36,6 +45,7 @@ class LoopProbe:
         self.max_gap_s = 0.0  # the same, as seen on the wall clock [s]
         self.wakeups = 0
         self.worst_at_s = 0.0  # when the longest stall ended, since start [s]
+        self.stalls: list[tuple[float, float]] = []  # (stall [s], when [s]) of wake-ups over 5 ms
         self._running = True
         self._task: asyncio.Task | None = None
 
@@ -60,6 +70,8 @@ class LoopProbe:
                 continue
             self.max_gap_s = max(self.max_gap_s, extra)
             stall = extra - (rq - last_rq)
+            if stall > 0.005 and len(self.stalls) < 1000:
+                self.stalls.append((stall, now - t0))
             if stall > self.max_stall_s:
                 self.max_stall_s, self.worst_at_s = stall, now - t0
             self.wakeups += 1
@@ -67,4 +79,5 @@ class LoopProbe:
 
     def __repr__(self) -> str:
         return (f"LoopProbe(max_stall={self.max_stall_s * 1e3:.2f} ms, max_gap={self.max_gap_s * 1e3:.2f} ms, "
-                f"at {self.worst_at_s:.3f} s, wakeups={self.wakeups})")
+                f"at {self.worst_at_s:.3f} s, wakeups={self.wakeups}, over 5 ms: "
+                + ", ".join(f"{st * 1e3:.1f} ms at {at:.3f} s" for st, at in self.stalls[:12]) + ")")

@@ -252,9 +252,17 @@ def test_the_daemon_stops_the_robots_while_the_child_is_stopped(sources):
         source.clock = clock
         daemon = Daemon(profile, clock, source, links, install_signal_handlers=False)
 
+        probe = LoopProbe(window=(0.0, 1.9))  # from just before the fault to the end of the run
+
+        def at_tick(k: int) -> None:
+            if k == 190:
+                probe.start()
+            elif k == 200:  # 1 s into the run: pre-flight and open are not under test
+                os.kill(source.child_pid, signal.SIGSTOP)
+
+        daemon._hooks.append(at_tick)
+
         async def main():
-            probe = LoopProbe(window=(0.8, 3.0)).start()  # from just before the fault (open is not under test)
-            asyncio.get_running_loop().call_later(1.0, lambda: os.kill(source.child_pid, signal.SIGSTOP))
             try:
                 return await daemon.run(), probe
             finally:

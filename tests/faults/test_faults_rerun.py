@@ -47,7 +47,7 @@ def sinks():
 
 def _sink(sinks, path, **kw) -> RerunTelemetry:
     kw.setdefault("max_pending_bytes", 64 * 1024)
-    kw.setdefault("socket_buffer_bytes", 64 * 1024)
+    kw.setdefault("socket_buffer_bytes", 4096)  # the kernel's minimum: a stopped writer backs up at once
     kw.setdefault("stall_s", 0.3)
     target = kw.pop("target", None) or RerunTarget(mode="save", path=path)
     sink = RerunTelemetry(load("paper-exp1-adrc", duration_s=2.0), target, **kw)
@@ -133,7 +133,7 @@ def test_a_writer_stopped_for_a_while_is_told_reading_again_and_finishes_the_fil
     sink.start()
     pid = sink._proc.pid
     outcome, probe, _ = _run(sink, 3.0, {0.5: lambda: os.kill(pid, signal.SIGSTOP),
-                                         1.5: lambda: os.kill(pid, signal.SIGCONT)})
+                                         2.0: lambda: os.kill(pid, signal.SIGCONT)})
     assert outcome.exit_code == EXIT_OK
     assert probe.max_stall_s < STALL_S, probe
     assert sink.fault_counts()["writer_stalls"] >= 1  # a niced writer on a busy machine may lag again

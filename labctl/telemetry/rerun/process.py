@@ -31,6 +31,8 @@ from labctl.telemetry.rerun.target import RerunTarget
 if TYPE_CHECKING:
     from labctl.profile import Profile
 
+FAULT_CAUSES = ("writer_stalls", "writer_deaths", "writer_garbage", "writer_start_failed", "writer_killed_stopped")
+"""Causes counted in ``RerunTelemetry.faults`` (``fault_counts`` adds the two drop counts)."""
 _POLL_READS = 8
 """Reads of writer status per ``consume`` at most (the writer sends a few messages a run)."""
 
@@ -120,7 +122,7 @@ class RerunTelemetry:
     def fault_counts(self) -> Mapping[str, int]:
         """Rerun trouble by cause (running totals; samples for the ``dropped_*`` ones)."""
         counts = {"dropped_hub": self.hub_drops, "dropped_send": self.send_drops}
-        counts.update(self.faults)
+        counts.update((cause, self.faults[cause]) for cause in FAULT_CAUSES)
         return counts
 
     def trouble(self) -> Optional[str]:
