@@ -39,6 +39,7 @@ from labctl.profile import Profile
 from labctl.runtime.assembly import build_drivers
 from labctl.runtime.daemon import Daemon, RunOutcome
 from labctl.runtime.registry import DriverContext
+from labctl.runtime.safety import LEADER_STOPPED
 from labctl.telemetry import TelemetrySample
 
 LEADER_AGENT_LOST = "leader_agent_lost"
@@ -183,6 +184,8 @@ class AgentNode:
             report = self.leader_report
             if report is not None and JOINING in (report.data.get("stopped") or ()):
                 return {self.robot: LEADER_JOINING}
+            if report is not None and report.data.get("stopped"):  # followers of a stopped robot stop
+                return {self.robot: LEADER_STOPPED}
         if self.joining:
             if not self.has_state():
                 return {self.robot: JOINING}

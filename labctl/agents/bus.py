@@ -3,7 +3,7 @@
 | key | who | payload |
 |---|---|---|
 | ``labctl/<lab>/agent/<robot>/alive`` | each agent | liveliness token |
-| ``labctl/<lab>/agent/<robot>/telemetry`` | each agent, every tick | JSON: robot, tick, t, hlc (Zenoh HLC, ns), lateness, compute, applied [v, ω], u, e, z_hat, meas, ref, status, sat, stopped (reasons), pose [x, y, θ] |
+| ``labctl/<lab>/agent/<robot>/telemetry`` | each agent, every tick | JSON: robot, tick, t, hlc (Zenoh HLC, ns), lateness, compute, applied [v, ω], u, e, z_hat, meas, ref, status, sat, stopped (reasons: bus stops and the supervisor's, resume hold included), pose [x, y, θ] |
 | ``labctl/<lab>/control`` | the supervisor | JSON: {"run": bool, "reason": str} — start / stop of the experiment |
 
 Every message carries its sender's tick and a Zenoh HLC timestamp (``session.new_timestamp()``,
@@ -138,7 +138,7 @@ def encode_telemetry(robot: str, hlc: int, sample) -> bytes:
         "compute": sample.compute_s if math.isfinite(sample.compute_s) else None,
         "applied": [applied[0], applied[1]],
         "pose": None if pose is None else [pose[0], pose[1], pose[2]],
-        "stopped": sorted((sample.extra_stops or {}).values()),
+        "stopped": sorted({*(sample.extra_stops or {}).values(), *out.stopped.get(robot, ())}),
     }
     if res is not None:
         o = res.output
