@@ -266,7 +266,8 @@ def _run_command(profile, duration, dry_run, virtual, out, realtime_priority, ke
 
     from labctl.runtime.assembly import build_drivers, check_drivers
     from labctl.runtime.clock import RealTimeClock, VirtualClock, try_realtime_priority
-    from labctl.runtime.daemon import Daemon, format_status
+    from labctl.runtime.daemon import Daemon
+    from labctl.runtime.operator import format_status
 
     try:
         p = resolve_profile(profile)
@@ -416,6 +417,8 @@ def _finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: s
         err_console.file.write("\n")
     if rerun_sink is not None and not rerun_sink.wait_closed(RERUN_CLOSE_WAIT_S):
         err_console.print(f"rerun: the writer is still finishing after {RERUN_CLOSE_WAIT_S:g} s; it goes on by itself")
+    if rerun_sink is not None and rerun_sink.trouble():
+        err_console.print(f"rerun: {rerun_sink.trouble()}", markup=False)  # told, never the exit code
     err_console.print(f"run ended: {outcome.reason} (exit {outcome.exit_code}) after {outcome.wall_s:.2f} s", markup=False)
     if outcome.stats is not None:
         console.print(_tick_table(outcome.stats))

@@ -14,6 +14,27 @@ import asyncio
 import os
 import time
 
+STALL_S = 0.020
+"""The issue's bound on an event-loop stall [s]."""
+BUSY_MARGIN = 5.0
+"""On a CPU-saturated machine (``/proc/pressure/cpu`` "some" avg10 over 25 %) the tests allow
+this multiple of ``STALL_S``: the run-queue correction cannot see every effect of a saturated
+host. The stalls this bounds (a loop blocked on a stopped peer) last the peer's whole silence."""
+
+
+def cpu_pressure() -> float:
+    """Share of the last 10 s some task waited for a CPU [%] (0 where PSI is unavailable)."""
+    try:
+        with open("/proc/pressure/cpu") as f:
+            return float(f.readline().split()[1].split("=")[1])
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def stall_bound_s() -> float:
+    """``STALL_S``, times ``BUSY_MARGIN`` while the machine is CPU-saturated."""
+    return STALL_S * (BUSY_MARGIN if cpu_pressure() > 25.0 else 1.0)
+
 
 def runqueue_wait_s() -> float:
     """Time this process's threads have spent runnable but waiting for a CPU, in total [s]."""

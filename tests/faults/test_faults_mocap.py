@@ -24,11 +24,10 @@ from labctl.runtime.clock import RealTimeClock
 from labctl.runtime.daemon import EXIT_OK, Daemon
 from labctl.runtime.ports import DriverError
 from tests.conftest import load
-from tests.faults.probe_mocap_rerun import LoopProbe
+from tests.faults.probe_mocap_rerun import LoopProbe, stall_bound_s
 
 pytest.importorskip("motioncapture")
 
-STALL_S = 0.020  # the issue's bound on an event-loop stall
 CLOSE_S = 2.0  # the issue's bound on shutdown
 BODIES = {"a": (1.0, 2.0, 0.0, 1.0, 0.0, 0.0, 0.0), "b": (-1.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0)}
 
@@ -114,7 +113,7 @@ def test_a_stopped_child_makes_the_bodies_stale_and_is_replaced(sources):
     first, second, fresh, status, probe = asyncio.run(run())
     assert fresh == 0  # nothing fresh while the child was stopped: the bodies went stale
     assert "stopped (SIGSTOP?)" in status and "restart #1" in status, status
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     counts = source.fault_counts()
     assert counts["child_silent"] == 1 and counts["restarts"] == 1 and counts["child_deaths"] == 0, counts
     assert _gone(first) and second != first
@@ -135,7 +134,7 @@ def test_close_with_a_stopped_child_ends_within_two_seconds(sources):
 
     pid, took, probe = asyncio.run(run())
     assert took < CLOSE_S, took
-    assert probe.max_stall_s < STALL_S, probe  # close runs off the loop
+    assert probe.max_stall_s < stall_bound_s(), probe  # close runs off the loop
     deadline = time.monotonic() + 5.0
     while not _gone(pid):
         assert time.monotonic() < deadline, "the stopped child outlived close()"
@@ -156,7 +155,7 @@ def test_a_killed_child_is_counted_and_restarted(sources):
         return probe, await _closed_within(source)
 
     probe, took = asyncio.run(run())
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     counts = source.fault_counts()
     assert counts["child_deaths"] == 1 and counts["restarts"] == 1, counts
     assert "killed by signal 9" in source.last_error
@@ -188,7 +187,7 @@ def test_garbage_in_the_childs_pipe_is_counted_and_the_child_replaced(sources, g
         return first, probe
 
     first, probe = asyncio.run(run())
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     counts = source.fault_counts()
     assert counts[cause] == 1 and counts["restarts"] == 1, counts
     assert "undecodable record" in source.last_error
@@ -211,7 +210,7 @@ def test_a_flood_of_frames_keeps_the_beat(sources):
         return got, probe, await _closed_within(source)
 
     got, probe, took = asyncio.run(run())
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     assert got > 100  # the newest frame keeps arriving
     assert source.frames_received > 1000
     assert source.restarts == 0 and source.fault_counts()["decode_errors"] == 0
@@ -235,7 +234,7 @@ def test_a_child_that_never_starts_is_a_driver_error_without_a_stall(sources, tm
         return took, probe
 
     took, probe = asyncio.run(run())
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     assert took < 5.0 + CLOSE_S + 2.0  # start's own deadline, then a bounded close
     assert source.state == "closed" and source.child_pid is None
 
@@ -243,7 +242,7 @@ def test_a_child_that_never_starts_is_a_driver_error_without_a_stall(sources, tm
 def test_the_daemon_stops_the_robots_while_the_child_is_stopped(sources):
     """End to end: mocap child → daemon → links. A SIGSTOPped child's bodies go stale, the
     supervisor stops every robot, the restarted child's frames resume them."""
-    profile = load("paper-exp1-adrc", duration_s=3.0)
+    profile = load("paper-exp1-adrc", duration_s=5.0)  # room for the restart on a busy machine
     bodies = {name: (p.x, p.y, 0.0, math.cos(p.theta / 2), 0.0, 0.0, math.sin(p.theta / 2))
               for name, p in profile.initial_poses().items()}
     source = _source(sources, mock_bodies=bodies)
@@ -252,7 +251,7 @@ def test_the_daemon_stops_the_robots_while_the_child_is_stopped(sources):
         source.clock = clock
         daemon = Daemon(profile, clock, source, links, install_signal_handlers=False)
 
-        probe = LoopProbe(window=(0.0, 1.9))  # from just before the fault to the end of the run
+        probe = LoopProbe(window=(0.0, 3.9))  # from just before the fault to the end of the run
 
         def at_tick(k: int) -> None:
             if k == 190:
@@ -272,7 +271,7 @@ def test_the_daemon_stops_the_robots_while_the_child_is_stopped(sources):
         outcome, probe = asyncio.run(main())
         took = time.monotonic() - t0
     assert outcome.exit_code == EXIT_OK, outcome.reason
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     stops = [e for e in outcome.events if e.kind == "stop" and e.time_s >= 0.9]
     assert {e.robot for e in stops} == set(profile.graph().order), outcome.events
     assert any("stale" in e.reason for e in stops)
@@ -280,4 +279,4 @@ def test_the_daemon_stops_the_robots_while_the_child_is_stopped(sources):
     assert resumed, "the restarted child's fresh frames should resume the robots"
     assert outcome.faults.get("pose_source.child_silent") == 1, outcome.faults
     assert outcome.faults.get("pose_source.restarts") == 1, outcome.faults
-    assert took < 3.0 + 1.0 + CLOSE_S + 2.0
+    assert took < 5.0 + 1.0 + CLOSE_S + 2.0

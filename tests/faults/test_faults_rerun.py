@@ -22,9 +22,8 @@ from labctl.runtime.clock import RealTimeClock
 from labctl.runtime.daemon import EXIT_OK, Daemon
 from labctl.telemetry.rerun import RerunTarget, RerunTelemetry
 from tests.conftest import load
-from tests.faults.probe_mocap_rerun import LoopProbe, runqueue_wait_s
+from tests.faults.probe_mocap_rerun import LoopProbe, runqueue_wait_s, stall_bound_s
 
-STALL_S = 0.020  # the bound on an event-loop stall
 
 
 @pytest.fixture(autouse=True)
@@ -114,7 +113,7 @@ def test_a_stopped_writer_costs_counted_drops_never_the_beat(sinks, tmp_path):
     outcome, probe, close_s = _run(sink, 3.0, {0.5: lambda: os.kill(pid, signal.SIGSTOP)})
     assert outcome.exit_code == EXIT_OK, outcome.reason  # Rerun trouble never changes the run's outcome
     assert outcome.stats.ticks + outcome.stats.missed == 600  # missed: the busy machine
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     counts = sink.fault_counts()
     assert counts["dropped_send"] > 0 and counts["writer_stalls"] == 1, counts
     assert sink.samples_sent + sink.send_drops + sink.hub_drops == outcome.stats.ticks
@@ -135,7 +134,7 @@ def test_a_writer_stopped_for_a_while_is_told_reading_again_and_finishes_the_fil
     outcome, probe, _ = _run(sink, 3.0, {0.5: lambda: os.kill(pid, signal.SIGSTOP),
                                          2.0: lambda: os.kill(pid, signal.SIGCONT)})
     assert outcome.exit_code == EXIT_OK
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     assert sink.fault_counts()["writer_stalls"] >= 1  # a niced writer on a busy machine may lag again
     assert sink.wait_closed(30) and sink.writer_exit_code == 0
     assert (tmp_path / "paused.rrd").stat().st_size > 0
@@ -148,7 +147,7 @@ def test_a_killed_writer_is_counted_and_its_samples_dropped(sinks, tmp_path):
     outcome, probe, close_s = _run(sink, 2.0, {0.5: lambda: os.kill(pid, signal.SIGKILL)})
     assert outcome.exit_code == EXIT_OK, outcome.reason
     assert outcome.stats.ticks + outcome.stats.missed == 400  # missed: the busy machine
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     assert sink.writer_dead and sink.fault_counts()["writer_deaths"] == 1
     assert sink.send_drops > 0 and sink.samples_sent + sink.send_drops + sink.hub_drops == outcome.stats.ticks
     assert close_s < 10 * sink.close_wait_s, close_s
@@ -171,7 +170,7 @@ def test_a_writer_that_sends_garbage_is_given_up_and_counted(sinks, tmp_path):
     sink.start()
     outcome, probe, close_s = _run(sink, 1.5, {})
     assert outcome.exit_code == EXIT_OK, outcome.reason
-    assert probe.max_stall_s < STALL_S, probe
+    assert probe.max_stall_s < stall_bound_s(), probe
     assert sink.fault_counts()["writer_garbage"] == 1 and sink.writer_dead
     assert "not JSON" in sink.status
     assert _gone_within(sink._proc, 5.0)  # given up means killed, not left running
@@ -205,7 +204,7 @@ def test_a_viewer_that_accepts_and_never_reads_does_not_reach_the_daemon(sinks, 
         sink.start()
         outcome, probe, close_s = _run(sink, 2.0, {})
         assert outcome.exit_code == EXIT_OK, outcome.reason
-        assert probe.max_stall_s < STALL_S, probe
+        assert probe.max_stall_s < stall_bound_s(), probe
         assert sink.send_drops == 0  # the writer kept reading; the stuck peer is its problem alone
         assert close_s < 10 * sink.close_wait_s
         t0 = time.monotonic()

@@ -319,23 +319,30 @@ class RerunTelemetry:
         """Wait up to ``timeout_s`` for the writer to finish (e.g. before reading the .rrd).
 
         A writer still running then is left to finish by itself (it is bounded by its own
-        timeouts), except a stopped one (SIGSTOP), which never would: that one is killed and
-        counted (``writer_killed_stopped``).
+        timeouts), except a stopped one (SIGSTOP), which never would: that one is killed at
+        once, without waiting, and counted (``writer_killed_stopped``).
         """
-        if self._proc is None:
+        proc = self._proc
+        if proc is None:
             return True
-        try:
-            self._proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            if _stopped(self._proc.pid):
-                self._proc.kill()
+        deadline = time.monotonic() + timeout_s
+        while proc.poll() is None:
+            if _stopped(proc.pid):
+                proc.kill()
                 self.faults["writer_killed_stopped"] += 1
                 self.status = "writer was stopped (SIGSTOP) at the end of the run: killed"
                 try:
-                    self._proc.wait(0.5)
+                    proc.wait(0.5)
                 except subprocess.TimeoutExpired:
                     pass
-            return False
+                return False
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            try:
+                proc.wait(min(left, 0.05))
+            except subprocess.TimeoutExpired:
+                pass
         return True
 
     @property
