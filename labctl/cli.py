@@ -266,8 +266,7 @@ def _run_command(profile, duration, dry_run, virtual, out, realtime_priority, ke
 
     from labctl.runtime.assembly import build_drivers, check_drivers
     from labctl.runtime.clock import RealTimeClock, VirtualClock, try_realtime_priority
-    from labctl.runtime.daemon import Daemon
-    from labctl.runtime.operator import format_status
+    from labctl.runtime.daemon import Daemon, format_status
 
     try:
         p = resolve_profile(profile)
