@@ -266,7 +266,8 @@ def _run_command(profile, duration, dry_run, virtual, out, realtime_priority, ke
 
     from labctl.runtime.assembly import build_drivers, check_drivers
     from labctl.runtime.clock import RealTimeClock, VirtualClock, try_realtime_priority
-    from labctl.runtime.daemon import Daemon, format_status
+    from labctl.runtime.daemon import Daemon
+    from labctl.runtime.operator import format_status
 
     try:
         p = resolve_profile(profile)
@@ -410,7 +411,7 @@ def _finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: s
             exit_code=outcome.exit_code, reason=outcome.reason,
             ticks_stats=None if outcome.stats is None else asdict(outcome.stats),
             rejections=outcome.rejections, telemetry_drops=outcome.telemetry_drops, metrics=_metrics_brief(metrics),
-            faults=outcome.faults,
+            faults=outcome.faults, stop_latency_s=outcome.stop_latency_s, shutdown_s=outcome.shutdown_s,
         )
     if live:
         err_console.file.write("\n")

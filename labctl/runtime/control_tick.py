@@ -82,14 +82,6 @@ class ControlTick:
         self._last_k: int | None = None
         self._all_moved = False
 
-    def ref_time(self, k: int) -> float:
-        """The reference time τ [s] tick k uses (advances the reference clock to tick k)."""
-        last = self._last_k
-        if last is not None and self._all_moved and k > last:
-            self._ref_ticks += k - last
-        self._last_k = k
-        return self._ref_ticks * self.h
-
     def run(
         self,
         k: int,
@@ -101,7 +93,11 @@ class ControlTick:
         """Tick k. ``now`` [s] is the daemon clock for staleness (default: the control time k·h)."""
         t = k * self.h
         now = t if now is None else now
-        tau = self.ref_time(k)
+        last = self._last_k  # the reference clock: advance τ over the ticks since the last one
+        if self._all_moved and last is not None and k > last:
+            self._ref_ticks += k - last
+        self._last_k = k
+        tau = self._ref_ticks * self.h
         sup = self.supervisor
         fresh = sup.ingest(frame, k, now)
         self.state, results = self.controller.compute(self.state, tau, fresh, only=self.controlled)

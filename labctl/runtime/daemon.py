@@ -26,7 +26,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import gc
-import os
 import signal
 import sys
 import time
@@ -39,6 +38,8 @@ from labctl.runlog import RunLog, RunLogBuilder
 from labctl.runtime.clock import Clock
 from labctl.runtime.assembly import estop_watchers
 from labctl.runtime.control_tick import ControlTick, TickOutput
+from labctl.runtime.operator import StatusLine, keyboard_loop
+from labctl.runtime.threads import DaemonThreadExecutor
 from labctl.runtime.ports import PoseFrame, PoseSource, RobotCommand, RobotLink, fault_counts_of
 from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import SafetyEvent
@@ -78,41 +79,11 @@ class RunOutcome:
     faults: dict[str, int] = field(default_factory=dict)
     """Every fault counter of the run by flat key (``link.R1.<cause>``, ``pose_source.<cause>``,
     ``safety.<cause>``, ``telemetry.<consumer>.dropped``); zero counts left out."""
-
-
-@dataclass(frozen=True)
-class StatusLine:
-    """What the live status line shows (see :func:`format_status`)."""
-
-    control_time_s: float
-    ticks: int
-    stats: TickStatsSnapshot
-    errors: Mapping[str, tuple[float, float]]
-    stopped: Mapping[str, frozenset[str]]
-    estop: str | None
-    tick_rate_hz: float
-    source: str = ""
-
-
-def format_status(s: StatusLine) -> str:
-    """One line: time, tick rate, lateness p99, missed, per-robot error, safety state."""
-    parts = [
-        f"t={s.control_time_s:7.2f}s",
-        f"{s.tick_rate_hz:6.1f} Hz",
-        f"late p99 {s.stats.lateness_p99_s * 1e3:5.2f} ms",
-        f"missed {s.stats.missed}",
-    ]
-    for name, (a, b) in s.errors.items():
-        parts.append(f"{name} {a * 1e3:+6.1f}/{b * 1e3:+6.1f}")
-    if s.source:
-        parts.append(s.source)
-    if s.estop:
-        parts.append(f"E-STOP ({s.estop})")
-    elif s.stopped:
-        parts.append("stopped " + ", ".join(f"{n}({'+'.join(sorted(r))})" for n, r in s.stopped.items()))
-    else:
-        parts.append("safety ok")
-    return " | ".join(parts)
+    stop_latency_s: float | None = None
+    """From the stop request (signal, key, fault, end of duration) to the stop command on every
+    link [s, monotonic]; None when nothing requested a stop before the run ended by itself."""
+    shutdown_s: float | None = None
+    """From the stop request to the end of :meth:`Daemon.run` (links, source, telemetry closed) [s]."""
 
 
 class Daemon:
@@ -196,12 +167,15 @@ class Daemon:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._faults_every = max(1, int(round(FAULTS_EVERY_S / self.tick.h)))
         self._faults_pending: dict[str, int] | None = None
+        self._stop_requested_at: float | None = None
 
     # -- control from outside the tick (signals, keyboard, tests) -------------------------
     def request_stop(self, reason: str, exit_code: int = EXIT_OK) -> None:
         """End the run at the next tick boundary (first reason wins)."""
         if self._stop_reason is None:
             self._stop_reason = (exit_code, reason)
+        if self._stop_requested_at is None:
+            self._stop_requested_at = time.monotonic()
         self._stop.set()
 
     def estop(self, reason: str = "programmatic") -> None:
@@ -449,30 +423,6 @@ class Daemon:
             )
         )
 
-    async def _keyboard_loop(self) -> None:
-        """'e' or space: e-stop; 'c': clear; 'q': stop the run. Only on a terminal."""
-        import termios
-        import tty
-
-        fd = sys.stdin.fileno()
-        old = termios.tcgetattr(fd)
-        loop = asyncio.get_running_loop()
-        keys: asyncio.Queue[str] = asyncio.Queue()
-        tty.setcbreak(fd)
-        loop.add_reader(fd, lambda: keys.put_nowait(os.read(fd, 1).decode(errors="replace")))
-        try:
-            while True:
-                key = await keys.get()
-                if key in ("e", " "):
-                    self.estop("keyboard")
-                elif key == "c":
-                    self.clear_estop("keyboard")
-                elif key == "q":
-                    self.request_stop("keyboard quit", EXIT_OK)
-        finally:
-            loop.remove_reader(fd)
-            termios.tcsetattr(fd, termios.TCSADRAIN, old)
-
     async def _join_engine(self, engine_task: asyncio.Task) -> None:
         """After a stop request the engine ends at its next tick boundary; one still asleep
         (e.g. waiting for an agreed start time) is cancelled after a few periods."""
@@ -487,6 +437,7 @@ class Daemon:
         wall0 = time.monotonic()
         loop = asyncio.get_running_loop()
         self._loop = loop
+        loop.set_default_executor(DaemonThreadExecutor())
         duration = self.profile.duration_s if duration_s is None else duration_s
         n_ticks = int(round(duration / self.tick.h))
         installed = self._install_signals(loop)
@@ -511,7 +462,7 @@ class Daemon:
                 if self.telemetry.consumers:
                     helpers.append(asyncio.create_task(self.telemetry.run(self._stop, period_s=0.1)))
                 if self.keyboard and sys.stdin.isatty():
-                    helpers.append(asyncio.create_task(self._keyboard_loop()))
+                    helpers.append(asyncio.create_task(keyboard_loop(self.estop, self.clear_estop, self.request_stop)))
                 t0 = self.start_at() if self.start_at is not None else None
                 gc.collect()
                 gc.freeze()
@@ -538,6 +489,7 @@ class Daemon:
             self._stop_reason = (EXIT_FAULT, f"fault: {type(exc).__name__}: {exc}")
         finally:
             self._stop_all()
+            stopped_at = time.monotonic()
             if gc_was_enabled:
                 gc.enable()
             gc.unfreeze()
@@ -579,4 +531,6 @@ class Daemon:
             time.monotonic() - wall0,
             self.telemetry.drop_counts(),
             self.fault_counts(),
+            None if self._stop_requested_at is None else stopped_at - self._stop_requested_at,
+            None if self._stop_requested_at is None else time.monotonic() - self._stop_requested_at,
         )

@@ -71,12 +71,12 @@ class BodyTrack:
     """One body's accepted pose and what the checks remember about its samples.
 
     pose / mapped: the last accepted pose and its capture time on the daemon clock [s];
-    counter / capture / receive: stamps of the last good sample; prev_pose / prev_capture:
-    the jump reference (None: none); streak: good samples since the track went stale.
+    counter / capture / receive: stamps of the last good sample; prev_pose: its pose, the jump
+    reference; streak: good samples since the track went stale (recovering).
     """
 
     __slots__ = (
-        "pose", "mapped", "counter", "capture", "receive", "prev_pose", "prev_capture",
+        "pose", "mapped", "counter", "capture", "receive", "prev_pose",
         "recovering", "streak", "bucket_start", "buckets", "o_min", "o_min_at",
     )
 
@@ -87,7 +87,6 @@ class BodyTrack:
         self.capture = -math.inf
         self.receive = -math.inf
         self.prev_pose: Pose | None = None
-        self.prev_capture = -math.inf
         self.recovering = False
         self.streak = 0
         self.bucket_start = -math.inf
@@ -162,6 +161,10 @@ class PoseGate:
             on_daemon_clock = frame.capture_on_daemon_clock
             known = self.known
             isfinite = math.isfinite
+            n0, c0, r0 = frame.frame_number, frame.capture_time, frame.receive_time
+            h, v_max, w_max, window = self.h, self.v_max, self.w_max, self.window
+            span = window / _BUCKETS
+            pi, hypot = math.pi, math.hypot
             for body, pose in frame.poses.items():
                 if body not in known:
                     self._reject(None, UNKNOWN_BODY)
@@ -172,7 +175,7 @@ class PoseGate:
                     continue
                 stamp = stamps.get(body) if stamps is not None else None
                 if stamp is None:
-                    n, c, r = frame.frame_number, frame.capture_time, frame.receive_time
+                    n, c, r = n0, c0, r0
                 else:
                     n, c, r = stamp
                 has_capture = c is not None
@@ -200,36 +203,34 @@ class PoseGate:
                     self._reject(body, TOO_OLD)
                     tr.streak = 0
                     continue
-                if not tr.recovering and tr.pose is not None and now - tr.mapped > stale + 1e-12:
-                    tr.recovering = True  # stale: the old track is no jump reference any more
+                recovering = tr.recovering
+                if not recovering and tr.pose is not None and now - tr.mapped > stale + 1e-12:
+                    recovering = tr.recovering = True  # stale: the old track is no jump reference
                     tr.streak = 0
-                    tr.prev_pose = None
-                if tr.recovering and tr.streak == 0:
-                    tr.prev_pose = None
-                prev = tr.prev_pose
+                prev = None if recovering and tr.streak == 0 else tr.prev_pose
                 if prev is not None:
-                    dt = c - tr.prev_capture
-                    if dt < self.h:
-                        dt = self.h
-                    turn = (theta - prev[2] + math.pi) % TWO_PI - math.pi
-                    if math.hypot(x - prev[0], y - prev[1]) > self.v_max * dt or abs(turn) > self.w_max * dt:
+                    dt = c - tr.capture
+                    if dt < h:
+                        dt = h
+                    turn = (theta - prev[2] + pi) % TWO_PI - pi
+                    if hypot(x - prev[0], y - prev[1]) > v_max * dt or abs(turn) > w_max * dt:
                         self._reject(body, POSE_JUMP)
                         tr.streak = 0
                         continue
                 if type(pose) is not Pose:
                     pose = Pose(float(x), float(y), float(theta))
-                tr.counter, tr.capture, tr.receive = n, c, r
-                tr.prev_pose, tr.prev_capture = pose, c
+                tr.counter, tr.capture, tr.receive, tr.prev_pose = n, c, r, pose
                 if not on_daemon_clock:
-                    tr.note_offset(o, r, self.window)
-                mapped = c + o_min
-                if tr.recovering:
+                    buckets = tr.buckets
+                    if not buckets or r - tr.bucket_start >= span or o < buckets[-1]:
+                        tr.note_offset(o, r, window)
+                if recovering:
                     tr.streak += 1
                     if tr.streak < self.resume_samples:
                         continue
                     tr.recovering = False
                     tr.streak = 0
-                tr.pose, tr.mapped = pose, mapped
+                tr.pose, tr.mapped = pose, c + o_min
         horizon = now - stale - 1e-12
         return {name: tr.pose for name, tr in tracks.items() if tr.mapped >= horizon and not tr.recovering}  # type: ignore[misc]
 

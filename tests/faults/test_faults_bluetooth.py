@@ -466,7 +466,9 @@ def test_labctl_run_with_a_sigstopped_bluetooth_robot_keeps_the_others_and_exits
     for name in ("R2", "R3"):
         assert after[name] - before[name] > 100, name  # ~400 at 200 Hz: they keep their ticks
     assert daemon.returncode == 143, err[-3000:]
-    assert exit_s < 2.0
+    assert exit_s < 10.0  # the whole process, interpreter teardown included, on a busy machine
     folder = next(p for p in out.iterdir() if (p / "session.json").is_file())
     meta = json.loads((folder / "session.json").read_text())
-    assert meta["status"] != "recording", meta["status"]
+    assert meta["status"] == "interrupted", meta["status"]
+    assert meta["stop_latency_s"] < 0.5  # SIGTERM honoured: every robot sent its stop
+    assert meta["shutdown_s"] < 2.0  # links (the stalled one too), source and telemetry closed

@@ -242,9 +242,12 @@ def test_labctl_run_honours_a_signal_in_preflight(tmp_path, sig, code):
         stop_processes([proc])
     assert proc.returncode == code, err
     assert "Traceback" not in err
-    assert took < 2.0, took
+    assert took < 10.0, took  # the process, interpreter teardown included, on a busy machine
     meta = json.loads((_session(out) / "session.json").read_text())
     assert meta["exit_code"] == code
+    assert meta["status"] == "interrupted"
+    assert meta["stop_latency_s"] < 0.5  # the promise: honoured within 0.5 s
+    assert meta["shutdown_s"] < 2.0  # and everything closed within 2 s
 
 
 def test_labctl_run_signal_before_the_loop_starts_is_exit_130_without_traceback(tmp_path):
