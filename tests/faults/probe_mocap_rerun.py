@@ -31,9 +31,14 @@ def cpu_pressure() -> float:
         return 0.0
 
 
+def busy_margin() -> float:
+    """``BUSY_MARGIN`` while the machine is CPU-saturated, else 1."""
+    return BUSY_MARGIN if cpu_pressure() > 25.0 else 1.0
+
+
 def stall_bound_s() -> float:
     """``STALL_S``, times ``BUSY_MARGIN`` while the machine is CPU-saturated."""
-    return STALL_S * (BUSY_MARGIN if cpu_pressure() > 25.0 else 1.0)
+    return STALL_S * busy_margin()
 
 
 def runqueue_wait_s() -> float:

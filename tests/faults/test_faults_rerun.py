@@ -11,6 +11,7 @@ import os
 import signal
 import socket
 import stat
+import subprocess
 import sys
 import threading
 import time
@@ -21,8 +22,8 @@ from labctl.drivers.mock import RecordingLink, ScriptedPoseSource
 from labctl.runtime.clock import RealTimeClock
 from labctl.runtime.daemon import EXIT_OK, Daemon
 from labctl.telemetry.rerun import RerunTarget, RerunTelemetry
-from tests.conftest import load
-from tests.faults.probe_mocap_rerun import LoopProbe, runqueue_wait_s, stall_bound_s
+from tests.conftest import PROFILES, REPO, load, stop_processes
+from tests.faults.probe_mocap_rerun import LoopProbe, busy_margin, runqueue_wait_s, stall_bound_s
 
 
 
@@ -217,3 +218,60 @@ def test_a_viewer_that_accepts_and_never_reads_does_not_reach_the_daemon(sinks, 
         for conn in held:
             conn.close()
         server.close()
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(c) for c in f.read().split()]
+    except OSError:
+        return []
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:
+        return b""
+
+
+def test_labctl_run_with_a_stopped_writer_exits_143_on_sigterm_within_two_seconds(tmp_path):
+    """The real CLI: its Rerun writer SIGSTOPped mid-run; SIGTERM still ends the run at once with
+    143, the session is finalised, the writer is killed and the trouble told."""
+    env = {**os.environ, "RERUN_ANALYTICS": "0", "CI": "1", "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "labctl", "run", str(PROFILES / "paper-exp1-adrc.yaml"), "--duration", "30",
+           "--out", str(tmp_path), "--rerun", f"save:{tmp_path / 'run.rrd'}"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    writer = None
+    try:
+        deadline = time.monotonic() + 30.0
+        while writer is None:
+            assert time.monotonic() < deadline and proc.poll() is None, "labctl run never started its writer"
+            writer = next((c for c in _children(proc.pid) if b"writer_process_main" in _cmdline(c)), None)
+            time.sleep(0.05)
+        time.sleep(1.5)  # ticking by now, frames backing up
+        os.kill(writer, signal.SIGSTOP)
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if writer is not None and not _gone_pid(writer):
+            os.kill(writer, signal.SIGKILL)
+        stop_processes([proc])
+    assert proc.returncode == 143, err[-2000:]
+    assert took < 2.0 * busy_margin(), took
+    assert "writer_killed_stopped 1" in err, err[-2000:]
+    assert _gone_pid(writer)
+    sessions = [p for p in tmp_path.iterdir() if (p / "session.json").exists()]
+    assert len(sessions) == 1
+
+
+def _gone_pid(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except FileNotFoundError:
+        return True
