@@ -7,9 +7,10 @@ Profile section (``drivers.pose_source``)::
     hostname: 192.168.1.10   # VICON "host[:port]" (DataStream port 801)
     up_axis: z               # z (VICON, Qualisys) | y (OptiTrack Motive default)
 
-See :class:`labctl.drivers.mocap.source.MocapSourceOptions` for every option,
+See :class:`labctl.drivers.mocap.options.MocapSourceOptions` for every option,
 :class:`labctl.drivers.mocap.source.MocapPoseSource` for the adapter and its transport,
-:mod:`labctl.drivers.mocap.child` for the child process and :mod:`.wire` for its records.
+:mod:`labctl.drivers.mocap.child` for the child process, :mod:`.childproc` for starting and
+ending it, :mod:`.wire` for its records and :mod:`.options` for the profile section.
 
 This package's import is light on purpose (no pydantic, no motioncapture): the child process
 imports it, and ``POSE_SOURCE`` is built on first access (the entry point's ``getattr``).

@@ -57,7 +57,6 @@ import asyncio
 import collections
 import importlib.util
 import itertools
-import json
 import logging
 import math
 import os
@@ -66,10 +65,10 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Mapping, Optional
+from typing import Mapping
 
 from labctl.core.kinematics import Pose
-from labctl.drivers.mocap import wire
+from labctl.drivers.mocap import childproc, wire
 from labctl.drivers.mocap.options import MocapSourceOptions
 from labctl.errors import LabctlError
 from labctl.runtime.ports import DriverError, LinkHealth, PoseFrame
@@ -77,10 +76,8 @@ from labctl.runtime.registry import DriverContext, DriverPlugin
 
 log = logging.getLogger(__name__)
 
-CHILD_MODULE = "labctl.drivers.mocap.child"
 CLOSE_BUDGET_S = 1.4
 """``close()`` returns within this [s] whatever the child and the reader thread do."""
-_KILL_WAIT_S = 0.3
 FAULT_CAUSES = ("decode_errors", "oversized", "child_deaths", "child_silent", "child_errors", "child_warnings")
 """Causes counted in ``MocapPoseSource.faults`` (:meth:`~MocapPoseSource.fault_counts` adds the
 child's dropped frames, the restarts and the occluded body-frames)."""
@@ -263,9 +260,7 @@ class MocapPoseSource:
                 self.state, self.status = "closed", "closed"
 
     def _spawn(self) -> tuple[subprocess.Popen, int, int]:
-        r, w = os.pipe()
         spec = {
-            "fd": w,
             "parent_pid": os.getpid(),
             "system": self.options.system,
             "config": self._backend_config,
@@ -274,24 +269,11 @@ class MocapPoseSource:
             "position_scale": self.options.position_scale,
         }
         try:
-            proc = subprocess.Popen(
-                [self._python, "-m", CHILD_MODULE, json.dumps(spec)],
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                pass_fds=(w,),
-                close_fds=True,
-            )
+            spawned = childproc.spawn(self._python, spec)
         except OSError as exc:
-            os.close(r)
             raise _ChildEnded(f"cannot start {self._python}: {exc}", fatal=True) from None
-        finally:
-            os.close(w)
         self._children += 1
-        assert proc.stdout is not None
-        log_fd = proc.stdout.fileno()
-        os.set_blocking(log_fd, False)
-        return proc, r, log_fd
+        return spawned
 
     def _run_child(self) -> None:
         """Run one child until it is lost (raises _ChildEnded) or a stop is requested."""
@@ -324,19 +306,19 @@ class MocapPoseSource:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0.0:
                     self.faults["child_silent"] += 1
-                    stopped = " — the child is stopped (SIGSTOP?)" if _stopped(proc.pid) else ""
+                    stopped = " — the child is stopped (SIGSTOP?)" if childproc.stopped(proc.pid) else ""
                     raise _ChildEnded(f"{what} (state {self.state}){stopped}", streamed_s=streamed())
                 for fd, _event in poller.poll(math.ceil(remaining * 1000.0)):
                     if fd == self._wake_r:
                         return
                     if fd == log_fd:
-                        chunk = _read(log_fd)
+                        chunk = childproc.read(log_fd)
                         if chunk:
                             self._log_tail = (self._log_tail + chunk)[-_LOG_TAIL_BYTES:]
                         elif chunk is not None:
                             poller.unregister(log_fd)
                         continue
-                    chunk = _read(data_fd)
+                    chunk = childproc.read(data_fd)
                     receive_time = self.clock.now()
                     t_mono = time.monotonic()
                     if chunk is None:
@@ -345,10 +327,10 @@ class MocapPoseSource:
                         if self._stop.is_set():
                             return  # close() ended it
                         self.faults["child_deaths"] += 1
-                        rc = _wait(proc, 0.5)
+                        rc = childproc.wait(proc, 0.5)
                         said = child_error or (self.log_tail().splitlines() or [""])[-1]
                         raise _ChildEnded(
-                            f"child exited ({_describe_rc(rc)})" + (f": {said}" if said else ""),
+                            f"child exited ({childproc.describe_rc(rc)})" + (f": {said}" if said else ""),
                             fatal=rc == 3,
                             streamed_s=streamed(),
                         )
@@ -445,23 +427,12 @@ class MocapPoseSource:
         return bool(ready) or self._stop.is_set()
 
     def _reap(self) -> None:
-        """End the current child: SIGTERM, then SIGKILL after terminate_timeout_s; bounded waits
-        (a SIGKILLed child that is not gone after ``_KILL_WAIT_S`` is left to the kernel)."""
+        """End the current child (:func:`childproc.reap`: SIGTERM, SIGKILL, bounded waits)."""
         proc, self._proc = self._proc, None
-        if proc is None:
-            return
-        if proc.poll() is None:
-            proc.terminate()
-            if _wait(proc, self.options.terminate_timeout_s) is None:
-                proc.kill()
-                _wait(proc, _KILL_WAIT_S)
-        if proc.stdout is not None:
-            try:
-                chunk = _read(proc.stdout.fileno())
-                if chunk:
-                    self._log_tail = (self._log_tail + chunk)[-_LOG_TAIL_BYTES:]
-            finally:
-                proc.stdout.close()
+        if proc is not None:
+            rest = childproc.reap(proc, self.options.terminate_timeout_s)
+            if rest:
+                self._log_tail = (self._log_tail + rest)[-_LOG_TAIL_BYTES:]
 
     def _shutdown(self) -> None:
         """Stop the supervisor and its child within ``CLOSE_BUDGET_S``: the child gets SIGTERM at
@@ -478,7 +449,7 @@ class MocapPoseSource:
             proc.terminate()
         thread = self._thread
         if thread is not None:
-            thread.join(max(0.0, min(self.options.terminate_timeout_s + _KILL_WAIT_S + 0.1, CLOSE_BUDGET_S - 0.2)
+            thread.join(max(0.0, min(self.options.terminate_timeout_s + childproc.KILL_WAIT_S + 0.1, CLOSE_BUDGET_S - 0.2)
                             - (time.monotonic() - started)))
         if thread is None or not thread.is_alive():
             self._reap()  # no-op when the thread already did it
@@ -491,40 +462,6 @@ class MocapPoseSource:
             if proc is not None and proc.poll() is None:
                 proc.kill()
         self.state, self.status = "closed", "closed"
-
-
-def _read(fd: int) -> bytes | None:
-    """Up to 64 KiB; b"" at EOF (or a dead descriptor), None if nothing is there yet."""
-    try:
-        return os.read(fd, 65536)
-    except BlockingIOError:
-        return None
-    except OSError:
-        return b""
-
-
-def _wait(proc: subprocess.Popen, timeout: float) -> Optional[int]:
-    try:
-        return proc.wait(timeout)
-    except subprocess.TimeoutExpired:
-        return None
-
-
-def _stopped(pid: int) -> bool:
-    """True when process ``pid`` is stopped by a signal (Linux ``/proc``; False elsewhere)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
-    except (OSError, IndexError):
-        return False
-
-
-def _describe_rc(rc: int | None) -> str:
-    if rc is None:
-        return "still running"
-    if rc < 0:
-        return f"killed by signal {-rc}"
-    return f"exit code {rc}"
 
 
 def _create(options: MocapSourceOptions, context: DriverContext, robot=None) -> MocapPoseSource:
