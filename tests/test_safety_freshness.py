@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 
 from labctl.core.kinematics import Pose
 from labctl.runtime.control_tick import ControlTick
-from labctl.runtime.pose_checks import MAX_OFFSET_RISE, PoseGate
 from labctl.runtime.ports import BodyStamp, PoseFrame
+from labctl.runtime.pose_checks import MAX_OFFSET_RISE, PoseGate
 from labctl.runtime.safety import LEADER_STOPPED, STALE, STALE_LEADER
 from tests.conftest import load
 
@@ -45,7 +45,7 @@ def feed(g: PoseGate, samples):
 def test_each_body_is_checked_on_its_own_stamps():
     g = gate()
     assert set(feed(g, [sample("R1", 10, 0.0, 0.001), sample("R2", 50, 0.0, 0.001)])) == {"R1", "R2"}
-    fresh = feed(g, [sample("R1", 11, H, 0.001), sample("R2", 49, H, 0.001)])
+    fresh = feed(g, [sample("R1", 11, H, 0.001), sample("R2", 49, 0.0, H + 0.001)])
     assert g.counts == {"R2.counter_not_advancing": 1}
     assert set(fresh) == {"R1", "R2"}  # R2's previous pose is still fresh
     feed(g, [sample("R2", 51, 0.0, H + 0.001)])  # counter advances, capture time does not
@@ -298,3 +298,16 @@ def test_no_pose_older_than_stale_is_ever_fresh(phases):
     for kind, n, d in phases:
         for _ in range(n):
             tick(None if kind == "silent" else k - d)
+
+
+def test_a_restarted_sender_resumes_from_scratch_but_its_old_samples_stay_out():
+    g = gate(resume_samples=3)
+    for n in range(500, 520):
+        feed(g, [sample("R1", n, (n - 500) * H, 0.001)])
+    t = 20 * H
+    used = ["R1" in feed(g, [sample("R1", n, t + n * H, 0.001)]) for n in range(4)]  # counter from 0
+    assert used == [False, False, True, True]
+    assert g.counts == {"R1.counter_reset": 1}
+    old = sample("R1", 510, 10 * H, 0.001)  # a sample of the first run, replayed
+    assert feed(g, [old]).get("R1") != old[1]
+    assert g.counts["R1.capture_not_advancing"] == 1

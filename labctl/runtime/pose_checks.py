@@ -12,6 +12,9 @@ Checks, in order; the first that fails rejects the sample and is counted as
 
 * ``non_finite`` — x, y or θ is NaN or infinite;
 * ``counter_not_advancing`` — n is not above the counter of the body's last good sample;
+  except ``counter_reset``: a sample with a capture time that advanced and is fresh (see
+  *Age*) comes from a restarted sender — counted, and the body starts its resume streak
+  from it (see *Resume*), so it is used only after ``resume_samples`` good samples;
 * ``capture_not_advancing`` — c is not after the last good sample's capture time;
 * ``capture_ahead`` — since the last good sample, c advanced more than r did, by more than
   ``stale_pose_s`` (a capture clock does not run ahead of real time);
@@ -60,7 +63,8 @@ CAPTURE_AHEAD = "capture_ahead"
 TOO_OLD = "too_old"
 POSE_JUMP = "pose_jump"
 UNKNOWN_BODY = "unknown_body"
-CAUSES = (NON_FINITE, COUNTER_NOT_ADVANCING, CAPTURE_NOT_ADVANCING, CAPTURE_AHEAD, TOO_OLD, POSE_JUMP)
+COUNTER_RESET = "counter_reset"
+CAUSES = (NON_FINITE, COUNTER_NOT_ADVANCING, COUNTER_RESET, CAPTURE_NOT_ADVANCING, CAPTURE_AHEAD, TOO_OLD, POSE_JUMP)
 
 _BUCKETS = 4
 MAX_OFFSET_RISE = 5e-4
@@ -76,8 +80,18 @@ class BodyTrack:
     """
 
     __slots__ = (
-        "pose", "mapped", "counter", "capture", "receive", "prev_pose",
-        "recovering", "streak", "bucket_start", "buckets", "o_min", "o_min_at",
+        "bucket_start",
+        "buckets",
+        "capture",
+        "counter",
+        "mapped",
+        "o_min",
+        "o_min_at",
+        "pose",
+        "prev_pose",
+        "receive",
+        "recovering",
+        "streak",
     )
 
     def __init__(self) -> None:
@@ -186,9 +200,13 @@ class PoseGate:
                     tr = tracks[body] = BodyTrack()
                 elif tr.counter is not None:
                     if n <= tr.counter:
-                        self._reject(body, COUNTER_NOT_ADVANCING)
+                        if not (has_capture and c > tr.capture and r - c - (0.0 if on_daemon_clock else tr.o_min) <= stale):
+                            self._reject(body, COUNTER_NOT_ADVANCING)
+                            tr.streak = 0
+                            continue
+                        self._reject(body, COUNTER_RESET)  # a restarted sender: resume from scratch
+                        tr.recovering = True
                         tr.streak = 0
-                        continue
                     if has_capture and c <= tr.capture:
                         self._reject(body, CAPTURE_NOT_ADVANCING)
                         tr.streak = 0

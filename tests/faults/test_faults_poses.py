@@ -25,6 +25,7 @@ import time
 from labctl.drivers.mock import RecordingLink
 from labctl.drivers.zenoh_bus.options import ZenohPoseSourceOptions
 from labctl.drivers.zenoh_bus.pose_source import ZenohPoseSource
+
 from labctl.runtime.clock import RealTimeClock
 from labctl.runtime.daemon import EXIT_OK, Daemon
 from labctl.runtime.safety import LEADER_STOPPED
