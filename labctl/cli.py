@@ -415,10 +415,13 @@ def _finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: s
         )
     if live:
         err_console.file.write("\n")
-    if rerun_sink is not None and not rerun_sink.wait_closed(RERUN_CLOSE_WAIT_S):
-        err_console.print(f"rerun: the writer is still finishing after {RERUN_CLOSE_WAIT_S:g} s; it goes on by itself")
-    if rerun_sink is not None and rerun_sink.trouble():
-        err_console.print(f"rerun: {rerun_sink.trouble()}", markup=False)  # told, never the exit code
+    if rerun_sink is not None:
+        finished = rerun_sink.wait_closed(RERUN_CLOSE_WAIT_S)
+        trouble = rerun_sink.trouble()
+        if trouble:
+            err_console.print(f"rerun: {trouble}", markup=False)  # told, never the exit code
+        elif not finished:
+            err_console.print(f"rerun: the writer is still finishing after {RERUN_CLOSE_WAIT_S:g} s; it goes on by itself")
     err_console.print(f"run ended: {outcome.reason} (exit {outcome.exit_code}) after {outcome.wall_s:.2f} s", markup=False)
     if outcome.stats is not None:
         console.print(_tick_table(outcome.stats))

@@ -269,6 +269,9 @@ class Daemon:
             totals[f"safety.{cause}"] = n
         for consumer, n in self.telemetry.drop_counts().items():
             totals[f"telemetry.{consumer}.dropped"] = n
+        for consumer in self.telemetry.consumers:
+            for cause, n in fault_counts_of(consumer).items():
+                totals[cause if "." in cause else f"telemetry.{consumer.name}.{cause}"] = n
         return {key: n for key, n in totals.items() if n}
 
     # -- lifecycle ---------------------------------------------------------------------
