@@ -50,7 +50,7 @@ STATUS_RING = 64
 STATUS_DRAIN_MAX = 32
 """Status samples decoded per ``health()`` call [-], the newest; more waiting is a flood
 (``status_backlog``)."""
-CLOSE_STOP_TIMEOUT_S = 0.2
+CLOSE_STOP_TIMEOUT_S = 0.1
 """Longest wait [s] for the final stop and the undeclarations at ``close``."""
 
 

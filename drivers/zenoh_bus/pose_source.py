@@ -45,7 +45,7 @@ from .session import CallTimedOut, _clean, arrival_time, bounded_call, pool_of
 
 log = logging.getLogger(__name__)
 
-CLOSE_UNDECLARE_TIMEOUT_S = 0.2
+CLOSE_UNDECLARE_TIMEOUT_S = 0.1
 """Longest wait [s] for the subscriber's undeclaration at ``close``."""
 RING_CAPACITY = 256
 """Samples held by Zenoh between two drains [-] (the newest are kept); a drain takes them all

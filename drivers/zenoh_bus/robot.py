@@ -15,7 +15,7 @@ Watchdog: no valid command for ``--watchdog`` seconds (0.25 s, KEYS.md) → whee
 zero and ``stopped: true``. A ``stop: true`` command stops it too. Undecodable or non-finite
 commands are counted by cause (first of each cause reported on stderr) and ignored.
 SIGTERM/SIGINT: a final stopped status, token undeclared, session closed (waited for at most
-0.5 s), exit 0.
+0.3 s), exit 0.
 
 ``--stats-out PATH`` writes, at exit, a JSON summary: counters, the one-way command latency
 ``t_receive − t`` of every command [s] (valid on one host: both ends use CLOCK_MONOTONIC),

@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 OPEN_TIMEOUT_S = 20.0
 """Longest wait for ``zenoh.open`` [s] (a client retries an absent router; Zenoh bounds it too)."""
-CLOSE_TIMEOUT_S = 0.5
+CLOSE_TIMEOUT_S = 0.3
 """Longest wait for ``Session.close`` [s]; a healthy one takes ~1 ms on loopback."""
 
 T = TypeVar("T")

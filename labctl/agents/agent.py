@@ -46,7 +46,7 @@ LEADER_AGENT_LOST = "leader_agent_lost"
 NOT_STARTED = "waiting_for_supervisor_start"
 JOINING = "agent_joining"
 LEADER_JOINING = "leader_agent_joining"
-UNDECLARE_TIMEOUT_S = 0.2
+UNDECLARE_TIMEOUT_S = 0.1
 """Longest wait [s] for the bus entities' undeclaration at close."""
 CONTROL_QUERY_PERIOD_S = 0.5
 """How often [s] an agent without a start time asks the supervisor's control queryable."""
