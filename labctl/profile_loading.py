@@ -28,7 +28,7 @@ from yaml.resolver import Resolver
 from labctl.errors import ProfileError
 
 try:  # libyaml's parser when present (about 5x faster); the composer stays ours
-    from yaml import CParser as _Parser
+    from yaml.cyaml import CParser as _Parser
 except ImportError:  # pragma: no cover - PyYAML without libyaml
     _Parser = None
 from yaml.parser import Parser
@@ -170,15 +170,15 @@ class BoundedLoader(_BoundedComposer, _Events, SafeConstructor, Resolver):
 
 def load_yaml_text(text: str, source: str = "<profile>") -> object:
     """Parse one YAML document under the limits; ProfileError on anything refused."""
-    loader = BoundedLoader(text, source)
+    loader = None
     try:
+        loader = BoundedLoader(text, source)
         return loader.get_single_data()
     except yaml.YAMLError as exc:
         raise ProfileError(f"{source}: not valid YAML: {exc}") from None
-    except RecursionError:  # pragma: no cover - depth is refused long before this
-        raise ProfileError(f"{source}: nested too deeply; expected at most {MAX_DEPTH} levels") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def read_profile_text(path: str | Path) -> str:

@@ -71,5 +71,6 @@ def validate_options(group: str, where: str, raw: dict) -> tuple[DriverPlugin, B
         lines = []
         for e in exc.errors():
             loc = ".".join([where, *(str(p) for p in e["loc"])])
-            lines.append(f"{loc} = {e.get('input')!r}: {e['msg']}")
+            shown = repr(e.get("input"))
+            lines.append(f"{loc} = {shown if len(shown) <= 80 else shown[:77] + '...'}: {e['msg']}")
         raise ProfileError("invalid driver options\n  " + "\n  ".join(lines)) from None
