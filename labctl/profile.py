@@ -3,6 +3,9 @@
 A profile is a YAML file validated once at load by these pydantic models; every error
 names the field, the value and what was expected (:class:`labctl.errors.ProfileError`).
 Units: SI throughout — metres, seconds, radians (``*_deg`` fields are degrees, as named).
+Hostile files are refused before parsing (:mod:`labctl.profile_loading`: size, encoding, depth,
+aliases, duplicate keys); every number has a stated range and every name is a safe file name
+(:mod:`labctl.profile_types`).
 """
 
 from __future__ import annotations

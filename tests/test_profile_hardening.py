@@ -278,6 +278,15 @@ def test_valid_profiles_at_the_bounds_load_and_simulate(tmp_path):
     assert log.t.size == 4
 
 
+def test_what_if_name_stays_a_safe_name_of_at_most_64_characters():
+    from labctl.cli import _apply_sets
+
+    profile = parse_profile({**profile_dict("paper-exp1-adrc"), "name": "n" * 64})
+    other = _apply_sets(profile, ["robots.1.formation.0.d=0.3", "name=../../x"], "pi")
+    assert other.name == "n" * 56 + "-what-if" and other.controller == "pi"
+    assert other.robot("R2").formation[0].d == 0.3
+
+
 def test_yaml_merge_and_small_anchors_stay_allowed():
     data = load_yaml_text("base: &g {zeta: [4.0, 4.0], omega: [30.0, 30.0]}\nleader: {<<: *g, zeta: [7.0, 7.0]}\n")
     assert data["leader"] == {"zeta": [7.0, 7.0], "omega": [30.0, 30.0]}
