@@ -176,6 +176,10 @@ class AgentNode:
         """Stops decided on the bus for this tick (read by the tick, never blocks)."""
         if not self.started:
             return {self.robot: NOT_STARTED}
+        if self.joining:  # this robot's own state first: its leader's reasons follow once it has one
+            if not self.has_state():
+                return {self.robot: JOINING}
+            self.joining = False
         if self.leader_has_agent:
             seen = self.leader_seen_at
             silent = seen is None or time.monotonic() - seen > self.profile.agents.leader_timeout_s
@@ -186,10 +190,6 @@ class AgentNode:
                 return {self.robot: LEADER_JOINING}
             if report is not None and report.data.get("stopped"):  # followers of a stopped robot stop
                 return {self.robot: LEADER_STOPPED}
-        if self.joining:
-            if not self.has_state():
-                return {self.robot: JOINING}
-            self.joining = False
         return None
 
     # TelemetryConsumer: publish each tick off the tick path
