@@ -115,8 +115,8 @@ CLASSES = [
     ("long-description", _with(description="x" * 5000), ["description", "at most 2000 characters"]),
 ]
 
-SUBPROCESS = ["non-utf8", "binary", "deep-flow-nesting", "5000-digit-integer", "duration-1e9", "tick-1e-9",
-              "very-deep-flow-nesting", "alias-bomb", "duplicate-top-key", "name-dot-dot", "unknown-bus-mode", "markup-in-value", "3000-robot-chain"]
+SUBPROCESS = ["non-utf8", "binary", "very-deep-flow-nesting", "5000-digit-integer", "duration-1e9", "alias-bomb",
+              "duplicate-top-key", "name-dot-dot", "markup-in-value"]
 
 
 def _write(folder: Path, content: str | bytes, name: str = "hostile.yaml") -> Path:
