@@ -765,5 +765,5 @@ def main() -> None:
     try:
         app()
     except LabctlError as exc:
-        err_console.print(f"error: {exc}", highlight=False)
+        err_console.print(f"error: {exc}", highlight=False, markup=False)
         sys.exit(EXIT_BAD_INPUT)
