@@ -279,7 +279,7 @@ def test_valid_profiles_at_the_bounds_load_and_simulate(tmp_path):
 
 
 def test_what_if_name_stays_a_safe_name_of_at_most_64_characters():
-    from labctl.cli import _apply_sets
+    from labctl.cli.common import apply_sets as _apply_sets
 
     profile = parse_profile({**profile_dict("paper-exp1-adrc"), "name": "n" * 64})
     other = _apply_sets(profile, ["robots.1.formation.0.d=0.3", "name=../../x"], "pi")
@@ -392,7 +392,7 @@ FIELDS = _field_names()
 COUNTS = {"valid": 0, "refused": 0}
 
 
-@settings(max_examples=200, deadline=None, database=None,
+@settings(max_examples=200, deadline=None, database=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.large_base_example])
 @given(mutated_profiles())
 def test_mutated_profiles_are_valid_or_refused_naming_the_field(content):

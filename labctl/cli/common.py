@@ -1,0 +1,194 @@
+"""What every command shares: the Typer app, consoles, exit codes, profile resolution and
+overrides, error reporting (one message, no traceback) and the metrics tables."""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from labctl.errors import LabctlError, ProfileError
+from labctl.metrics import RobotMetrics
+from labctl.profile import Profile, load_profile, parse_profile
+from labctl.runtime.keepawake import KeepAwakeMode
+from labctl.runlog import RunLog
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Real-time lab control for formations of differential-drive robots.")
+profile_app = typer.Typer(no_args_is_help=True, help="Profile utilities.")
+app.add_typer(profile_app, name="profile")
+
+DEFAULT_PROFILE = "paper-exp1-adrc"
+EXIT_DIVERGED = 1
+EXIT_BAD_INPUT = 2
+
+console = Console()
+if not console.is_terminal:
+    console = Console(width=200)
+err_console = Console(stderr=True, soft_wrap=True)
+
+
+def bundled_profiles() -> dict[str, Path]:
+    """Built-in profiles shipped in ``labctl.profiles`` (the repository's ``profiles/``)."""
+    root = resources.files("labctl.profiles")
+    return {Path(p.name).stem: Path(str(p)) for p in root.iterdir() if p.name.endswith((".yaml", ".yml"))}
+
+
+def resolve_profile(ref: str) -> Profile:
+    """A profile from a file path or the name of a built-in profile."""
+    path = Path(ref)
+    try:
+        exists = path.exists()
+    except (OSError, ValueError) as exc:
+        raise ProfileError(f"profile {ref[:80]!r}: not a usable path ({getattr(exc, 'strerror', None) or exc})") from None
+    if path.suffix in (".yaml", ".yml") or exists:
+        return load_profile(path)
+    builtin = bundled_profiles()
+    if ref in builtin:
+        return load_profile(builtin[ref])
+    raise ProfileError(
+        f"profile {ref[:80]!r}: no such file and no built-in profile of that name; built-in: {', '.join(sorted(builtin))}"
+    )
+
+
+def fail_with(exc: LabctlError) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {escape(str(exc))}", markup=True, highlight=False)
+    return typer.Exit(EXIT_BAD_INPUT)
+
+
+def with_overrides(profile: Profile, duration: float | None, seed: int | None, controller: str | None) -> Profile:
+    update = {}
+    if duration is not None:
+        update["duration_s"] = duration
+    if seed is not None:
+        update["seed"] = seed
+    if controller is not None:
+        update["controller"] = controller
+    if not update:
+        return profile
+    return parse_profile({**profile.model_dump(mode="json"), **update}, f"{profile.name} (with command-line overrides)")
+
+
+def fmt_value(v: float | None, scale: float = 1.0) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float) and math.isnan(v):
+        return "n/a"
+    return f"{v * scale:.2f}"
+
+
+def metrics_table(title: str, rows: list[tuple[str, list[RobotMetrics]]]) -> Table:
+    """One row per (run, robot, signal): RMS and max per window, settling per reference segment."""
+    table = Table(title=title, header_style="bold")
+    first = rows[0][1][0].signals[0]
+    table.add_column("run")
+    table.add_column("robot")
+    table.add_column("error")
+    for key in first.rms:
+        table.add_column(f"RMS {key}", justify="right")
+    for key in first.max_abs:
+        table.add_column(f"max {key}", justify="right")
+    table.add_column(escape("settling [s] per segment"), justify="right")
+    for run, robots in rows:
+        for rm in robots:
+            label = rm.robot if rm.leader is None else f"{rm.robot}→{rm.leader}"
+            for sig in rm.signals:
+                scale, unit = (1000.0, "mm") if sig.unit == "m" else (1000.0, "mrad")
+                settle = ", ".join(fmt_value(v) for v in sig.settling_s.values())
+                table.add_row(
+                    run,
+                    label,
+                    escape(f"{sig.signal} [{unit}]"),
+                    *[fmt_value(v, scale) for v in sig.rms.values()],
+                    *[fmt_value(v, scale) for v in sig.max_abs.values()],
+                    settle,
+                )
+    return table
+
+
+def run_is_bounded(log: RunLog) -> bool:
+    """True when every recorded error is finite and below 10 (m or rad): the run did not diverge."""
+    e = log.error
+    finite = e[np.isfinite(e)]
+    return bool(finite.size) and bool(np.all(np.abs(finite) < 10.0))
+
+
+def progress_bar(label: str, quiet: bool) -> Progress:
+    return Progress(
+        TextColumn(f"[bold]{escape(label)}[/]"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+        TimeRemainingColumn(), console=err_console, disable=quiet, transient=True,
+    )
+
+
+
+def metrics_brief(metrics: list[RobotMetrics]) -> dict:
+    """RMS per robot and signal over the first window, for session listings."""
+    brief = {}
+    for rm in metrics:
+        for sig in rm.signals:
+            first = next(iter(sig.rms.values()))
+            brief[f"{rm.robot}.{sig.signal}_rms"] = first
+    return brief
+
+
+
+def tick_table(stats) -> Table:
+    table = Table(title="Tick timing", header_style="bold")
+    for col in ("ticks", "missed", "late > 1 ms", "lateness median [µs]", "p99 [µs]", "max [µs]", "compute median [µs]", "p99 [µs] "):
+        table.add_column(escape(col), justify="right")
+    table.add_row(
+        str(stats.ticks), str(stats.missed), str(stats.late_over_threshold),
+        f"{stats.lateness_median_s * 1e6:.0f}", f"{stats.lateness_p99_s * 1e6:.0f}", f"{stats.lateness_max_s * 1e6:.0f}",
+        f"{stats.compute_median_s * 1e6:.0f}", f"{stats.compute_p99_s * 1e6:.0f}",
+    )
+    return table
+
+
+
+def keep_awake(mode: KeepAwakeMode, virtual: bool):
+    """Start the keep-awake spinner (and pin the tick thread) if ``mode`` asks for it on this machine."""
+    from labctl.runtime.keepawake import start_if_wanted
+
+    awake = None if virtual else start_if_wanted(mode)
+    if awake is None:
+        return None
+    err_console.print(f"tick pinned to CPU {awake.cpus[0]}, kept awake by a SCHED_IDLE spinner (--keep-cpu-awake {mode.value}; see --help)")
+    return awake
+
+
+
+def apply_sets(profile: Profile, sets: list[str], controller: str | None) -> Profile:
+    """Profile with ``key.path=value`` overrides (values in YAML, list items by index, e.g.
+    ``robots.1.formation.0.d=0.3``) and optionally another controller; validated like a file."""
+    from labctl.profile_loading import load_yaml_text
+
+    data = profile.model_dump(mode="json")
+    for item in sets:
+        shown = repr(item if len(item) <= 80 else item[:77] + "...")
+        if "=" not in item:
+            raise ProfileError(f"--set {shown}: expected key.path=value, e.g. follower_gains.wbar=[2,2]")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        node: object = data
+        for depth, part in enumerate(parts):
+            last = depth == len(parts) - 1
+            if isinstance(node, dict) and (part in node or (last and part)):
+                slot: object = part
+            elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
+                slot = int(part)
+            else:
+                raise ProfileError(f"--set {shown}: the profile has no field {'.'.join(parts[: depth + 1])!r}")
+            if not last:
+                node = node[slot]  # type: ignore[index]
+        node[slot] = load_yaml_text(raw, f"--set {key.strip()}")  # type: ignore[index]
+    if controller is not None:
+        data["controller"] = controller
+    data["name"] = f"{profile.name[:56]}-what-if"
+    return parse_profile(data, "what-if profile (--set/--controller)")

@@ -1,0 +1,290 @@
+"""``labctl run`` (the daemon, or the supervisor of an agents run) and ``labctl agent`` (one
+robot's controller): start-up, the run, and a session finalised whatever happened."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from labctl.errors import LabctlError, ProfileError
+from labctl.metrics import RobotMetrics, metrics_to_json, profile_metrics
+from labctl.profile import Profile
+from labctl.runtime.keepawake import KeepAwakeMode
+from labctl.cli.common import (
+    DEFAULT_PROFILE,
+    app,
+    console,
+    err_console,
+    fail_with,
+    keep_awake,
+    metrics_brief,
+    metrics_table,
+    resolve_profile,
+    tick_table,
+    with_overrides,
+)
+
+@app.command()
+def run(
+    profile: Annotated[str, typer.Argument(help="Profile file or built-in name.")] = DEFAULT_PROFILE,
+    duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Everything but sending commands to the robots.")] = False,
+    virtual: Annotated[bool, typer.Option("--virtual", help="Virtual clock: as fast as the CPU allows (simulated lab only).")] = False,
+    out: Annotated[Path, typer.Option(help="Sessions folder; the run's session is created inside it.")] = Path("sessions"),
+    realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick (needs root or CAP_SYS_NICE).")] = True,
+    keyboard: Annotated[bool, typer.Option(help="Keys on a terminal: e/space e-stop, c clear, q quit.")] = True,
+    rerun: Annotated[Optional[str], typer.Option(help="Live Rerun: spawn | save:PATH.rrd | serve[:HOST:PORT] | connect[:URL] (written off the tick, in a child process).")] = None,
+    keep_cpu_awake: Annotated[KeepAwakeMode, typer.Option(help="Pin the tick to one CPU with a SCHED_IDLE spinner there, so a virtual CPU never halts between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
+) -> None:
+    """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
+
+    SIGINT/SIGTERM stop every robot and exit (130/143) in every phase; SIGUSR1 latches the e-stop,
+    SIGUSR2 clears it.
+    """
+    run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake)
+
+
+def run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake) -> None:
+    """``labctl run`` after argument parsing. Until the daemon's loop takes them over, SIGINT and
+    SIGTERM raise :class:`labctl.runtime.signals.Interrupted` (see ``labctl.__main__``)."""
+    import asyncio
+
+    from labctl.runtime.assembly import build_drivers, check_drivers
+    from labctl.runtime.clock import RealTimeClock, VirtualClock, try_realtime_priority
+    from labctl.runtime.daemon import Daemon
+    from labctl.runtime.operator import format_status
+
+    try:
+        p = resolve_profile(profile)
+        if duration is not None:
+            p = with_overrides(p, duration, None, None)
+        check_drivers(p)
+        clock = VirtualClock() if virtual else RealTimeClock()
+        central = [r for r in p.graph().order if r not in p.agents.robots]
+        source, links, context = build_drivers(p, clock, robots=central)
+    except LabctlError as exc:
+        raise fail_with(exc) from None
+    if virtual and (p.drivers.pose_source.driver != "sim"):
+        raise fail_with(ProfileError("--virtual needs the simulated lab (drivers.pose_source.driver: sim)"))
+    fifo = False if virtual or not realtime_priority else try_realtime_priority()
+    mode = "virtual clock" if virtual else f"real time{' (SCHED_FIFO)' if fifo else ''}"
+    err_console.print(
+        f"[bold]labctl run[/] {p.name}: {len(p.robots)} robots, {p.controller}, tick {p.tick_s * 1e3:g} ms, "
+        f"{p.duration_s:g} s, {mode}{', DRY RUN (no commands sent)' if dry_run else ''}"
+    )
+    live = err_console.is_terminal
+
+    # plain writes, not rich rendering: these run on the daemon's loop between ticks
+    def show(status) -> None:
+        line = format_status(status)
+        if live:
+            sys.stderr.write("\r" + line[: max(err_console.width - 1, 40)])
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    def event(e) -> None:
+        sys.stderr.write(("\n" if live else "") + f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}\n")
+        sys.stderr.flush()
+
+    from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
+
+    try:
+        folder = new_session_dir(out, p.name)
+        meta = {"mode": mode, "dry_run": dry_run}
+        if p.agents.robots:
+            meta.update(controlled=central, agents=list(p.agents.robots))
+        recorder = SessionRecorder(folder, p, "run", meta)
+    except (OSError, SessionError) as exc:
+        raise fail_with(SessionError(f"cannot create a session under {out}: {exc}")) from None
+    err_console.print(f"session: {folder}")
+    consumers: list = [recorder]
+    rerun_sink = None
+    if rerun is not None:
+        from labctl.session.playback import parse_target
+        from labctl.telemetry.rerun_sink import RerunTelemetry
+
+        try:
+            target = parse_target(rerun)
+        except LabctlError as exc:
+            raise fail_with(exc) from None
+        rerun_sink = RerunTelemetry(p, target, recording_name=folder.name)
+        rerun_sink.start()
+        consumers.append(rerun_sink)
+        err_console.print(f"rerun: {target.describe()}")
+    extra: dict = {}
+    if p.agents.robots:
+        import shutil
+        import tempfile
+
+        from labctl.agents.access import install_supervisor_access
+        from labctl.agents.supervisor import AgentSupervisor
+
+        secrets = Path(tempfile.mkdtemp(prefix="labctl-zenoh-auth-"))
+        try:
+            if install_supervisor_access(p, context.shared, secrets):
+                err_console.print("access control: on (only the supervisor and named agents may command)")
+        except LabctlError as exc:
+            shutil.rmtree(secrets, ignore_errors=True)
+            raise fail_with(exc) from None
+        supervisor = AgentSupervisor(p, context)
+
+        async def close_supervisor() -> None:
+            try:
+                supervisor.publish_control(False, "supervisor: run ended")
+                await supervisor.close()
+            finally:
+                shutil.rmtree(secrets, ignore_errors=True)
+
+        extra = dict(
+            controlled=central, merge_out=supervisor.merge, preflight_checks=[supervisor.preflight],
+            start_at=supervisor.start_at, on_estop=supervisor.publish_estop,
+            open_extra=supervisor.open, close_extra=close_supervisor,
+        )
+        err_console.print(f"supervisor mode: agents {', '.join(p.agents.robots)} compute their own robots")
+    daemon = Daemon(
+        p, clock, source, links, dry_run=dry_run, status=None if virtual else show,
+        status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
+        telemetry=consumers, context=context, **extra,
+    )
+
+    awake = keep_awake(keep_cpu_awake, virtual)
+    try:
+        outcome = asyncio.run(daemon.run())
+    finally:
+        if awake is not None:
+            awake.stop()
+        if hasattr(clock, "close"):
+            clock.close()
+    from labctl.runtime.signals import signals_deferred
+
+    with signals_deferred() as late_signal:
+        finish_run(p, outcome, recorder, rerun_sink, folder, mode, dry_run, live)
+    code = outcome.exit_code if late_signal.exit_code is None or outcome.exit_code != 0 else late_signal.exit_code
+    raise typer.Exit(code)
+
+
+RERUN_CLOSE_WAIT_S = 1.0
+"""After a run, the Rerun writer gets this long [s] to finish its file before labctl moves on
+(it goes on finishing by itself; the session is written independently)."""
+
+
+def fault_table(faults: dict[str, int]) -> Table:
+    """Fault counters of a run, one row per counter (link, pose source, safety, telemetry)."""
+    table = Table(title="Faults (counted, by cause)", title_justify="left")
+    table.add_column("where")
+    table.add_column("cause")
+    table.add_column("count", justify="right")
+    for key, n in sorted(faults.items()):
+        group, _, rest = key.partition(".")
+        where, cause = group, rest
+        if group in ("link", "telemetry") and "." in rest:
+            name, cause = rest.rsplit(".", 1)
+            where = f"{group} {name}"
+        table.add_row(escape(where), escape(cause), str(n))
+    return table
+
+
+def finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: str, dry_run: bool, live: bool) -> None:
+    """Finalise the run's session first (whatever fails after it), then report how it ended
+    (signals deferred meanwhile)."""
+    metrics: list[RobotMetrics] = []
+    try:
+        metrics = profile_metrics(outcome.log, p) if outcome.log is not None else []
+    finally:
+        recorder.finalize(
+            exit_code=outcome.exit_code, reason=outcome.reason,
+            ticks_stats=None if outcome.stats is None else asdict(outcome.stats),
+            rejections=outcome.rejections, telemetry_drops=outcome.telemetry_drops, metrics=metrics_brief(metrics),
+            faults=outcome.faults, stop_latency_s=outcome.stop_latency_s, shutdown_s=outcome.shutdown_s,
+        )
+    if live:
+        err_console.file.write("\n")
+    if rerun_sink is not None:
+        finished = rerun_sink.wait_closed(RERUN_CLOSE_WAIT_S)
+        trouble = rerun_sink.trouble()
+        if trouble:
+            err_console.print(f"rerun: {trouble}", markup=False)  # told, never the exit code
+        elif not finished:
+            err_console.print(f"rerun: the writer is still finishing after {RERUN_CLOSE_WAIT_S:g} s; it goes on by itself")
+    err_console.print(f"run ended: {outcome.reason} (exit {outcome.exit_code}) after {outcome.wall_s:.2f} s", markup=False)
+    if outcome.stats is not None:
+        console.print(tick_table(outcome.stats))
+    if outcome.faults:
+        console.print(fault_table(outcome.faults))
+    else:
+        err_console.print("faults: none counted")
+    if outcome.log is not None:
+        run_dir = folder
+        outcome.log.save_npz(run_dir / "runlog.npz")
+        console.print(metrics_table("Tracking errors (run)", [(p.name, metrics)]))
+        record = {
+            "profile": p.name,
+            "mode": mode,
+            "dry_run": dry_run,
+            "exit_code": outcome.exit_code,
+            "reason": outcome.reason,
+            "ticks": None if outcome.stats is None else asdict(outcome.stats),
+            "events": [asdict(e) for e in outcome.events],
+            "rejections": outcome.rejections,
+            "faults": outcome.faults,
+            "robots": metrics_to_json(metrics),
+        }
+        (run_dir / "summary.json").write_text(json.dumps(record, indent=2))
+        (run_dir / "profile.resolved.json").write_text(p.model_dump_json(indent=2))
+        err_console.print(f"summary: {run_dir / 'summary.json'}")
+
+
+
+@app.command()
+def agent(
+    profile: Annotated[str, typer.Argument(help="Profile file or built-in name (with an agents: section).")],
+    robot: Annotated[str, typer.Option("--robot", help="The robot whose controller this agent runs.")],
+    out: Annotated[Path, typer.Option(help="Sessions folder for this agent's own session.")] = Path("sessions"),
+    duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
+    realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick.")] = True,
+    keep_cpu_awake: Annotated[KeepAwakeMode, typer.Option(help="Pin the tick to one CPU with a SCHED_IDLE spinner there, so a virtual CPU never halts between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
+) -> None:
+    """Run one robot's controller (leader or follower) in its own process, on the Zenoh bus."""
+    import asyncio
+
+    from labctl.agents.agent import run_agent
+    from labctl.runtime.assembly import check_drivers
+    from labctl.runtime.clock import RealTimeClock, try_realtime_priority
+
+    try:
+        p = resolve_profile(profile)
+        if duration is not None:
+            p = with_overrides(p, duration, None, None)
+        from labctl.agents.agent import agent_profile
+
+        check_drivers(agent_profile(p))
+        if robot not in p.agents.robots:
+            raise ProfileError(f"--robot {robot!r}: not listed in agents.robots {p.agents.robots}")
+    except LabctlError as exc:
+        raise fail_with(exc) from None
+    fifo = try_realtime_priority() if realtime_priority else False
+    err_console.print(f"[bold]labctl agent[/] {p.name} --robot {robot}: tick {p.tick_s * 1e3:g} ms{' (SCHED_FIFO)' if fifo else ''}")
+
+    def event(e) -> None:
+        err_console.print(f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}", highlight=False, markup=False)
+
+    clock = RealTimeClock()
+    awake = keep_awake(keep_cpu_awake, False)
+    try:
+        outcome, folder = asyncio.run(run_agent(p, robot, clock, out, on_event=event))
+    except LabctlError as exc:
+        raise fail_with(exc) from None
+    finally:
+        if awake is not None:
+            awake.stop()
+        clock.close()
+    err_console.print(f"agent {robot} ended: {outcome.reason} (exit {outcome.exit_code}); session {folder}")
+    raise typer.Exit(outcome.exit_code)

@@ -1,0 +1,196 @@
+"""``labctl sessions``, ``labctl replay`` and ``labctl report``: recorded sessions, read defensively."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from labctl.errors import LabctlError
+from labctl.metrics import metrics_to_json, profile_metrics
+from labctl.cli.common import (
+    EXIT_DIVERGED,
+    apply_sets,
+    app,
+    console,
+    err_console,
+    fail_with,
+    metrics_table,
+    progress_bar,
+)
+
+def open_session(ref: str):
+    """A session read back; a damaged one with nothing to use is exit 1, a path that is not a
+    session (or one from a newer labctl) exit 2 — both one message, no traceback."""
+    from labctl.session.reader import SessionDamaged, read_session
+
+    try:
+        session = read_session(ref)
+    except SessionDamaged as exc:
+        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
+        raise typer.Exit(1) from None  # the session's data is unusable: the run's record fails, not the input
+    except LabctlError as exc:
+        raise fail_with(exc) from None
+    if session.truncated:
+        err_console.print(f"[yellow]warning:[/] {escape(str(session.path))}: {escape(session.summary_line())}")
+    return session
+
+
+def faults_line(faults: dict[str, int], top: int = 5) -> str:
+    """``N faults: cause ×n, ...`` (largest first), or '' without any."""
+    total = sum(faults.values())
+    if not total:
+        return ""
+    shown = [f"{cause} ×{n}" for cause, n in list(faults.items())[:top] if n]
+    more = len([n for n in faults.values() if n]) - len(shown)
+    return f"{total} faults recorded: " + ", ".join(shown) + (f", and {more} more causes" if more > 0 else "")
+
+
+
+@app.command()
+def replay(
+    session: Annotated[str, typer.Argument(help="Session folder.")],
+    controller: Annotated[Optional[str], typer.Option(help="What-if: re-run with this controller (adrc or pi).")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="What-if: override a profile field, e.g. leader_gains.wbar=[2,2].")] = None,
+    rerun: Annotated[Optional[str], typer.Option(help="Play back into Rerun: spawn | save:PATH.rrd | serve:HOST:PORT | connect:URL.")] = None,
+    speed: Annotated[float, typer.Option(help="Rerun playback speed: 1 = real time, 10 = ten times, 0 = all at once.")] = 0.0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """Re-run the controllers on a session's recorded inputs.
+
+    Default: verify that they reproduce the recorded commands bit for bit (exit 1 naming the
+    first divergent tick and robot otherwise). With --controller/--set: a what-if comparison on
+    the same recorded inputs (open loop). With --rerun: play the session back into Rerun.
+    """
+    from labctl.session.replay import verify, what_if
+
+    t_read = time.perf_counter()
+    s = open_session(session)
+    t_read = time.perf_counter() - t_read
+    if rerun is not None:
+        from labctl.session.playback import play_to_rerun
+
+        try:
+            wall = play_to_rerun(s, rerun, speed, None if quiet else err_console)
+        except LabctlError as exc:
+            raise fail_with(exc) from None
+        err_console.print(f"played {s.summary_line()} into Rerun ({rerun}) in {wall:.2f} s")
+        return
+    if controller is not None or set_:
+        try:
+            other = apply_sets(s.profile, set_ or [], controller)
+        except LabctlError as exc:
+            raise fail_with(exc) from None
+        recorded = s.to_runlog()
+        with progress_bar("what-if", quiet) as bar:
+            task = bar.add_task("what-if", total=len(s.ticks))
+            t0 = time.perf_counter()
+            alt = what_if(s, other, lambda d, t: bar.update(task, completed=d))
+            wall = time.perf_counter() - t0
+        rows = [("recorded " + s.profile.controller, profile_metrics(recorded, s.profile)),
+                (f"what-if {other.controller}", profile_metrics(alt, other))]
+        console.print(metrics_table("Recorded vs what-if on the same recorded poses (open loop)", rows))
+        diff = np.nanmax(np.abs(alt.command - recorded.command)) if recorded.command.size else 0.0
+        err_console.print(f"what-if over {len(s.ticks)} ticks in {wall:.3f} s; largest command difference {diff:.4g}")
+        return
+    with progress_bar("verify", quiet) as bar:
+        task = bar.add_task("verify", total=len(s.ticks))
+        t0 = time.perf_counter()
+        result = verify(s, lambda d, t: bar.update(task, completed=d))
+        wall = time.perf_counter() - t0
+    total = wall + t_read
+    speedup = s.duration_s / total if total > 0 else math.inf
+    agents = s.meta.get("agents") or []
+    if agents:
+        err_console.print(f"robots with agents ({', '.join(agents)}) are verified from the agents' own sessions")
+    faults = faults_line(s.faults)
+    err_console.print(f"session {s.state}: {s.meta.get('reason', 'no reason recorded')}" + (f"; {faults}" if faults else "; no faults recorded"),
+                      markup=False, highlight=False)
+    if s.truncated:
+        recorded = s.recorded_ticks
+        err_console.print(
+            f"replayed the readable part only: {result.ticks} ticks ({s.duration_s:.2f} s)"
+            + (f" of {recorded} recorded" if recorded else "") + " (see the warning above)", markup=False, highlight=False,
+        )
+    if result.identical:
+        err_console.print(
+            f"replay reproduces all {result.commands} commands of {result.ticks} ticks bit for bit "
+            f"({s.duration_s:.2f} s of session: read {t_read:.3f} s + replay {wall:.3f} s, {speedup:.0f}× real time)"
+        )
+        return
+    d = result.divergence
+    err_console.print(f"[red]replay diverges[/] at tick {d.tick} ({d.tick * s.profile.tick_s:.3f} s), robot {d.robot}: recorded {d.recorded}, replayed {d.replayed}")
+    raise typer.Exit(EXIT_DIVERGED)
+
+
+@app.command()
+def report(
+    sessions: Annotated[list[str], typer.Argument(help="One or more session folders (several share the figures' axes).")],
+    out: Annotated[Optional[Path], typer.Option(help="Folder for the PNG figures and metrics.json (default: SESSION/report).")] = None,
+) -> None:
+    """Paper-style figures (Figs. 4-8, 11-16) and the metrics table of recorded sessions."""
+    from labctl.figures import write_figures
+
+    loaded = [open_session(ref) for ref in sessions]
+    runs, rows, metrics_json = [], [], []
+    for s in loaded:
+        label = f"{s.profile.name} ({s.path.name})" if len({x.profile.name for x in loaded}) < len(loaded) else s.profile.name
+        log = s.to_runlog()
+        metrics = profile_metrics(log, s.profile)
+        runs.append((label, log))
+        rows.append((label, metrics))
+        faults = s.faults
+        metrics_json.append({"session": str(s.path), "label": label, "state": s.state, "truncated": s.truncated,
+                             "problem": s.problem, "readable_ticks": len(s.ticks), "recorded_ticks": s.recorded_ticks,
+                             "duration_s": s.duration_s, "faults_total": sum(faults.values()), "faults": faults,
+                             "robots": metrics_to_json(metrics)})
+        if faults:
+            err_console.print(f"{label}: {faults_line(faults)}", markup=False, highlight=False)
+    target = out or (loaded[0].path / "report")
+    paths = write_figures(runs, target)
+    (target / "metrics.json").write_text(json.dumps(metrics_json, indent=2))
+    console.print(metrics_table("Tracking errors (recorded)", rows))
+    err_console.print(f"report: {target} ({len(paths)} figures, metrics.json)")
+
+
+@app.command("sessions")
+def sessions_list(root: Annotated[Path, typer.Argument(help="Sessions folder.")] = Path("sessions")) -> None:
+    """List every session folder: when, profile, robots, controller, duration (from the log), faults and
+    how the run ended (completed, interrupted, fault, preflight failed, unfinished, or damaged and why)."""
+    from labctl.session.listing import list_sessions
+    from labctl.session.reader import session_state
+
+    try:
+        listed = list_sessions(root)
+    except LabctlError as exc:
+        raise fail_with(exc) from None
+    table = Table(title=escape(f"Sessions in {root}"), header_style="bold")
+    for col in ("session", "kind", "profile", "robots", "controller", "duration [s]", "ticks", "faults", "state", "detail"):
+        table.add_column(escape(col), justify="right" if col in ("duration [s]", "ticks") else "left")
+    for item in listed:
+        meta = item.meta or {}
+        extent = item.extent
+        duration = item.duration_s
+        faults = item.faults
+        total = sum(faults.values())
+        top = next(iter(faults.items()), None)
+        if item.problems:
+            readable = "" if extent is None else f" — readable: {extent.ticks} ticks, {extent.messages} messages"
+            ended = f"; run {session_state(meta)}: {meta.get('reason', 'no reason recorded')}" if item.meta else ""
+            detail = "; ".join(item.problems) + readable + ended
+        else:
+            detail = str(meta.get("reason", ""))
+        table.add_row(
+            escape(item.folder.name), escape(str(meta.get("kind", ""))), escape(str(meta.get("profile", ""))),
+            escape(", ".join(meta.get("robots") or [])), escape(str(meta.get("controller", ""))),
+            "?" if duration is None else f"{duration:.2f}", "?" if extent is None else str(extent.ticks),
+            "—" if not total else escape(f"{total} ({top[0]} {top[1]})"), escape(item.state), escape(detail),
+        )
+    console.print(table)

@@ -1,0 +1,109 @@
+"""``labctl sim``: profiles closed-loop against the plant simulator on a virtual clock."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from labctl.errors import LabctlError
+from labctl.metrics import metrics_to_json, profile_metrics
+from labctl.cli.common import (
+    DEFAULT_PROFILE,
+    EXIT_DIVERGED,
+    app,
+    console,
+    err_console,
+    fail_with,
+    metrics_brief,
+    metrics_table,
+    progress_bar,
+    resolve_profile,
+    run_is_bounded,
+    with_overrides,
+)
+
+@app.command()
+def sim(
+    profiles: Annotated[Optional[list[str]], typer.Argument(help="Profile files or built-in names (default: paper-exp1-adrc).")] = None,
+    out: Annotated[Path, typer.Option(help="Sessions folder: one session per profile (log.mcap, summary.json, runlog.npz).")] = Path("sessions"),
+    figures: Annotated[bool, typer.Option("--figures", help="Write PNG figures like the paper's Figures 4-8.")] = False,
+    duration: Annotated[Optional[float], typer.Option(help="Override duration_s [s].")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Override the noise seed.")] = None,
+    controller: Annotated[Optional[str], typer.Option(help="Override the controller: adrc or pi.")] = None,
+    record: Annotated[bool, typer.Option(help="Write the session log (log.mcap) as the run goes.")] = True,
+    rerun: Annotated[bool, typer.Option("--rerun", help="Also save each run as telemetry.rrd in its session (open with `rerun FILE`).")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
+    from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
+    from labctl.sim.experiment import simulate
+
+    refs = profiles or [DEFAULT_PROFILE]
+    try:
+        loaded = [with_overrides(resolve_profile(r), duration, seed, controller) for r in refs]
+    except LabctlError as exc:
+        raise fail_with(exc) from None
+    rows, summary, logs, ok = [], [], [], True
+    for profile in loaded:
+        try:
+            folder = new_session_dir(out, profile.name)
+            recorder = SessionRecorder(folder, profile, "sim") if record else None
+        except (OSError, SessionError) as exc:
+            raise fail_with(SessionError(f"cannot create a session under {out}: {exc}")) from None
+        with progress_bar(profile.name, quiet) as bar:
+            task = bar.add_task("sim", total=profile.n_ticks())
+            t0 = time.perf_counter()
+            log = simulate(profile, lambda done, total: bar.update(task, completed=done), recorder)
+            wall = time.perf_counter() - t0
+        metrics = profile_metrics(log, profile)
+        bounded = run_is_bounded(log)
+        ok &= bounded
+        log.save_npz(folder / "runlog.npz")
+        result = {
+            "profile": profile.name,
+            "controller": profile.controller,
+            "seed": profile.seed,
+            "duration_s": profile.duration_s,
+            "tick_s": profile.tick_s,
+            "ticks": int(log.t.size),
+            "wall_s": wall,
+            "realtime_factor": profile.duration_s / wall if wall > 0 else math.inf,
+            "bounded": bounded,
+            "robots": metrics_to_json(metrics),
+        }
+        (folder / "summary.json").write_text(json.dumps(result, indent=2))
+        if recorder is not None:
+            recorder.finalize(exit_code=0 if bounded else EXIT_DIVERGED, reason="simulation completed" if bounded else "diverged",
+                              metrics=metrics_brief(metrics))
+        if rerun:
+            import rerun as rr
+
+            from labctl.telemetry.rerun_sink import log_runlog
+
+            stream = rr.RecordingStream(application_id="labctl", recording_id=folder.name)
+            stream.save(str(folder / "telemetry.rrd"))
+            log_runlog(stream, log, profile)
+            stream.flush()
+            stream.disconnect()
+        summary.append({**result, "session": str(folder)})
+        rows.append((profile.name, metrics))
+        logs.append((profile.name, log))
+        err_console.print(
+            f"{profile.name}: {log.t.size} ticks in {wall:.3f} s ({result['realtime_factor']:.0f}× real time"
+            + (", with recording" if record else "") + f") → {folder}"
+            + ("" if bounded else " — [red]DIVERGED[/]")
+        )
+    console.print(metrics_table("Tracking errors (simulation)", rows))
+    if figures:
+        from labctl.figures import write_figures
+
+        fig_dir = (out / f"comparison-{'-vs-'.join(n for n, _ in logs)}") if len(logs) > 1 else Path(summary[0]["session"]) / "figures"
+        paths = write_figures(logs, fig_dir)
+        err_console.print(f"figures: {fig_dir} ({len(paths)} PNG)")
+    if not ok:
+        raise typer.Exit(EXIT_DIVERGED)
