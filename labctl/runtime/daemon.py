@@ -168,6 +168,7 @@ class Daemon:
         self._faults_every = max(1, int(round(FAULTS_EVERY_S / self.tick.h)))
         self._faults_pending: dict[str, int] | None = None
         self._stop_requested_at: float | None = None
+        self._closing: asyncio.Event | None = None
 
     # -- control from outside the tick (signals, keyboard, tests) -------------------------
     def request_stop(self, reason: str, exit_code: int = EXIT_OK) -> None:
@@ -176,6 +177,8 @@ class Daemon:
             self._stop_reason = (exit_code, reason)
         if self._stop_requested_at is None:
             self._stop_requested_at = time.monotonic()
+        elif self._closing is not None:
+            self._closing.set()  # asked again while closing: abandon what has not closed yet
         self._stop.set()
 
     def estop(self, reason: str = "programmatic") -> None:
@@ -349,10 +352,22 @@ class Daemon:
                 problems.append(f"{what}: {exc!r}")
         if not tasks:
             return problems
-        done, pending = await asyncio.wait(tasks, timeout=SHUTDOWN_BUDGET_S)
+        self._closing = asyncio.Event()
+        interrupted = asyncio.ensure_future(self._closing.wait())
+        try:
+            closing = set(tasks)
+            deadline = time.monotonic() + SHUTDOWN_BUDGET_S
+            while closing and not interrupted.done() and (left := deadline - time.monotonic()) > 0:
+                _, closing = await asyncio.wait(closing | {interrupted}, timeout=left, return_when=asyncio.FIRST_COMPLETED)
+                closing.discard(interrupted)
+        finally:
+            interrupted.cancel()
+        done = {t for t in tasks if t.done()}
+        pending = set(tasks) - done
+        why = "a second stop request" if self._closing.is_set() else f"{SHUTDOWN_BUDGET_S:g} s"
         for task in pending:
             task.cancel()
-            problems.append(f"{tasks[task]}: did not close within {SHUTDOWN_BUDGET_S:g} s (abandoned)")
+            problems.append(f"{tasks[task]}: did not close before {why} (abandoned)")
         for task in done:
             if not task.cancelled() and task.exception() is not None:
                 problems.append(f"{tasks[task]}: {task.exception()!r}")

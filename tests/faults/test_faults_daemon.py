@@ -123,10 +123,32 @@ def test_a_link_that_never_closes_cannot_hold_the_shutdown():
     outcome = asyncio.run(daemon.run())
     took = time.monotonic() - started
     assert outcome.exit_code == EXIT_OK
-    assert "link R1: did not close" in outcome.reason and "link R3: did not close" in outcome.reason
+    assert "link R1: did not close before" in outcome.reason and "link R3: did not close" in outcome.reason
     assert links["R2"].closed_with_stop  # the well-behaved link still closed
     assert all(link.stops for link in links.values())  # every robot got its stop first
     assert took < SHUTDOWN_BUDGET_S + 1.5, took
+
+
+def test_a_second_signal_while_closing_abandons_what_has_not_closed():
+    """SIGTERM, then SIGINT while a link hangs in close: the run ends at once, not after the budget."""
+    profile = load("paper-exp1-adrc", duration_s=30.0)
+    links = {name: RecordingLink(name) for name in profile.graph().order}
+    links["R1"] = HangingCloseLink("R1")
+    with RealTimeClock() as clock:
+        daemon = _daemon(profile, clock, links)
+
+        async def main():
+            _signal_after(0.5, signal.SIGTERM)
+            _signal_after(0.6, signal.SIGINT)
+            started = time.monotonic()
+            outcome = await daemon.run()
+            return outcome, time.monotonic() - started
+
+        outcome, took = asyncio.run(main())
+    assert outcome.exit_code == EXIT_SIGTERM  # the first reason wins
+    assert "link R1: did not close before a second stop request" in outcome.reason
+    assert took < 0.5 + SHUTDOWN_BUDGET_S - 0.1, took  # the budget alone would take at least this
+    assert links["R1"].stops  # its robot got the stop command before the close began
 
 
 def test_sigterm_while_waiting_for_an_agreed_start_time():
