@@ -214,6 +214,8 @@ class Profile(_Model):
     drivers: DriversSpec = DriversSpec()
     agents: AgentsSpec = AgentsSpec()
     metrics: MetricsSpec = MetricsSpec()
+    insecure: bool = False
+    """Accept listening beyond loopback without authentication (labctl.security): warned at every start, recorded."""
 
     @field_validator("tick_s")
     @classmethod

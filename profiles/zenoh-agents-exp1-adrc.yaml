@@ -1,10 +1,13 @@
 # Paper experiment 1, decentralised: one `labctl agent` process per robot computes that robot's
 # ADRC from its own pose and its leader's (Zenoh), the supervisor (`labctl run`) computes
-# nothing for them: it routes the bus (Zenoh router on port 7447), records the agents'
-# telemetry, owns the e-stop and the start/stop. Start, on the lab machines:
+# nothing for them: it routes the bus (Zenoh router on 127.0.0.1:7460, loopback only), records
+# the agents' telemetry, owns the e-stop and the start/stop. Start, on the lab machine:
 #   labctl run zenoh-agents-exp1-adrc                      # supervisor (router)
 #   labctl agent zenoh-agents-exp1-adrc --robot R3         # one per robot (R3, R2, R1)
-#   python -m labctl.drivers.zenoh_bus.robot --robot R1 --mode client --connect tcp/<host>:7447
+#   python -m labctl.drivers.zenoh_bus.robot --robot R1 --mode client --connect tcp/127.0.0.1:7460
+# Across machines: listen on the lab network's address and enable agents.access_control
+# (docs/zenoh-access-control.md) or TLS with client certificates; without authentication labctl
+# refuses to listen beyond loopback unless the profile says `insecure: true`.
 # (or real robots on the bus). Error-based ADRC with GPIO observers.
 # Leader R3 tracks a circle of radius 0.5 m in 30 s (clockwise, so the followers, which
 # keep their leader on their right at alpha* = pi/2, ride outside it); R2 follows R3 and R1 follows R2 at
@@ -49,17 +52,17 @@ plant:
   slip: {longitudinal: 0.05, lateral: 0.03, variation: 0.5, period_s: 6.0}
 drivers:
   # the supervisor: a Zenoh router the agents and robots connect to; it sees every pose
-  pose_source: {driver: zenoh, mode: router, listen: ["tcp/0.0.0.0:7447"], multicast_scouting: false, gossip_scouting: false}
-  default_link: {driver: zenoh, mode: router, listen: ["tcp/0.0.0.0:7447"], multicast_scouting: false, gossip_scouting: false}
+  pose_source: {driver: zenoh, mode: router, listen: ["tcp/127.0.0.1:7460"], multicast_scouting: false, gossip_scouting: false}
+  default_link: {driver: zenoh, mode: router, listen: ["tcp/127.0.0.1:7460"], multicast_scouting: false, gossip_scouting: false}
   preflight_timeout_s: 20.0
 agents:
   robots: [R3, R2, R1]
   lab: lab
-  supervisor_bus: {mode: router, listen: ["tcp/0.0.0.0:7447"], multicast_scouting: false, gossip_scouting: false}
-  bus: {mode: client, connect: ["tcp/127.0.0.1:7447"], multicast_scouting: false, gossip_scouting: false}
+  supervisor_bus: {mode: router, listen: ["tcp/127.0.0.1:7460"], multicast_scouting: false, gossip_scouting: false}
+  bus: {mode: client, connect: ["tcp/127.0.0.1:7460"], multicast_scouting: false, gossip_scouting: false}
   drivers:
-    pose_source: {driver: zenoh, mode: client, connect: ["tcp/127.0.0.1:7447"], multicast_scouting: false, gossip_scouting: false}
-    default_link: {driver: zenoh, mode: client, connect: ["tcp/127.0.0.1:7447"], multicast_scouting: false, gossip_scouting: false}
+    pose_source: {driver: zenoh, mode: client, connect: ["tcp/127.0.0.1:7460"], multicast_scouting: false, gossip_scouting: false}
+    default_link: {driver: zenoh, mode: client, connect: ["tcp/127.0.0.1:7460"], multicast_scouting: false, gossip_scouting: false}
     preflight_timeout_s: 20.0
   leader_timeout_s: 0.1
   wait_for_start: true

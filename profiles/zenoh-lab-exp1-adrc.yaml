@@ -1,8 +1,11 @@
 # Paper experiment 1 in a Zenoh lab: poses arrive on labctl/lab/pose/<body> (a mocap bridge,
 # or the robots' own estimates), commands go out on labctl/lab/robot/<robot>/cmd, robot
 # processes declare liveliness tokens on labctl/lab/robot/<robot>/alive (drivers/zenoh_bus/KEYS.md).
-# The daemon listens on port 7447 of every interface; robots connect to it. Start a robot
-# emulator with: python -m labctl.drivers.zenoh_bus.robot --robot R1 --connect tcp/<host>:7447
+# The daemon listens on 127.0.0.1:7460 (loopback only); robots on this host connect to it. Start a
+# robot emulator with: python -m labctl.drivers.zenoh_bus.robot --robot R1 --connect tcp/127.0.0.1:7460
+# For robots on other machines, listen on the lab network's address AND configure authentication
+# (access_control, or TLS with client certificates): labctl refuses to listen beyond loopback
+# without it unless the profile says `insecure: true` (warned at every start, recorded).
 # Error-based ADRC with GPIO observers.
 # Leader R3 tracks a circle of radius 0.5 m in 30 s (clockwise, so the followers, which
 # keep their leader on their right at alpha* = pi/2, ride outside it); R2 follows R3 and R1 follows R2 at
@@ -46,8 +49,8 @@ plant:
   heading_noise_rad: 0.002
   slip: {longitudinal: 0.05, lateral: 0.03, variation: 0.5, period_s: 6.0}
 drivers:
-  pose_source: {driver: zenoh, listen: ["tcp/0.0.0.0:7447"], multicast_scouting: false, gossip_scouting: false, lab: lab}
-  default_link: {driver: zenoh, listen: ["tcp/0.0.0.0:7447"], multicast_scouting: false, gossip_scouting: false, lab: lab}
+  pose_source: {driver: zenoh, listen: ["tcp/127.0.0.1:7460"], multicast_scouting: false, gossip_scouting: false, lab: lab}
+  default_link: {driver: zenoh, listen: ["tcp/127.0.0.1:7460"], multicast_scouting: false, gossip_scouting: false, lab: lab}
   preflight_timeout_s: 10.0
 metrics:
   windows_s: [[0.0, 30.0], [5.0, 15.0], [20.0, 30.0]]

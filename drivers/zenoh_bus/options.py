@@ -3,13 +3,18 @@
 A profile section looks like::
 
     drivers:
-      pose_source: {driver: zenoh, listen: ["tcp/0.0.0.0:7447"], lab: lab}
-      default_link: {driver: zenoh, listen: ["tcp/0.0.0.0:7447"], lab: lab}
+      pose_source: {driver: zenoh, listen: ["tcp/127.0.0.1:7460"], lab: lab}
+      default_link: {driver: zenoh, listen: ["tcp/127.0.0.1:7460"], lab: lab}
 
 Every Zenoh driver of one run with the same session settings (mode, endpoints, scouting)
 shares one Zenoh session. Endpoints are only checked for their ``<protocol>/<address>`` form
 here; whether they parse and bind is found out when the session opens (``open``/``start``
 raise :class:`labctl.runtime.ports.DriverError` naming the endpoint).
+
+Safe by default: a session that names no ``listen`` endpoint listens nowhere (Zenoh's own
+default is every interface), and scouting is off (Zenoh's multicast scouting answers, and
+links to, anyone on the network). Listening beyond loopback is the profile's explicit
+choice, checked by :mod:`labctl.security`.
 """
 
 from __future__ import annotations
@@ -20,6 +25,11 @@ from typing import Annotated, Literal, Optional
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 SESSION_POOL_KEY = "zenoh_sessions"  # DriverContext.shared key of the run's Zenoh session pool
+
+DEFAULT_PORT = 7460
+"""labctl's own Zenoh port (a router's default listen port, the shipped profiles' port).
+Not Zenoh's 7447, which zenohd, rmw_zenohd and zenoh-bridge-ros2dds take by default, nor
+7446 (Zenoh's multicast scouting): a lab host running ROS 2 over Zenoh keeps both."""
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 
@@ -38,9 +48,11 @@ class ZenohSessionOptions(BaseModel):
     """How to join the Zenoh network, and the lab's key prefix ``labctl/<lab>``.
 
     mode: ``peer`` (talk to peers and routers directly) or ``client`` (through a router);
-    listen / connect: Zenoh endpoints such as ``tcp/127.0.0.1:7447`` (``<protocol>/<address>``);
-    multicast_scouting / gossip_scouting: Zenoh's discovery (both on by default, as in Zenoh;
-    turn both off and give explicit endpoints to pin a session, as the tests do);
+    listen / connect: Zenoh endpoints such as ``tcp/127.0.0.1:7460`` (``<protocol>/<address>``);
+    no ``listen``: the session listens nowhere (never Zenoh's every-interface default);
+    multicast_scouting / gossip_scouting: Zenoh's discovery (both off by default, unlike Zenoh:
+    sessions meet through explicit endpoints; multicast scouting listens on UDP on every
+    interface and links to whatever answers);
     lab: the ``<lab>`` chunk of every key (``labctl/<lab>/...``).
     """
 
@@ -49,8 +61,8 @@ class ZenohSessionOptions(BaseModel):
     mode: Literal["peer", "client", "router"] = "peer"
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
-    multicast_scouting: bool = True
-    gossip_scouting: bool = True
+    multicast_scouting: bool = False
+    gossip_scouting: bool = False
     lab: str = "lab"
 
     @field_validator("listen", "connect")
@@ -58,7 +70,7 @@ class ZenohSessionOptions(BaseModel):
     def _endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
         for endpoint in value:
             if not _ENDPOINT.match(endpoint):
-                raise ValueError(f"endpoint {endpoint!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+                raise ValueError(f"endpoint {endpoint!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:{DEFAULT_PORT}")
         return value
 
     @field_validator("lab")

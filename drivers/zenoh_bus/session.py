@@ -114,7 +114,7 @@ def _config(
 ) -> zenoh.Config:
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
-    for section, endpoints in (("listen", listen), ("connect", connect)):
+    for section, endpoints in (("listen", listen), ("connect", connect)):  # always set: [] means none
         for endpoint in endpoints:
             try:
                 zenoh.Config().insert_json5(f"{section}/endpoints", json.dumps([endpoint]))
@@ -130,12 +130,15 @@ def open_session(
     mode: str = "peer",
     listen: tuple[str, ...] | list[str] = (),
     connect: tuple[str, ...] | list[str] = (),
-    multicast: bool = True,
-    gossip: bool = True,
+    multicast: bool = False,
+    gossip: bool = False,
     overlay: dict[str, Any] | None = None,
 ) -> zenoh.Session:
     """Open a Zenoh session (blocking: a peer's unreachable ``connect`` costs ~0.5 s).
 
+    It listens exactly on ``listen`` (none: nowhere; Zenoh's own default would be every
+    interface, ``tcp/[::]:0`` for a peer, ``tcp/[::]:7447`` for a router); scouting is off
+    unless asked for (multicast scouting answers, and links to, anyone on the network).
     ``overlay``: config path → value inserted last (authentication, access control — kept out
     of profiles and recordings because it holds credentials). DriverError names the endpoint
     that is malformed, cannot be bound or cannot be reached.
