@@ -240,8 +240,10 @@ def _tick_zero(node: AgentNode, tick_s: float) -> float:
     return start
 
 
-async def run_agent(profile: Profile, robot: str, clock, session_root: Path, status=None, on_event=None) -> tuple[RunOutcome, Path]:
-    """Run one agent until the profile's duration ends, the supervisor stops it, or a signal."""
+async def run_agent(profile: Profile, robot: str, clock, session_root: Path, status=None, on_event=None,
+                    session_meta=None) -> tuple[RunOutcome, Path]:
+    """Run one agent until the profile's duration ends, the supervisor stops it, or a signal;
+    ``session_meta``: extra session.json keys (e.g. the CLI's security review)."""
     from labctl.session.recorder import SessionRecorder, new_session_dir
 
     if robot not in profile.agents.robots:
@@ -253,7 +255,9 @@ async def run_agent(profile: Profile, robot: str, clock, session_root: Path, sta
     install_agent_access(profile, context.shared, robot)
     node = AgentNode(profile, robot, context)
     folder = new_session_dir(session_root, f"{profile.name}-agent-{robot}")
-    recorder = SessionRecorder(folder, profile, "agent", {"robot": robot, "controlled": [robot], "leader_chain": "direct"})
+    recorder = SessionRecorder(
+        folder, profile, "agent", {"robot": robot, "controlled": [robot], "leader_chain": "direct", **(session_meta or {})}
+    )
     daemon = Daemon(
         profile, clock, source, links, controlled=[robot], leader_chain="direct", extra_stops=node.extra_stops,
         telemetry=[recorder, node], context=context, status=status, on_event=on_event,
