@@ -22,7 +22,9 @@ from __future__ import annotations
 import re
 from typing import Annotated, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from .tls import ZenohTlsOptions, check_endpoints
 
 SESSION_POOL_KEY = "zenoh_sessions"  # DriverContext.shared key of the run's Zenoh session pool
 
@@ -53,7 +55,9 @@ class ZenohSessionOptions(BaseModel):
     multicast_scouting / gossip_scouting: Zenoh's discovery (both off by default, unlike Zenoh:
     sessions meet through explicit endpoints; multicast scouting listens on UDP on every
     interface and links to whatever answers);
-    lab: the ``<lab>`` chunk of every key (``labctl/<lab>/...``).
+    lab: the ``<lab>`` chunk of every key (``labctl/<lab>/...``);
+    tls: TLS / mutual TLS settings (:class:`ZenohTlsOptions`, see ``tls.py``); with it every
+    endpoint is ``tls/<host>:<port>``.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -64,6 +68,12 @@ class ZenohSessionOptions(BaseModel):
     multicast_scouting: bool = False
     gossip_scouting: bool = False
     lab: str = "lab"
+    tls: Optional[ZenohTlsOptions] = None
+
+    @model_validator(mode="after")
+    def _tls_endpoints(self) -> "ZenohSessionOptions":
+        check_endpoints(self.tls, self.listen, self.connect)
+        return self
 
     @field_validator("listen", "connect")
     @classmethod
@@ -80,7 +90,7 @@ class ZenohSessionOptions(BaseModel):
 
     def session_key(self) -> tuple:
         """What identifies a session: drivers with equal keys share one Zenoh session."""
-        return (self.mode, self.listen, self.connect, self.multicast_scouting, self.gossip_scouting)
+        return (self.mode, self.listen, self.connect, self.multicast_scouting, self.gossip_scouting, self.tls)
 
 
 class ZenohPoseSourceOptions(ZenohSessionOptions):

@@ -30,6 +30,7 @@ from labctl.runtime.ports import DriverError
 
 from .estop import EstopWatcher
 from .options import SESSION_POOL_KEY, ZenohSessionOptions
+from .tls import tls_overlay
 
 _RUST_LOCATION = re.compile(r" at /\S+?\.rs:\d+\.?")
 
@@ -165,9 +166,10 @@ def open_session(
 def open_session_from(options: ZenohSessionOptions, overlay: dict[str, Any] | None = None) -> zenoh.Session:
     """A driver session: as ``open_session``, with timestamping on, so every sample that arrives
     without a timestamp is stamped (in Zenoh, on arrival) for :func:`arrival_time`."""
+    tls = tls_overlay(options.tls, options.listen, options.connect)  # {} without TLS
     return open_session(
         options.mode, options.listen, options.connect, options.multicast_scouting, options.gossip_scouting,
-        {"timestamping/enabled": True, **(overlay or {})},
+        {"timestamping/enabled": True, **tls, **(overlay or {})},
     )
 
 
