@@ -42,16 +42,38 @@ def run(
     keyboard: Annotated[bool, typer.Option(help="Keys on a terminal: e/space e-stop, c clear, q quit.")] = True,
     rerun: Annotated[Optional[str], typer.Option(help="Live Rerun: spawn | save:PATH.rrd | serve[:HOST:PORT] | connect[:URL] (written off the tick, in a child process).")] = None,
     keep_cpu_awake: Annotated[KeepAwakeMode, typer.Option(help="Pin the tick to one CPU with a SCHED_IDLE spinner there, so a virtual CPU never halts between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
+    insecure_rerun: Annotated[bool, typer.Option("--insecure-rerun", help="Allow --rerun serve beyond loopback (Rerun's server has no authentication): warned and recorded.")] = False,
 ) -> None:
     """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
 
+    Listens on loopback unless the profile says otherwise; listening beyond it without
+    authentication is refused (exit 2) unless the profile says ``insecure: true``.
     SIGINT/SIGTERM stop every robot and exit (130/143) in every phase; SIGUSR1 latches the e-stop,
     SIGUSR2 clears it.
     """
-    run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake)
+    run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake, insecure_rerun)
 
 
-def run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake) -> None:
+def security_gate(p: Profile, role: str, rerun_target=None, insecure_rerun: bool = False):
+    """The process's security review (labctl.security), before anything opens a socket:
+    :class:`labctl.security.InsecureSetupError` (exit 2) when it must not start."""
+    from labctl.security import InsecureSetupError, review
+
+    exposure = review(p, role, rerun_target, insecure_rerun)
+    refusal = exposure.refusal()
+    if refusal is not None:
+        raise InsecureSetupError(refusal)
+    return exposure
+
+
+def warn_insecure(exposure) -> None:
+    """Every accepted risk, one warning line each, at every start."""
+    for line in exposure.warnings():
+        err_console.print(f"[bold yellow]WARNING:[/] {escape(line)}", highlight=False)
+
+
+def run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake,
+                insecure_rerun: bool = False) -> None:
     """``labctl run`` after argument parsing. Until the daemon's loop takes them over, SIGINT and
     SIGTERM raise :class:`labctl.runtime.signals.Interrupted` (see ``labctl.__main__``)."""
     import asyncio
@@ -66,6 +88,10 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
         if duration is not None:
             p = with_overrides(p, duration, None, None)
         check_drivers(p)
+        from labctl.session.playback import parse_target
+
+        target = None if rerun is None else parse_target(rerun)
+        exposure = security_gate(p, "run", target, insecure_rerun)
         clock = VirtualClock() if virtual else RealTimeClock()
         central = [r for r in p.graph().order if r not in p.agents.robots]
         source, links, context = build_drivers(p, clock, robots=central)
@@ -79,6 +105,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
         f"[bold]labctl run[/] {p.name}: {len(p.robots)} robots, {p.controller}, tick {p.tick_s * 1e3:g} ms, "
         f"{p.duration_s:g} s, {mode}{', DRY RUN (no commands sent)' if dry_run else ''}"
     )
+    warn_insecure(exposure)
     live = err_console.is_terminal
 
     # plain writes, not rich rendering: these run on the daemon's loop between ticks
@@ -98,7 +125,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
 
     try:
         folder = new_session_dir(out, p.name)
-        meta = {"mode": mode, "dry_run": dry_run}
+        meta = {"mode": mode, "dry_run": dry_run, "security": exposure.record()}
         if p.agents.robots:
             meta.update(controlled=central, agents=list(p.agents.robots))
         recorder = SessionRecorder(folder, p, "run", meta)
@@ -107,14 +134,9 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
     err_console.print(f"session: {folder}")
     consumers: list = [recorder]
     rerun_sink = None
-    if rerun is not None:
-        from labctl.session.playback import parse_target
+    if target is not None:
         from labctl.telemetry.rerun_sink import RerunTelemetry
 
-        try:
-            target = parse_target(rerun)
-        except LabctlError as exc:
-            raise fail_with(exc) from None
         rerun_sink = RerunTelemetry(p, target, recording_name=folder.name)
         rerun_sink.start()
         consumers.append(rerun_sink)
@@ -149,6 +171,14 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
             open_extra=supervisor.open, close_extra=close_supervisor,
         )
         err_console.print(f"supervisor mode: agents {', '.join(p.agents.robots)} compute their own robots")
+    from labctl.security import InsecureSetupError, unenforced
+
+    refusal = unenforced(exposure, context.shared)
+    if refusal is not None:
+        if rerun_sink is not None:
+            rerun_sink.close()
+        recorder.finalize(exit_code=2, reason=refusal)
+        raise fail_with(InsecureSetupError(refusal))
     daemon = Daemon(
         p, clock, source, links, dry_run=dry_run, status=None if virtual else show,
         status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
@@ -268,10 +298,12 @@ def agent(
         check_drivers(agent_profile(p))
         if robot not in p.agents.robots:
             raise ProfileError(f"--robot {robot!r}: not listed in agents.robots {p.agents.robots}")
+        exposure = security_gate(p, "agent")
     except LabctlError as exc:
         raise fail_with(exc) from None
     fifo = try_realtime_priority() if realtime_priority else False
     err_console.print(f"[bold]labctl agent[/] {p.name} --robot {robot}: tick {p.tick_s * 1e3:g} ms{' (SCHED_FIFO)' if fifo else ''}")
+    warn_insecure(exposure)
 
     def event(e) -> None:
         err_console.print(f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}", highlight=False, markup=False)
@@ -279,7 +311,7 @@ def agent(
     clock = RealTimeClock()
     awake = keep_awake(keep_cpu_awake, False)
     try:
-        outcome, folder = asyncio.run(run_agent(p, robot, clock, out, on_event=event))
+        outcome, folder = asyncio.run(run_agent(p, robot, clock, out, on_event=event, session_meta={"security": exposure.record()}))
     except LabctlError as exc:
         raise fail_with(exc) from None
     finally:

@@ -32,7 +32,7 @@ def parse_target(text: str):
         if mode == "serve":
             if rest:
                 host, _, port = rest.rpartition(":")
-                return RerunTarget(mode="serve", host=host or "0.0.0.0", port=int(port))
+                return RerunTarget(mode="serve", host=host or "127.0.0.1", port=int(port))
             return RerunTarget(mode="serve")
         if mode == "connect":
             return RerunTarget(mode="connect", url=rest) if rest else RerunTarget(mode="connect")

@@ -14,15 +14,17 @@ class RerunTarget(BaseModel):
     """Where the Rerun stream goes.
 
     mode: ``spawn`` a local viewer (listening on ``port``); ``connect`` to a running viewer at
-    ``url``; ``serve`` gRPC on ``host:port`` for a remote viewer (``rerun rerun+http://HOST:PORT/proxy``);
-    ``save`` only an ``.rrd`` at ``path``. With the other modes, ``path`` also saves the ``.rrd``.
+    ``url``; ``serve`` gRPC on ``host:port`` for a remote viewer (``rerun rerun+http://HOST:PORT/proxy``;
+    ``host`` 127.0.0.1 by default: Rerun's server has no authentication, so beyond loopback is
+    the caller's explicit choice, see :func:`labctl.security.rerun_problem`); ``save`` only an
+    ``.rrd`` at ``path``. With the other modes, ``path`` also saves the ``.rrd``.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     mode: Literal["spawn", "connect", "serve", "save"] = "save"
     url: str = DEFAULT_URL
-    host: str = "0.0.0.0"
+    host: str = "127.0.0.1"
     port: int = Field(default=9876, ge=1, le=65535)
     path: Optional[Path] = None
     server_memory_limit: str = "1GiB"
