@@ -256,7 +256,7 @@ def issue(
     ca_cert, ca_key = _load_ca(root)
     bundle = Bundle(root / name, name, role)
     if bundle.cert.exists() and not force:
-        raise PkiError(f"{bundle.folder} already holds a certificate for {name!r}; pass force to replace it")
+        raise PkiError(f"{bundle.folder} already holds a certificate for {name!r}; replace it with force (labctl certs issue --force)")
     san = _san(hosts)
     key = ec.generate_private_key(ec.SECP256R1())
     start = _now(now) - CLOCK_SKEW

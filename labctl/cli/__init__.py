@@ -12,6 +12,7 @@ from __future__ import annotations
 import sys
 
 from labctl.cli import simulate, run, sessions, info  # noqa: F401, I001 - registers the commands, in help order
+from labctl.cli import certs  # noqa: F401 - registers labctl certs
 from labctl.cli.common import EXIT_BAD_INPUT, app, err_console, resolve_profile
 from labctl.errors import LabctlError
 
