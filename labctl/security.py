@@ -98,7 +98,9 @@ def client_authentication(options: Any, role: Role) -> Optional[str]:
     Extension point for TLS: return e.g. ``"mutual TLS (client certificates)"`` when the
     session's options verify client certificates (a ``tls/`` listener without them
     authenticates nobody)."""
-    return None
+    from labctl.drivers.zenoh_bus.tls import client_authentication as tls_authentication
+
+    return tls_authentication(getattr(options, "tls", None))
 
 
 def access_control_authentication(profile, role: Role) -> Optional[str]:

@@ -49,6 +49,7 @@ __all__ = [
     "resolve_files",
     "tls_overlay",
     "tls_endpoint",
+    "client_authentication",
 ]
 
 CA_FILE = "ca.pem"
@@ -230,3 +231,11 @@ def tls_endpoint(endpoint: str, bundle: str | os.PathLike, mtls: bool = True) ->
         if any(c in part for c in ";#? "):
             raise TlsError(f"bundle path {folder}: ';', '#', '?' or a space cannot go into an endpoint")
     return endpoint + "#" + ";".join(parts)
+
+
+def client_authentication(tls: ZenohTlsOptions | None) -> str | None:
+    """How a session with these settings authenticates whoever connects to it: mutual TLS
+    verifies every client's certificate against the lab CA; TLS alone authenticates nobody."""
+    if tls is not None and tls.mtls:
+        return "mutual TLS (client certificates signed by the lab CA)"
+    return None
