@@ -142,28 +142,22 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
         consumers.append(rerun_sink)
         err_console.print(f"rerun: {target.describe()}")
     extra: dict = {}
-    if p.agents.robots:
-        import shutil
-        import tempfile
+    from labctl.agents.access import install_supervisor_access
 
-        from labctl.agents.access import install_supervisor_access
+    try:  # credentials in memory (a memfd), gone with the process even after SIGKILL
+        secret = install_supervisor_access(p, context.shared)
+    except LabctlError as exc:
+        raise fail_with(exc) from None
+    if secret is not None:
+        err_console.print("access control: on (least privilege per principal, derived from the profile)")
+    if p.agents.robots:
         from labctl.agents.supervisor import AgentSupervisor
 
-        secrets = Path(tempfile.mkdtemp(prefix="labctl-zenoh-auth-"))
-        try:
-            if install_supervisor_access(p, context.shared, secrets):
-                err_console.print("access control: on (only the supervisor and named agents may command)")
-        except LabctlError as exc:
-            shutil.rmtree(secrets, ignore_errors=True)
-            raise fail_with(exc) from None
         supervisor = AgentSupervisor(p, context)
 
         async def close_supervisor() -> None:
-            try:
-                supervisor.publish_control(False, "supervisor: run ended")
-                await supervisor.close()
-            finally:
-                shutil.rmtree(secrets, ignore_errors=True)
+            supervisor.publish_control(False, "supervisor: run ended")
+            await supervisor.close()
 
         extra = dict(
             controlled=central, merge_out=supervisor.merge, preflight_checks=[supervisor.preflight],
@@ -189,6 +183,8 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
     try:
         outcome = asyncio.run(daemon.run())
     finally:
+        if secret is not None:
+            secret.close()
         if awake is not None:
             awake.stop()
         if hasattr(clock, "close"):
