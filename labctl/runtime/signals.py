@@ -18,11 +18,12 @@ from typing import Iterator
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 
-class Interrupted(KeyboardInterrupt):
+class Interrupted(BaseException):
     """SIGINT or SIGTERM arrived outside the tick loop; ``exit_code`` is 130 or 143.
 
-    A KeyboardInterrupt, not a :class:`labctl.errors.LabctlError`: a signal is not an error,
-    and it must pass through ``except Exception`` on its way out."""
+    A BaseException, neither a :class:`labctl.errors.LabctlError` (a signal is not an error)
+    nor a KeyboardInterrupt (click would turn that into exit 130 whatever the signal): it
+    passes through ``except Exception`` to ``labctl.__main__``, which exits with its code."""
 
     def __init__(self, signum: int) -> None:
         self.signum = signum

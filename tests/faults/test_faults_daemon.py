@@ -272,17 +272,19 @@ def test_labctl_run_honours_a_signal_in_preflight(tmp_path, sig, code):
     assert meta["shutdown_s"] < 2.0  # and everything closed within 2 s
 
 
-def test_labctl_run_signal_before_the_loop_starts_is_exit_130_without_traceback(tmp_path):
-    """SIGINT during start-up (imports, profile, session) is still a clean 130."""
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+@pytest.mark.parametrize("after_s", [0.3, 1.2])
+def test_labctl_run_signal_before_the_loop_starts_exits_with_its_code_without_traceback(tmp_path, sig, code, after_s):
+    """A signal during start-up (imports, profile, session, drivers) is still a clean 130/143."""
     proc = _start(["run", "paper-exp1-adrc", "--out", str(tmp_path / "out"), "--no-keyboard",
                    "--no-realtime-priority", "--keep-cpu-awake", "off"])
     try:
-        time.sleep(0.3)
-        proc.send_signal(signal.SIGINT)
+        time.sleep(after_s)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=30)
     finally:
         stop_processes([proc])
-    assert proc.returncode == 130, err
+    assert proc.returncode == code, err
     assert "Traceback" not in err
 
 
