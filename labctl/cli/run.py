@@ -40,7 +40,7 @@ def run(
     out: Annotated[Path, typer.Option(help="Sessions folder; the run's session is created inside it.")] = Path("sessions"),
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick (needs root or CAP_SYS_NICE).")] = True,
     keyboard: Annotated[bool, typer.Option(help="Keys on a terminal: e/space e-stop, c clear, q quit.")] = True,
-    rerun: Annotated[Optional[str], typer.Option(help="Live Rerun: spawn | save:PATH.rrd | serve[:HOST:PORT] | connect[:URL] (written off the tick, in a child process).")] = None,
+    rerun: Annotated[Optional[str], typer.Option(help="Live Rerun: spawn[:PORT] (native viewer; needs a display) | save:PATH.rrd | serve[:HOST:PORT] | connect[:URL] (written off the tick, in a child process).")] = None,
     keep_cpu_awake: Annotated[KeepAwakeMode, typer.Option(help="Pin the tick to one CPU with a SCHED_IDLE spinner there, so a virtual CPU never halts between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
     insecure_rerun: Annotated[bool, typer.Option("--insecure-rerun", help="Allow --rerun serve beyond loopback (Rerun's server has no authentication): warned and recorded.")] = False,
 ) -> None:
@@ -81,7 +81,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
     from labctl.runtime.assembly import build_drivers, check_drivers
     from labctl.runtime.clock import RealTimeClock, VirtualClock, try_realtime_priority
     from labctl.runtime.daemon import Daemon
-    from labctl.runtime.operator import format_status
+    from labctl.runtime.operator import format_event, format_status
 
     try:
         p = resolve_profile(profile)
@@ -91,6 +91,11 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
         from labctl.session.playback import parse_target
 
         target = None if rerun is None else parse_target(rerun)
+        if target is not None and target.mode == "spawn" and target.path is None:
+            from labctl.telemetry.rerun.viewer import ViewerError, spawn_problem
+
+            if spawn_problem():
+                raise ViewerError(spawn_problem())
         exposure = security_gate(p, "run", target, insecure_rerun)
         clock = VirtualClock() if virtual else RealTimeClock()
         central = [r for r in p.graph().order if r not in p.agents.robots]
@@ -109,16 +114,18 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
     live = err_console.is_terminal
 
     # plain writes, not rich rendering: these run on the daemon's loop between ticks
+    followers = frozenset(r.name for r in p.robots if r.follows is not None)
+
     def show(status) -> None:
-        line = format_status(status)
-        if live:
-            sys.stderr.write("\r" + line[: max(err_console.width - 1, 40)])
+        if live:  # fitted to the terminal's current width, the rest of the old line erased
+            line = format_status(status, max(err_console.width - 1, 20), followers)
+            sys.stderr.write("\r" + line + "\x1b[K")
         else:
-            sys.stderr.write(line + "\n")
+            sys.stderr.write(format_status(status, None, followers) + "\n")
         sys.stderr.flush()
 
     def event(e) -> None:
-        sys.stderr.write(("\n" if live else "") + f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}\n")
+        sys.stderr.write(("\r\x1b[K" if live else "") + "  " + format_event(e, p.tick_s) + "\n")
         sys.stderr.flush()
 
     from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
