@@ -27,11 +27,14 @@ from labctl.agents.access import (  # noqa: E402
     anonymous_session_config,
     enforcing_node_config,
     parse_access_control,
+    secret_dictionary,
+    sweep_stale_secrets,
     to_json5,
     to_zenoh_config,
     user_session_config,
     write_dictionary,
 )
+from labctl.agents.policy import LabRoles, Subject, principals, roles_of  # noqa: E402
 from labctl.errors import LabctlError  # noqa: E402
 
 ARRIVE_S = 2.0
@@ -101,15 +104,20 @@ SPEC = {
         "R2": {"username": "agent-r2", "password_env": "LABCTL_TEST_AGENT_R2_PW"},
     },
     "devices": {
-        "robot-R1": {"username": "robot-r1", "password": "robot-secret"},
-        "mocap": {"username": "mocap-bridge", "password": "mocap-secret"},
+        "robot-R1": {"username": "robot-r1", "password": "robot-secret", "robot": "R1"},
+        "mocap": {"username": "mocap-bridge", "password": "mocap-secret", "bodies": ["R1", "R2"]},
     },
+    "operators": {"console": {"username": "operator", "password": "op-secret"}},
 }
+ROLES = LabRoles(frozenset({"R1", "R2"}), {"R1": "R2", "R2": None}, {})  # R1 follows R2; both have agents
 
 
 class Lab:
-    def __init__(self, spec: AccessControlSpec, endpoint: str, node, robot, inbox: Inbox, open_session):
-        self.spec, self.endpoint, self.node, self.robot, self.inbox = spec, endpoint, node, robot, inbox
+    """The enforcing node (``node``, whose own subscriber ``seen`` shows what passed ingress)
+    and robot R1's device session (``robot``, whose ``inbox`` shows what the node let out)."""
+
+    def __init__(self, spec: AccessControlSpec, endpoint: str, node, robot, inbox: Inbox, seen: Inbox, open_session):
+        self.spec, self.endpoint, self.node, self.robot, self.inbox, self.seen = spec, endpoint, node, robot, inbox, seen
         self._open = open_session
 
     def session(self, name: str):
@@ -120,15 +128,17 @@ def _start_lab(tmp_path, open_session, node_mode: str = "router", acl_enabled: b
     spec = parse_access_control(SPEC)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     dictionary = write_dictionary(spec, tmp_path / "secrets")
-    node_config = enforcing_node_config(spec, [endpoint], dictionary, mode=node_mode)
+    node_config = enforcing_node_config(spec, [endpoint], dictionary, mode=node_mode, roles=ROLES)
     if acl_enabled is False:  # the control: same authentication, no access control
         node_config["access_control"] = {"enabled": False}
     node = open_session(node_config)
+    seen = Inbox()
+    node.declare_subscriber("labctl/lab/**", seen)
     robot = open_session(user_session_config(spec, "robot-R1", endpoint))
     inbox = Inbox()
-    for key in (R1_CMD, R2_CMD, ESTOP):
+    for key in (R1_CMD, R2_CMD, ESTOP, "labctl/lab/control", "labctl/lab/pose/**"):
         robot.declare_subscriber(key, inbox)
-    return Lab(spec, endpoint, node, robot, inbox, open_session)
+    return Lab(spec, endpoint, node, robot, inbox, seen, open_session)
 
 
 @pytest.fixture
@@ -138,7 +148,7 @@ def lab(tmp_path, open_session, monkeypatch):
 
 
 def put_until_received(session, key: str, payload: str, inbox: Inbox, timeout: float = ARRIVE_S):
-    """Put every 0.1 s until the robot has it (declarations take a moment to reach a new session)."""
+    """Put every 0.1 s until ``inbox`` has it (declarations take a moment to reach a new session)."""
     deadline = time.monotonic() + timeout
     while True:
         session.put(key, payload)
@@ -151,22 +161,32 @@ def assert_dropped(inbox: Inbox, payloads: list[str], canary_session, canary_key
     assert put_until_received(canary_session, canary_key, canary, inbox) is not None, "the canary never arrived"
     time.sleep(ABSENT_S)
     leaked = [p for p in inbox.payloads() if p in payloads]
-    assert leaked == [], f"samples that the ACL must drop reached the robot: {leaked}"
+    assert leaked == [], f"samples that the ACL must drop got through: {leaked}"
 
 
 # -- through the lab's router ------------------------------------------------------------------------
 
 
-def test_supervisor_commands_and_estop_reach_the_robot(lab):
+def test_supervisor_commands_and_estop_pass(lab):
     sup = lab.session("supervisor")
-    for key, payload in ((R1_CMD, "sup-r1"), (R2_CMD, "sup-r2"), (ESTOP, "sup-estop")):
-        got = put_until_received(sup, key, payload, lab.inbox)
-        assert got is not None and got[0] == key, f"supervisor's put on {key} did not reach the robot"
-    sup.delete(R1_CMD)  # delete is allowed to the supervisor too
+    assert put_until_received(sup, R1_CMD, "sup-r1", lab.inbox) is not None, "the supervisor's command missed robot R1"
+    for key, payload in ((R2_CMD, "sup-r2"), (ESTOP, "sup-estop"), ("labctl/lab/control", "sup-control")):
+        got = put_until_received(sup, key, payload, lab.seen)
+        assert got is not None and got[0] == key, f"supervisor's put on {key} did not pass"
+    sup.delete(R1_CMD)  # delete is allowed to the supervisor only (and reaches no device: puts only)
     deadline = time.monotonic() + ARRIVE_S
-    while time.monotonic() < deadline and not any(k == "DELETE" for _, k, _ in lab.inbox.samples):
+    while time.monotonic() < deadline and not any(k == "DELETE" for _, k, _ in lab.seen.samples):
         time.sleep(0.02)
-    assert any(key == R1_CMD and kind == "DELETE" for key, kind, _ in lab.inbox.samples)
+    assert any(key == R1_CMD and kind == "DELETE" for key, kind, _ in lab.seen.samples)
+
+
+def test_a_device_receives_only_its_own_command_key(lab):
+    """Robot R1's device subscribed to R2's commands, the e-stop, control and every pose: the node
+    (whose own puts are local, so only egress rules apply) lets out only R1's commands."""
+    for key, payload in ((R2_CMD, "to-r2"), (ESTOP, "estop"), ("labctl/lab/control", "control"),
+                         ("labctl/lab/pose/R2", "pose")):
+        lab.node.put(key, payload)
+    assert_dropped(lab.inbox, ["to-r2", "estop", "control", "pose"], lab.node, R1_CMD, "node-canary")
 
 
 def test_agent_commands_only_its_own_robot_and_not_the_estop(lab):
@@ -174,31 +194,77 @@ def test_agent_commands_only_its_own_robot_and_not_the_estop(lab):
     assert put_until_received(agent, R1_CMD, "r1-own", lab.inbox) is not None
     agent.put(R2_CMD, "r1-on-r2")
     agent.put(ESTOP, "r1-estop")
+    agent.put("labctl/lab/control", "r1-control")
+    agent.put("labctl/lab/pose/R1", "r1-pose")
     agent.put("labctl/lab/robot/*/cmd", "r1-wildcard")  # not included by robot/R1/cmd: denied
     agent.put("labctl/lab/**", "r1-everything")
-    agent.delete(R2_CMD)
-    assert_dropped(lab.inbox, ["r1-on-r2", "r1-estop", "r1-wildcard", "r1-everything"], agent, R1_CMD, "r1-canary")
-    assert not any(kind == "DELETE" for _, kind, _ in lab.inbox.samples)
+    agent.delete(R1_CMD)
+    forbidden = ["r1-on-r2", "r1-estop", "r1-control", "r1-pose", "r1-wildcard", "r1-everything"]
+    assert_dropped(lab.seen, forbidden, agent, "labctl/lab/agent/R1/telemetry", "r1-canary")
+    assert not any(kind == "DELETE" for _, kind, _ in lab.seen.samples)
 
 
 def test_agent_with_password_from_the_environment(lab):
     agent = lab.session("R2")  # password_env LABCTL_TEST_AGENT_R2_PW
-    assert put_until_received(agent, R2_CMD, "r2-own", lab.inbox) is not None
+    assert put_until_received(agent, R2_CMD, "r2-own", lab.seen) is not None
     agent.put(R1_CMD, "r2-on-r1")
-    assert_dropped(lab.inbox, ["r2-on-r1"], agent, R2_CMD, "r2-canary")
+    assert_dropped(lab.seen, ["r2-on-r1"], agent, R2_CMD, "r2-canary")
 
 
-def test_a_device_may_publish_poses_but_not_command(lab):
-    mocap = lab.session("mocap")  # authenticated, but neither supervisor nor agent
-    poses = Inbox()
-    lab.robot.declare_subscriber("labctl/lab/pose/**", poses)
-    assert put_until_received(mocap, "labctl/lab/pose/R1", "pose-canary", poses) is not None
-    mocap.put(R1_CMD, "mocap-cmd")
-    mocap.put(ESTOP, "mocap-estop")
-    mocap.put("labctl/lab/pose/R1", "pose-after")
-    assert poses.wait_for("pose-after") is not None
-    time.sleep(ABSENT_S)
-    assert lab.inbox.payloads() == []
+def test_an_agent_reads_only_what_its_controller_needs(lab):
+    """Agent R1 (follower of R2): its pose and its leader's, its robot's status, control, the
+    e-stop and its leader's telemetry; not R3's pose, not R2's status, not its own cmd key."""
+    agent = lab.session("R1")
+    got = Inbox()
+    for key in ("labctl/lab/pose/**", "labctl/lab/robot/R1/status", "labctl/lab/control", ESTOP,
+                "labctl/lab/agent/R2/telemetry"):
+        agent.declare_subscriber(key, got)
+    for key in ("labctl/lab/agent/R3/telemetry", R2_CMD, "labctl/lab/robot/*/status"):  # refused declarations
+        agent.declare_subscriber(key, got)
+    needed = [("labctl/lab/pose/R1", "p1"), ("labctl/lab/pose/R2", "p2"), ("labctl/lab/robot/R1/status", "s1"),
+              ("labctl/lab/control", "c"), (ESTOP, "e"), ("labctl/lab/agent/R2/telemetry", "t2")]
+    for key, payload in needed:
+        assert put_until_received(lab.node, key, payload, got) is not None, f"{key} did not reach agent R1"
+    for key, payload in (("labctl/lab/pose/R3", "p3"), ("labctl/lab/robot/R2/status", "s2"),
+                         ("labctl/lab/agent/R3/telemetry", "t3"), (R2_CMD, "c2")):
+        lab.node.put(key, payload)
+    assert_dropped(got, ["p3", "s2", "t3", "c2"], lab.node, "labctl/lab/pose/R1", "p1-canary")
+
+
+def test_a_device_publishes_only_its_own_pose_status_and_token(lab):
+    sup = lab.session("supervisor")
+    alive = Inbox()
+    sup.liveliness().declare_subscriber("labctl/lab/**", alive, history=True)
+    lab.robot.liveliness().declare_token("labctl/lab/robot/R1/alive")
+    for key in ("labctl/lab/agent/R1/alive", "labctl/lab/robot/R2/alive"):  # fake tokens
+        lab.robot.liveliness().declare_token(key)
+    assert put_until_received(lab.robot, "labctl/lab/pose/R1", "own-pose", lab.seen) is not None
+    assert put_until_received(lab.robot, "labctl/lab/robot/R1/status", "own-status", lab.seen) is not None
+    for key, payload in (("labctl/lab/pose/R2", "spoof-pose"), ("labctl/lab/robot/R2/status", "spoof-status"),
+                         (R1_CMD, "device-cmd"), (ESTOP, "device-estop"), ("labctl/lab/control", "device-control"),
+                         ("labctl/lab/agent/R1/telemetry", "device-telemetry")):
+        lab.robot.put(key, payload)
+    forbidden = ["spoof-pose", "spoof-status", "device-cmd", "device-estop", "device-control", "device-telemetry"]
+    assert_dropped(lab.seen, forbidden, lab.robot, "labctl/lab/pose/R1", "pose-canary")
+    tokens = {key for key, kind, _ in alive.samples if kind == "PUT"}
+    assert tokens == {"labctl/lab/robot/R1/alive"}, tokens
+
+
+def test_a_pose_bridge_publishes_its_bodies_only(lab):
+    mocap = lab.session("mocap")
+    assert put_until_received(mocap, "labctl/lab/pose/R2", "pose-r2", lab.seen) is not None
+    mocap.put("labctl/lab/pose/R3", "pose-r3")
+    mocap.put("labctl/lab/robot/R1/status", "mocap-status")
+    assert_dropped(lab.seen, ["pose-r3", "mocap-status"], mocap, "labctl/lab/pose/R1", "pose-r1")
+
+
+def test_an_operator_sets_and_clears_the_estop_and_commands_nothing(lab):
+    op = lab.session("console")
+    assert put_until_received(op, ESTOP, '{"active": true}', lab.seen) is not None
+    assert put_until_received(op, ESTOP, '{"active": false}', lab.seen) is not None
+    op.put(R1_CMD, "op-cmd")
+    op.put("labctl/lab/control", "op-control")
+    assert_dropped(lab.seen, ["op-cmd", "op-control"], op, ESTOP, "op-canary")
 
 
 def test_a_sessions_own_subscribers_see_its_puts_locally(lab):
@@ -219,7 +285,7 @@ def test_anonymous_peer_opens_but_is_connected_to_nobody(lab, open_session):
     time.sleep(ABSENT_S)
     assert str(anon.zid()) not in {str(z) for z in lab.node.info.peers_zid()}
     assert list(anon.info.peers_zid()) == [] and list(anon.info.routers_zid()) == []
-    assert "anon-estop" not in lab.inbox.payloads() and "anon-cmd" not in lab.inbox.payloads()
+    assert "anon-estop" not in lab.seen.payloads() and "anon-cmd" not in lab.inbox.payloads()
 
 
 @pytest.mark.parametrize("user,password", [("supervisor", "wrong"), ("agent-r1", "sup-secret"), ("ghost", "x")])
@@ -230,30 +296,44 @@ def test_wrong_credentials_cannot_connect(lab, user, password):
         zenoh.open(to_zenoh_config(config))
 
 
-def test_poses_status_telemetry_and_liveliness_still_flow(lab):
-    sup = lab.session("supervisor")
-    seen = Inbox()
-    for key in ("labctl/lab/pose/**", "labctl/lab/robot/*/status", "labctl/lab/agent/*/telemetry"):
-        sup.declare_subscriber(key, seen)
+def test_the_agents_liveliness_and_telemetry_flow_through_declared_publishers(lab):
+    """Declared publishers send only while they know of a subscriber: the node forwards the
+    supervisor's wide subscriptions (agent/*/telemetry) to them."""
+    sup_seen = Inbox()
+    lab.node.declare_subscriber("labctl/lab/agent/*/telemetry", sup_seen)
     alive = Inbox()
-    sup.liveliness().declare_subscriber("labctl/lab/robot/*/alive", alive, history=True)
-    token = lab.robot.liveliness().declare_token("labctl/lab/robot/R1/alive")
+    lab.node.liveliness().declare_subscriber("labctl/lab/agent/*/alive", alive, history=True)
     agent = lab.session("R1")
-    for session, key, payload in (
-        (lab.robot, "labctl/lab/pose/R1", "pose"),
-        (lab.robot, "labctl/lab/robot/R1/status", "status"),
-        (agent, "labctl/lab/agent/R1/telemetry", "telemetry"),
-    ):
-        assert put_until_received(session, key, payload, seen) is not None, f"{key} did not flow"
+    token = agent.liveliness().declare_token("labctl/lab/agent/R1/alive")
+    publisher = agent.declare_publisher("labctl/lab/agent/R1/telemetry")
     deadline = time.monotonic() + ARRIVE_S
-    while time.monotonic() < deadline and not alive.samples:
-        time.sleep(0.02)
-    assert alive.samples and alive.samples[0][:2] == ("labctl/lab/robot/R1/alive", "PUT")
+    while time.monotonic() < deadline and sup_seen.wait_for("tm", timeout=0.05) is None:
+        publisher.put("tm")
+    assert sup_seen.wait_for("tm", timeout=0.01) is not None
+    assert alive.samples and alive.samples[0][:2] == ("labctl/lab/agent/R1/alive", "PUT")
     token.undeclare()
     deadline = time.monotonic() + ARRIVE_S
     while time.monotonic() < deadline and len(alive.samples) < 2:
         time.sleep(0.02)
     assert alive.samples[-1][1] == "DELETE", "the token's disappearance was not seen"
+
+
+def test_an_agent_queries_the_supervisors_control_queryable(lab):
+    state = {"n": 0}
+
+    def answer(query) -> None:
+        state["n"] += 1
+        query.reply("labctl/lab/control", '{"run": true}')
+
+    lab.node.declare_queryable("labctl/lab/control", answer)
+    agent = lab.session("R1")
+    replies = []
+    deadline = time.monotonic() + ARRIVE_S
+    while not replies and time.monotonic() < deadline:
+        replies = [r.ok.payload.to_string() for r in agent.get("labctl/lab/control", timeout=0.5) if r.ok is not None]
+    assert replies == ['{"run": true}']
+    device = [r for r in lab.robot.get("labctl/lab/control", timeout=0.3) if r.ok is not None]
+    assert device == [], "a device may not query control"
 
 
 def test_control_same_authentication_without_acl_lets_the_agent_through(tmp_path, open_session, monkeypatch):
@@ -269,7 +349,7 @@ def test_control_same_authentication_without_acl_lets_the_agent_through(tmp_path
 
 def test_control_disabled_spec_gives_plain_open_configs(tmp_path, open_session):
     devices = {"anyone": {"username": "a", "password": "p"}}
-    spec = parse_access_control({**SPEC, "enabled": False, "users": {}, "devices": devices})
+    spec = parse_access_control({**SPEC, "enabled": False, "users": {}, "devices": devices, "operators": {}})
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = enforcing_node_config(spec, endpoint)
     assert "transport" not in config and config["access_control"] == {"enabled": False}
@@ -289,18 +369,54 @@ def test_supervisor_session_as_the_enforcing_peer(tmp_path, open_session, monkey
     monkeypatch.setenv("LABCTL_TEST_AGENT_R2_PW", "r2-secret")
     lab = _start_lab(tmp_path, open_session, node_mode="peer")
     supervisor = lab.node  # local puts: only the egress rules towards the robot's link apply
-    assert put_until_received(supervisor, R2_CMD, "local-r2", lab.inbox) is not None
-    assert put_until_received(supervisor, ESTOP, "local-estop", lab.inbox) is not None
+    assert put_until_received(supervisor, R1_CMD, "local-r1", lab.inbox) is not None
     agent = lab.session("R1")  # a client of the supervisor's peer, routed by it
     assert put_until_received(agent, R1_CMD, "r1-own", lab.inbox) is not None
     agent.put(ESTOP, "r1-estop")
     agent.put(R2_CMD, "r1-on-r2")
-    assert_dropped(lab.inbox, ["r1-estop", "r1-on-r2"], agent, R1_CMD, "r1-canary")
+    assert_dropped(lab.seen, ["r1-estop", "r1-on-r2"], agent, R1_CMD, "r1-canary")
     with pytest.raises(zenoh.ZError):
         zenoh.open(to_zenoh_config(anonymous_session_config(lab.endpoint)))
 
 
-# -- the generated files and the errors -----------------------------------------------------------------
+# -- credentials: in memory, or private and swept -------------------------------------------------------
+
+
+def test_the_dictionary_lives_in_memory_and_zenoh_reads_it(open_session, monkeypatch):
+    monkeypatch.setenv("LABCTL_TEST_AGENT_R2_PW", "r2-secret")
+    spec = parse_access_control(SPEC)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with secret_dictionary(spec) as secret:
+        assert secret.in_memory and secret.path.startswith(f"/proc/{os.getpid()}/fd/")
+        assert os.readlink(secret.path).startswith("/memfd:")  # no file in any folder
+        open_session(enforcing_node_config(spec, endpoint, secret.path, roles=ROLES))
+    assert not os.path.exists(secret.path) or not os.readlink(secret.path).startswith("/memfd:labctl")
+    open_session(user_session_config(spec, "R1", endpoint))  # read once at open: still authenticates
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(to_zenoh_config(anonymous_session_config(endpoint)))
+
+
+def test_the_fallback_folder_is_private_removed_at_close_and_swept_after_a_kill(tmp_path, monkeypatch):
+    monkeypatch.setenv("LABCTL_TEST_AGENT_R2_PW", "r2-secret")
+    spec = parse_access_control(SPEC)
+    secret = secret_dictionary(spec, in_memory=False, root=tmp_path)
+    path = secret.path
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600 and stat.S_IMODE(os.stat(os.path.dirname(path)).st_mode) == 0o700
+    assert sweep_stale_secrets(tmp_path) == []  # its process (this one) is alive: kept
+    secret.close()
+    assert list(tmp_path.iterdir()) == []
+    # what a SIGKILLed run leaves: a folder named after a process that is gone
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f"labctl-zenoh-auth-{os.getuid()}-{int(dead.stdout)}-x"
+    stale.mkdir(mode=0o700)
+    (stale / "zenoh-users.txt").write_text("supervisor:sup-secret\n")
+    again = secret_dictionary(spec, in_memory=False, root=tmp_path)  # the next start sweeps it
+    assert not stale.exists()
+    again.close()
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_dictionary_file_is_0600_and_replaced_whole(tmp_path, monkeypatch):
@@ -315,6 +431,7 @@ def test_dictionary_file_is_0600_and_replaced_whole(tmp_path, monkeypatch):
         "agent-r2:r2-secret",
         "robot-r1:robot-secret",
         "mocap-bridge:mocap-secret",
+        "operator:op-secret",
     ]
     os.chmod(path, 0o644)
     again = write_dictionary(spec, path.parent)
@@ -324,31 +441,66 @@ def test_dictionary_file_is_0600_and_replaced_whole(tmp_path, monkeypatch):
         write_dictionary(spec, path)
 
 
+# -- the policy, its config and the errors ----------------------------------------------------------------
+
+
 def test_generated_config_is_json5_zenoh_accepts(tmp_path, monkeypatch):
     monkeypatch.setenv("LABCTL_TEST_AGENT_R2_PW", "r2-secret")
     spec = parse_access_control(SPEC)
-    config = enforcing_node_config(spec, "tcp/127.0.0.1:7447", write_dictionary(spec, tmp_path))
+    config = enforcing_node_config(spec, "tcp/127.0.0.1:7447", write_dictionary(spec, tmp_path), roles=ROLES)
     zenoh.Config.from_json5(to_json5(config))  # parses (and validates the schema)
     acl = config["access_control"]
     assert acl["default_permission"] == "deny"
     subjects = {s["id"]: s["usernames"] for s in acl["subjects"]}
-    assert subjects["lab-supervisor"] == ["supervisor"]
-    assert subjects["lab-estop-publishers"] == ["supervisor"]
-    assert subjects["lab-agent-R1"] == ["agent-r1"]
-    rules = {r["id"]: r for r in acl["rules"]}
-    assert rules["lab-agent-R1-cmd"]["key_exprs"] == [R1_CMD] and rules["lab-agent-R1-cmd"]["flows"] == ["ingress"]
+    assert subjects == {"lab-supervisor": ["supervisor"], "lab-agent-R1": ["agent-r1"], "lab-agent-R2": ["agent-r2"],
+                        "lab-device-robot-R1": ["robot-r1"], "lab-device-mocap": ["mocap-bridge"],
+                        "lab-operator-console": ["operator"]}
+    ingress_puts = {r["id"].rsplit("-", 1)[0]: r["key_exprs"] for r in acl["rules"]
+                    if r["flows"] == ["ingress"] and r["messages"] == ["put"]}
+    assert ingress_puts["lab-agent-R1"] == [R1_CMD, "labctl/lab/agent/R1/telemetry"]
+    assert ingress_puts["lab-device-robot-R1"] == ["labctl/lab/pose/R1", "labctl/lab/robot/R1/status"]
+    assert ingress_puts["lab-operator-console"] == [ESTOP]
     assert "sup-secret" not in to_json5(config)  # the node holds only the dictionary's path
+
+
+def test_the_policy_follows_the_profile():
+    """Agents mode: agent R1 (follower of R2) reads R2's pose and telemetry. Central mode (no
+    agents): an agent entry gets no grant at all."""
+    import yaml
+
+    from labctl.profile import parse_profile
+    from tests.conftest import PROFILES
+
+    data = yaml.safe_load((PROFILES / "zenoh-agents-exp1-adrc.yaml").read_text())
+    agents = roles_of(parse_profile(data))
+    spec = parse_access_control({**SPEC, "users": {**SPEC["users"], "R2": {"username": "agent-r2", "password": "x"}}})
+    by_id = {p.id: p for p in principals(spec, agents)}
+    egress = {k for g in by_id["agent-R1"].grants if g.flow == "egress" and "put" in g.messages for k in g.key_exprs}
+    assert egress == {"labctl/lab/pose/R1", "labctl/lab/pose/R2", "labctl/lab/robot/R1/status", "labctl/lab/control",
+                      ESTOP, "labctl/lab/agent/R2/telemetry"}
+    central = yaml.safe_load((PROFILES / "zenoh-lab-exp1-adrc.yaml").read_text())
+    by_id = {p.id: p for p in principals(spec, roles_of(parse_profile(central)))}
+    assert by_id["agent-R1"].grants == () and by_id["device-robot-R1"].grants != ()
+
+
+def test_subjects_can_be_certificate_common_names():
+    spec = parse_access_control(SPEC)
+    acl = access_control_block(spec, ROLES, subjects={"R1": Subject("cert_common_names", ("agent-r1.lab",))})
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["lab-agent-R1"] == {"id": "lab-agent-R1", "cert_common_names": ["agent-r1.lab"]}
+    assert subjects["lab-agent-R2"] == {"id": "lab-agent-R2", "usernames": ["agent-r2"]}
+    zenoh.Config.from_json5(to_json5({"access_control": acl}))
 
 
 def test_estop_flag_and_open_key_exprs():
     data = {**SPEC, "open_key_exprs": ["ros/R1/cmd_vel"]}
     data["users"] = {**SPEC["users"], "R1": {"username": "agent-r1", "password": "x", "estop": True}}
     data["devices"] = {"button": {"username": "estop-button", "password": "b", "estop": True}}
-    acl = access_control_block(parse_access_control(data))
-    subjects = {s["id"]: s["usernames"] for s in acl["subjects"]}
-    assert subjects["lab-estop-publishers"] == ["supervisor", "agent-r1", "estop-button"]
-    rules = {r["id"]: r for r in acl["rules"]}
-    assert "ros/R1/cmd_vel" in rules["lab-data"]["key_exprs"]
+    spec = parse_access_control(data)
+    assert spec.estop_usernames() == ["supervisor", "agent-r1", "estop-button", "operator"]
+    by_id = {p.id: p for p in principals(spec, ROLES)}
+    puts = {k for g in by_id["device-button"].grants if g.flow == "ingress" and "put" in g.messages for k in g.key_exprs}
+    assert puts == {ESTOP, "ros/R1/cmd_vel"}
 
 
 SUP = {"username": "s", "password": "p"}
@@ -370,7 +522,9 @@ SUP = {"username": "s", "password": "p"}
         ({"supervisor": {"username": "s", "password": " p"}}, {}, "whitespace"),
         ({"supervisor": SUP, "R/1": {"username": "a", "password": "p"}}, {}, "robot name"),
         ({"supervisor": {"username": "s", "password": "p", "role": "x"}}, {}, "Extra inputs"),
-        ({"supervisor": SUP, "R1": {"username": "a", "password": "p"}}, {"R1": SUP | {"username": "b"}}, "devices"),
+        ({"supervisor": SUP, "R1": {"username": "a", "password": "p"}}, {"R1": SUP | {"username": "b"}}, "named in two"),
+        ({"supervisor": SUP}, {"cam": {"username": "c", "password": "q", "robot": "R/1"}}, "one key-expression chunk"),
+        ({"supervisor": SUP, "R1": {"username": "a", "password": "p", "robot": "R1"}}, {}, "belong to devices"),
     ],
 )
 def test_invalid_sections_raise_access_config_error(users, devices, match):
@@ -385,9 +539,12 @@ def test_errors_at_generation_time(monkeypatch):
     spec = parse_access_control(SPEC)
     with pytest.raises(AccessConfigError, match="LABCTL_TEST_AGENT_R2_PW .* not set"):
         user_session_config(spec, "R2", "tcp/127.0.0.1:7447")
+    user_session_config(spec, "R1", "tcp/127.0.0.1:7447")  # only its own password is read
     with pytest.raises(AccessConfigError, match="LABCTL_TEST_AGENT_R2_PW"):
         write_dictionary(spec, "/nonexistent-never-created")
-    with pytest.raises(AccessConfigError, match="no user or device called 'R9'"):
+    with pytest.raises(AccessConfigError, match="LABCTL_TEST_AGENT_R2_PW"):
+        secret_dictionary(spec)
+    with pytest.raises(AccessConfigError, match="no user, device or operator called 'R9'"):
         user_session_config(spec, "R9", "tcp/127.0.0.1:7447")
     with pytest.raises(AccessConfigError, match="no dictionary_file"):
         enforcing_node_config(spec, "tcp/127.0.0.1:7447")
@@ -395,5 +552,7 @@ def test_errors_at_generation_time(monkeypatch):
         user_session_config(spec, "R1", "127.0.0.1:7447")
     with pytest.raises(AccessConfigError, match=r"\['R2'\] are not robots"):
         spec.check_robots(["R1"])
+    with pytest.raises(AccessConfigError, match=r"devices\.robot-R1\.robot = 'R1'"):
+        parse_access_control({**SPEC, "users": {"supervisor": SUP}}).check_robots(["R2"])
     spec.check_robots(["R1", "R2", "R3"])
     assert "sup-secret" not in repr(spec) and "sup-secret" not in str(spec)
