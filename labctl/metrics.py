@@ -35,12 +35,37 @@ class RobotMetrics:
     signals: list[SignalMetrics]
 
 
-def _window_key(w: tuple[float, float]) -> str:
+def window_key(w: tuple[float, float]) -> str:
+    """``"0-10s"``: the key of window [t0, t1) [s] in ``rms``/``max_abs`` (and metrics.json)."""
     return f"{w[0]:g}-{w[1]:g}s"
+
+
+def window_label(key: str) -> str:
+    """``"0-10s"`` → ``"0–10 s"`` for tables and figures."""
+    return key.removesuffix("s").replace("-", "–") + " s"
+
+
+def run_end_s(log: RunLog) -> float:
+    """Where the run's data ends [s]: one tick after its last row (0 for an empty log)."""
+    if not log.t.size:
+        return 0.0
+    return float(log.t[-1]) + float(log.tick_s)
+
+
+def clip_windows(windows: list[tuple[float, float]], end_s: float, tick_s: float) -> list[tuple[float, float]]:
+    """The windows as far as the run covers them: t1 clipped to ``end_s`` [s] (when it falls
+    more than half a tick short), windows that start at or after ``end_s`` left out."""
+    out = []
+    for t0, t1 in windows:
+        if t0 >= end_s - 0.5 * tick_s:
+            continue
+        out.append((t0, t1 if t1 <= end_s + 0.5 * tick_s else round(end_s / tick_s) * tick_s))
+    return out
 
 
 def _settling(t: np.ndarray, err: np.ndarray, band: float, starts: list[float], end: float) -> dict[str, float | None]:
     out: dict[str, float | None] = {}
+    starts = [t0 for t0 in starts if t0 <= end] or starts[:1]
     bounds = starts[1:] + [end + 1e-9]
     for t0, t1 in zip(starts, bounds):
         sel = (t >= t0) & (t < t1)
@@ -63,7 +88,7 @@ def _signal(name, unit, t, err, windows, band, starts, end) -> SignalMetrics:
     rms, mx = {}, {}
     for w in windows:
         sel = (t >= w[0]) & (t < w[1]) & np.isfinite(err)
-        key = _window_key(w)
+        key = window_key(w)
         rms[key] = float(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() else math.nan
         mx[key] = float(np.max(np.abs(err[sel]))) if sel.any() else math.nan
     return SignalMetrics(name, unit, rms, mx, _settling(t, err, band, starts, end))
@@ -77,9 +102,15 @@ def compute_metrics(
     angle_band_rad: float,
     segment_starts: dict[str, list[float]] | None = None,
 ) -> list[RobotMetrics]:
-    """Metrics per robot. ``segment_starts[name]`` lists when a follower's formation reference steps."""
+    """Metrics per robot. ``segment_starts[name]`` lists when a follower's formation reference steps.
+
+    Windows are clipped to the run (see :func:`clip_windows`): a 10 s run's [0, 30] s window is
+    reported as ``0-10s``, its [20, 30] s window not at all; reference segments that start after
+    the run's last row have no settling entry.
+    """
     t = log.t
     end = float(t[-1]) if t.size else 0.0
+    windows = clip_windows(list(windows), run_end_s(log), float(log.tick_s))
     out = []
     for i, name in enumerate(log.names):
         leader = log.leader_of[name]

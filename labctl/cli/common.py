@@ -15,7 +15,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from labctl.errors import LabctlError, ProfileError
-from labctl.metrics import RobotMetrics
+from labctl.metrics import RobotMetrics, window_label
 from labctl.profile import Profile, load_profile, parse_profile
 from labctl.runtime.keepawake import KeepAwakeMode
 from labctl.runlog import RunLog
@@ -85,16 +85,22 @@ def fmt_value(v: float | None, scale: float = 1.0) -> str:
 
 
 def metrics_table(title: str, rows: list[tuple[str, list[RobotMetrics]]]) -> Table:
-    """One row per (run, robot, signal): RMS and max per window, settling per reference segment."""
+    """One row per (run, robot, signal): RMS and max per window (as far as each run covers it:
+    runs of different lengths get their own columns, "—" where a run has no such window),
+    settling per reference segment."""
     table = Table(title=title, header_style="bold")
-    first = rows[0][1][0].signals[0]
+    keys: list[str] = []
+    for _, robots in rows:
+        for rm in robots:
+            for sig in rm.signals:
+                keys.extend(k for k in sig.rms if k not in keys)
     table.add_column("run")
     table.add_column("robot")
     table.add_column("error")
-    for key in first.rms:
-        table.add_column(f"RMS {key}", justify="right")
-    for key in first.max_abs:
-        table.add_column(f"max {key}", justify="right")
+    for key in keys:
+        table.add_column(f"RMS {window_label(key)}", justify="right")
+    for key in keys:
+        table.add_column(f"max {window_label(key)}", justify="right")
     table.add_column(escape("settling [s] per segment"), justify="right")
     for run, robots in rows:
         for rm in robots:
@@ -106,8 +112,8 @@ def metrics_table(title: str, rows: list[tuple[str, list[RobotMetrics]]]) -> Tab
                     run,
                     label,
                     escape(f"{sig.signal} [{unit}]"),
-                    *[fmt_value(v, scale) for v in sig.rms.values()],
-                    *[fmt_value(v, scale) for v in sig.max_abs.values()],
+                    *[fmt_value(sig.rms.get(k), scale) for k in keys],
+                    *[fmt_value(sig.max_abs.get(k), scale) for k in keys],
                     settle,
                 )
     return table
@@ -133,7 +139,7 @@ def metrics_brief(metrics: list[RobotMetrics]) -> dict:
     brief = {}
     for rm in metrics:
         for sig in rm.signals:
-            first = next(iter(sig.rms.values()))
+            first = next(iter(sig.rms.values()), math.nan)  # no window within the run: nan
             brief[f"{rm.robot}.{sig.signal}_rms"] = first
     return brief
 
