@@ -59,7 +59,7 @@ def replay(
     session: Annotated[str, typer.Argument(help="Session folder.")],
     controller: Annotated[Optional[str], typer.Option(help="What-if: re-run with this controller (adrc or pi).")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="What-if: override a profile field, e.g. leader_gains.wbar=[2,2].")] = None,
-    rerun: Annotated[Optional[str], typer.Option(help="Play back into Rerun: spawn | save:PATH.rrd | serve:HOST:PORT | connect:URL.")] = None,
+    rerun: Annotated[Optional[str], typer.Option(help="Play back into Rerun: spawn[:PORT] | save:PATH.rrd | serve:HOST:PORT | connect:URL.")] = None,
     speed: Annotated[float, typer.Option(help="Rerun playback speed: 1 = real time, 10 = ten times, 0 = all at once.")] = 0.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
 ) -> None:

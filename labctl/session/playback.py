@@ -18,7 +18,7 @@ class PlaybackError(LabctlError, ValueError):
 
 
 def parse_target(text: str):
-    """``spawn`` | ``save:PATH.rrd`` | ``serve[:HOST:PORT]`` | ``connect[:URL]`` → RerunTarget."""
+    """``spawn[:PORT]`` | ``save:PATH.rrd`` | ``serve[:HOST:PORT]`` | ``connect[:URL]`` → RerunTarget."""
     from pydantic import ValidationError
 
     from labctl.telemetry.rerun.target import RerunTarget
@@ -28,7 +28,7 @@ def parse_target(text: str):
         if mode == "save":
             return RerunTarget(mode="save", path=Path(rest or "session.rrd"))
         if mode == "spawn":
-            return RerunTarget(mode="spawn")
+            return RerunTarget(mode="spawn", port=int(rest)) if rest else RerunTarget(mode="spawn")
         if mode == "serve":
             if rest:
                 host, _, port = rest.rpartition(":")
@@ -38,7 +38,7 @@ def parse_target(text: str):
             return RerunTarget(mode="connect", url=rest) if rest else RerunTarget(mode="connect")
     except (ValidationError, ValueError) as exc:
         raise PlaybackError(f"--rerun {text!r}: {exc}") from None
-    raise PlaybackError(f"--rerun {text!r}: expected spawn, save:PATH.rrd, serve[:HOST:PORT] or connect[:URL]")
+    raise PlaybackError(f"--rerun {text!r}: expected spawn[:PORT], save:PATH.rrd, serve[:HOST:PORT] or connect[:URL]")
 
 
 def play_to_rerun(session: Session, target_text: str, speed: float, console=None) -> float:
@@ -62,11 +62,17 @@ def play_to_rerun(session: Session, target_text: str, speed: float, console=None
     log = session.to_runlog()
     profile = session.profile
     stream = rr.RecordingStream(application_id="labctl", recording_id=None)
-    sinks, uri = make_sinks(target)
+    try:
+        sinks, uri, problem = make_sinks(target)
+    except LabctlError as exc:
+        raise PlaybackError(f"--rerun {target_text}: {exc}") from None
     if sinks:
         stream.set_sinks(*sinks)
-    if uri and console is not None:
-        console.print(f"serving on {uri}")
+    if console is not None:
+        if problem:
+            console.print(f"rerun: {problem}; saving {target.path} only", markup=False)
+        if uri:
+            console.print(f"serving on {uri}")
     layout = RunLayout.from_profile(profile)
     stream.send_blueprint(make_blueprint(layout))
     writer = RerunWriter(stream, layout)
@@ -86,6 +92,25 @@ def play_to_rerun(session: Session, target_text: str, speed: float, console=None
 
     block_ticks = len(rows) if speed == 0 else max(int(round(0.1 / profile.tick_s)), 1)
     write_in_blocks(writer, rows, events, block_ticks, pace)
-    stream.flush()
-    stream.disconnect()
+    finish(stream)
     return time.monotonic() - t0
+
+
+FLUSH_TIMEOUT_S = 5.0
+DISCONNECT_TIMEOUT_S = 5.0
+
+
+def finish(stream, flush_timeout_s: float = FLUSH_TIMEOUT_S, disconnect_timeout_s: float = DISCONNECT_TIMEOUT_S) -> bool:
+    """Flush and disconnect, each bounded [s] (a viewer that went away must not hang the CLI);
+    True when both finished in time."""
+    import threading
+
+    try:
+        stream.flush(timeout_sec=flush_timeout_s)
+        flushed = True
+    except Exception:  # the SDK's timeout or a gone viewer: what it did not take is dropped
+        flushed = False
+    t = threading.Thread(target=stream.disconnect, name="rerun-disconnect", daemon=True)
+    t.start()
+    t.join(disconnect_timeout_s)
+    return flushed and not t.is_alive()

@@ -24,21 +24,31 @@ import numpy as np
 from labctl.telemetry.rerun import wire
 from labctl.telemetry.rerun.blueprint import make_blueprint
 from labctl.telemetry.rerun.target import RerunTarget
+from labctl.telemetry.rerun.viewer import SPAWN_WAIT_S, ViewerError, spawn_viewer
 from labctl.telemetry.rerun.writer import RerunWriter
 
 ENTRY = "import sys; from labctl.telemetry.rerun.child import writer_process_main; writer_process_main(sys.argv[1:])"
 """The ``python -c`` code that runs the writer process."""
 
 
-def make_sinks(target: RerunTarget) -> tuple[list, Optional[str]]:
-    """The SDK sinks for a target and the gRPC server's uri (serve mode; else None)."""
+def make_sinks(target: RerunTarget) -> tuple[list, Optional[str], Optional[str]]:
+    """The SDK sinks for a target, the gRPC server's uri (serve mode; else None) and what went
+    wrong with the viewer while the rest still works (a spawn that failed beside a file; else None).
+
+    spawn: the viewer is started and waited for (bounded, :func:`.viewer.spawn_viewer`) before
+    its gRPC sink is made, so a viewer that is not there never gets a sink that retries."""
     import rerun as rr
 
     sinks: list = []
-    uri = None
+    uri = problem = None
     if target.mode == "spawn":
-        rr.spawn(port=target.port, connect=False)
-        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{target.port}/proxy"))
+        try:
+            spawn_viewer(target.port, server_memory_limit=target.server_memory_limit)
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{target.port}/proxy"))
+        except ViewerError as exc:
+            if target.path is None:
+                raise
+            problem = str(exc)
     elif target.mode == "connect":
         sinks.append(rr.GrpcSink(target.url))
     elif target.mode == "serve":
@@ -48,12 +58,13 @@ def make_sinks(target: RerunTarget) -> tuple[list, Optional[str]]:
     if target.path is not None:
         Path(target.path).parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(target.path)))
-    return sinks, uri
+    return sinks, uri, problem
 
 
 ATTACH_WAIT_S = 1.0
 """At shutdown the writer waits this long [s] for its sinks to attach (a file sink takes
-milliseconds; a viewer that does not answer is given up on)."""
+milliseconds; a viewer that does not answer is given up on); a spawned viewer gets up to
+``SPAWN_WAIT_S`` to start listening."""
 
 
 class _Writer:
@@ -82,12 +93,18 @@ class _Writer:
         """Attach the sinks (may block for seconds: spawn, connect); the stream buffers meanwhile."""
         target = self.config.target
         try:
-            sinks, uri = make_sinks(target)
+            sinks, uri, problem = make_sinks(target)
             self.stream.set_sinks(*sinks, default_blueprint=self.blueprint)
+        except ViewerError as exc:
+            self.report(f"failed: {exc}")
+            return
         except Exception as exc:  # any SDK failure: report it, keep draining the socket
             self.report(f"failed: {target.describe()}: {type(exc).__name__}: {exc}")
             return
-        self.report(f"streaming to {target.describe()}", uri)
+        if problem is not None:
+            self.report(f"failed: {problem}; saving {target.path} only", uri)
+        else:
+            self.report(f"streaming to {target.describe()}", uri)
 
     def run(self, frames: wire.FrameReader, early: Sequence[Any] = ()) -> None:
         """Every ``flush_s``: take whatever the socket holds and write it; on close/EOF, finish.
@@ -149,7 +166,8 @@ class _Writer:
         # the sinks must be attached before flushing, or a short run's data never reaches the .rrd
         attacher = getattr(self, "attacher", None)
         if attacher is not None:
-            attacher.join(min(ATTACH_WAIT_S, self.config.watchdog_s / 2))
+            wait = SPAWN_WAIT_S if self.config.target.mode == "spawn" else ATTACH_WAIT_S
+            attacher.join(min(wait, self.config.watchdog_s / 2))
         try:
             self.stream.flush(timeout_sec=self.config.flush_timeout_s)
         except Exception:  # a viewer that never answered: what it did not get is dropped

@@ -31,7 +31,8 @@ from labctl.telemetry.rerun.target import RerunTarget
 if TYPE_CHECKING:
     from labctl.profile import Profile
 
-FAULT_CAUSES = ("writer_stalls", "writer_deaths", "writer_garbage", "writer_start_failed", "writer_killed_stopped")
+FAULT_CAUSES = ("writer_stalls", "writer_deaths", "writer_garbage", "writer_start_failed", "writer_killed_stopped",
+                "sink_failed")
 """Causes counted in ``RerunTelemetry.faults`` (``fault_counts`` adds the two drop counts)."""
 _POLL_READS = 8
 """Reads of writer status per ``consume`` at most (the writer sends a few messages a run)."""
@@ -53,7 +54,7 @@ class RerunTelemetry:
 
     Fault counters (:meth:`fault_counts`): ``dropped_hub``, ``dropped_send`` (samples),
     ``writer_stalls``, ``writer_deaths``, ``writer_garbage``, ``writer_start_failed``,
-    ``writer_killed_stopped``.
+    ``writer_killed_stopped``, ``sink_failed`` (the writer could not attach its viewer or file).
     """
 
     name = "rerun"
@@ -284,6 +285,8 @@ class RerunTelemetry:
                 return
             for text, uri in messages:
                 self.status = text
+                if text.startswith("failed:"):
+                    self.faults["sink_failed"] += 1
                 if uri:
                     self.server_uri = uri
 

@@ -42,7 +42,7 @@ class RerunTarget(BaseModel):
 
     def describe(self) -> str:
         where = {
-            "spawn": f"spawned viewer on port {self.port}",
+            "spawn": f"native viewer (spawned) on port {self.port}",
             "connect": f"viewer at {self.url}",
             "serve": f"gRPC server on {self.host}:{self.port}",
             "save": f"{self.path}",
