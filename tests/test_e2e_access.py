@@ -185,3 +185,46 @@ def test_a_sigkilled_supervisor_leaves_no_credentials_behind(tmp_path):
             assert not [p for p in tmp.iterdir() if p.name.startswith("labctl-zenoh-auth-")]
     finally:
         stop_processes(procs)
+
+
+def test_a_central_zenoh_run_with_the_policy_on_commands_authenticated_robots(tmp_path):
+    """`labctl run` of the Zenoh lab (the daemon is the enforcing node) with three robot
+    processes on their device credentials: the run completes and the formation is held."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    data = yaml.safe_load((PROFILES / "zenoh-lab-exp1-adrc.yaml").read_text())
+    for key in ("pose_source", "default_link"):
+        data["drivers"][key]["listen"] = [endpoint]
+    data.setdefault("agents", {})["access_control"] = access_section()
+    data["duration_s"] = DURATION_S
+    data["metrics"]["windows_s"] = [list(WINDOW)]
+    path = tmp_path / "central-acl.yaml"
+    path.write_text(yaml.safe_dump(data))
+    procs = []
+    try:
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "labctl", "run", str(path), "--out", str(tmp_path / "run"), "--no-keyboard"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+        )
+        procs.append(daemon)
+        time.sleep(1.5)
+        for r in data["robots"]:
+            name = r["name"]
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", "--robot", name, "--mode", "client",
+                 "--connect", endpoint, "--no-scouting", "--pose", ",".join(str(v) for v in r["initial_pose"]),
+                 "--user", f"robot-{name.lower()}", "--password-env", f"ROBOT_{name}_PW"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV,
+            ))
+        out, err = daemon.communicate(timeout=120)
+    finally:
+        stop_processes(procs)
+    assert daemon.returncode == 0, err[-3000:]
+    assert "access control: on" in err
+    run = read_session(_sessions(tmp_path / "run")[0])
+    metrics = {m.robot: m for m in profile_metrics(run.to_runlog(), run.profile)}
+    w = f"{WINDOW[0]:g}-{WINDOW[1]:g}s"
+    pos = metrics["R3"].signals[0].rms[w]
+    dist = [metrics[f].signals[0].rms[w] for f in ("R2", "R1")]
+    print(f"central run, policy on: RMS {w}: R3 position {pos:.5f} m, distances {dist}")
+    assert pos < 0.15 and max(dist) < 0.1
