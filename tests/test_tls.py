@@ -181,7 +181,7 @@ def test_tls_endpoint_carries_the_bundle_files(lab):
     b = lab / "ca" / "robot-R1"
     assert tls_endpoint("tls/127.0.0.1:7460", b) == (
         f"tls/127.0.0.1:7460#root_ca_certificate_file={b}/ca.pem;"
-        f"connect_certificate_file={b}/cert.pem;connect_private_key_file={b}/key.pem"
+        f"connect_certificate_file={b}/cert.pem;connect_private_key_file={b}/key.pem;enable_mtls=true"
     )
     assert tls_endpoint("tls/h:1", b, mtls=False) == f"tls/h:1#root_ca_certificate_file={b}/ca.pem"
     with pytest.raises(TlsError):
@@ -243,6 +243,12 @@ def test_mtls_client_with_a_lab_certificate_connects_and_exchanges_data(lab):
         # a client of the same CA by host name: the certificate's DNS SAN 'localhost' matches
         by_name = _client(port, host="localhost", dir=str(lab / "ca" / "agent-R1"))
         by_name.close()
+        # a tool's session that knows no TLS settings, given the endpoint with the bundle's files
+        tool = zenoh.Config()
+        for path, value in (("mode", "client"), ("connect/endpoints", [tls_endpoint(f"tls/127.0.0.1:{port}", lab / "ca" / "robot-R1")]),
+                            ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False)):
+            tool.insert_json5(path, json.dumps(value))
+        zenoh.open(tool).close()
     finally:
         router.close()
 

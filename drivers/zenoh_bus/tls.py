@@ -20,7 +20,9 @@ client certificate; it needs the root CA), ``verify_name_on_connect`` (the serve
 SAN must match the endpoint's host). An endpoint's own ``#key=value;...`` part overrides these
 for that endpoint (``root_ca_certificate_file``, ``connect_certificate_file``,
 ``connect_private_key_file``, ``enable_mtls``...): :func:`tls_endpoint` builds one for tools that
-take endpoints only. Under mTLS the listener learns the client certificate's common name, which
+take endpoints only. ``enable_mtls`` matters on both sides: a connecting side presents its
+certificate only when it is true (measured: with the files but without it, an mTLS listener
+refuses the link). Under mTLS the listener learns the client certificate's common name, which
 access control matches with ``subjects[].cert_common_names``.
 
 A TLS session links over TLS only (``transport/link/protocols: ["tls"]``): a plain ``tcp/``
@@ -226,7 +228,9 @@ def tls_endpoint(endpoint: str, bundle: str | os.PathLike, mtls: bool = True) ->
     folder = Path(bundle)
     parts = [f"root_ca_certificate_file={folder / CA_FILE}"]
     if mtls:
-        parts += [f"connect_certificate_file={folder / CERT_FILE}", f"connect_private_key_file={folder / KEY_FILE}"]
+        # a connecting side presents its certificate only with enable_mtls=true
+        parts += [f"connect_certificate_file={folder / CERT_FILE}", f"connect_private_key_file={folder / KEY_FILE}",
+                  "enable_mtls=true"]
     for part in parts:
         if any(c in part for c in ";#? "):
             raise TlsError(f"bundle path {folder}: ';', '#', '?' or a space cannot go into an endpoint")
