@@ -154,7 +154,7 @@ def report(
         if faults:
             err_console.print(f"{label}: {faults_line(faults)}", markup=False, highlight=False)
     target = out or (loaded[0].path / "report")
-    paths = write_figures(runs, target)
+    paths = write_figures(runs, target, profiles=[s.profile for s in loaded])
     (target / "metrics.json").write_text(json.dumps(metrics_json, indent=2))
     console.print(metrics_table("Tracking errors (recorded)", rows))
     err_console.print(f"report: {target} ({len(paths)} figures, metrics.json)")

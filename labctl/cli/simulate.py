@@ -103,7 +103,7 @@ def sim(
         from labctl.figures import write_figures
 
         fig_dir = (out / f"comparison-{'-vs-'.join(n for n, _ in logs)}") if len(logs) > 1 else Path(summary[0]["session"]) / "figures"
-        paths = write_figures(logs, fig_dir)
+        paths = write_figures(logs, fig_dir, profiles=loaded)
         err_console.print(f"figures: {fig_dir} ({len(paths)} PNG)")
     if not ok:
         raise typer.Exit(EXIT_DIVERGED)
