@@ -29,11 +29,16 @@ import yaml
 
 zenoh = pytest.importorskip("zenoh")
 
-from labctl.agents.access import anonymous_session_config, install_supervisor_access, to_zenoh_config, user_session_config  # noqa: E402
-from labctl.agents.policy import enabled_spec  # noqa: E402
-from labctl.profile import parse_profile  # noqa: E402
-from tests.conftest import PROFILES, free_port  # noqa: E402
-from tests.test_e2e_access import PASSWORDS, access_section  # noqa: E402
+from labctl.agents.access import (
+    anonymous_session_config,
+    install_supervisor_access,
+    to_zenoh_config,
+    user_session_config,
+)
+from labctl.agents.policy import enabled_spec
+from labctl.profile import parse_profile
+from tests.conftest import PROFILES, free_port
+from tests.test_e2e_access import PASSWORDS, access_section
 
 ATTACK_S = 1.0
 SETTLE_S = 0.3

@@ -101,7 +101,7 @@ def run_experiment(tmp_path, access: bool):
     tag = "-acl" if access else "-open"
     supervisor, procs = start_lab(tmp_path, path, data, port, access, tag=tag)
     try:
-        out, err = supervisor.communicate(timeout=120)
+        _, err = supervisor.communicate(timeout=120)
         agents = procs[-3:]
         codes = [a.wait(timeout=30) for a in agents]
     finally:
@@ -145,7 +145,8 @@ def _readable_secrets(root) -> list[str]:
         for f in files:
             p = os.path.join(dirpath, f)
             try:
-                text = open(p, "rb").read()
+                with open(p, "rb") as fh:
+                    text = fh.read()
             except OSError:
                 continue
             if any(pw.encode() in text for pw in PASSWORDS.values()):
@@ -158,7 +159,7 @@ def test_a_sigkilled_supervisor_leaves_no_credentials_behind(tmp_path):
     tmp.mkdir()
     env = {**ENV, "TMPDIR": str(tmp), "XDG_RUNTIME_DIR": str(tmp)}
     port = free_port()
-    path, data = agents_profile(tmp_path, port, access=True, duration_s=30.0)
+    path, _ = agents_profile(tmp_path, port, access=True, duration_s=30.0)
     out = tmp_path / "sessions"
     procs = []
     try:
@@ -216,7 +217,7 @@ def test_a_central_zenoh_run_with_the_policy_on_commands_authenticated_robots(tm
                  "--user", f"robot-{name.lower()}", "--password-env", f"ROBOT_{name}_PW"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV,
             ))
-        out, err = daemon.communicate(timeout=120)
+        _, err = daemon.communicate(timeout=120)
     finally:
         stop_processes(procs)
     assert daemon.returncode == 0, err[-3000:]

@@ -20,7 +20,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from labctl.agents.access import (  # noqa: E402
+from labctl.agents.access import (
     AccessConfigError,
     AccessControlSpec,
     access_control_block,
@@ -34,8 +34,8 @@ from labctl.agents.access import (  # noqa: E402
     user_session_config,
     write_dictionary,
 )
-from labctl.agents.policy import LabRoles, Subject, principals, roles_of  # noqa: E402
-from labctl.errors import LabctlError  # noqa: E402
+from labctl.agents.policy import LabRoles, Subject, principals, roles_of
+from labctl.errors import LabctlError
 
 ARRIVE_S = 2.0
 ABSENT_S = 0.5
@@ -409,7 +409,7 @@ def test_the_fallback_folder_is_private_removed_at_close_and_swept_after_a_kill(
     import subprocess
     import sys
 
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
     stale = tmp_path / f"labctl-zenoh-auth-{os.getuid()}-{int(dead.stdout)}-x"
     stale.mkdir(mode=0o700)
     (stale / "zenoh-users.txt").write_text("supervisor:sup-secret\n")

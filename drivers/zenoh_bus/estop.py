@@ -10,10 +10,12 @@ Watcher::
 so an e-stop that is set and cleared between two ticks is still seen. Fail-safe: a sample on the
 key that does not decode is reported as an *active* e-stop whose reason names the cause.
 
-Setting it from a shell (any peer on the lab's network)::
+Setting it from a shell (on a lab with access control, only the supervisor's and the operators'
+credentials may; docs/zenoh-access-control.md)::
 
-    python -m labctl.drivers.zenoh_bus.estop --connect tcp/10.0.0.5:7447 on --reason "hand in arena"
-    python -m labctl.drivers.zenoh_bus.estop --connect tcp/10.0.0.5:7447 off
+    python -m labctl.drivers.zenoh_bus.estop --connect tcp/127.0.0.1:7460 on --reason "hand in arena"
+    python -m labctl.drivers.zenoh_bus.estop --mode client --connect tcp/127.0.0.1:7460 --no-scouting \
+        --user operator --password-env LABCTL_OPERATOR_PW off
 """
 
 from __future__ import annotations

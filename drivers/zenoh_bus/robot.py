@@ -17,6 +17,10 @@ commands are counted by cause (first of each cause reported on stderr) and ignor
 SIGTERM/SIGINT: a final stopped status, token undeclared, session closed (waited for at most
 0.3 s), exit 0.
 
+On a lab with access control, run it as the robot's device (``--mode client --user robot-r1
+--password-env VAR``, an entry with ``robot: R1``): it may then publish only its own pose, status
+and token and receives only its own commands (docs/zenoh-access-control.md).
+
 ``--stats-out PATH`` writes, at exit, a JSON summary: counters, the one-way command latency
 ``t_receive − t`` of every command [s] (valid on one host: both ends use CLOCK_MONOTONIC),
 and the process's CPU time.

@@ -33,8 +33,9 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Literal, Self
 
 from labctl.agents.policy import (
     SUPERVISOR,
@@ -55,24 +56,24 @@ __all__ = [
     "AccessConfigError",
     "AccessControlSpec",
     "LabRoles",
+    "SecretDictionary",
     "Subject",
     "UserEntry",
     "access_control_block",
+    "anonymous_session_config",
+    "dictionary_text",
+    "enforcing_node_config",
+    "install_agent_access",
+    "install_supervisor_access",
     "parse_access_control",
     "principals",
     "roles_of",
-    "SecretDictionary",
     "secret_dictionary",
     "sweep_stale_secrets",
-    "dictionary_text",
-    "write_dictionary",
-    "enforcing_node_config",
-    "user_session_config",
-    "anonymous_session_config",
     "to_json5",
     "to_zenoh_config",
-    "install_supervisor_access",
-    "install_agent_access",
+    "user_session_config",
+    "write_dictionary",
 ]
 
 DICTIONARY_FILENAME = "zenoh-users.txt"
@@ -112,7 +113,7 @@ class SecretDictionary:
         if folder is not None:
             shutil.rmtree(folder, ignore_errors=True)
 
-    def __enter__(self) -> "SecretDictionary":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -340,7 +341,10 @@ def install_supervisor_access(profile, shared: dict, in_memory: bool | None = No
     secret = secret_dictionary(spec, in_memory)
     try:
         listen = list(profile.agents.supervisor_bus.get("listen", [])) or ["tcp/127.0.0.1:7447"]
-        _install(shared, enforcing_node_config(spec, listen, secret.path, roles=roles_of(profile)))
+        from labctl.pki import certificate_subjects, mtls_on_every_listener
+
+        subjects = certificate_subjects(spec) if mtls_on_every_listener(profile) else None  # mTLS: by certificate name
+        _install(shared, enforcing_node_config(spec, listen, secret.path, roles=roles_of(profile), subjects=subjects))
     except BaseException:
         secret.close()
         raise

@@ -39,8 +39,9 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Literal, Mapping, Optional, Sequence
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator, model_validator
 
@@ -91,10 +92,10 @@ class UserEntry(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     username: str = Field(min_length=1)
-    password: Optional[SecretStr] = None
-    password_env: Optional[str] = None
-    estop: Optional[bool] = None
-    robot: Optional[str] = None
+    password: SecretStr | None = None
+    password_env: str | None = None
+    estop: bool | None = None
+    robot: str | None = None
     bodies: tuple[str, ...] = ()
 
     @field_validator("username")
@@ -109,21 +110,21 @@ class UserEntry(BaseModel):
 
     @field_validator("password")
     @classmethod
-    def _password(cls, value: Optional[SecretStr]) -> Optional[SecretStr]:
+    def _password(cls, value: SecretStr | None) -> SecretStr | None:
         if value is not None:
             _check_password(value.get_secret_value(), "password")
         return value
 
     @field_validator("password_env")
     @classmethod
-    def _env(cls, value: Optional[str]) -> Optional[str]:
+    def _env(cls, value: str | None) -> str | None:
         if value is not None and not _ENV_NAME.match(value):
             raise ValueError(f"password_env {value!r} is not an environment variable name")
         return value
 
     @field_validator("robot")
     @classmethod
-    def _robot(cls, value: Optional[str]) -> Optional[str]:
+    def _robot(cls, value: str | None) -> str | None:
         if value is not None and not _CHUNK.match(value):
             raise ValueError(f"robot {value!r} must be one key-expression chunk: letters, digits, '_', '.', '-'")
         return value
@@ -137,7 +138,7 @@ class UserEntry(BaseModel):
         return value
 
     @model_validator(mode="after")
-    def _one_password(self) -> "UserEntry":
+    def _one_password(self) -> UserEntry:
         if self.password is None and self.password_env is None:
             raise ValueError(f"user {self.username!r} has no password; give password or password_env")
         if self.password is not None and self.password_env is not None:
@@ -208,7 +209,7 @@ class AccessControlSpec(BaseModel):
         return value
 
     @model_validator(mode="after")
-    def _consistent(self) -> "AccessControlSpec":
+    def _consistent(self) -> AccessControlSpec:
         sections = (("users", self.users), ("devices", self.devices), ("operators", self.operators))
         names: dict[str, list[str]] = {}
         owners: dict[str, list[str]] = {}
@@ -304,8 +305,8 @@ class LabRoles:
     spec); leader_of: robot → its leader (None for the root); body_of: robot → its pose body.
     """
 
-    agent_robots: Optional[frozenset[str]] = None
-    leader_of: Mapping[str, Optional[str]] = field(default_factory=dict)
+    agent_robots: frozenset[str] | None = None
+    leader_of: Mapping[str, str | None] = field(default_factory=dict)
     body_of: Mapping[str, str] = field(default_factory=dict)
 
     def body(self, robot: str) -> str:
@@ -323,12 +324,12 @@ def roles_of(profile) -> LabRoles:
     )
 
 
-def access_section(profile) -> Optional[Mapping[str, Any]]:
+def access_section(profile) -> Mapping[str, Any] | None:
     """The profile's access-control section (``agents.access_control``), or None."""
     return profile.agents.access_control or None
 
 
-def enabled_spec(profile) -> Optional[AccessControlSpec]:
+def enabled_spec(profile) -> AccessControlSpec | None:
     """The profile's access control when present and enabled (checked against its robots), else None."""
     raw = access_section(profile)
     if not raw:
@@ -398,7 +399,7 @@ def _queries(keys: Sequence[str]) -> list[Grant]:
     return [Grant("ingress", (QUERY,), tuple(keys)), Grant("egress", (REPLY, QUERYABLE), tuple(keys))]
 
 
-def _unique(keys: Iterable[Optional[str]]) -> list[str]:
+def _unique(keys: Iterable[str | None]) -> list[str]:
     out: list[str] = []
     for k in keys:
         if k is not None and k not in out:
