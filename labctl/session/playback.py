@@ -77,7 +77,7 @@ def play_to_rerun(session: Session, target_text: str, speed: float, console=None
     stream.send_blueprint(make_blueprint(layout))
     writer = RerunWriter(stream, layout)
     writer.log_static()
-    rows = rows_from_runlog(log, layout)
+    rows = rows_from_runlog(log, layout, wall_times(session))
     events = sorted(
         (event_tuple(SafetyEvent(e["tick"], e["time_s"], e["kind"], e["robot"], e["reason"])) for e in session.events),
         key=lambda e: e[0],
@@ -94,6 +94,25 @@ def play_to_rerun(session: Session, target_text: str, speed: float, console=None
     write_in_blocks(writer, rows, events, block_ticks, pace)
     finish(stream)
     return time.monotonic() - t0
+
+
+def wall_times(session: Session):
+    """Wall-clock time of each recorded tick [s since the Unix epoch]: the session's
+    ``created_utc`` (1 s resolution, just before the run) plus the daemon clock since the first
+    tick; None when the session does not say when it was made."""
+    import datetime as dt
+
+    import numpy as np
+
+    created = session.meta.get("created_utc")
+    if not isinstance(created, str) or not session.ticks:
+        return None
+    try:
+        base = dt.datetime.fromisoformat(created).timestamp()
+    except ValueError:
+        return None
+    now = np.array([rec["now"] for rec in session.ticks], dtype=float)
+    return base + (now - now[0])
 
 
 FLUSH_TIMEOUT_S = 5.0

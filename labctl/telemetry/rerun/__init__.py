@@ -43,7 +43,9 @@ Entity paths (``R`` a robot; the leader's series are χ, followers' are d, α)::
     formation_graph                              static: who follows whom (GraphNodes/GraphEdges)
     run                                          static: profile, controller, robots (TextDocument)
 
-Time lines: ``tick`` (sequence k) and ``control_time`` (duration k·h [s]).
+Time lines: ``tick`` (sequence k), ``control_time`` (duration k·h [s]) and ``wall_time``
+(timestamp: live, the daemon clock mapped to Unix time; replay, the session's start plus its
+daemon clock). Events and fault totals sit at their tick's k·h on every time line.
 
 Modules: target (where to), layout (rows, packing), blueprint, writer (rows → stream, RunLog
 replay), wire (messages on the socket), child (the writer process), process (RerunTelemetry).

@@ -1,7 +1,8 @@
 """The row layout: one tick as a flat vector of floats, packed from a TelemetrySample (live) or
 taken from a RunLog (replay), and the run's shape (robots, formation, arena, reference path).
 
-Row = ``HEAD`` run columns (tick, k·h [s], lateness [s], compute [s], drops), then
+Row = ``HEAD`` run columns (tick, k·h [s], lateness [s], compute [s], drops, wall clock
+[s since the Unix epoch; NaN when unknown]), then
 ``PER_ROBOT`` columns per robot in formation order: pose (x, y [m], θ [rad]; world frame),
 measurement, reference, error, ẑ (two channels each), applied (v [m/s], ω [rad/s]), status
 code, saturated, link up. Fault totals travel beside the rows (:func:`fault_sample`).
@@ -24,8 +25,8 @@ if TYPE_CHECKING:
     from labctl.runtime.safety import SafetyEvent
 
 # -- the row: one tick as a flat vector of floats --------------------------------------------
-C_TICK, C_TIME, C_LATE, C_COMP, C_DROPS = range(5)
-HEAD = 5
+C_TICK, C_TIME, C_LATE, C_COMP, C_DROPS, C_WALL = range(6)
+HEAD = 6
 # per robot, in formation order, at HEAD + i * PER_ROBOT:
 R_X, R_Y, R_TH, R_M0, R_M1, R_R0, R_R1, R_E0, R_E1, R_Z0, R_Z1, R_V, R_W, R_STATUS, R_SAT, R_LINK = range(16)
 PER_ROBOT = 16
@@ -88,10 +89,13 @@ class RunLayout:
 
 
 # -- packing: TelemetrySample / RunLog → rows -------------------------------------------------
-def pack_sample(s: TelemetrySample, names: Sequence[str], drops: int, row: list[float]) -> None:
-    """Append one sample's row to ``row`` (flat list of floats); layout of the C_/R_ constants."""
+def pack_sample(s: TelemetrySample, names: Sequence[str], drops: int, row: list[float], wall_offset_s: float = _NAN) -> None:
+    """Append one sample's row to ``row`` (flat list of floats); layout of the C_/R_ constants.
+
+    ``wall_offset_s``: Unix time minus the daemon clock [s] (:func:`wall_offset`); wall = offset + ``s.now``.
+    """
     out = s.out
-    row.extend((s.tick, s.time_s, s.lateness_s, s.compute_s, drops))
+    row.extend((s.tick, s.time_s, s.lateness_s, s.compute_s, drops, wall_offset_s + s.now))
     fresh, results, applied, link_up = out.fresh, out.results, out.applied, s.link_up
     for name in names:
         pose = fresh.get(name)
@@ -111,15 +115,27 @@ def pack_sample(s: TelemetrySample, names: Sequence[str], drops: int, row: list[
         row.extend((status, sat, 1.0 if link_up.get(name) else 0.0))
 
 
-def rows_from_runlog(log: RunLog, layout: RunLayout) -> np.ndarray:
+def wall_offset(now: float, unix_s: float, monotonic_s: float, same_clock_within_s: float = 60.0) -> float:
+    """Unix time minus the daemon clock [s], from the first sample's ``now`` and the clocks read
+    as it is packed: a real-time daemon clock is ``time.monotonic`` (offset exact, whatever the
+    batching delay); a virtual clock (far from it) is anchored at that moment instead."""
+    if abs(monotonic_s - now) < same_clock_within_s:
+        return unix_s - monotonic_s
+    return unix_s - now
+
+
+def rows_from_runlog(log: RunLog, layout: RunLayout, wall_s: Optional[np.ndarray] = None) -> np.ndarray:
     """The rows of a recorded run: tick, pose, measurement, reference, error, ẑ, command, status.
 
-    Lateness, compute time, drops and link state are not in a RunLog (NaN).
+    Lateness, compute time, drops and link state are not in a RunLog (NaN); ``wall_s`` [s since
+    the Unix epoch] per tick when known, else the wall-clock column is NaN.
     """
     n = len(log.t)
     rows = np.full((n, layout.width), np.nan)
     rows[:, C_TICK] = np.rint(log.t / log.tick_s)
     rows[:, C_TIME] = log.t
+    if wall_s is not None:
+        rows[:, C_WALL] = wall_s
     for name in layout.names:
         i, b = log.index(name), layout.base(name)
         rows[:, b + R_X : b + R_TH + 1] = log.pose_measured[:, i, :]
@@ -134,6 +150,8 @@ def rows_from_runlog(log: RunLog, layout: RunLayout) -> np.ndarray:
 
 
 def event_tuple(e: "SafetyEvent") -> tuple[int, float, str, Optional[str], str]:
+    """(tick, time_s as the event carries it [s, daemon clock], kind, robot, reason); the writer
+    places it at its tick's control time k·h, never at ``time_s``."""
     return (e.tick, e.time_s, e.kind, e.robot, e.reason)
 
 

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Mapping, Optional
 from labctl.telemetry import TelemetrySample
 from labctl.telemetry.rerun import wire
 from labctl.telemetry.rerun.child import ENTRY
-from labctl.telemetry.rerun.layout import RunLayout, event_tuple, fault_sample, pack_sample
+from labctl.telemetry.rerun.layout import RunLayout, event_tuple, fault_sample, pack_sample, wall_offset
 from labctl.telemetry.rerun.target import RerunTarget
 
 if TYPE_CHECKING:
@@ -114,6 +114,7 @@ class RerunTelemetry:
         self.faults: collections.Counter[str] = collections.Counter()
         self.status = "not started"
         self.server_uri: Optional[str] = None
+        self._wall_offset: Optional[float] = None  # Unix time − daemon clock [s], set at the first sample
 
     @property
     def drops(self) -> int:
@@ -182,8 +183,11 @@ class RerunTelemetry:
         faults = []
         drops = self.drops
         names = self._names
+        if self._wall_offset is None:
+            self._wall_offset = wall_offset(samples[0].now, time.time(), time.monotonic())
+        offset = self._wall_offset
         for s in samples:
-            pack_sample(s, names, drops, row)
+            pack_sample(s, names, drops, row, offset)
             if s.out.events:
                 events.extend(event_tuple(e) for e in s.out.events)
             if s.faults:

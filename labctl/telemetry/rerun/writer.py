@@ -16,6 +16,7 @@ from labctl.telemetry.rerun.layout import (
     C_LATE,
     C_TICK,
     C_TIME,
+    C_WALL,
     R_E0,
     R_E1,
     R_M0,
@@ -67,6 +68,8 @@ class RerunWriter:
             pa.field("control_time", pa.duration("ns"),
                      metadata={b"rerun:kind": b"index", b"rerun:index_name": b"control_time"}),
         ]
+        self._wall_field = pa.field("wall_time", pa.timestamp("ns"),
+                                    metadata={b"rerun:kind": b"index", b"rerun:index_name": b"wall_time"})
         self._last_pose: dict[str, Optional[np.ndarray]] = {n: None for n in layout.names}
         self._trails: dict[str, deque] = {n: deque(maxlen=trail_points) for n in layout.names}
         self._fault_paths: dict[str, str] = {}  # fault key → entity path, in order of appearance
@@ -137,23 +140,40 @@ class RerunWriter:
         if rows.ndim != 2 or rows.shape[1] != self.layout.width:
             raise ValueError(f"rows must be n x {self.layout.width}, got {rows.shape}")
         events = list(events)
+        wall_of: dict[int, float] = {}
         if len(rows):
             ticks = rows[:, C_TICK].astype(np.int64)
             times_ns = np.rint(rows[:, C_TIME] * 1e9).astype(np.int64)
-            self._send_scalars(ticks, times_ns, self._scalar_columns(rows))
-            self._send_arena(rows, ticks, times_ns)
+            wall = rows[:, C_WALL]
+            wall_ns = np.rint(wall * 1e9).astype(np.int64) if np.isfinite(wall).all() else None
+            if wall_ns is not None:
+                wall_of = dict(zip(ticks.tolist(), wall.tolist()))
+            self._send_scalars(ticks, times_ns, self._scalar_columns(rows), wall_ns)
+            self._send_arena(rows, ticks, times_ns, wall_ns)
             self.rows_written += len(rows)
         if events:
             ev_ticks = np.array([e[0] for e in events], dtype=np.int64)
-            ev_times = np.array([e[1] for e in events], dtype=float)
             texts = [f"{e[2]} {e[3] or 'all'}: {e[4]}" for e in events]
             levels = [EVENT_LEVELS.get(e[2], "INFO") for e in events]
-            self.stream.send_columns("events", self._index(rr, ev_ticks, ev_times),
+            self.stream.send_columns("events", self._index(rr, ev_ticks, self._control_s(ev_ticks),
+                                                           self._walls(ev_ticks, wall_of)),
                                      rr.TextLog.columns(text=texts, level=levels))
         if faults:
-            self._send_faults(rr, faults)
+            self._send_faults(rr, faults, wall_of)
 
-    def _send_faults(self, rr: Any, faults: Sequence[FaultSample]) -> None:
+    def _control_s(self, ticks: np.ndarray) -> np.ndarray:
+        """Control time k·h [s] of ticks k: where an event goes, whatever clock its time_s is on."""
+        return ticks * self.layout.tick_s
+
+    @staticmethod
+    def _walls(ticks: np.ndarray, wall_of: dict[int, float]) -> Optional[np.ndarray]:
+        """Wall-clock times [s] of ticks from the block's rows; None unless all are known."""
+        if not wall_of:
+            return None
+        got = [wall_of.get(int(k)) for k in ticks]
+        return None if any(w is None for w in got) else np.array(got, dtype=float)
+
+    def _send_faults(self, rr: Any, faults: Sequence[FaultSample], wall_of: dict[int, float]) -> None:
         """One record batch for all keys (a key absent from a sample is left out of its series)."""
         paths = self._fault_paths
         for _, _, totals in faults:
@@ -166,13 +186,20 @@ class RerunWriter:
                     self.stream.log(path, rr.SeriesLines(names=[key]), static=True)
         keys = sorted({k for _, _, totals in faults for k in totals})
         ticks = np.array([f[0] for f in faults], dtype=np.int64)
-        times_ns = np.rint(np.array([f[1] for f in faults], dtype=float) * 1e9).astype(np.int64)
+        times_ns = np.rint(self._control_s(ticks) * 1e9).astype(np.int64)
+        walls = self._walls(ticks, wall_of)
         cols = [(paths[k], np.array([f[2].get(k, np.nan) for f in faults], dtype=float)) for k in keys]
-        self._send_scalars(ticks, times_ns, cols)
+        self._send_scalars(ticks, times_ns, cols, None if walls is None else np.rint(walls * 1e9).astype(np.int64))
 
     @staticmethod
-    def _index(rr: Any, ticks: np.ndarray, times_s: np.ndarray) -> list:
-        return [rr.TimeColumn("tick", sequence=ticks), rr.TimeColumn("control_time", duration=times_s)]
+    def _index(rr: Any, ticks: np.ndarray, times_s: np.ndarray, wall_s: Optional[np.ndarray] = None) -> list:
+        """Time columns: ``tick`` (k), ``control_time`` (k·h [s]) and, when known, ``wall_time``."""
+        ns = np.rint(np.asarray(times_s, dtype=float) * 1e9).astype(np.int64)  # rounded, not truncated
+        cols = [rr.TimeColumn("tick", sequence=ticks), rr.TimeColumn("control_time", duration=ns.view("timedelta64[ns]"))]
+        if wall_s is not None:
+            ns = np.rint(np.asarray(wall_s, dtype=float) * 1e9).astype(np.int64)
+            cols.append(rr.TimeColumn("wall_time", timestamp=ns.view("datetime64[ns]")))
+        return cols
 
     def _scalar_columns(self, rows: np.ndarray) -> list[tuple[str, np.ndarray]]:
         cols: list[tuple[str, np.ndarray]] = []
@@ -201,7 +228,8 @@ class RerunWriter:
             self._fields[path] = f
         return f
 
-    def _send_scalars(self, ticks: np.ndarray, times_ns: np.ndarray, cols: list[tuple[str, np.ndarray]]) -> None:
+    def _send_scalars(self, ticks: np.ndarray, times_ns: np.ndarray, cols: list[tuple[str, np.ndarray]],
+                      wall_ns: Optional[np.ndarray] = None) -> None:
         """One record batch per distinct validity mask (usually one): Rust splits it per entity."""
         pa = self._pa
         groups: dict[bytes, tuple[Optional[np.ndarray], list[tuple[str, np.ndarray]]]] = {}
@@ -212,10 +240,14 @@ class RerunWriter:
             elif ok.any():
                 groups.setdefault(ok.tobytes(), (ok, []))[1].append((path, values))
         for mask, items in groups.values():
-            tk, tn = (ticks, times_ns) if mask is None else (ticks[mask], times_ns[mask])
-            arrays = [pa.array(tk), pa.array(tn.view("timedelta64[ns]"))]
-            arrays += [pa.array(v if mask is None else v[mask]) for _, v in items]
-            schema = pa.schema(self._index_fields + [self._field(p) for p, _ in items])
+            pick = slice(None) if mask is None else mask
+            arrays = [pa.array(ticks[pick]), pa.array(times_ns[pick].view("timedelta64[ns]"))]
+            index = list(self._index_fields)
+            if wall_ns is not None:
+                arrays.append(pa.array(wall_ns[pick].view("datetime64[ns]")))
+                index.append(self._wall_field)
+            arrays += [pa.array(v[pick]) for _, v in items]
+            schema = pa.schema(index + [self._field(p) for p, _ in items])
             self.stream.send_record_batch(pa.RecordBatch.from_arrays(arrays, schema=schema))
 
     def _filled_poses(self, rows: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -240,11 +272,19 @@ class RerunWriter:
             self._last_pose[name] = filled[np.flatnonzero(valid)[-1]].copy()
         return filled, valid
 
-    def _send_arena(self, rows: np.ndarray, ticks: np.ndarray, times_ns: np.ndarray) -> None:
+    def _send_arena(self, rows: np.ndarray, ticks: np.ndarray, times_ns: np.ndarray,
+                    wall_ns: Optional[np.ndarray] = None) -> None:
         import rerun as rr
 
         lay, s = self.layout, self.stream
-        times_s = times_ns / 1e9
+
+        def index(pick: Any) -> list:
+            cols = [rr.TimeColumn("tick", sequence=ticks[pick]),
+                    rr.TimeColumn("control_time", duration=times_ns[pick].view("timedelta64[ns]"))]
+            if wall_ns is not None:
+                cols.append(rr.TimeColumn("wall_time", timestamp=wall_ns[pick].view("datetime64[ns]")))
+            return cols
+
         chi: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for name in lay.names:
             pose, valid = self._filled_poses(rows, name)
@@ -252,7 +292,7 @@ class RerunWriter:
             chi[name] = (front, valid)
             if not valid.any():
                 continue
-            idx = self._index(rr, ticks[valid], times_s[valid])
+            idx = index(valid)
             s.send_columns(f"arena/robots/{name}", idx, rr.Points2D.columns(positions=pose[valid, :2]))
             s.send_columns(f"arena/front_points/{name}", idx, rr.Points2D.columns(positions=front[valid]))
         # leader's reference point χ*(k·h)
@@ -260,7 +300,7 @@ class RerunWriter:
         ref = rows[:, b + R_R0 : b + R_R1 + 1]
         ok = ~np.isnan(ref).any(axis=1)
         if ok.any():
-            s.send_columns("arena/reference_point", self._index(rr, ticks[ok], times_s[ok]),
+            s.send_columns("arena/reference_point", index(ok),
                            rr.Points2D.columns(positions=ref[ok]))
         for name in lay.names:
             leader = lay.leader_of[name]
@@ -269,7 +309,7 @@ class RerunWriter:
             (f, fv), (l, lv) = chi[name], chi[leader]
             ok = fv & lv
             if ok.any():
-                s.send_columns(f"arena/links/{name}", self._index(rr, ticks[ok], times_s[ok]),
+                s.send_columns(f"arena/links/{name}", index(ok),
                                rr.Arrows2D.columns(origins=f[ok], vectors=(l - f)[ok]))
         # trails: every trail_every ticks, the last trail_points sampled front points
         sampled = np.flatnonzero(ticks % self.trail_every == 0)
@@ -285,7 +325,7 @@ class RerunWriter:
                         at.append(j)
             if strips:
                 at_a = np.array(at)
-                s.send_columns(f"arena/trails/{name}", self._index(rr, ticks[at_a], times_s[at_a]),
+                s.send_columns(f"arena/trails/{name}", index(at_a),
                                rr.LineStrips2D.columns(strips=strips))
 
 
