@@ -330,11 +330,15 @@ def _install(shared: dict, snippet: Mapping[str, Any]) -> None:
     pool_of(shared).overlay = session_overlay(snippet)
 
 
-def install_supervisor_access(profile, shared: dict, in_memory: bool | None = None) -> SecretDictionary | None:
+def install_supervisor_access(
+    profile, shared: dict, in_memory: bool | None = None, subjects: Mapping[str, Subject] | None = None
+) -> SecretDictionary | None:
     """When the profile enables access control: every Zenoh session of this run (the central
     daemon's, or the supervisor's) becomes the enforcing node of the profile's policy, with the
-    dictionary in a :class:`SecretDictionary`. Returns it (close it when the run's sessions are
-    closed), or None when access control is off."""
+    dictionary in a :class:`SecretDictionary`. ``subjects``: principals matched otherwise than
+    by username (TLS common names, see :func:`labctl.agents.policy.access_control_block`).
+    Returns the dictionary (close it when the run's sessions are closed), or None when access
+    control is off."""
     spec = enabled_spec(profile)
     if spec is None:
         return None
