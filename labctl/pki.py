@@ -44,6 +44,8 @@ __all__ = [
     "list_bundles",
     "common_name",
     "acl_subjects",
+    "certificate_subjects",
+    "mtls_on_every_listener",
 ]
 
 ROLES = ("device", "agent", "supervisor", "operator")
@@ -353,3 +355,49 @@ def acl_subjects(certs: dict[str, str | os.PathLike]) -> list[dict]:
     peer's certificate, checked by mTLS, has that CN; a subject that also names ``usernames``
     needs both)."""
     return [{"id": subject, "cert_common_names": [common_name(path)]} for subject, path in certs.items()]
+
+
+def certificate_subjects(spec) -> dict:
+    """Access-control subjects by certificate for every principal of an access-control spec
+    (:class:`labctl.agents.policy.AccessControlSpec`): profile name →
+    ``Subject("cert_common_names", (username,))``, for ``access_control_block(..., subjects=)``.
+
+    The convention: a principal's certificate is issued in its username's name
+    (``labctl certs issue CA agent-r1 --role agent`` for ``users.R1.username: agent-r1``), so the
+    enforcing node needs none of the others' certificates. Only sound when every link to the
+    enforcing node is mutual TLS (:func:`mtls_on_every_listener`): a link without a client
+    certificate has no common name and then matches no subject.
+    """
+    from labctl.agents.policy import Subject, parse_access_control
+
+    spec = parse_access_control(spec)
+    out = {}
+    for entries in (spec.users, spec.devices, spec.operators):
+        for name, entry in entries.items():
+            out[name] = Subject("cert_common_names", (entry.username,))
+    return out
+
+
+def mtls_on_every_listener(profile) -> bool:
+    """Whether every Zenoh session with listen endpoints that ``labctl run`` opens for
+    ``profile`` (its drivers', and the supervisor's bus in an agents run) verifies client
+    certificates: then the enforcing node knows each link's certificate name. False when no
+    session listens."""
+    from pydantic import ValidationError
+
+    from labctl.drivers.zenoh_bus.options import ZenohSessionOptions
+
+    drivers = profile.drivers
+    raw = [s.model_dump() for s in (drivers.pose_source, drivers.default_link, *drivers.links) if s.driver == "zenoh"]
+    if profile.agents.robots:
+        raw.append({"lab": profile.agents.lab, **profile.agents.supervisor_bus})
+    listening = []
+    fields = ZenohSessionOptions.model_fields
+    for section in raw:
+        try:
+            options = ZenohSessionOptions.model_validate({k: v for k, v in section.items() if k in fields})
+        except ValidationError:
+            return False
+        if options.listen:
+            listening.append(options)
+    return bool(listening) and all(o.tls is not None and o.tls.mtls for o in listening)

@@ -1,7 +1,8 @@
 """The decentralised experiment 1 (supervisor + three agents + three robot processes, as in
-test_e2e_agents.py) over mutual TLS with the lab CA's certificates, against the same run over
-plain TCP: the TLS run completes and its metrics equal the plain run's within the spread of two
-real-time runs (see ``test_agents_experiment_over_mtls_completes_with_the_metrics_of_plain_tcp``).
+test_e2e_agents.py) over mutual TLS with the lab CA's certificates and the least-privilege
+policy on (subjects bound to certificate common names), against the same run over plain TCP
+with no policy: the TLS run completes and its metrics equal the plain run's within the spread
+of two real-time runs (see ``test_agents_experiment_over_mtls_completes_with_the_metrics_of_plain_tcp``).
 
 Every principal has its own bundle (``labctl certs issue``): the supervisor listens on
 ``tls/127.0.0.1:<port>`` with mTLS; each agent names its bundle through ``LABCTL_TLS_DIR``
@@ -25,22 +26,36 @@ from labctl.session.reader import read_session
 from labctl.session.replay import verify
 from tests.conftest import PROFILES, free_port, stop_processes
 
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
+ROBOTS = ("R3", "R2", "R1")
+PASSWORDS = {"SUP_PW": "sup-tls-secret", **{f"AGENT_{r}_PW": f"agent-{r}-tls-secret" for r in ROBOTS},
+             **{f"ROBOT_{r}_PW": f"robot-{r}-tls-secret" for r in ROBOTS}}
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0", **PASSWORDS}
 DURATION_S = 11.0
 WINDOW = (3.0, 10.0)
 WINDOW_KEY = "3-10s"
-ROBOTS = ("R3", "R2", "R1")
 STALE_POSE_S = 0.25  # [s], default 0.05
 LEADER_TIMEOUT_S = 0.5  # [s], the profile's 0.1
 WATCHDOG_S = 0.5  # [s] robot process without a command, default 0.25
 STATUS_TIMEOUT_S = 0.5  # [s] link down without a robot status, default 0.25
 STARTED_S = 1.0  # [s] stops before this are the start's (robots and agents joining)
-TIGHT = {"m": 2e-3, "rad": 1e-2}  # |RMS difference| when neither run stalled (bands: 0.01 m, 0.05 rad)
+TIGHT = {"m": 2e-3, "rad": 2e-2}  # |RMS difference| when neither run stopped (bands: 0.01 m, 0.05 rad)
 LOOSE = {"m": 0.02, "rad": 0.1}  # when a run stalled (the formation bounds are 0.1-0.15 m, 0.5 rad)
 
 
-def _profile(tmp_path, name, endpoint, supervisor_tls=None, agent_tls=None):
+def _access_section():
+    """The policy on, each principal's username its certificate's common name."""
+    return {
+        "enabled": True, "lab": "lab",
+        "users": {"supervisor": {"username": "supervisor", "password_env": "SUP_PW"},
+                  **{r: {"username": f"agent-{r}", "password_env": f"AGENT_{r}_PW"} for r in ROBOTS}},
+        "devices": {f"robot-{r}": {"username": f"robot-{r}", "password_env": f"ROBOT_{r}_PW", "robot": r} for r in ROBOTS},
+    }
+
+
+def _profile(tmp_path, name, endpoint, supervisor_tls=None, agent_tls=None, access=None):
     data = yaml.safe_load((PROFILES / "zenoh-agents-exp1-adrc.yaml").read_text())
+    if access is not None:
+        data["agents"]["access_control"] = access
     server = {"listen": [endpoint], **({"tls": supervisor_tls} if supervisor_tls else {})}
     client = {"connect": [endpoint], **({"tls": agent_tls} if agent_tls else {})}
     for key in ("pose_source", "default_link"):
@@ -66,7 +81,7 @@ def _sessions(root):
     return [p for p in root.iterdir() if (p / "session.json").is_file()] if root.exists() else []
 
 
-def _run(tmp_path, name, path, data, robot_endpoint, agent_env):
+def _run(tmp_path, name, path, data, robot_endpoint, agent_env, robot_args=lambda r: []):
     """One whole experiment; the supervisor's session, the agents' sessions and the wall time [s]."""
     out = tmp_path / name
     procs = []
@@ -82,7 +97,7 @@ def _run(tmp_path, name, path, data, robot_endpoint, agent_env):
             pose = ",".join(str(v) for v in r["initial_pose"])
             procs.append(subprocess.Popen(
                 [sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--mode", "client",
-                 "--connect", robot_endpoint(r["name"]), "--no-scouting", "--pose", pose, "--watchdog", str(WATCHDOG_S)],
+                 "--connect", robot_endpoint(r["name"]), "--no-scouting", "--pose", pose, "--watchdog", str(WATCHDOG_S), *robot_args(r["name"])],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV,
             ))
         agents = {}
@@ -121,7 +136,7 @@ def test_agents_experiment_over_mtls_completes_with_the_metrics_of_plain_tcp(tmp
     ca = tmp_path / "ca"
     pki.init_ca(ca)
     pki.issue(ca, "supervisor", "supervisor")
-    for r in ROBOTS:
+    for r in ROBOTS:  # named as the principals' usernames: the ACL matches them by certificate
         pki.issue(ca, f"agent-{r}", "agent")
         pki.issue(ca, f"robot-{r}", "device")
 
@@ -129,21 +144,24 @@ def test_agents_experiment_over_mtls_completes_with_the_metrics_of_plain_tcp(tmp
     plain_path, plain_data = _profile(tmp_path, "plain", plain_ep)
     tls_ep = f"tls/127.0.0.1:{free_port()}"
     tls_path, tls_data = _profile(tmp_path, "tls", tls_ep, supervisor_tls={"dir": str(ca / "supervisor")},
-                                  agent_tls={"dir_env": "LABCTL_TLS_DIR"})
+                                  agent_tls={"dir_env": "LABCTL_TLS_DIR"}, access=_access_section())
 
     tls_sup, tls_agents, tls_wall = _run(
         tmp_path, "tls", tls_path, tls_data,
         robot_endpoint=lambda r: tls_endpoint(tls_ep, ca / f"robot-{r}"),
         agent_env=lambda r: {"LABCTL_TLS_DIR": str(ca / f"agent-{r}")},
+        robot_args=lambda r: ["--user", f"robot-{r}", "--password-env", f"ROBOT_{r}_PW"],
     )
     plain_sup, plain_agents, plain_wall = _run(
         tmp_path, "plain", plain_path, plain_data, robot_endpoint=lambda r: plain_ep, agent_env=lambda r: {},
     )
     print(f"wall time: TLS run {tls_wall:.1f} s, plain run {plain_wall:.1f} s")
 
-    # the TLS run is a TLS run: its profile's sessions carried the certificates
+    # the TLS run is a TLS run with the policy on, its subjects bound to certificate names
     assert tls_sup.profile.agents.supervisor_bus["tls"] == {"dir": str(ca / "supervisor")}
     assert tls_sup.profile.drivers.pose_source.tls is not None
+    assert pki.mtls_on_every_listener(tls_sup.profile) and tls_sup.profile.agents.access_control["enabled"]
+    assert not pki.mtls_on_every_listener(plain_sup.profile)
 
     # both completed: every agent drove its robot for the experiment, each agent's own session
     # replays bit for bit (its controller saw the same inputs it recorded)
@@ -154,8 +172,9 @@ def test_agents_experiment_over_mtls_completes_with_the_metrics_of_plain_tcp(tmp
             assert verify(s).identical, f"{name}: agent {r}'s session does not replay"
 
     # metrics: robot processes integrate in wall-clock time, so two runs are equal up to the
-    # scheduling of 7 processes. On a quiet machine (measured: two pairs) the RMS differences
-    # are ≤ 2e-5 m and ≤ 4e-4 rad, TLS or not: TIGHT is ~10x that. On a loaded machine the whole
+    # scheduling of 7 processes. Measured when neither run stopped: RMS differences ≤ 1e-4 m
+    # and ≤ 3.2e-3 rad (mTLS + policy vs plain; ≤ 2e-5 m, 4e-4 rad for mTLS alone): TIGHT is
+    # 6x-20x that, still below the metrics' bands (0.01 m, 0.05 rad). On a loaded machine the whole
     # bus can stall for > 0.25 s (seen in either run, at load ~10 on 2 cores): every robot
     # stops on link_down / stale poses, then resumes, and that run's errors grow to ~3e-3 m /
     # 5e-2 rad. Such a stall is detected from the agents' own stop events and printed; the pair

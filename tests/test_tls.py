@@ -360,6 +360,59 @@ def test_access_control_subjects_match_certificate_common_names(lab):
         router.close()
 
 
+def test_lab_policy_binds_principals_to_certificates(lab):
+    """The profile's least-privilege policy (labctl.agents.policy) with subjects from
+    pki.certificate_subjects on an mTLS router: each device is known by its certificate alone
+    (this router checks no password), publishes its own pose, not another body's."""
+    from labctl.agents.policy import access_control_block, parse_access_control
+
+    spec = parse_access_control({
+        "enabled": True, "lab": "lab",
+        "users": {"supervisor": {"username": "supervisor", "password": "unused-here"}},
+        "devices": {"robot-R1": {"username": "robot-R1", "password": "unused-here", "robot": "R1"},
+                    "agent-R2": {"username": "agent-R2", "password": "unused-here", "robot": "R2"}},
+    })
+    subjects = pki.certificate_subjects(spec)
+    assert {name: (s.kind, s.names) for name, s in subjects.items()} == {
+        "supervisor": ("cert_common_names", ("supervisor",)),
+        "robot-R1": ("cert_common_names", ("robot-R1",)),
+        "agent-R2": ("cert_common_names", ("agent-R2",)),
+    }
+    port = free_port()
+    router = _router(lab, port, acl=access_control_block(spec, subjects=subjects))
+    try:
+        inbox = _Inbox(router, "labctl/lab/pose/**")
+        r1 = _client(port, dir=str(lab / "ca" / "robot-R1"))
+        r2 = _client(port, dir=str(lab / "ca" / "agent-R2"))  # a lab certificate, another principal's
+        try:
+            for _ in range(20):
+                r2.put("labctl/lab/pose/R1", b"spoofed")
+            assert _put_until_seen(r2, inbox, "labctl/lab/pose/R2", b"r2-own")
+            assert _put_until_seen(r1, inbox, "labctl/lab/pose/R1", b"r1-own")
+            time.sleep(0.3)
+            assert b"spoofed" not in inbox.got
+        finally:
+            r1.close()
+            r2.close()
+    finally:
+        router.close()
+
+
+def test_mtls_on_every_listener():
+    from labctl.profile import parse_profile
+    from tests.conftest import profile_dict
+
+    data = profile_dict("zenoh-agents-exp1-adrc")
+    assert not pki.mtls_on_every_listener(parse_profile(data))
+    tls = {"dir": "/nonexistent/bundle"}  # only the settings matter here
+    for key in ("pose_source", "default_link"):
+        data["drivers"][key].update(listen=["tls/127.0.0.1:7460"], tls=tls)
+    data["agents"]["supervisor_bus"].update(listen=["tls/127.0.0.1:7460"], tls=tls)
+    assert pki.mtls_on_every_listener(parse_profile(data))
+    data["agents"]["supervisor_bus"]["tls"] = {**tls, "mtls": False}
+    assert not pki.mtls_on_every_listener(parse_profile(data))
+
+
 # -- labctl certs -------------------------------------------------------------------------------
 
 
