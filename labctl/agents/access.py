@@ -347,7 +347,8 @@ def install_supervisor_access(
         listen = list(profile.agents.supervisor_bus.get("listen", [])) or ["tcp/127.0.0.1:7447"]
         from labctl.pki import certificate_subjects, mtls_on_every_listener
 
-        subjects = certificate_subjects(spec) if mtls_on_every_listener(profile) else None  # mTLS: by certificate name
+        if subjects is None and mtls_on_every_listener(profile):  # mTLS everywhere: by certificate name
+            subjects = certificate_subjects(spec)
         _install(shared, enforcing_node_config(spec, listen, secret.path, roles=roles_of(profile), subjects=subjects))
     except BaseException:
         secret.close()
