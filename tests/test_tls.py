@@ -398,6 +398,66 @@ def test_lab_policy_binds_principals_to_certificates(lab):
         router.close()
 
 
+def test_supervisor_enforcing_node_binds_subjects_to_certificates_under_mtls(lab, monkeypatch):
+    """labctl run's install path (install_supervisor_access) on an mTLS profile: the enforcing
+    node's subjects are certificate names, so a device holding robot-R1's password but
+    robot-R2's certificate gets robot-R2's rights, not robot-R1's."""
+    import asyncio
+
+    from labctl.agents.access import install_supervisor_access
+    from labctl.agents.agent import bus_options
+    from labctl.drivers.zenoh_bus.session import pool_of
+    from labctl.profile import parse_profile
+    from tests.conftest import profile_dict
+
+    pki.issue(lab / "ca", "robot-R2", "device", force=True)
+    monkeypatch.setenv("TLS_TEST_PW", "one-secret-for-all")
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    data = profile_dict("zenoh-agents-exp1-adrc")
+    tls = {"dir": str(lab / "ca" / "supervisor")}
+    for key in ("pose_source", "default_link"):
+        data["drivers"][key].update(listen=[ep], tls=tls)
+    data["agents"]["supervisor_bus"].update(listen=[ep], tls=tls)
+    entry = {"password_env": "TLS_TEST_PW"}
+    data["agents"]["access_control"] = {
+        "enabled": True, "lab": "lab",
+        "users": {"supervisor": {"username": "supervisor", **entry}, **{r: {"username": f"agent-{r}", **entry} for r in ("R1", "R2", "R3")}},
+        "devices": {f"robot-{r}": {"username": f"robot-{r}", "robot": r, **entry} for r in ("R1", "R2", "R3")},
+    }
+    profile = parse_profile(data)
+    shared: dict = {}
+    secret = install_supervisor_access(profile, shared)
+    assert secret is not None
+    acl = pool_of(shared).overlay["access_control"]
+    assert all(set(s) == {"id", "cert_common_names"} for s in acl["subjects"]), acl["subjects"]
+    options = bus_options(profile, supervisor=True)
+    pool = pool_of(shared)
+    node = asyncio.run(pool.acquire(options))
+    try:
+        inbox = _Inbox(node, "labctl/lab/pose/**")
+
+        def device(bundle, user):
+            opts = ZenohSessionOptions(mode="client", connect=(ep,), tls=ZenohTlsOptions(dir=str(lab / "ca" / bundle)))
+            return open_session_from(opts, {"transport/auth": {"usrpwd": {"user": user, "password": "one-secret-for-all"}}})
+
+        mixed = device("robot-R2", "robot-R1")  # R1's username and password, R2's certificate
+        own = device("robot-R1", "robot-R1")
+        try:
+            for _ in range(20):
+                mixed.put("labctl/lab/pose/R1", b"by-password")
+            assert _put_until_seen(mixed, inbox, "labctl/lab/pose/R2", b"r2-by-cert")
+            assert _put_until_seen(own, inbox, "labctl/lab/pose/R1", b"r1-own")
+            time.sleep(0.3)
+            assert b"by-password" not in inbox.got
+        finally:
+            mixed.close()
+            own.close()
+    finally:
+        asyncio.run(pool.release(options))
+        secret.close()
+
+
 def test_mtls_on_every_listener():
     from labctl.profile import parse_profile
     from tests.conftest import profile_dict
