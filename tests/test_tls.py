@@ -473,6 +473,25 @@ def test_mtls_on_every_listener():
     assert not pki.mtls_on_every_listener(parse_profile(data))
 
 
+def test_listening_beyond_loopback_with_mtls_passes_the_security_review():
+    """labctl.security (pure, nothing opens): a tls/ listener on a network address is
+    authenticated by mTLS; TLS without client certificates authenticates nobody."""
+    from labctl.profile import parse_profile
+    from labctl.security import listener_problems
+    from tests.conftest import profile_dict
+
+    def profile(tls):
+        data = profile_dict("zenoh-agents-exp1-adrc")
+        for key in ("pose_source", "default_link"):
+            data["drivers"][key].update(listen=["tls/192.0.2.10:7460"], tls=tls)
+        data["agents"]["supervisor_bus"].update(listen=["tls/192.0.2.10:7460"], tls=tls)
+        return parse_profile(data)
+
+    assert listener_problems(profile({"dir": "/etc/labctl/supervisor"})) == []
+    problems = listener_problems(profile({"dir": "/etc/labctl/supervisor", "mtls": False}))
+    assert problems and "tls/192.0.2.10:7460" in problems[0]
+
+
 # -- labctl certs -------------------------------------------------------------------------------
 
 
