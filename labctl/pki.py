@@ -23,29 +23,29 @@ import os
 import re
 import secrets
 import tempfile
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
 
 from labctl.errors import LabctlError
 
 __all__ = [
-    "ROLES",
     "CA_CERT",
     "CA_KEY",
     "CERT",
     "KEY",
-    "PkiError",
-    "CertInfo",
+    "ROLES",
     "Bundle",
-    "init_ca",
-    "issue",
-    "read_cert",
-    "list_bundles",
-    "common_name",
+    "CertInfo",
+    "PkiError",
     "acl_subjects",
     "certificate_subjects",
+    "common_name",
+    "init_ca",
+    "issue",
+    "list_bundles",
     "mtls_on_every_listener",
+    "read_cert",
 ]
 
 ROLES = ("device", "agent", "supervisor", "operator")
@@ -172,7 +172,7 @@ def _cert_pem(cert) -> bytes:
 
 
 def _now(now: dt.datetime | None) -> dt.datetime:
-    return now if now is not None else dt.datetime.now(dt.timezone.utc)
+    return now if now is not None else dt.datetime.now(dt.UTC)
 
 
 def init_ca(folder: str | os.PathLike, lab: str = "lab", days: int = CA_DAYS, now: dt.datetime | None = None) -> Path:

@@ -18,9 +18,9 @@ import sys
 import time
 
 import yaml
+from labctl.drivers.zenoh_bus.tls import tls_endpoint
 
 from labctl import pki
-from labctl.drivers.zenoh_bus.tls import tls_endpoint
 from labctl.metrics import profile_metrics
 from labctl.session.reader import read_session
 from labctl.session.replay import verify

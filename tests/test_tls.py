@@ -20,18 +20,19 @@ from typer.testing import CliRunner
 
 zenoh = pytest.importorskip("zenoh")
 
-from labctl import pki  # noqa: E402
-from labctl.drivers.zenoh_bus.options import ZenohSessionOptions  # noqa: E402
-from labctl.drivers.zenoh_bus.session import open_session_from  # noqa: E402
-from labctl.drivers.zenoh_bus.tls import (  # noqa: E402
+from labctl.drivers.zenoh_bus.options import ZenohSessionOptions
+from labctl.drivers.zenoh_bus.session import open_session_from
+from labctl.drivers.zenoh_bus.tls import (
     TlsError,
     ZenohTlsOptions,
     client_authentication,
     tls_endpoint,
     tls_overlay,
 )
-from labctl.runtime.ports import DriverError  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
+
+from labctl import pki
+from labctl.runtime.ports import DriverError
+from tests.conftest import free_port
 
 ARRIVE_S = 3.0
 
@@ -156,11 +157,11 @@ def test_overlay_refuses_what_cannot_work(lab, tmp_path):
         tls_overlay(ZenohTlsOptions(dir=str(loose)), [], ["tls/127.0.0.1:1"])
     # expired, and not yet valid
     pki.init_ca(tmp_path / "ca")
-    old = pki.issue(tmp_path / "ca", "old", "device", days=1, now=dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=3))
+    old = pki.issue(tmp_path / "ca", "old", "device", days=1, now=dt.datetime.now(dt.UTC) - dt.timedelta(days=3))
     with pytest.raises(TlsError, match="expired"):
         tls_overlay(ZenohTlsOptions(dir=str(old.folder)), [], ["tls/127.0.0.1:1"])
     with pytest.raises(TlsError, match="not valid before"):
-        tls_overlay(ZenohTlsOptions(dir=str(b)), [], ["tls/127.0.0.1:1"], now=dt.datetime(2000, 1, 1, tzinfo=dt.timezone.utc))
+        tls_overlay(ZenohTlsOptions(dir=str(b)), [], ["tls/127.0.0.1:1"], now=dt.datetime(2000, 1, 1, tzinfo=dt.UTC))
 
 
 def test_options_refuse_plain_endpoints_in_a_tls_session_and_tls_without_settings():
@@ -315,7 +316,7 @@ def test_plain_tcp_to_the_tls_port_gets_nothing(lab):
             try:
                 while chunk := s.recv(4096):
                     reply += chunk
-            except (socket.timeout, ConnectionResetError):
+            except (TimeoutError, ConnectionResetError):
                 pass
         assert reply == b"" or reply[0] == 0x15, reply[:40]  # 0x15: TLS alert
         assert b"labctl" not in reply
@@ -404,9 +405,10 @@ def test_supervisor_enforcing_node_binds_subjects_to_certificates_under_mtls(lab
     robot-R2's certificate gets robot-R2's rights, not robot-R1's."""
     import asyncio
 
+    from labctl.drivers.zenoh_bus.session import pool_of
+
     from labctl.agents.access import install_supervisor_access
     from labctl.agents.agent import bus_options
-    from labctl.drivers.zenoh_bus.session import pool_of
     from labctl.profile import parse_profile
     from tests.conftest import profile_dict
 

@@ -68,10 +68,10 @@ class ZenohSessionOptions(BaseModel):
     multicast_scouting: bool = False
     gossip_scouting: bool = False
     lab: str = "lab"
-    tls: Optional[ZenohTlsOptions] = None
+    tls: ZenohTlsOptions | None = None
 
     @model_validator(mode="after")
-    def _tls_endpoints(self) -> "ZenohSessionOptions":
+    def _tls_endpoints(self) -> ZenohSessionOptions:
         check_endpoints(self.tls, self.listen, self.connect)
         return self
 

@@ -35,23 +35,24 @@ import datetime as dt
 import os
 import re
 import stat
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, model_validator
 
 from labctl.runtime.ports import DriverError
 
 __all__ = [
-    "ZenohTlsOptions",
-    "TlsFiles",
     "TlsError",
+    "TlsFiles",
+    "ZenohTlsOptions",
     "check_endpoints",
-    "resolve_files",
-    "tls_overlay",
-    "tls_endpoint",
     "client_authentication",
+    "resolve_files",
+    "tls_endpoint",
+    "tls_overlay",
 ]
 
 CA_FILE = "ca.pem"
@@ -80,16 +81,16 @@ class ZenohTlsOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    dir: Optional[str] = None
-    dir_env: Optional[str] = None
-    ca: Optional[str] = None
-    cert: Optional[str] = None
-    key: Optional[str] = None
+    dir: str | None = None
+    dir_env: str | None = None
+    ca: str | None = None
+    cert: str | None = None
+    key: str | None = None
     mtls: bool = True
     verify_name: bool = True
 
     @model_validator(mode="after")
-    def _sources(self) -> "ZenohTlsOptions":
+    def _sources(self) -> ZenohTlsOptions:
         if self.dir is not None and self.dir_env is not None:
             raise ValueError("tls: give dir or dir_env, not both")
         if self.dir is None and self.dir_env is None and self.ca is None:
@@ -196,7 +197,7 @@ def tls_overlay(
         return {}
     check_endpoints(tls, listen, connect)
     files = resolve_files(tls, environ)
-    when = now if now is not None else dt.datetime.now(dt.timezone.utc)
+    when = now if now is not None else dt.datetime.now(dt.UTC)
     _check_cert(files.ca, "CA certificate", when)
     cert, key = files.cert, files.key
     has_own = cert is not None and key is not None

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.table import Table
@@ -37,7 +37,7 @@ def issue(
     folder: Annotated[Path, typer.Argument(help="CA folder (from init-ca).")],
     name: Annotated[str, typer.Argument(help="Principal's name: the certificate's common name (e.g. supervisor, agent-R1, robot-R1).")],
     role: Annotated[str, typer.Option(help="device, agent, supervisor or operator.")] = ...,
-    host: Annotated[Optional[list[str]], typer.Option(help="Host (IP or DNS name) others connect to when this one listens; repeatable. 127.0.0.1 and localhost are always in.")] = None,
+    host: Annotated[list[str] | None, typer.Option(help="Host (IP or DNS name) others connect to when this one listens; repeatable. 127.0.0.1 and localhost are always in.")] = None,
     days: Annotated[int, typer.Option(help="Validity [days].")] = 825,
     force: Annotated[bool, typer.Option(help="Replace an existing certificate (new key).")] = False,
 ) -> None:
@@ -68,7 +68,7 @@ def list_certs(folder: Annotated[Path, typer.Argument(help="CA folder.")]) -> No
         infos = pki.list_bundles(folder)
     except LabctlError as exc:
         raise fail_with(exc) from None
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     table = Table("name (CN)", "role", "hosts", "valid until", "key")
     for info in infos:
         key = info.path.parent / pki.KEY
