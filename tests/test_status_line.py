@@ -77,7 +77,7 @@ def test_fits_keeps_safety_and_units(width, n, safety):
 def test_unlimited_width_shows_everything_with_units():
     s, followers = line(3, "stops")
     text = format_status(s, None, followers)
-    for part in ("t=2.66 s", "late p99 0.21 ms", "missed 3", "199.7 Hz", "agents alive: R2 of R2, R3",
+    for part in ("t=2.66 s", "late p99 0.210 ms", "missed 3", "199.7 Hz", "agents alive: R2 of R2, R3",
                  "R1 ex+1.2 mm ey-0.4 mm", "R2 ed n/a mm eα n/a mrad", "R3 ed+3.6 mm eα-34.5 mrad",
                  "STOPPED R2 (geofence+stale_pose)"):
         assert part in text, (part, text)

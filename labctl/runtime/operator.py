@@ -87,7 +87,7 @@ def format_status(s: StatusLine, width: int | None = None, followers: Collection
     if chosen is None:
         return next((txt for txt in safety if _fits([txt], width)), safety[-1])
     parts = [time_text, chosen]
-    for text in (f"late p99 {s.stats.lateness_p99_s * 1e3:.2f} ms", f"missed {s.stats.missed}"):
+    for text in (f"late p99 {s.stats.lateness_p99_s * 1e3:.3f} ms", f"missed {s.stats.missed}"):
         if not _fits(parts + [text], width):
             return SEPARATOR.join(parts)
         parts.append(text)
