@@ -68,7 +68,13 @@ milliseconds; a viewer that does not answer is given up on); a spawned viewer ge
 
 
 class _Writer:
-    """The writer process's state: its socket, the stream, the RerunWriter."""
+    """The writer process's state: its socket, one stream per kind of sink, their RerunWriters.
+
+    Live sinks (a viewer, a gRPC server) get a block every ``flush_s``, so a viewer stays close
+    behind the run; the ``.rrd`` file gets its own stream of the same recording, written in
+    blocks of ``file_block_s`` of ticks (and at the end), so a saved recording holds a few large
+    chunks per entity instead of one per flush.
+    """
 
     def __init__(self, sock: socket.socket, config: wire.WriterConfig) -> None:
         import rerun as rr
@@ -76,11 +82,30 @@ class _Writer:
         self.sock = sock
         self.config = config
         self.send_lock = threading.Lock()
-        self.stream = rr.RecordingStream(config.application_id, recording_id=config.recording_id)
-        if config.recording_name:
-            self.stream.send_recording_name(config.recording_name)
-        self.writer = RerunWriter(self.stream, config.layout)
+        target = config.target
         self.blueprint = make_blueprint(config.layout)
+        self.live: Optional[tuple[Any, RerunWriter]] = None
+        self.file: Optional[tuple[Any, RerunWriter]] = None
+        if target.mode != "save":
+            self.live = self._stream(rr, config)
+        if target.path is not None:
+            self.file = self._stream(rr, config)
+        self.file_block_ticks = max(int(round(config.file_block_s / config.layout.tick_s)), 1)
+        self._file_rows: list[np.ndarray] = []
+        self._file_events: list[tuple] = []
+        self._file_faults: list[tuple] = []
+        self._file_ticks = 0
+
+    @staticmethod
+    def _stream(rr: Any, config: wire.WriterConfig) -> tuple[Any, RerunWriter]:
+        stream = rr.RecordingStream(config.application_id, recording_id=config.recording_id)
+        if config.recording_name:
+            stream.send_recording_name(config.recording_name)
+        return stream, RerunWriter(stream, config.layout)
+
+    @property
+    def streams(self) -> list[Any]:
+        return [pair[0] for pair in (self.live, self.file) if pair is not None]
 
     def report(self, text: str, uri: Optional[str] = None) -> None:
         try:
@@ -89,22 +114,55 @@ class _Writer:
         except OSError:
             pass
 
-    def attach(self) -> None:
-        """Attach the sinks (may block for seconds: spawn, connect); the stream buffers meanwhile."""
-        target = self.config.target
+    def attach_file(self) -> bool:
+        """Attach the file sink (milliseconds); False (reported) when it cannot be made."""
+        import rerun as rr
+
+        if self.file is None:
+            return True
+        path = Path(self.config.target.path)
         try:
-            sinks, uri, problem = make_sinks(target)
-            self.stream.set_sinks(*sinks, default_blueprint=self.blueprint)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.file[0].set_sinks(rr.FileSink(str(path)), default_blueprint=self.blueprint)
+        except Exception as exc:  # any SDK or OS failure: report it, keep draining the socket
+            self.report(f"failed: {path}: {type(exc).__name__}: {exc}")
+            self.file = None
+            return False
+        return True
+
+    def attach(self) -> None:
+        """Attach the live sinks (may block for seconds: spawn, connect); the stream buffers meanwhile."""
+        target = self.config.target
+        if self.live is None:
+            self.report(f"streaming to {target.describe()}")
+            return
+        try:
+            sinks, uri, _ = make_sinks(target.model_copy(update={"path": None}))
+            self.live[0].set_sinks(*sinks, default_blueprint=self.blueprint)
         except ViewerError as exc:
-            self.report(f"failed: {exc}")
+            self.report(f"failed: {exc}" + (f"; saving {target.path} only" if self.file is not None else ""))
             return
         except Exception as exc:  # any SDK failure: report it, keep draining the socket
             self.report(f"failed: {target.describe()}: {type(exc).__name__}: {exc}")
             return
-        if problem is not None:
-            self.report(f"failed: {problem}; saving {target.path} only", uri)
-        else:
-            self.report(f"streaming to {target.describe()}", uri)
+        self.report(f"streaming to {target.describe()}", uri)
+
+    def write(self, rows: np.ndarray, events: list[tuple], faults: list[tuple], final: bool = False) -> None:
+        """A flush: the live stream gets it now, the file stream once a block is full (or at the end)."""
+        if self.live is not None and (len(rows) or events or faults):
+            self.live[1].write(rows, events, faults)
+        if self.file is None:
+            return
+        if len(rows):
+            self._file_rows.append(rows)
+            self._file_ticks += len(rows)
+        self._file_events.extend(events)
+        self._file_faults.extend(faults)
+        if self._file_ticks >= self.file_block_ticks or (final and (self._file_rows or self._file_events
+                                                                     or self._file_faults)):
+            block = np.concatenate(self._file_rows) if self._file_rows else np.empty((0, self.config.layout.width))
+            self.file[1].write(block, self._file_events, self._file_faults)
+            self._file_rows, self._file_events, self._file_faults, self._file_ticks = [], [], [], 0
 
     def run(self, frames: wire.FrameReader, early: Sequence[Any] = ()) -> None:
         """Every ``flush_s``: take whatever the socket holds and write it; on close/EOF, finish.
@@ -116,9 +174,12 @@ class _Writer:
             os.nice(10)  # best effort: telemetry yields the CPU to the control loop
         except OSError:
             pass
+        self.attach_file()
         self.attacher = threading.Thread(target=self.attach, name="rerun-attach", daemon=True)
         self.attacher.start()
-        self.writer.log_static()
+        for pair in (self.live, self.file):
+            if pair is not None:
+                pair[1].log_static()
         width = self.config.layout.width
         flush_s = self.config.flush_s
         next_flush = time.monotonic() + flush_s
@@ -135,13 +196,12 @@ class _Writer:
                     faults.extend(fts)
                 elif msg[0] == "close":
                     done = True
-            if rows or events or faults:
-                self.writer.write(np.concatenate(rows) if rows else np.empty((0, width)), events, faults)
+            self.write(np.concatenate(rows) if rows else np.empty((0, width)), events, faults, final=done)
             if done:
                 break
             time.sleep(max(0.0, next_flush - time.monotonic()))
             next_flush = max(next_flush + flush_s, time.monotonic())
-            messages, done = self._receive(frames)
+            messages, done = self._receive(frames)  # at EOF (the daemon died) the next round is the last
         self.shutdown()
 
     def _receive(self, frames: wire.FrameReader) -> tuple[list[Any], bool]:
@@ -168,13 +228,18 @@ class _Writer:
         if attacher is not None:
             wait = SPAWN_WAIT_S if self.config.target.mode == "spawn" else ATTACH_WAIT_S
             attacher.join(min(wait, self.config.watchdog_s / 2))
-        try:
-            self.stream.flush(timeout_sec=self.config.flush_timeout_s)
-        except Exception:  # a viewer that never answered: what it did not get is dropped
-            pass
-        t = threading.Thread(target=self.stream.disconnect, name="rerun-disconnect", daemon=True)
-        t.start()
-        t.join(self.config.disconnect_timeout_s)
+        for stream in reversed(self.streams):  # the file first: it never waits on a network
+            try:
+                stream.flush(timeout_sec=self.config.flush_timeout_s)
+            except Exception:  # a viewer that never answered: what it did not get is dropped
+                pass
+        threads = [threading.Thread(target=stream.disconnect, name="rerun-disconnect", daemon=True)
+                   for stream in self.streams]
+        deadline = time.monotonic() + self.config.disconnect_timeout_s
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(max(0.0, deadline - time.monotonic()))
 
 
 def writer_process_main(argv: Optional[Sequence[str]] = None) -> None:

@@ -38,6 +38,18 @@ _POLL_READS = 8
 """Reads of writer status per ``consume`` at most (the writer sends a few messages a run)."""
 
 
+FILE_BLOCK_S = (10.0, 120.0)
+"""Bounds [s] of the ticks the writer holds before writing them to the ``.rrd`` (half the run)."""
+
+
+def file_block_for(duration_s: float) -> float:
+    """Ticks [s] per ``.rrd`` block: half the planned run, within :data:`FILE_BLOCK_S` — so a
+    saved run has ~2–3 chunks per entity (``rerun rrd stats``' lower bound is ~1 for runs up to
+    minutes) and the writer holds at most 120 s of rows (~50 kB/s for three robots)."""
+    lo, hi = FILE_BLOCK_S
+    return min(max(duration_s / 2.0, lo), hi)
+
+
 class RerunTelemetry:
     """TelemetryConsumer that streams a run to Rerun through a writer process.
 
@@ -69,6 +81,7 @@ class RerunTelemetry:
         recording_id: Optional[str] = None,
         queue_length: Optional[int] = None,
         flush_s: float = 0.2,
+        file_block_s: Optional[float] = None,
         max_pending_bytes: int = 8 * 1024 * 1024,
         socket_buffer_bytes: int = 4 * 1024 * 1024,
         close_wait_s: float = 0.01,
@@ -89,6 +102,7 @@ class RerunTelemetry:
             recording_id=recording_id or str(uuid.uuid4()),
             recording_name=recording_name or profile.name,
             flush_s=flush_s,
+            file_block_s=file_block_s if file_block_s is not None else file_block_for(profile.duration_s),
             flush_timeout_s=flush_timeout_s,
             disconnect_timeout_s=disconnect_timeout_s,
             watchdog_s=watchdog_s,

@@ -49,6 +49,7 @@ class WriterConfig:
     recording_id: str
     recording_name: Optional[str]
     flush_s: float
+    file_block_s: float
     flush_timeout_s: float
     disconnect_timeout_s: float
     watchdog_s: float
