@@ -308,8 +308,10 @@ def agent(
     err_console.print(f"[bold]labctl agent[/] {p.name} --robot {robot}: tick {p.tick_s * 1e3:g} ms{' (SCHED_FIFO)' if fifo else ''}")
     warn_insecure(exposure)
 
+    from labctl.runtime.operator import format_event
+
     def event(e) -> None:
-        err_console.print(f"  [{e.kind}] tick {e.tick} ({e.time_s:.3f} s) {e.robot or 'all'}: {e.reason}", highlight=False, markup=False)
+        err_console.print("  " + format_event(e, p.tick_s), highlight=False, markup=False)
 
     clock = RealTimeClock()
     awake = keep_awake(keep_cpu_awake, False)
