@@ -265,7 +265,7 @@ def finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: st
             "exit_code": outcome.exit_code,
             "reason": outcome.reason,
             "ticks": None if outcome.stats is None else asdict(outcome.stats),
-            "events": [asdict(e) for e in outcome.events],
+            "events": [{**asdict(e), "control_time_s": e.tick * p.tick_s} for e in outcome.events],  # time_s: the daemon clock
             "rejections": outcome.rejections,
             "faults": outcome.faults,
             "robots": metrics_to_json(metrics),
