@@ -285,3 +285,27 @@ def test_fault_keys_become_safe_entity_paths():
     assert fault_entity("link.R1.dropped_backpressure") == "faults/link/R1/dropped_backpressure"
     assert fault_entity("safety.reject: nan pose") == "faults/safety/reject__nan_pose"
     assert fault_entity("..") == "faults/_"
+
+
+def test_arena_is_zoomed_to_the_run_and_robots_get_tabs_at_any_count():
+    import numpy as np
+    import rerun.blueprint as rrb
+
+    from labctl.telemetry.rerun import RunLayout, make_blueprint
+
+    layout = RunLayout.from_profile(_profile())
+    (x0, x1), (y0, y1) = layout.arena_bounds()
+    (gx0, gx1), (gy0, gy1) = layout.geofence
+    assert (x1 - x0) * (y1 - y0) < 0.5 * (gx1 - gx0) * (gy1 - gy0)  # well inside the geofence
+    pts = np.vstack([layout.reference_path, np.array(layout.initial_xy)])
+    assert (pts[:, 0] >= x0).all() and (pts[:, 0] <= x1).all() and (pts[:, 1] >= y0).all() and (pts[:, 1] <= y1).all()
+    names = tuple(f"R{i}" for i in range(1, 13))  # 12 robots: a chain behind R1
+    big = RunLayout(names=names, leader_of={n: (None if i == 0 else names[i - 1]) for i, n in enumerate(names)},
+                    root="R1", front_point_l=0.05, tick_s=0.005, geofence=None,
+                    reference_path=layout.reference_path, duration_s=10.0)
+    tabs = [c for c in make_blueprint(big).root_container.contents[1].contents]
+    assert [t.name for t in tabs] == ["All robots", *names]
+    overview = {v.name: v for v in tabs[0].contents}
+    assert "+ /bands/position/**" in overview["position / distance errors [m] (± bands)"].contents
+    assert {"ẑ channel 1 (leader x, followers d)", "ẑ channel 2 (leader y, followers α)"} <= set(overview)
+    assert all(isinstance(v, rrb.TimeSeriesView) for v in overview.values())

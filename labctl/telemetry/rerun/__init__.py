@@ -7,10 +7,11 @@ Shape::
                                      │ length-prefixed frames to a non-blocking socket
                                      ▼
                               writer process  (child.py: ``python -c ... writer_process_main``)
-                                     │ coalesces rows for ``flush_s``, then RerunWriter.write (writer.py):
-                                     │ a few record batches / send_columns per flush
+                                     │ coalesces rows for ``flush_s`` (live) / ``file_block_s`` (.rrd), then
+                                     │ RerunWriter.write (writer.py): one chunk per entity per block
                                      ▼
-                              rerun.RecordingStream ─► viewer (spawn / connect / serve) and/or .rrd
+                              live rerun.RecordingStream ─► viewer (spawn / connect / serve)
+                              file rerun.RecordingStream ─► .rrd   (same recording id)
 
 Why a process: in rerun-sdk 0.41 one ``send_columns`` costs 100–250 µs of Python + Rust with
 the GIL held, and ``connect_grpc`` / ``spawn`` block for 5–11 s when no viewer answers. Done in
@@ -39,6 +40,7 @@ Entity paths (``R`` a robot; the leader's series are χ, followers' are d, α)::
     timing/{lateness_ms, compute_ms, telemetry_drops}
     faults/<key, dots as slashes>                fault totals (``TelemetrySample.faults``, ~2 Hz),
                                                  e.g. faults/link/R1/dropped_backpressure
+    bands/{position, distance, angle}/{plus, minus}   ± settling bands (the profile's metrics)
     events                                       safety events (TextLog) at their tick
     formation_graph                              static: who follows whom (GraphNodes/GraphEdges)
     run                                          static: profile, controller, robots (TextDocument)
@@ -48,7 +50,8 @@ Time lines: ``tick`` (sequence k), ``control_time`` (duration k·h [s]) and ``wa
 daemon clock). Events and fault totals sit at their tick's k·h on every time line.
 
 Modules: target (where to), layout (rows, packing), blueprint, writer (rows → stream, RunLog
-replay), wire (messages on the socket), child (the writer process), process (RerunTelemetry).
+replay), wire (messages on the socket), child (the writer process), process (RerunTelemetry),
+viewer (spawning the native viewer).
 """
 
 from __future__ import annotations

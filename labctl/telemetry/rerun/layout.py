@@ -57,6 +57,10 @@ class RunLayout:
     reference_path: np.ndarray = field(repr=False)
     profile_name: str = ""
     controller: str = ""
+    initial_xy: tuple[tuple[float, float], ...] = ()
+    bands: tuple[float, float, float] = (0.01, 0.01, 0.05)
+    """Settling bands: position [m], distance [m], angle [rad] (the profile's metrics)."""
+    duration_s: float = 0.0
 
     @classmethod
     def from_profile(cls, profile: "Profile", path_step_s: float = 0.02) -> "RunLayout":
@@ -75,6 +79,9 @@ class RunLayout:
             reference_path=path,
             profile_name=profile.name,
             controller=profile.controller,
+            initial_xy=tuple((p.x, p.y) for p in profile.initial_poses().values()),
+            bands=(profile.metrics.position_band_m, profile.metrics.distance_band_m, profile.metrics.angle_band_rad),
+            duration_s=profile.duration_s,
         )
 
     @property
@@ -86,6 +93,24 @@ class RunLayout:
 
     def color(self, name: str) -> tuple[int, int, int]:
         return PALETTE[self.names.index(name) % len(PALETTE)]
+
+    def arena_bounds(self, margin_m: float = 0.3) -> tuple[tuple[float, float], tuple[float, float]]:
+        """(x range, y range) [m] of where the run happens: the reference path and the robots'
+        start, plus ``margin_m`` (followers trail the leader by their distance), within the
+        geofence; square-ish, so the top view is not stretched."""
+        pts = np.asarray(self.reference_path, dtype=float).reshape(-1, 2)
+        if self.initial_xy:
+            pts = np.vstack([pts, np.asarray(self.initial_xy, dtype=float)])
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if not len(pts):
+            return self.geofence or ((-1.0, 1.0), (-1.0, 1.0))
+        (x0, y0), (x1, y1) = pts.min(axis=0) - margin_m, pts.max(axis=0) + margin_m
+        if self.geofence is not None:
+            (gx0, gx1), (gy0, gy1) = self.geofence
+            x0, x1, y0, y1 = max(x0, gx0), min(x1, gx1), max(y0, gy0), min(y1, gy1)
+        half = max(x1 - x0, y1 - y0) / 2.0
+        cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
+        return (float(cx - half), float(cx + half)), (float(cy - half), float(cy + half))
 
 
 # -- packing: TelemetrySample / RunLog → rows -------------------------------------------------

@@ -64,6 +64,11 @@ class RerunTelemetry:
     and returns; the writer then finishes on its own within ``flush_timeout_s +
     disconnect_timeout_s`` (hard cap ``watchdog_s``); :meth:`wait_closed` waits for that.
 
+    ``flush_s`` [s]: live sinks get a block this often — one chunk per entity per block, and a
+    web viewer on a software rasterizer ingests only ~50–60 chunks/s (benchmarks/bench_viewer_lag.py),
+    so 1 s (≈46 chunks/s for three robots) is what it keeps up with. ``file_block_s`` [s]: ticks
+    per ``.rrd`` block (default :func:`file_block_for`).
+
     Fault counters (:meth:`fault_counts`): ``dropped_hub``, ``dropped_send`` (samples),
     ``writer_stalls``, ``writer_deaths``, ``writer_garbage``, ``writer_start_failed``,
     ``writer_killed_stopped``, ``sink_failed`` (the writer could not attach its viewer or file).
@@ -80,7 +85,7 @@ class RerunTelemetry:
         *,
         recording_id: Optional[str] = None,
         queue_length: Optional[int] = None,
-        flush_s: float = 0.2,
+        flush_s: float = 1.0,
         file_block_s: Optional[float] = None,
         max_pending_bytes: int = 8 * 1024 * 1024,
         socket_buffer_bytes: int = 4 * 1024 * 1024,

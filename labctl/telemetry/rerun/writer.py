@@ -42,6 +42,10 @@ if TYPE_CHECKING:
     from labctl.profile import Profile
     from labctl.runtime.safety import SafetyEvent
 
+BANDS = (("bands/position", 0, "± position band"), ("bands/distance", 1, "± distance band"),
+         ("bands/angle", 2, "± angle band"))
+"""(entity path, index into RunLayout.bands, legend) of the settling bands drawn with the errors."""
+
 EVENT_LEVELS = {"estop": "ERROR", "stop": "WARN", "reject": "WARN", "resume": "INFO", "clear": "INFO"}
 
 
@@ -105,6 +109,7 @@ class RerunWriter:
         for path, label in (("timing/lateness_ms", "tick lateness [ms]"), ("timing/compute_ms", "tick compute [ms]"),
                             ("timing/telemetry_drops", "telemetry drops")):
             s.log(path, rr.SeriesLines(names=[label]), static=True)
+        self._log_bands(rr)
         edges = [(n, lay.leader_of[n]) for n in lay.names if lay.leader_of[n] is not None]
         s.log("formation_graph", rr.GraphNodes(node_ids=list(lay.names), labels=list(lay.names),
                                                colors=[lay.color(n) for n in lay.names]), static=True)
@@ -114,6 +119,19 @@ class RerunWriter:
             f"# {lay.profile_name}\n\ncontroller: **{lay.controller}**, tick {lay.tick_s * 1e3:g} ms, "
             f"front point l = {lay.front_point_l:g} m\n\nleader: {lay.root}; follows: {followers or '—'}\n",
             media_type="text/markdown"), static=True)
+
+    def _log_bands(self, rr: Any) -> None:
+        """±settling bands as flat lines over the planned run (tick 0 and the last tick)."""
+        lay = self.layout
+        last = max(int(round(lay.duration_s / lay.tick_s)), 1)
+        ticks = np.array([0, last], dtype=np.int64)
+        index = self._index(rr, ticks, ticks * lay.tick_s)
+        for path, band, label in BANDS:
+            value = lay.bands[band]
+            for sign, suffix in ((1.0, "plus"), (-1.0, "minus")):
+                self.stream.log(f"{path}/{suffix}", rr.SeriesLines(colors=[(150, 150, 150)], names=[label], widths=[0.75]),
+                                static=True)
+                self.stream.send_columns(f"{path}/{suffix}", index, rr.Scalars.columns(scalars=[sign * value] * 2))
 
     def _series(self, name: str) -> list[tuple[str, str, float]]:
         """(entity path, legend label, line width) of every scalar series of a robot."""
