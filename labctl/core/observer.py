@@ -28,10 +28,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-from scipy.linalg import expm
+from typing import TYPE_CHECKING
 
 from labctl.errors import ConfigurationError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 ChannelState = tuple[float, ...]
 
@@ -47,6 +49,8 @@ def gpio_gains(zeta: float, omega: float, extended_states: int = 1) -> tuple[flo
         raise ConfigurationError(f"observer frequency omega must be a positive number [rad/s], got {omega!r}")
     if extended_states < 1:
         raise ConfigurationError(f"extended_states must be >= 1, got {extended_states!r}")
+    import numpy as np
+
     poly = np.array([1.0, 2.0 * zeta * omega, omega * omega])
     for _ in range(extended_states - 1):
         poly = np.convolve(poly, [1.0, omega])
@@ -55,6 +59,8 @@ def gpio_gains(zeta: float, omega: float, extended_states: int = 1) -> tuple[flo
 
 def continuous_matrices(gains: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
     """(F, G) of one channel: x' = F x + G [b, e] with x = (ê, z₁, …, z_m)."""
+    import numpy as np
+
     n = len(gains)
     f = np.zeros((n, n))
     f[:, 0] = -np.asarray(gains)
@@ -66,11 +72,26 @@ def continuous_matrices(gains: tuple[float, ...]) -> tuple[np.ndarray, np.ndarra
     return f, g
 
 
+def shift_transition(n: int, h: float) -> np.ndarray:
+    """e^{S h} for the n×n upper shift S (the chain e' = z₁, z₁' = z₂, …) over h [s], exactly.
+
+    S is nilpotent (Sⁿ = 0), so the series stops: e^{S h} = Σ_{k<n} (S h)ᵏ / k!, the upper
+    triangular matrix with h^(j−i) / (j−i)! at (i, j) for j ≥ i.
+    """
+    import numpy as np
+
+    phi = np.zeros((n, n))
+    for k in range(n):
+        phi += np.eye(n, k=k) * (h**k / math.factorial(k))
+    return phi
+
+
 def discretise(gains: tuple[float, ...], h: float) -> tuple[np.ndarray, np.ndarray]:
     """(Ad, Bd) of one channel: x_{k+1} = Ad x_k + Bd (b_k, e_k), poles e^{p h} of F's poles p."""
+    import numpy as np
+
     n = len(gains)
-    shift = np.diag(np.ones(n - 1), 1)
-    phi = expm(shift * h)
+    phi = shift_transition(n, h)
     gamma = np.zeros(n)
     gamma[0] = h
     c = np.zeros(n)
@@ -132,6 +153,8 @@ class DiscreteGPIO:
 
     def spectral_radius(self) -> float:
         """Largest |eigenvalue| of Ad (< 1 means the discrete observer is stable)."""
+        import numpy as np
+
         return float(max(abs(np.linalg.eigvals(np.array(self.ad)))))
 
 
