@@ -141,13 +141,11 @@ _WRITE_ERRORS = (OSError, ValueError, TypeError, OverflowError, struct.error)
 def versions() -> dict[str, str]:
     """Versions of what shaped a run's numbers."""
     import numpy
-    import scipy
 
     return {
         "labctl": __version__,
         "python": sys.version.split()[0],
         "numpy": numpy.__version__,
-        "scipy": scipy.__version__,
         "platform": platform.platform(),
     }
 
