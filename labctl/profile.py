@@ -383,7 +383,7 @@ def parse_profile(data: object, source: str = "<profile>") -> Profile:
         return Profile.model_validate(data)
     except ValidationError as exc:
         errors = exc.errors()
-        lines = [describe_error(e) for e in errors[:MAX_LISTED_ERRORS]]
+        lines = [describe_error(e, Profile) for e in errors[:MAX_LISTED_ERRORS]]
         if len(errors) > MAX_LISTED_ERRORS:
             lines.append(f"... and {len(errors) - MAX_LISTED_ERRORS} more")
         raise ProfileError(f"{source}: invalid profile\n  " + "\n  ".join(lines)) from None

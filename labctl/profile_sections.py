@@ -124,10 +124,15 @@ class AgentsSpec(_Model):
         return v
 
 
-def describe_error(error: dict) -> str:
-    """One pydantic error as ``field = value: what was expected`` (value errors carry their own wording)."""
+def describe_error(error: dict, model: type | None = None) -> str:
+    """One pydantic error as ``field = value: what was expected`` (value errors carry their own wording);
+    an unknown key of ``model`` gets the closest known one ("did you mean")."""
     loc = ".".join(str(p) for p in error["loc"]) or "profile"
     msg = error["msg"].removeprefix("Value error, ")
+    if model is not None and error["type"] == "extra_forbidden" and error["loc"]:
+        from labctl.suggest import did_you_mean, fields_at
+
+        msg += did_you_mean(str(error["loc"][-1]), fields_at(model, error["loc"]))
     if error["type"] in ("value_error", "assertion_error"):
         return msg if loc == "profile" else f"{loc}: {msg}"
     value = error.get("input")
