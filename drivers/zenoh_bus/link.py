@@ -3,7 +3,9 @@
 * ``send``/``stop`` put one ``cmd`` sample per call on ``labctl/<lab>/robot/<robot>/cmd``
   through a declared publisher (congestion control DROP, priority REAL_TIME, express): the put
   hands the bytes to Zenoh's transmission queue and returns; it never waits on the network.
-  With ``ros2_cmd_vel_namespace`` the same command also goes out as a CDR Twist.
+  With ``ros2_cmd_vel_namespace`` the same command also goes out as a CDR Twist; with
+  ``ros2`` as a ROS 2 topic for a robot on rmw_zenoh (:mod:`ros2_link`), and the link's
+  liveliness is then the robot's subscription token on that topic (up while one is alive).
 * The robot's ``status`` samples acknowledge commands (``seq_ack``). They wait in a bounded
   ring inside Zenoh (``STATUS_RING``; no Python runs per arriving sample, so a flood on the
   key never contends with the tick) that ``health()`` drains, ``STATUS_DRAIN_MAX`` at most per
@@ -29,6 +31,7 @@ axis as the robot process on one host), not the daemon's injected clock.
 from __future__ import annotations
 
 import logging
+import math
 import time
 
 import zenoh
@@ -37,6 +40,7 @@ from labctl.runtime.ports import DriverError, LinkHealth, RobotCommand
 
 from . import codec
 from .options import ZenohLinkOptions
+from .ros2_link import Ros2CommandPublisher
 from .session import CallTimedOut, _clean, arrival_time, bounded_call, pool_of
 
 log = logging.getLogger(__name__)
@@ -68,6 +72,10 @@ class ZenohLink:
         self.cmd_vel_key = (
             codec.cmd_vel_key(options.ros2_cmd_vel_namespace) if options.ros2_cmd_vel_namespace else None
         )
+        self._ros2 = Ros2CommandPublisher(robot, options.ros2) if options.ros2 is not None else None
+        if self._ros2 is not None:
+            self.alive_key = self._ros2.subscribers
+        self._alive_tokens: set[str] = set()
         self._shared = shared
         self._session: zenoh.Session | None = None
         self._publisher = None
@@ -120,8 +128,11 @@ class ZenohLink:
             self._subscribers.append(
                 session.liveliness().declare_subscriber(self.alive_key, self._on_alive, history=True)
             )
+            if self._ros2 is not None:
+                self._ros2.declare(session)
         except zenoh.ZError as exc:
-            self._undeclare([*self._subscribers, self._publisher, self._twist_publisher])
+            ros2_entities = self._ros2.entities() if self._ros2 is not None else []
+            self._undeclare([*self._subscribers, self._publisher, self._twist_publisher, *ros2_entities])
             self._subscribers = []
             self._publisher = self._twist_publisher = None
             await pool.release(self.options)
@@ -136,6 +147,8 @@ class ZenohLink:
         self._open = False
         session = self._session
         entities = [*self._subscribers, self._publisher, self._twist_publisher]
+        if self._ros2 is not None:
+            entities += self._ros2.entities()
         twist = self._twist_publisher
         self._subscribers = []
         self._publisher = self._twist_publisher = self._status_sub = None
@@ -168,6 +181,8 @@ class ZenohLink:
             )
             if twist is not None:
                 twist.put(codec.encode_twist((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+            if self._ros2 is not None:
+                self._ros2.final_stop(session)
         except zenoh.ZError:
             self._count("final_stop_failed")
         self._undeclare(entities)
@@ -215,8 +230,12 @@ class ZenohLink:
         self._sent_t[slot] = t
         try:
             publisher.put(payload)
+            if not (math.isfinite(v) and math.isfinite(omega)):  # as encode_command: a stop
+                v = omega = 0.0
             if self._twist_publisher is not None:
                 self._twist_publisher.put(codec.encode_twist((v, 0.0, 0.0), (0.0, 0.0, omega)))
+            if self._ros2 is not None:
+                self._ros2.put(v, omega)
         except zenoh.ZError:
             self.put_errors += 1
             return
@@ -343,7 +362,12 @@ class ZenohLink:
         self.lost = self._lost_before + max((ack - base[0]) - (rx - base[1]), 0)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        self.alive = sample.kind == zenoh.SampleKind.PUT
+        tokens = self._alive_tokens  # several with ros2 (every subscription on the topic)
+        if sample.kind == zenoh.SampleKind.PUT:
+            tokens.add(str(sample.key_expr))
+        else:
+            tokens.discard(str(sample.key_expr))
+        self.alive = bool(tokens)
         self.alive_changed_at = time.monotonic()
         if not self.alive:
             log.warning("zenoh link %s: liveliness token %s dropped", self.robot, self.alive_key)

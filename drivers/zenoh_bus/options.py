@@ -24,6 +24,7 @@ from typing import Annotated, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from .ros2 import ZenohRos2LinkOptions, ZenohRos2PoseOptions
 from .tls import ZenohTlsOptions, check_endpoints
 
 SESSION_POOL_KEY = "zenoh_sessions"  # DriverContext.shared key of the run's Zenoh session pool
@@ -96,11 +97,14 @@ class ZenohSessionOptions(BaseModel):
 class ZenohPoseSourceOptions(ZenohSessionOptions):
     """Poses read from ``labctl/<lab>/pose/**`` (one body per sample, see KEYS.md).
 
-    accept_unknown_bodies: keep bodies the profile does not name (default: drop and count them).
+    accept_unknown_bodies: keep bodies the profile does not name (default: drop and count them);
+    ros2: read the poses instead from ROS 2 topics on rmw_zenoh (``PoseStamped`` or
+    ``Odometry`` per body, :class:`ros2.ZenohRos2PoseOptions`).
     """
 
     driver: Literal["zenoh"] = "zenoh"
     accept_unknown_bodies: bool = False
+    ros2: ZenohRos2PoseOptions | None = None
 
 
 class ZenohLinkOptions(ZenohSessionOptions):
@@ -112,7 +116,12 @@ class ZenohLinkOptions(ZenohSessionOptions):
     ``/<namespace>/cmd_vel`` to (leading and trailing '/' are ignored);
     liveliness_required: the link is down while the robot's liveliness token is absent;
     status_timeout_s: the link is down when no status came for this long [s]; ``null`` for
-    robots that publish no status (e.g. ROS 2 robots behind the bridge).
+    robots that publish no status (e.g. ROS 2 robots behind the bridge);
+    ros2: publish the commands to a stock ROS 2 robot on rmw_zenoh instead
+    (:class:`ros2.ZenohRos2LinkOptions`: rmw_zenoh's key, attachment and liveliness tokens;
+    ``Twist`` or ``TwistStamped``). The link is then up while a ROS 2 subscription on that
+    topic and type is alive (its rmw_zenoh token; ``liveliness_required``), and
+    ``status_timeout_s`` defaults to ``null`` (a ROS 2 robot sends no labctl status).
     """
 
     driver: Literal["zenoh"] = "zenoh"
@@ -120,6 +129,14 @@ class ZenohLinkOptions(ZenohSessionOptions):
     ros2_cmd_vel_namespace: Optional[str] = None
     liveliness_required: bool = True
     status_timeout_s: Optional[PositiveFloat] = 0.25
+    ros2: ZenohRos2LinkOptions | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _ros2_sends_no_status(cls, data):
+        if isinstance(data, dict) and data.get("ros2") is not None and "status_timeout_s" not in data:
+            data = {**data, "status_timeout_s": None}
+        return data
 
     @field_validator("robot_key")
     @classmethod

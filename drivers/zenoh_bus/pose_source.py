@@ -14,6 +14,12 @@ it). Frame fields:
 * ``stamps``: per body, the sender's frame counter, capture time and the arrival time, for
   the safety supervisor's per-body freshness checks.
 
+With ``ros2`` the poses come instead from ROS 2 topics on rmw_zenoh, one per body
+(``geometry_msgs/msg/PoseStamped`` or ``nav_msgs/msg/Odometry`` in CDR, each topic's data key
+subscribed with its own ring): heading = yaw of the orientation quaternion, capture time = the
+header stamp (the sender's wall clock), sender counter = the rmw_zenoh attachment's sequence
+number (the header stamp in ns when a sample has none).
+
 Samples wait in a bounded ring inside Zenoh (``RING_CAPACITY``, the newest kept; no Python
 code runs per arriving sample, so a flood never contends for the interpreter with the tick).
 ``latest()`` and ``bodies()`` drain it without blocking and decode, per body, newest first
@@ -39,7 +45,7 @@ import zenoh
 from labctl.core.kinematics import Pose
 from labctl.runtime.ports import BodyStamp, DriverError, PoseFrame
 
-from . import codec
+from . import codec, ros2, ros2_msgs
 from .options import ZenohPoseSourceOptions
 from .session import CallTimedOut, _clean, arrival_time, bounded_call, pool_of
 
@@ -71,10 +77,16 @@ class ZenohPoseSource:
         self.expected_bodies = None if expected_bodies is None else set(expected_bodies)
         self.selector = codec.pose_selector(options.lab)
         self._prefix = codec.pose_key(options.lab, "")
+        self._ros2_bodies = options.ros2.keys() if options.ros2 is not None else None  # key -> body
+        self._ros2_decode = (
+            (ros2_msgs.decode_odometry if options.ros2.message == "Odometry" else ros2_msgs.decode_pose_stamped)
+            if options.ros2 is not None
+            else None
+        )
+        self._subscribers: list = []
         self._pending: dict[str, tuple[Pose, BodyStamp]] = {}
         self._seen: set[str] = set()
         self.capture_times: dict[str, float | None] = {}
-        self._subscriber = None
         self._session = None
         self._started = False
         self._drained_at = 0.0
@@ -87,11 +99,16 @@ class ZenohPoseSource:
             return
         pool = pool_of(self._shared)
         session = await pool.acquire(self.options)
+        keys = [self.selector] if self._ros2_bodies is None else list(self._ros2_bodies)
         try:
-            self._subscriber = session.declare_subscriber(self.selector, zenoh.handlers.RingChannel(RING_CAPACITY))
+            for key in keys:
+                self._subscribers.append(session.declare_subscriber(key, zenoh.handlers.RingChannel(RING_CAPACITY)))
         except zenoh.ZError as exc:
+            for subscriber in self._subscribers:
+                _undeclare(subscriber)
+            self._subscribers = []
             await pool.release(self.options)
-            raise DriverError(f"zenoh pose source: cannot subscribe to {self.selector}: {_clean(exc)}") from None
+            raise DriverError(f"zenoh pose source: cannot subscribe to {key}: {_clean(exc)}") from None
         self._session = session
         self._drained_at = self.clock.now()
         self._started = True
@@ -118,12 +135,14 @@ class ZenohPoseSource:
         if not self._started:
             return
         self._started = False
-        subscriber, self._subscriber = self._subscriber, None
+        subscribers, self._subscribers = self._subscribers, []
         pool = pool_of(self._shared)
         session, self._session = self._session, None
         if not pool.is_stuck(session):
             try:
-                await bounded_call(lambda: _undeclare(subscriber), CLOSE_UNDECLARE_TIMEOUT_S, "pose unsubscribe")
+                await bounded_call(
+                    lambda: [_undeclare(s) for s in subscribers], CLOSE_UNDECLARE_TIMEOUT_S, "pose unsubscribe"
+                )
             except CallTimedOut as exc:
                 self.dropped["close_timed_out"] = self.dropped.get("close_timed_out", 0) + 1
                 pool.mark_stuck(session)
@@ -137,23 +156,25 @@ class ZenohPoseSource:
         only), then decode newest first per body until one is valid (at most ``DECODE_MAX``
         decodes in all). Every sample arrived after the start of the last drain that emptied
         the ring (``_drained_at``) and before this one: its receive time is in between."""
-        subscriber = self._subscriber
-        if subscriber is None:
+        subscribers = self._subscribers
+        if not subscribers:
             return
         started = self.clock.now()
         wall = time.time()
         since = self._drained_at
         waiting: dict[str, list[zenoh.Sample]] = {}
-        emptied = False
+        emptied = True
         try:
-            for _ in range(RING_CAPACITY):
-                sample = subscriber.try_recv()
-                if sample is None:
-                    emptied = True
-                    break
-                body = self._body_of(sample)
-                if body is not None:
-                    waiting.setdefault(body, []).append(sample)
+            for subscriber in subscribers:
+                for _ in range(RING_CAPACITY):
+                    sample = subscriber.try_recv()
+                    if sample is None:
+                        break
+                    body = self._body_of(sample)
+                    if body is not None:
+                        waiting.setdefault(body, []).append(sample)
+                else:
+                    emptied = False
         except zenoh.ZError:  # the session is closing
             return
         budget = DECODE_MAX
@@ -181,7 +202,10 @@ class ZenohPoseSource:
         if sample.kind != zenoh.SampleKind.PUT:
             return None
         key = str(sample.key_expr)
-        body = key[len(self._prefix) :] if key.startswith(self._prefix) else ""
+        if self._ros2_bodies is not None:
+            body = self._ros2_bodies.get(key, "")
+        else:
+            body = key[len(self._prefix) :] if key.startswith(self._prefix) else ""
         if not body or "/" in body:
             self._drop("pose key is not labctl/<lab>/pose/<body>", key)
             return None
@@ -197,7 +221,8 @@ class ZenohPoseSource:
         """Decode one body's sample into the pending frame; False (counted) when it is invalid."""
         try:
             codec.check_size(len(sample.payload))
-            decoded = codec.decode_pose(sample.payload.to_bytes())
+            payload = sample.payload.to_bytes()
+            decoded = codec.decode_pose(payload) if self._ros2_decode is None else self._ros2_sample(sample, payload)
         except codec.PayloadError as exc:
             self._drop(exc.cause, str(sample.key_expr))
             return False
@@ -207,6 +232,14 @@ class ZenohPoseSource:
         self.capture_times[body] = decoded.capture_time
         self.received += 1
         return True
+
+    def _ros2_sample(self, sample: zenoh.Sample, payload: bytes) -> codec.PoseSample:
+        """A ROS 2 pose message as a pose sample (raises codec.PayloadError)."""
+        pose = self._ros2_decode(payload)
+        raw = sample.attachment
+        attachment = ros2.decode_attachment(raw.to_bytes()) if raw is not None else None
+        counter = attachment.sequence_number if attachment is not None else round(pose.stamp * 1e9)
+        return codec.PoseSample(counter, pose.stamp, Pose(pose.x, pose.y, pose.yaw))
 
 
 def _undeclare(entity) -> None:
