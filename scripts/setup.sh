@@ -17,7 +17,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 if ! .venv/bin/python -c "import labctl, pytest, hypothesis" 2>/dev/null || [ "${CI:-}" = "true" ]; then
     .venv/bin/python -m pip install --quiet --upgrade pip
-    .venv/bin/python -m pip install --quiet -e ".[test]"
+    .venv/bin/python -m pip install --quiet -e ".[test,mocap]"
 fi
 # System tools the tests use: socat (a pty pair stands in for /dev/rfcommN) and cc (C codec).
 # Optional for the simulator and the daemon: a failed install (no root, apt busy, no network)

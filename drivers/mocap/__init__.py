@@ -12,6 +12,9 @@ See :class:`labctl.drivers.mocap.options.MocapSourceOptions` for every option,
 :mod:`labctl.drivers.mocap.child` for the child process, :mod:`.childproc` for starting and
 ending it, :mod:`.wire` for its records and :mod:`.options` for the profile section.
 
+libmotioncapture is an extra, ``pip install 'labctl[mocap]'``: a profile that picks this driver on
+an install without it fails at ``labctl check``/``run`` with that line (exit 2).
+
 This package's import is light on purpose (no pydantic, no motioncapture): the child process
 imports it, and ``POSE_SOURCE`` is built on first access (the entry point's ``getattr``).
 """

@@ -72,7 +72,7 @@ from labctl.drivers.mocap import childproc, wire
 from labctl.drivers.mocap.options import MocapSourceOptions
 from labctl.errors import LabctlError
 from labctl.runtime.ports import DriverError, LinkHealth, PoseFrame
-from labctl.runtime.registry import DriverContext, DriverPlugin
+from labctl.runtime.registry import DriverContext, DriverPlugin, Requirement
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +154,7 @@ class MocapPoseSource:
         if self._closed:
             raise DriverError("mocap pose source was closed; make a new one")
         if importlib.util.find_spec("motioncapture") is None:
-            raise DriverError("mocap pose source needs the motioncapture package (pip install motioncapture)")
+            raise DriverError(f"mocap pose source needs the motioncapture package: {MOTIONCAPTURE.pip_line()}")
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_w, False)
         self.state, self.status = "starting", f"starting the {self.options.system} child process"
@@ -468,8 +468,12 @@ def _create(options: MocapSourceOptions, context: DriverContext, robot=None) -> 
     return MocapPoseSource(options, context.clock)
 
 
+MOTIONCAPTURE = Requirement("motioncapture", extra="mocap")
+"""libmotioncapture is the ``mocap`` extra: it has no wheel for Linux aarch64 (nor macOS < 14)."""
+
 POSE_SOURCE = DriverPlugin(
     MocapSourceOptions,
     _create,
     "motion capture via libmotioncapture (vicon, optitrack, qualisys, vrpn, mock) in a child process",
+    requires=(MOTIONCAPTURE,),
 )

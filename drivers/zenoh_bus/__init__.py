@@ -2,7 +2,8 @@
 
 Importing this package does not import zenoh; the adapters' modules (``link``,
 ``pose_source``, ``session``, ``estop``) do, and are imported when a profile picks a Zenoh
-driver (``create``).
+driver (``create``). A profile that picks one on an install without eclipse-zenoh fails at load
+with the ``pip install`` line.
 
 * ``ROBOT_LINK`` → :class:`link.ZenohLink` (options :class:`options.ZenohLinkOptions`)
 * ``POSE_SOURCE`` → :class:`pose_source.ZenohPoseSource` (options :class:`options.ZenohPoseSourceOptions`)
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from labctl.runtime.registry import DriverContext, DriverPlugin
+from labctl.runtime.registry import DriverContext, DriverPlugin, Requirement
 
 from .options import SESSION_POOL_KEY, ZenohLinkOptions, ZenohPoseSourceOptions, ZenohSessionOptions
 
@@ -65,13 +66,17 @@ def estop_watchers(context: DriverContext) -> list["EstopWatcher"]:
     return [] if pool is None else pool.estop_watchers()
 
 
+ZENOH = Requirement("zenoh", install="eclipse-zenoh>=1.0,<2")
+
 POSE_SOURCE = DriverPlugin(
     ZenohPoseSourceOptions,
     _create_source,
     "poses from Zenoh keys labctl/<lab>/pose/<body> (JSON)",
+    requires=(ZENOH,),
 )
 ROBOT_LINK = DriverPlugin(
     ZenohLinkOptions,
     _create_link,
     "robot commands/status on Zenoh keys labctl/<lab>/robot/<robot>/..., liveliness, optional ROS 2 cmd_vel",
+    requires=(ZENOH,),
 )
