@@ -11,18 +11,43 @@ from __future__ import annotations
 
 import sys
 
+import typer
+from typer._click.exceptions import ClickException
+
 from labctl.cli import simulate, run, sessions, info  # noqa: F401, I001 - registers the commands, in help order
 from labctl.cli import certs  # noqa: F401 - registers labctl certs
-from labctl.cli.common import EXIT_BAD_INPUT, app, err_console, resolve_profile
+from labctl.cli.common import EXIT_BAD_INPUT, app, err_console, known_profiles, resolve_profile
 from labctl.errors import LabctlError
 
 __all__ = ["app", "main", "resolve_profile"]
 
+PROFILE_ARGUMENTS = ("profile", "profiles")
+
+
+def usage_error_line(exc: typer.BadParameter | Exception) -> str:
+    """A command-line usage error as one line: the problem, the shipped profiles when one is
+    missing, and where the help is."""
+    ctx = getattr(exc, "ctx", None)
+    message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+    param = getattr(exc, "param", None)
+    if type(exc).__name__ == "MissingParameter" and getattr(param, "name", None) in PROFILE_ARGUMENTS:
+        message = f"{message.rstrip('.')}: a profile file or one of {', '.join(sorted(known_profiles()))}."
+    where = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+    return " ".join(message.split()) + where
+
 
 def main() -> None:
-    """Entry point: run the CLI; user errors exit 2 without a traceback."""
+    """Entry point: run the CLI; user errors exit 2 (usage errors too), one line, no traceback."""
     try:
-        app()
+        code = app(standalone_mode=False)
     except LabctlError as exc:
         err_console.print(f"error: {exc}", highlight=False, markup=False)
         sys.exit(EXIT_BAD_INPUT)
+    except ClickException as exc:
+        if type(exc).__name__ != "NoArgsIsHelpError":  # the help was printed already
+            err_console.print(f"error: {usage_error_line(exc)}", highlight=False, markup=False)
+        sys.exit(exc.exit_code)
+    except typer.Abort:
+        err_console.print("aborted", highlight=False, markup=False)
+        sys.exit(1)
+    sys.exit(code if isinstance(code, int) else 0)

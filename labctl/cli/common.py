@@ -1,31 +1,46 @@
-"""What every command shares: the Typer app, consoles, exit codes, profile resolution and
-overrides, error reporting (one message, no traceback) and the metrics tables."""
+"""What every command shares: the Typer app and its root options, consoles, exit codes, profile
+resolution and overrides, error reporting (one message, no traceback) and the metrics tables.
+
+Heavy modules (numpy, pydantic models, the simulator) are imported inside the functions that use
+them, so that ``labctl --help`` and argument errors stay fast."""
 
 from __future__ import annotations
 
 import math
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from labctl import settings
+from labctl.cli.conventions import OUTPUT, LabctlTyper, LogLevel, configure_logging, examples, log_level
 from labctl.errors import LabctlError, ProfileError
-from labctl.metrics import RobotMetrics, window_label
-from labctl.profile import Profile, load_profile, parse_profile
 from labctl.runtime.keepawake import KeepAwakeMode
-from labctl.runlog import RunLog
+from labctl.suggest import did_you_mean
 
+if TYPE_CHECKING:
+    from labctl.metrics import RobotMetrics
+    from labctl.profile import Profile
+    from labctl.runlog import RunLog
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Real-time lab control for formations of differential-drive robots.")
-profile_app = typer.Typer(no_args_is_help=True, help="Profile utilities.")
+ENVIRONMENT_HELP = "Environment (a command-line option wins):\n\n" + "\n".join(
+    f"  {name}: {text}" for name, text in settings.DOCUMENTED.items()
+)
+
+app = LabctlTyper(
+    no_args_is_help=True, help="Real-time lab control for formations of differential-drive robots.",
+    epilog=examples("labctl sim paper-exp1-adrc --figures", "labctl run --help") + "\n\n" + ENVIRONMENT_HELP,
+)
+profile_app = LabctlTyper(no_args_is_help=True, help="Profile utilities.")
 app.add_typer(profile_app, name="profile")
 
 DEFAULT_PROFILE = "paper-exp1-adrc"
+"""What ``labctl sim`` runs without a profile (``labctl run`` needs one)."""
 EXIT_DIVERGED = 1
 EXIT_BAD_INPUT = 2
 
@@ -34,6 +49,39 @@ if not console.is_terminal:
     console = Console(width=200)
 err_console = Console(stderr=True, soft_wrap=True)
 
+JsonFlag = Annotated[bool, typer.Option("--json", help="One JSON document on stdout (keys in --help); human text goes to stderr.")]
+
+
+def sessions_option(text: str):
+    """The ``--out`` / sessions-folder option (default ``LABCTL_SESSIONS``, else ``sessions``)."""
+    return typer.Option("--out", envvar=settings.SESSIONS, help=text)
+
+
+def human(as_json: bool) -> Console:
+    """Where tables and other human text go: stderr when stdout carries the JSON document."""
+    return err_console if as_json else console
+
+
+def _version(value: bool) -> None:
+    if value:
+        from labctl import __version__
+
+        typer.echo(__version__)
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the labctl version and exit.")] = False,
+    level: Annotated[LogLevel, typer.Option("--log-level", envvar=settings.LOG_LEVEL, case_sensitive=False,
+                                            help="Log level of labctl and its drivers (on stderr).")] = LogLevel.warning,
+    verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, show_default=False, help="More log output (-v info, -vv debug).")] = 0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Errors only: no progress bars, no log below error.")] = False,
+) -> None:
+    """Real-time lab control for formations of differential-drive robots."""
+    OUTPUT.quiet = quiet
+    configure_logging(log_level(level, verbose, quiet))
+
 
 def bundled_profiles() -> dict[str, Path]:
     """Built-in profiles shipped in ``labctl.profiles`` (the repository's ``profiles/``)."""
@@ -41,8 +89,26 @@ def bundled_profiles() -> dict[str, Path]:
     return {Path(p.name).stem: Path(str(p)) for p in root.iterdir() if p.name.endswith((".yaml", ".yml"))}
 
 
+def known_profiles() -> dict[str, Path]:
+    """Profiles by name: the folders of ``LABCTL_PROFILE_PATH`` (first wins), then the built-in ones."""
+    found: dict[str, Path] = {}
+    for folder in settings.profile_folders():
+        try:
+            entries = sorted(folder.iterdir())
+        except OSError:
+            continue  # a folder on the path that is not there: nothing from it
+        for path in entries:
+            if path.suffix in (".yaml", ".yml"):
+                found.setdefault(path.stem, path)
+    for name, path in bundled_profiles().items():
+        found.setdefault(name, path)
+    return found
+
+
 def resolve_profile(ref: str) -> Profile:
-    """A profile from a file path or the name of a built-in profile."""
+    """A profile from a file path or a profile name (``LABCTL_PROFILE_PATH``, then built-in)."""
+    from labctl.profile import load_profile
+
     path = Path(ref)
     try:
         exists = path.exists()
@@ -50,11 +116,12 @@ def resolve_profile(ref: str) -> Profile:
         raise ProfileError(f"profile {ref[:80]!r}: not a usable path ({getattr(exc, 'strerror', None) or exc})") from None
     if path.suffix in (".yaml", ".yml") or exists:
         return load_profile(path)
-    builtin = bundled_profiles()
-    if ref in builtin:
-        return load_profile(builtin[ref])
+    known = known_profiles()
+    if ref in known:
+        return load_profile(known[ref])
     raise ProfileError(
-        f"profile {ref[:80]!r}: no such file and no built-in profile of that name; built-in: {', '.join(sorted(builtin))}"
+        f"profile {ref[:80]!r}: no such file and no profile of that name{did_you_mean(ref, known)} "
+        f"(profiles: {', '.join(sorted(known))})"
     )
 
 
@@ -64,6 +131,8 @@ def fail_with(exc: LabctlError) -> typer.Exit:
 
 
 def with_overrides(profile: Profile, duration: float | None, seed: int | None, controller: str | None) -> Profile:
+    from labctl.profile import parse_profile
+
     update = {}
     if duration is not None:
         update["duration_s"] = duration
@@ -88,6 +157,8 @@ def metrics_table(title: str, rows: list[tuple[str, list[RobotMetrics]]]) -> Tab
     """One row per (run, robot, signal): RMS and max per window (as far as each run covers it:
     runs of different lengths get their own columns, "—" where a run has no such window),
     settling per reference segment."""
+    from labctl.metrics import window_label
+
     table = Table(title=title, header_style="bold")
     keys: list[str] = []
     for _, robots in rows:
@@ -121,17 +192,30 @@ def metrics_table(title: str, rows: list[tuple[str, list[RobotMetrics]]]) -> Tab
 
 def run_is_bounded(log: RunLog) -> bool:
     """True when every recorded error is finite and below 10 (m or rad): the run did not diverge."""
+    import numpy as np
+
     e = log.error
     finite = e[np.isfinite(e)]
     return bool(finite.size) and bool(np.all(np.abs(finite) < 10.0))
 
 
 def progress_bar(label: str, quiet: bool) -> Progress:
+    """A progress bar on stderr; off with ``-q`` (the command's or labctl's) and when stderr is not a terminal."""
     return Progress(
         TextColumn(f"[bold]{escape(label)}[/]"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
-        TimeRemainingColumn(), console=err_console, disable=quiet, transient=True,
+        TimeRemainingColumn(), console=err_console, transient=True,
+        disable=quiet or OUTPUT.quiet or not err_console.is_terminal,
     )
 
+
+
+def write_figures_progress(runs: list, out_dir: Path, profiles: list, quiet: bool) -> list[Path]:
+    """:func:`labctl.figures.write_figures` with a progress indicator on stderr (see :func:`progress_bar`)."""
+    from labctl.figures import write_figures
+
+    with progress_bar("figures", quiet) as bar:
+        bar.add_task("figures", total=None)  # one call: a pulsing bar while it draws and saves
+        return write_figures(runs, out_dir, profiles=profiles)
 
 
 def metrics_brief(metrics: list[RobotMetrics]) -> dict:
@@ -173,6 +257,7 @@ def keep_awake(mode: KeepAwakeMode, virtual: bool):
 def apply_sets(profile: Profile, sets: list[str], controller: str | None) -> Profile:
     """Profile with ``key.path=value`` overrides (values in YAML, list items by index, e.g.
     ``robots.1.formation.0.d=0.3``) and optionally another controller; validated like a file."""
+    from labctl.profile import parse_profile
     from labctl.profile_loading import load_yaml_text
 
     data = profile.model_dump(mode="json")
@@ -190,7 +275,8 @@ def apply_sets(profile: Profile, sets: list[str], controller: str | None) -> Pro
             elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
                 slot = int(part)
             else:
-                raise ProfileError(f"--set {shown}: the profile has no field {'.'.join(parts[: depth + 1])!r}")
+                hint = did_you_mean(part, node) if isinstance(node, dict) else ""
+                raise ProfileError(f"--set {shown}: the profile has no field {'.'.join(parts[: depth + 1])!r}{hint}")
             if not last:
                 node = node[slot]  # type: ignore[index]
         node[slot] = load_yaml_text(raw, f"--set {key.strip()}")  # type: ignore[index]

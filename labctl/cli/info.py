@@ -8,20 +8,30 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from labctl import __version__
 from labctl.errors import LabctlError
-from labctl.profile import Profile
 from labctl.cli.common import (
+    JsonFlag,
     app,
     bundled_profiles,
     console,
     fail_with,
+    human,
+    known_profiles,
     profile_app,
     resolve_profile,
 )
+from labctl.cli.conventions import emit_json, examples
 
-@app.command()
-def check(profile: Annotated[str, typer.Argument(help="Profile file or built-in name.")]) -> None:
+CHECK_KEYS = ("profile", "formation", "pose_source", "links")
+DRIVERS_KEYS = ("pose_sources", "robot_links")
+
+
+@app.command(epilog=examples("labctl check paper-exp2-pi", "labctl check my-lab.yaml --json > resolved.json",
+                                     json_keys=f"{', '.join(CHECK_KEYS)} (formation: leader, tracks, children, order)."))
+def check(
+    profile: Annotated[str, typer.Argument(help="Profile file or profile name (labctl profile list).")],
+    as_json: JsonFlag = False,
+) -> None:
     """Validate a profile; print it resolved (with defaults) and its formation graph."""
     from labctl.runtime.assembly import check_drivers
 
@@ -30,44 +40,66 @@ def check(profile: Annotated[str, typer.Argument(help="Profile file or built-in 
         check_drivers(p)
     except LabctlError as exc:
         raise fail_with(exc) from None
-    console.print_json(p.model_dump_json())
     graph = p.graph()
-    console.print(f"[bold]formation[/] (leader {graph.root}, tracks {p.robot(graph.root).trajectory.kind}):")
+    links = {name: p.link_section(name).driver for name in graph.order}
+    if as_json:
+        emit_json({
+            "profile": json.loads(p.model_dump_json()),
+            "formation": {"leader": graph.root, "tracks": p.robot(graph.root).trajectory.kind,
+                          "children": {name: list(graph.children[name]) for name in graph.order}, "order": list(graph.order)},
+            "pose_source": p.drivers.pose_source.driver,
+            "links": links,
+        })
+    out = human(as_json)
+    if not as_json:
+        out.print_json(p.model_dump_json())
+    out.print(f"[bold]formation[/] (leader {graph.root}, tracks {p.robot(graph.root).trajectory.kind}):")
     stack = [(graph.root, 1)]  # depth first, without recursion: a formation may be a 500-robot chain
     while stack:
         name, depth = stack.pop()
-        console.print("  " * min(depth, 40) + ("└─ " if depth else "") + name, markup=False)
+        out.print("  " * min(depth, 40) + ("└─ " if depth else "") + name, markup=False)
         stack.extend((child, depth + 1) for child in reversed(graph.children[name]))
-    console.print(f"[bold]pose source[/]: {p.drivers.pose_source.driver}")
+    out.print(f"[bold]pose source[/]: {p.drivers.pose_source.driver}")
     for name in graph.order:
-        console.print(f"[bold]link[/] {name}: {p.link_section(name).driver} (body {escape(repr(p.body_of(name)))})")
+        out.print(f"[bold]link[/] {name}: {links[name]} (body {escape(repr(p.body_of(name)))})")
 
 
-@profile_app.command("schema")
+@profile_app.command("schema", epilog=examples("labctl profile schema > profile.schema.json"))
 def profile_schema() -> None:
     """Print the JSON Schema of profiles (for editor completion and validation)."""
+    from labctl.profile import Profile
+
     console.print_json(json.dumps(Profile.model_json_schema()))
 
 
-@app.command()
-def drivers() -> None:
+@app.command(epilog=examples("labctl drivers --json", json_keys=f"{', '.join(DRIVERS_KEYS)} (name → entry point)."))
+def drivers(as_json: JsonFlag = False) -> None:
     """List the installed pose-source and robot-link drivers (entry points)."""
     from labctl.runtime.registry import POSE_SOURCES, ROBOT_LINKS, available
 
-    for group, label in ((POSE_SOURCES, "pose sources"), (ROBOT_LINKS, "robot links")):
-        console.print(f"[bold]{label}[/] ({group}):")
-        for name, target in sorted(available(group).items()):
-            console.print(f"  {name:12s} [dim]{target}[/]")
+    groups = {"pose_sources": (POSE_SOURCES, "pose sources"), "robot_links": (ROBOT_LINKS, "robot links")}
+    found = {key: dict(sorted(available(group).items())) for key, (group, _) in groups.items()}
+    if as_json:
+        emit_json(found)
+    out = human(as_json)
+    for key, (group, label) in groups.items():
+        out.print(f"[bold]{label}[/] ({group}):")
+        for name, target in found[key].items():
+            out.print(f"  {name:12s} [dim]{target}[/]")
 
 
-@profile_app.command("list")
+@profile_app.command("list", epilog=examples("LABCTL_PROFILE_PATH=~/lab/profiles labctl profile list"))
 def profile_list() -> None:
-    """List the built-in profiles."""
-    for name, path in sorted(bundled_profiles().items()):
-        console.print(f"{name}  [dim]{path}[/]")
+    """List the profiles by name: LABCTL_PROFILE_PATH's folders first, then the built-in ones."""
+    builtin = bundled_profiles()
+    for name, path in sorted(known_profiles().items()):
+        tag = "" if builtin.get(name) == path else " (LABCTL_PROFILE_PATH)"
+        console.print(f"{name}  [dim]{escape(str(path))}{tag}[/]")
 
 
-@app.command()
+@app.command(epilog=examples("labctl version", "labctl --version"))
 def version() -> None:
     """Print the labctl version."""
+    from labctl import __version__
+
     console.print(__version__)

@@ -7,18 +7,16 @@ import json
 from dataclasses import asdict
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 from rich.markup import escape
 from rich.table import Table
 
+from labctl import settings
 from labctl.errors import LabctlError, ProfileError
-from labctl.metrics import RobotMetrics, metrics_to_json, profile_metrics
-from labctl.profile import Profile
 from labctl.runtime.keepawake import KeepAwakeMode
 from labctl.cli.common import (
-    DEFAULT_PROFILE,
     app,
     console,
     err_console,
@@ -27,21 +25,35 @@ from labctl.cli.common import (
     metrics_brief,
     metrics_table,
     resolve_profile,
+    sessions_option,
     tick_table,
     with_overrides,
 )
+from labctl.cli.conventions import examples
 
-@app.command()
+if TYPE_CHECKING:
+    from labctl.metrics import RobotMetrics
+    from labctl.profile import Profile
+
+KEEP_AWAKE_HELP = ("Pin the tick to one CPU with a SCHED_IDLE spinner there, so a virtual CPU never halts between ticks "
+                   "(auto: only in a virtual machine).")
+
+
+def keep_awake_option():
+    return typer.Option(envvar=settings.KEEP_CPU_AWAKE, case_sensitive=False, help=KEEP_AWAKE_HELP)
+
+@app.command(epilog=examples("labctl run paper-exp1-adrc --duration 60", "labctl run lab-vicon-bluetooth-exp1-adrc --dry-run",
+                                "LABCTL_SESSIONS=/data/sessions labctl run paper-exp1-adrc --virtual"))
 def run(
-    profile: Annotated[str, typer.Argument(help="Profile file or built-in name.")] = DEFAULT_PROFILE,
+    profile: Annotated[str, typer.Argument(help="Profile file or profile name (labctl profile list).")],
     duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Everything but sending commands to the robots.")] = False,
     virtual: Annotated[bool, typer.Option("--virtual", help="Virtual clock: as fast as the CPU allows (simulated lab only).")] = False,
-    out: Annotated[Path, typer.Option(help="Sessions folder; the run's session is created inside it.")] = Path("sessions"),
+    out: Annotated[Path, sessions_option("Sessions folder; the run's session is created inside it.")] = settings.DEFAULT_SESSIONS,
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick (needs root or CAP_SYS_NICE).")] = True,
     keyboard: Annotated[bool, typer.Option(help="Keys on a terminal: e/space e-stop, c clear, q quit.")] = True,
     rerun: Annotated[Optional[str], typer.Option(help="Live Rerun: spawn[:PORT] (native viewer; needs a display) | save:PATH.rrd | serve[:HOST:PORT] | connect[:URL] (written off the tick, in a child process).")] = None,
-    keep_cpu_awake: Annotated[KeepAwakeMode, typer.Option(help="Pin the tick to one CPU with a SCHED_IDLE spinner there, so a virtual CPU never halts between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
+    keep_cpu_awake: Annotated[KeepAwakeMode, keep_awake_option()] = KeepAwakeMode.auto,
     insecure_rerun: Annotated[bool, typer.Option("--insecure-rerun", help="Allow --rerun serve beyond loopback (Rerun's server has no authentication): warned and recorded.")] = False,
 ) -> None:
     """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
@@ -228,6 +240,8 @@ def fault_table(faults: dict[str, int]) -> Table:
 def finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: str, dry_run: bool, live: bool) -> None:
     """Finalise the run's session first (whatever fails after it), then report how it ended
     (signals deferred meanwhile)."""
+    from labctl.metrics import metrics_to_json, profile_metrics
+
     metrics: list[RobotMetrics] = []
     try:
         metrics = profile_metrics(outcome.log, p) if outcome.log is not None else []
@@ -276,14 +290,14 @@ def finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: st
 
 
 
-@app.command()
+@app.command(epilog=examples("labctl agent zenoh-agents-exp1-adrc --robot R2   # with: labctl run zenoh-agents-exp1-adrc"))
 def agent(
-    profile: Annotated[str, typer.Argument(help="Profile file or built-in name (with an agents: section).")],
+    profile: Annotated[str, typer.Argument(help="Profile file or profile name (with an agents: section).")],
     robot: Annotated[str, typer.Option("--robot", help="The robot whose controller this agent runs.")],
-    out: Annotated[Path, typer.Option(help="Sessions folder for this agent's own session.")] = Path("sessions"),
+    out: Annotated[Path, sessions_option("Sessions folder for this agent's own session.")] = settings.DEFAULT_SESSIONS,
     duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick.")] = True,
-    keep_cpu_awake: Annotated[KeepAwakeMode, typer.Option(help="Pin the tick to one CPU with a SCHED_IDLE spinner there, so a virtual CPU never halts between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
+    keep_cpu_awake: Annotated[KeepAwakeMode, keep_awake_option()] = KeepAwakeMode.auto,
 ) -> None:
     """Run one robot's controller (leader or follower) in its own process, on the Zenoh bus."""
     import asyncio

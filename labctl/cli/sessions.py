@@ -8,23 +8,34 @@ import time
 from pathlib import Path
 from typing import Annotated, Optional
 
-import numpy as np
 import typer
 from rich.markup import escape
 from rich.table import Table
 
 from labctl.errors import LabctlError
-from labctl.metrics import metrics_to_json, profile_metrics
 from labctl.cli.common import (
     EXIT_DIVERGED,
+    JsonFlag,
     apply_sets,
     app,
-    console,
     err_console,
     fail_with,
+    human,
     metrics_table,
     progress_bar,
+    sessions_option,
+    write_figures_progress,
 )
+from labctl.cli.conventions import emit_json, examples
+from labctl.settings import DEFAULT_SESSIONS, SESSIONS
+
+REPLAY_KEYS = ("session", "mode", "state", "reason", "ticks", "truncated", "faults", "identical", "commands",
+               "divergence", "read_s", "replay_s")
+"""--json of labctl replay (verify); a what-if has session, mode, controller, ticks, largest_command_difference, runs."""
+REPORT_KEYS = ("out", "figures", "sessions")
+SESSIONS_KEYS = ("root", "sessions")
+SESSION_ITEM_KEYS = ("session", "path", "kind", "profile", "robots", "controller", "duration_s", "ticks",
+                     "faults_total", "faults", "state", "problems", "reason")
 
 def open_session(ref: str):
     """A session read back; a damaged one with nothing to use is exit 1, a path that is not a
@@ -54,14 +65,17 @@ def faults_line(faults: dict[str, int], top: int = 5) -> str:
 
 
 
-@app.command()
+@app.command(epilog=examples("labctl replay sessions/SESSION --json", "labctl replay sessions/SESSION --controller pi --set leader_gains.wbar=[2,2]",
+                                json_keys=f"{', '.join(REPLAY_KEYS)} (verify); session, mode, controller, ticks, "
+                                "largest_command_difference, runs (what-if)."))
 def replay(
     session: Annotated[str, typer.Argument(help="Session folder.")],
     controller: Annotated[Optional[str], typer.Option(help="What-if: re-run with this controller (adrc or pi).")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="What-if: override a profile field, e.g. leader_gains.wbar=[2,2].")] = None,
     rerun: Annotated[Optional[str], typer.Option(help="Play back into Rerun: spawn[:PORT] | save:PATH.rrd | serve:HOST:PORT | connect:URL.")] = None,
     speed: Annotated[float, typer.Option(help="Rerun playback speed: 1 = real time, 10 = ten times, 0 = all at once.")] = 0.0,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    as_json: JsonFlag = False,
 ) -> None:
     """Re-run the controllers on a session's recorded inputs.
 
@@ -69,8 +83,11 @@ def replay(
     first divergent tick and robot otherwise). With --controller/--set: a what-if comparison on
     the same recorded inputs (open loop). With --rerun: play the session back into Rerun.
     """
+    from labctl.metrics import metrics_to_json, profile_metrics
     from labctl.session.replay import verify, what_if
 
+    if as_json and rerun is not None:
+        raise fail_with(LabctlError("--json does not apply to a --rerun playback"))
     t_read = time.perf_counter()
     s = open_session(session)
     t_read = time.perf_counter() - t_read
@@ -96,9 +113,15 @@ def replay(
             wall = time.perf_counter() - t0
         rows = [("recorded " + s.profile.controller, profile_metrics(recorded, s.profile)),
                 (f"what-if {other.controller}", profile_metrics(alt, other))]
-        console.print(metrics_table("Recorded vs what-if on the same recorded poses (open loop)", rows))
-        diff = np.nanmax(np.abs(alt.command - recorded.command)) if recorded.command.size else 0.0
+        human(as_json).print(metrics_table("Recorded vs what-if on the same recorded poses (open loop)", rows))
+        import numpy as np
+
+        diff = float(np.nanmax(np.abs(alt.command - recorded.command))) if recorded.command.size else 0.0
         err_console.print(f"what-if over {len(s.ticks)} ticks in {wall:.3f} s; largest command difference {diff:.4g}")
+        if as_json:
+            emit_json({"session": str(s.path), "mode": "what-if", "controller": other.controller, "ticks": len(s.ticks),
+                       "largest_command_difference": diff,
+                       "runs": [{"label": label, "robots": metrics_to_json(m)} for label, m in rows]})
         return
     with progress_bar("verify", quiet) as bar:
         task = bar.add_task("verify", total=len(s.ticks))
@@ -119,49 +142,74 @@ def replay(
             f"replayed the readable part only: {result.ticks} ticks ({s.duration_s:.2f} s)"
             + (f" of {recorded} recorded" if recorded else "") + " (see the warning above)", markup=False, highlight=False,
         )
+    d = result.divergence
+    if as_json:
+        emit_json({
+            "session": str(s.path), "mode": "verify", "state": s.state, "reason": s.meta.get("reason"),
+            "ticks": result.ticks, "truncated": s.truncated, "faults": s.faults, "identical": result.identical,
+            "commands": result.commands, "read_s": t_read, "replay_s": wall,
+            "divergence": None if result.identical else {
+                "tick": d.tick, "time_s": d.tick * s.profile.tick_s, "robot": d.robot,
+                "recorded": d.recorded, "replayed": d.replayed},
+        })
     if result.identical:
         err_console.print(
             f"replay reproduces all {result.commands} commands of {result.ticks} ticks bit for bit "
             f"({s.duration_s:.2f} s of session: read {t_read:.3f} s + replay {wall:.3f} s, {speedup:.0f}× real time)"
         )
         return
-    d = result.divergence
     err_console.print(f"[red]replay diverges[/] at tick {d.tick} ({d.tick * s.profile.tick_s:.3f} s), robot {d.robot}: recorded {d.recorded}, replayed {d.replayed}")
     raise typer.Exit(EXIT_DIVERGED)
 
 
-@app.command()
+@app.command(epilog=examples("labctl report sessions/A sessions/B --out figures/",
+                                json_keys=f"{', '.join(REPORT_KEYS)} (sessions: what metrics.json holds)."))
 def report(
-    sessions: Annotated[list[str], typer.Argument(help="One or more session folders (several share the figures' axes).")],
+    sessions: Annotated[list[str], typer.Argument(help="One or more session folders (several share the figures' axes).", metavar="SESSION...")],
     out: Annotated[Optional[Path], typer.Option(help="Folder for the PNG figures and metrics.json (default: SESSION/report).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    as_json: JsonFlag = False,
 ) -> None:
     """Paper-style figures (Figs. 4-8, 11-16) and the metrics table of recorded sessions."""
-    from labctl.figures import write_figures
+    from labctl.metrics import metrics_to_json, profile_metrics
 
-    loaded = [open_session(ref) for ref in sessions]
-    runs, rows, metrics_json = [], [], []
-    for s in loaded:
-        label = f"{s.profile.name} ({s.path.name})" if len({x.profile.name for x in loaded}) < len(loaded) else s.profile.name
-        log = s.to_runlog()
-        metrics = profile_metrics(log, s.profile)
-        runs.append((label, log))
-        rows.append((label, metrics))
-        faults = s.faults
-        metrics_json.append({"session": str(s.path), "label": label, "state": s.state, "truncated": s.truncated,
-                             "problem": s.problem, "readable_ticks": len(s.ticks), "recorded_ticks": s.recorded_ticks,
-                             "duration_s": s.duration_s, "faults_total": sum(faults.values()), "faults": faults,
-                             "robots": metrics_to_json(metrics)})
-        if faults:
-            err_console.print(f"{label}: {faults_line(faults)}", markup=False, highlight=False)
+    loaded, runs, rows, metrics_json = [], [], [], []
+    with progress_bar("report", quiet) as bar:
+        task = bar.add_task("report", total=2 * len(sessions))  # read, then metrics, per session
+        for ref in sessions:
+            bar.update(task, description=f"reading {ref}")
+            loaded.append(open_session(ref))
+            bar.advance(task)
+        for s in loaded:
+            label = f"{s.profile.name} ({s.path.name})" if len({x.profile.name for x in loaded}) < len(loaded) else s.profile.name
+            bar.update(task, description=f"metrics {label}")
+            log = s.to_runlog()
+            metrics = profile_metrics(log, s.profile)
+            runs.append((label, log))
+            rows.append((label, metrics))
+            faults = s.faults
+            metrics_json.append({"session": str(s.path), "label": label, "state": s.state, "truncated": s.truncated,
+                                 "problem": s.problem, "readable_ticks": len(s.ticks), "recorded_ticks": s.recorded_ticks,
+                                 "duration_s": s.duration_s, "faults_total": sum(faults.values()), "faults": faults,
+                                 "robots": metrics_to_json(metrics)})
+            bar.advance(task)
+            if faults:
+                err_console.print(f"{label}: {faults_line(faults)}", markup=False, highlight=False)
     target = out or (loaded[0].path / "report")
-    paths = write_figures(runs, target, profiles=[s.profile for s in loaded])
+    paths = write_figures_progress(runs, target, [s.profile for s in loaded], quiet)
     (target / "metrics.json").write_text(json.dumps(metrics_json, indent=2))
-    console.print(metrics_table("Tracking errors (recorded)", rows))
+    human(as_json).print(metrics_table("Tracking errors (recorded)", rows))
     err_console.print(f"report: {target} ({len(paths)} figures, metrics.json)")
+    if as_json:
+        emit_json({"out": str(target), "figures": [str(p) for p in paths], "sessions": metrics_json})
 
 
-@app.command("sessions")
-def sessions_list(root: Annotated[Path, typer.Argument(help="Sessions folder.")] = Path("sessions")) -> None:
+@app.command("sessions", epilog=examples("labctl sessions", "LABCTL_SESSIONS=/data/sessions labctl sessions --json",
+                                            json_keys=f"{', '.join(SESSIONS_KEYS)}; each of sessions: {', '.join(SESSION_ITEM_KEYS)}."))
+def sessions_list(
+    root: Annotated[Path, typer.Argument(help="Sessions folder.", envvar=SESSIONS, metavar="FOLDER")] = DEFAULT_SESSIONS,
+    as_json: JsonFlag = False,
+) -> None:
     """List every session folder: when, profile, robots, controller, duration (from the log), faults and
     how the run ended (completed, interrupted, fault, preflight failed, unfinished, or damaged and why)."""
     from labctl.session.listing import list_sessions
@@ -172,6 +220,7 @@ def sessions_list(root: Annotated[Path, typer.Argument(help="Sessions folder.")]
     except LabctlError as exc:
         raise fail_with(exc) from None
     table = Table(title=escape(f"Sessions in {root}"), header_style="bold")
+    items = []
     for col in ("session", "kind", "profile", "robots", "controller", "duration [s]", "ticks", "faults", "state", "detail"):
         table.add_column(escape(col), justify="right" if col in ("duration [s]", "ticks") else "left")
     for item in listed:
@@ -187,10 +236,18 @@ def sessions_list(root: Annotated[Path, typer.Argument(help="Sessions folder.")]
             detail = "; ".join(item.problems) + readable + ended
         else:
             detail = str(meta.get("reason", ""))
+        items.append({
+            "session": item.folder.name, "path": str(item.folder), "kind": meta.get("kind"), "profile": meta.get("profile"),
+            "robots": list(meta.get("robots") or []), "controller": meta.get("controller"), "duration_s": duration,
+            "ticks": None if extent is None else extent.ticks, "faults_total": total, "faults": dict(faults),
+            "state": item.state, "problems": list(item.problems), "reason": meta.get("reason"),
+        })
         table.add_row(
             escape(item.folder.name), escape(str(meta.get("kind", ""))), escape(str(meta.get("profile", ""))),
             escape(", ".join(meta.get("robots") or [])), escape(str(meta.get("controller", ""))),
             "?" if duration is None else f"{duration:.2f}", "?" if extent is None else str(extent.ticks),
             "—" if not total else escape(f"{total} ({top[0]} {top[1]})"), escape(item.state), escape(detail),
         )
-    console.print(table)
+    if as_json:
+        emit_json({"root": str(root), "sessions": items})
+    human(as_json).print(table)

@@ -11,26 +11,36 @@ from typing import Annotated, Optional
 import typer
 
 from labctl.errors import LabctlError
-from labctl.metrics import metrics_to_json, profile_metrics
 from labctl.cli.common import (
     DEFAULT_PROFILE,
     EXIT_DIVERGED,
+    JsonFlag,
     app,
-    console,
     err_console,
     fail_with,
+    human,
     metrics_brief,
     metrics_table,
     progress_bar,
     resolve_profile,
     run_is_bounded,
+    sessions_option,
     with_overrides,
+    write_figures_progress,
 )
+from labctl.cli.conventions import emit_json, examples
+from labctl.settings import DEFAULT_SESSIONS
 
-@app.command()
+SIM_KEYS = ("ok", "sessions", "figures")
+SIM_SESSION_KEYS = ("profile", "controller", "seed", "duration_s", "tick_s", "ticks", "wall_s", "realtime_factor",
+                    "bounded", "robots", "session")
+
+
+@app.command(epilog=examples("labctl sim paper-exp1-adrc paper-exp1-pi --figures", "labctl sim profiles/paper-exp2-adrc.yaml --duration 10 --seed 3 --json",
+                                json_keys=f"{', '.join(SIM_KEYS)}; each of sessions: {', '.join(SIM_SESSION_KEYS)}."))
 def sim(
-    profiles: Annotated[Optional[list[str]], typer.Argument(help="Profile files or built-in names (default: paper-exp1-adrc).")] = None,
-    out: Annotated[Path, typer.Option(help="Sessions folder: one session per profile (log.mcap, summary.json, runlog.npz).")] = Path("sessions"),
+    profiles: Annotated[Optional[list[str]], typer.Argument(help="Profile files or profile names (default: paper-exp1-adrc).", metavar="PROFILE...")] = None,
+    out: Annotated[Path, sessions_option("Sessions folder: one session per profile (log.mcap, summary.json, runlog.npz).")] = DEFAULT_SESSIONS,
     figures: Annotated[bool, typer.Option("--figures", help="Write PNG figures like the paper's Figures 4-8.")] = False,
     duration: Annotated[Optional[float], typer.Option(help="Override duration_s [s].")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Override the noise seed.")] = None,
@@ -38,8 +48,10 @@ def sim(
     record: Annotated[bool, typer.Option(help="Write the session log (log.mcap) as the run goes.")] = True,
     rerun: Annotated[bool, typer.Option("--rerun", help="Also save each run as telemetry.rrd in its session (open with `rerun FILE`).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    as_json: JsonFlag = False,
 ) -> None:
     """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
+    from labctl.metrics import metrics_to_json, profile_metrics
     from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
     from labctl.sim.experiment import simulate
 
@@ -98,12 +110,13 @@ def sim(
             + (", with recording" if record else "") + f") → {folder}"
             + ("" if bounded else " — [red]DIVERGED[/]")
         )
-    console.print(metrics_table("Tracking errors (simulation)", rows))
+    human(as_json).print(metrics_table("Tracking errors (simulation)", rows))
+    fig_dir = None
     if figures:
-        from labctl.figures import write_figures
-
         fig_dir = (out / f"comparison-{'-vs-'.join(n for n, _ in logs)}") if len(logs) > 1 else Path(summary[0]["session"]) / "figures"
-        paths = write_figures(logs, fig_dir, profiles=loaded)
+        paths = write_figures_progress(logs, fig_dir, loaded, quiet)
         err_console.print(f"figures: {fig_dir} ({len(paths)} PNG)")
+    if as_json:
+        emit_json({"ok": ok, "sessions": summary, "figures": None if fig_dir is None else str(fig_dir)})
     if not ok:
         raise typer.Exit(EXIT_DIVERGED)
