@@ -238,7 +238,7 @@ class ZenohPoseSource:
         pose = self._ros2_decode(payload)
         raw = sample.attachment
         attachment = ros2.decode_attachment(raw.to_bytes()) if raw is not None else None
-        counter = attachment.sequence_number if attachment is not None else round(pose.stamp * 1e9)
+        counter = attachment.sequence_number if attachment is not None else pose.stamp_ns
         return codec.PoseSample(counter, pose.stamp, Pose(pose.x, pose.y, pose.yaw))
 
 

@@ -57,8 +57,10 @@ TWIST = "geometry_msgs/msg/Twist"
 TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
+STRING = "std_msgs/msg/String"  # rmw_zenoh's documented examples (the talker's chatter)
 
 _DEFINITIONS: dict[str, tuple[_Field, ...]] = {
+    STRING: (_Field("data", _STRING),),
     _TIME: (_Field("sec", _INT32), _Field("nanosec", _UINT32)),
     _HEADER: (_Field("stamp", _NESTED, _TIME), _Field("frame_id", _STRING)),
     _VECTOR3: tuple(_Field(n, _FLOAT64) for n in "xyz"),

@@ -37,15 +37,20 @@ def encode_twist_stamped(
 
 
 class RosPose(NamedTuple):
-    """A pose read from a ROS 2 message: header stamp [s since the Unix epoch], frame,
+    """A pose read from a ROS 2 message: header stamp [ns since the Unix epoch], frame,
     position [m] and heading = yaw of the orientation [rad, (-π, π]]."""
 
-    stamp: float
+    stamp_ns: int
     frame_id: str
     x: float
     y: float
     z: float
     yaw: float
+
+    @property
+    def stamp(self) -> float:
+        """The header stamp [s since the Unix epoch]."""
+        return self.stamp_ns * 1e-9
 
 
 class _Reader:
@@ -68,11 +73,11 @@ class _Reader:
         self.pos = end
         return values
 
-    def time(self) -> float:
+    def time_ns(self) -> int:
         sec, nanosec = self._take("iI", 8, 4)
         if nanosec >= 1_000_000_000:
             raise PayloadError(f"bad stamp in {self.what}", f"nanosec {nanosec}")
-        return sec + nanosec * 1e-9
+        return sec * 1_000_000_000 + nanosec
 
     def string(self) -> str:
         (n,) = self._take("I", 4, 4)
@@ -97,19 +102,19 @@ def yaw_of(qx: float, qy: float, qz: float, qw: float) -> float:
     return math.atan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
 
 
-def _pose(reader: _Reader, stamp: float, frame_id: str) -> RosPose:
+def _pose(reader: _Reader, stamp_ns: int, frame_id: str) -> RosPose:
     x, y, z, qx, qy, qz, qw = reader.doubles(7)
     if not all(math.isfinite(v) for v in (x, y, z, qx, qy, qz, qw)):
         raise PayloadError("non-finite pose", f"({x}, {y}, {z}) q=({qx}, {qy}, {qz}, {qw})")
     if qx * qx + qy * qy + qz * qz + qw * qw < 1e-12:
         raise PayloadError("zero quaternion")
-    return RosPose(stamp, frame_id, x, y, z, yaw_of(qx, qy, qz, qw))
+    return RosPose(stamp_ns, frame_id, x, y, z, yaw_of(qx, qy, qz, qw))
 
 
 def decode_pose_stamped(payload: bytes) -> RosPose:
     """``geometry_msgs/msg/PoseStamped``: header, then pose (position, orientation)."""
     reader = _Reader(payload, "PoseStamped")
-    stamp = reader.time()
+    stamp = reader.time_ns()
     return _pose(reader, stamp, reader.string())
 
 
@@ -117,7 +122,7 @@ def decode_odometry(payload: bytes) -> RosPose:
     """``nav_msgs/msg/Odometry``'s pose (header, child_frame_id, then pose.pose); the
     covariances and the twist must be present but are not read."""
     reader = _Reader(payload, "Odometry")
-    stamp = reader.time()
+    stamp = reader.time_ns()
     frame_id = reader.string()
     reader.string()  # child_frame_id
     pose = _pose(reader, stamp, frame_id)
