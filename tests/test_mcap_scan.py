@@ -1,4 +1,4 @@
-"""The fast MCAP scanner against the reference ``mcap`` reader, on whole, cut and chunked logs."""
+"""The fast MCAP scanner against the reference ``mcap`` reader, on whole and cut logs, streamed and chunked."""
 
 from __future__ import annotations
 
@@ -25,10 +25,10 @@ def _reference(buf: bytes) -> list[tuple[str, int, bytes]]:
     return out
 
 
-def _log(chunked: bool, n: int = 300) -> bytes:
+def _log(chunked: bool, n: int = 300, compression: CompressionType = CompressionType.NONE) -> bytes:
     """A log shaped like a session's: two JSON channels, messages interleaved, summary at the end."""
     out = io.BytesIO()
-    writer = Writer(out, compression=CompressionType.NONE, use_chunking=chunked, chunk_size=4096)
+    writer = Writer(out, compression=compression, use_chunking=chunked, chunk_size=4096)
     writer.start(profile="labctl", library="test")
     sid = writer.register_schema(name="s", encoding="jsonschema", data=b"{}")
     channels = [writer.register_channel(topic=t, message_encoding="json", schema_id=sid) for t in ("/a", "/b")]
@@ -60,6 +60,7 @@ def test_the_session_log_of_a_simulation_scans_like_the_reference(tmp_path):
     simulate(profile, recorder=recorder)
     recorder.finalize(exit_code=0, reason="test")
     buf = (tmp_path / "s" / "log.mcap").read_bytes()
+    assert recorder.meta["log_layout"].startswith("chunked")
     assert [(t, lt, bytes(d)) for t, lt, d in scan_messages(buf)] == _reference(buf)
 
 
@@ -91,14 +92,37 @@ def test_garbage_and_unknown_records_are_damage_not_crashes(unchunked):
     assert 0 < len(got) < 600
 
 
-def test_a_chunked_log_falls_back_to_the_reference_reader(tmp_path):
-    buf = _log(chunked=True)
-    with pytest.raises(ChunkedLog):
-        list(scan_messages(buf))
+@pytest.mark.parametrize("compression", [CompressionType.NONE, CompressionType.ZSTD, CompressionType.LZ4])
+def test_a_chunked_log_scans_like_the_reference(tmp_path, compression):
+    buf = _log(chunked=True, compression=compression)
+    scanned = [(t, lt, bytes(d)) for t, lt, d in scan_messages(buf)]
+    assert scanned == _reference(buf) and len(scanned) == 600
     path = tmp_path / "log.mcap"
     path.write_bytes(buf)
-    got = [(t, bytes(d)) for t, d in _log_messages(path)]
-    assert got == [(t, d) for t, _, d in _reference(buf)]
+    assert [(t, bytes(d)) for t, d in _log_messages(path)] == [(t, d) for t, _, d in scanned]
+
+
+@settings(max_examples=40, deadline=None)
+@given(cut=st.floats(0.0, 1.0))
+def test_a_chunked_log_cut_anywhere_yields_a_prefix_then_names_the_damage(cut):
+    whole = _log(chunked=True, compression=CompressionType.ZSTD)
+    full = [(t, lt, bytes(d)) for t, lt, d in scan_messages(whole)]
+    buf = whole[: int(cut * len(whole))]
+    got = []
+    try:
+        for t, lt, d in scan_messages(buf):
+            got.append((t, lt, bytes(d)))
+    except McapDamage as exc:
+        assert 0 <= exc.offset <= len(buf)
+    assert got == full[: len(got)]
+
+
+def test_a_chunk_in_an_unknown_compression_is_left_to_the_generic_reader():
+    buf = bytearray(_log(chunked=True, compression=CompressionType.LZ4))
+    at = buf.index(b"lz4")
+    buf[at : at + 3] = b"xz9"
+    with pytest.raises(ChunkedLog):
+        list(scan_messages(bytes(buf)))
 
 
 def test_the_extent_of_a_log_is_measured_without_decoding(unchunked):

@@ -174,8 +174,8 @@ def _pose(values: list) -> Pose:
 
 
 def _log_messages(path: Path) -> Iterator[tuple[str, bytes | memoryview]]:
-    """(topic, data) of every message: the fast scanner for labctl's unchunked logs, the
-    generic ``mcap`` reader for a chunked one."""
+    """(topic, data) of every message: the fast scanner for labctl's logs (streamed or
+    finalised), the generic ``mcap`` reader for chunks it cannot decompress."""
     buf = read_log_bytes(path.parent) if path.name == LOG_FILE else path.read_bytes()
     scanned = 0
     try:
@@ -271,6 +271,9 @@ def _check_against_profile(meta: dict[str, Any], profile: Profile) -> None:
         raise SessionDamaged(f"{META_FILE}: field 'leader_chain' is {meta['leader_chain']!r}, expected 'full' or 'direct'")
 
 
+_OWN_TOPICS = frozenset({TOPIC_TICK, TOPIC_FRAME, TOPIC_TRUTH, TOPIC_EVENT})
+
+
 class _Malformed(ValueError):
     """A decoded record does not have the fields and types the tools use."""
 
@@ -309,6 +312,8 @@ def read_session(path: str | Path) -> Session:
     with collector_paused():
         try:
             for topic, data in _log_messages(log_path):
+                if topic not in _OWN_TOPICS:
+                    continue  # the Foxglove view of the formation: derived, not read back
                 record = loads(data)
                 wrong = _malformed(topic, record)
                 if wrong:

@@ -8,7 +8,12 @@ Layout of a session folder::
                           timing) and every safety event, as JSON messages with JSON Schemas
                           (Foxglove and the mcap CLI open it)
 
-Topics of ``log.mcap`` (log_time = control time k·h in ns):
+Topics of ``log.mcap`` (log_time = publish_time = Unix-epoch ns of the wall clock: the wall
+clock when the recorder started, ``log_time_origin_ns`` in session.json, plus the control time
+k·h; the control time itself stays in each message). Every message is built by a typed model of
+:mod:`labctl.session.schemas`, and its channel's JSON Schema is generated from that model
+(``required`` keys, no others; a value that may be non-finite is ``number`` or ``null``, null
+standing for NaN/±inf):
 
 * ``/labctl/frame`` — the raw pose frame a tick read: tick, frame_number, receive_time [s],
   capture_time [s or null], poses {body: [x m, y m, θ rad]} (after body→robot renaming),
@@ -18,11 +23,17 @@ Topics of ``log.mcap`` (log_time = control time k·h in ns):
   controller's raw command u, error e, estimate z_hat, measurement, reference, status and
   saturation;
 * ``/labctl/truth`` (simulation only) — true poses and disturbances;
-* ``/labctl/event`` — safety events.
+* ``/labctl/event`` — safety events;
+* ``/tf``, ``/formation/poses``, ``/formation/references``, ``/formation/scene`` — the
+  formation in Foxglove's well-known schemas (:mod:`labctl.session.foxglove`), at most every
+  ``VIEW_PERIOD_S`` of control time, so Foxglove's 3D panel shows it.
 
 Floats are written by orjson (shortest round-trip repr; NaN and ±inf become null, read back
-as NaN). Crash safety: messages are written unchunked and the file is flushed after every batch the
-telemetry hub hands over (every ~20 ms), so a SIGKILL loses at most the last batch. JSON
+as NaN). Crash safety: while recording, messages are written unchunked and the file is flushed
+after every batch the telemetry hub hands over (every ~20 ms), so a SIGKILL loses at most the
+last batch. At close the log is finalised: rewritten into a chunked (zstd, ~1 MiB chunks),
+indexed copy with a summary section, fsynced, and atomically put in place of the streamed one
+(which stays if finalising fails; session.json ``log_layout`` says which one is there). JSON
 floats round-trip exactly, so a replay can reproduce commands bit for bit.
 
 Failure safety: a write error (disk full, file gone) never reaches the tick — the recorder
@@ -40,8 +51,10 @@ import json
 import math
 import os
 import platform
+import mmap
 import struct
 import sys
+import time
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -51,6 +64,9 @@ from mcap.writer import CompressionType, Writer
 from labctl import __version__
 from labctl.errors import LabctlError
 from labctl.profile import Profile
+from labctl.session import foxglove
+from labctl.session.mcap_scan import McapDamage, channel_of, scan_records
+from labctl.session.schemas import PoseFrame, RobotTick, SafetyEvent, SimTruth, Tick, json_schema
 from labctl.telemetry import TelemetrySample
 
 FORMAT = "labctl-session"
@@ -61,60 +77,19 @@ TOPIC_TICK = "/labctl/tick"
 TOPIC_TRUTH = "/labctl/truth"
 TOPIC_EVENT = "/labctl/event"
 
-_NUM = {"type": "number"}
-_PAIR = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
+MODELS: dict[str, type] = {TOPIC_FRAME: PoseFrame, TOPIC_TICK: Tick, TOPIC_TRUTH: SimTruth, TOPIC_EVENT: SafetyEvent}
 SCHEMAS: dict[str, dict] = {
-    TOPIC_FRAME: {
-        "title": "labctl.PoseFrame",
-        "type": "object",
-        "properties": {
-            "tick": {"type": "integer"},
-            "frame_number": {"type": "integer"},
-            "receive_time": _NUM,
-            "capture_time": {"type": ["number", "null"]},
-            "poses": {"type": "object", "additionalProperties": {"type": "array", "items": _NUM}},
-            "stamps": {"type": "object", "additionalProperties": {"type": "array", "minItems": 3, "maxItems": 3}},
-            "capture_on_daemon_clock": {"type": "boolean"},
-        },
-    },
-    TOPIC_TICK: {
-        "title": "labctl.Tick",
-        "type": "object",
-        "properties": {
-            "tick": {"type": "integer"},
-            "t": _NUM,
-            "now": _NUM,
-            "lateness": _NUM,
-            "compute": _NUM,
-            "link_up": {"type": "object", "additionalProperties": {"type": "boolean"}},
-            "requests": {"type": "array"},
-            "applied": {"type": "object", "additionalProperties": _PAIR},
-            "robots": {
-                "type": "object",
-                "additionalProperties": {
-                    "type": "object",
-                    "properties": {
-                        "u": _PAIR, "e": _PAIR, "z_hat": _PAIR, "meas": _PAIR, "ref": _PAIR,
-                        "status": {"type": "string"}, "sat": {"type": "boolean"},
-                    },
-                },
-            },
-        },
-    },
-    TOPIC_TRUTH: {
-        "title": "labctl.SimTruth",
-        "type": "object",
-        "properties": {"tick": {"type": "integer"}, "poses": {"type": "object"}, "disturbances": {"type": "object"}},
-    },
-    TOPIC_EVENT: {
-        "title": "labctl.SafetyEvent",
-        "type": "object",
-        "properties": {
-            "tick": {"type": "integer"}, "time_s": _NUM, "kind": {"type": "string"},
-            "robot": {"type": ["string", "null"]}, "reason": {"type": "string"},
-        },
-    },
+    **{topic: json_schema(model) for topic, model in MODELS.items()},
+    **foxglove.SCHEMAS,
 }
+"""Topic → JSON Schema of its messages (labctl's own, then Foxglove's well-known ones)."""
+
+VIEW_PERIOD_S = 0.05
+"""Control time [s] between two Foxglove views of the formation (20 Hz)."""
+CHUNK_BYTES = 1 << 20
+"""Uncompressed size [bytes] of a chunk of the finalised log."""
+LAYOUT_CHUNKED = "chunked (zstd), indexed"
+LAYOUT_STREAMED = "unchunked (streamed)"
 
 
 class SessionError(LabctlError, ValueError):
@@ -185,6 +160,64 @@ def new_session_dir(root: Path, profile_name: str) -> Path:
             n += 1
 
 
+def _register(writer: Writer) -> dict[str, int]:
+    """Register every topic's schema and channel (JSON messages, JSON Schema); topic → channel id."""
+    channels = {}
+    for topic, schema in SCHEMAS.items():
+        sid = writer.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+        channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+    return channels
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def rewrite_chunked(src: Path, dst: Path, chunk_bytes: int = CHUNK_BYTES) -> int:
+    """Copy labctl's log ``src`` (either layout) into ``dst`` as a chunked (zstd), indexed MCAP
+    with a summary section, every message unchanged and in order, then fsync ``dst``.
+    Returns the messages copied; McapDamage if ``src`` is not whole."""
+    with open(src, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        buf = mmap.mmap(f.fileno(), size, access=mmap.ACCESS_READ) if size else b""
+    try:
+        with open(dst, "wb") as out:
+            writer = Writer(out, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
+            writer.start(profile="labctl", library=f"labctl {__version__}")
+            new_id = _register(writer)
+            by_old: dict[int, int] = {}
+            count = 0
+            records = scan_records(buf)
+            for channel, sequence, log_time, publish_time, data, pos in records:
+                if channel < 0:
+                    cid, topic = channel_of(data, pos)
+                    if topic not in new_id:
+                        raise McapDamage(f"channel record at byte {pos} names topic {topic!r}, not one of labctl's", pos)
+                    by_old[cid] = new_id[topic]
+                elif channel in by_old:
+                    writer.add_message(by_old[channel], log_time=log_time, publish_time=publish_time,
+                                       sequence=sequence, data=bytes(data))
+                    count += 1
+                else:
+                    raise McapDamage(f"message at byte {pos} names channel {channel}, which was never declared", pos)
+            data = None
+            records.close()
+            writer.finish()
+            out.flush()
+            os.fsync(out.fileno())
+    finally:
+        if isinstance(buf, mmap.mmap):
+            try:
+                buf.close()
+            except BufferError:
+                pass  # a view into it is still held by a traceback; the collector unmaps it
+    return count
+
+
 class SessionRecorder:
     """A TelemetryConsumer that writes the session log incrementally.
 
@@ -207,6 +240,13 @@ class SessionRecorder:
         self.write_error = ""
         self.lost = 0
         self.finalize_error = ""
+        self.origin_ns = time.time_ns()
+        graph = profile.graph()
+        self._view = foxglove.FormationView(graph.order, graph.leader_of,
+                                            {n: profile.body_of(n) for n in graph.order},
+                                            profile.geometry.front_point_l)
+        self._view_every = max(1, round(VIEW_PERIOD_S / profile.tick_s))
+        self._views = 0
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
             (self.folder / "profile.json").write_text(profile.model_dump_json(indent=2))
@@ -222,6 +262,8 @@ class SessionRecorder:
                 "tick_s": profile.tick_s,
                 "planned_duration_s": profile.duration_s,
                 "status": "recording",
+                "log_time_origin_ns": self.origin_ns,
+                "log_layout": LAYOUT_STREAMED,
                 **dict(extra or {}),
             }
             _write_json_atomically(self.folder / "session.json", self.meta)
@@ -230,18 +272,28 @@ class SessionRecorder:
             raise SessionError(f"cannot write session folder {self.folder}: {exc.strerror or exc}") from None
         self._writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)
         self._writer.start(profile="labctl", library=f"labctl {__version__}")
-        self._channels = {}
-        for topic, schema in SCHEMAS.items():
-            sid = self._writer.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
-            self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self._channels = _register(self._writer)
         self._closed = False
 
     def _put(self, topic: str, tick: int, t: float, payload: Mapping[str, Any]) -> None:
-        ns = int(round(t * 1e9))
+        ns = self.origin_ns + int(round(t * 1e9))
         self._writer.add_message(
             self._channels[topic], log_time=ns, publish_time=ns, sequence=tick & 0xFFFFFFFF,
             data=orjson.dumps(payload),
         )
+
+    def _put_view(self, s: TelemetrySample) -> None:
+        """The formation in Foxglove's schemas, every ``VIEW_PERIOD_S`` of control time."""
+        if s.frame is not None:
+            self._view.see(s.frame.poses)
+        if s.tick % self._view_every:
+            return
+        ns = self.origin_ns + int(round(s.time_s * 1e9))
+        refs = {name: res.output.reference for name, res in s.out.results.items()}
+        for topic, message in self._view.messages(ns, refs).items():
+            self._writer.add_message(self._channels[topic], log_time=ns, publish_time=ns,
+                                     sequence=self._views & 0xFFFFFFFF, data=orjson.dumps(message))
+        self._views += 1
 
     def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
         """Write a batch (frames, ticks, events), then flush to the OS; never raises (see ``write_error``)."""
@@ -282,15 +334,15 @@ class SessionRecorder:
         out = s.out
         frame = s.frame
         if frame is not None:
-            record = {
-                "tick": s.tick,
-                "frame_number": frame.frame_number,
-                "receive_time": frame.receive_time,
-                "capture_time": frame.capture_time,
-                "poses": {b: [p[0], p[1], p[2]] for b, p in frame.poses.items()},
-            }
+            record = PoseFrame(
+                tick=s.tick,
+                frame_number=frame.frame_number,
+                receive_time=frame.receive_time,
+                capture_time=frame.capture_time,
+                poses={b: (p[0], p[1], p[2]) for b, p in frame.poses.items()},
+            )
             if frame.stamps:  # per-body sender stamps [counter, capture s or null, receive s]
-                record["stamps"] = {b: [st[0], st[1], st[2]] for b, st in frame.stamps.items()}
+                record["stamps"] = {b: (st[0], st[1], st[2]) for b, st in frame.stamps.items()}
             if frame.capture_on_daemon_clock:
                 record["capture_on_daemon_clock"] = True
             self._put(TOPIC_FRAME, s.tick, s.time_s, record)
@@ -298,26 +350,25 @@ class SessionRecorder:
         robots = {}
         for name, res in out.results.items():
             o = res.output
-            robots[name] = {
-                "u": list(o.u), "e": list(o.e), "z_hat": list(o.z_hat), "meas": list(res.measurement),
-                "ref": list(o.reference), "status": o.status, "sat": res.saturated,
-            }
-        self._put(TOPIC_TICK, s.tick, s.time_s, {
-            "tick": s.tick,
-            "t": s.time_s,
-            "now": s.now,
-            "lateness": _finite(s.lateness_s),
-            "compute": _finite(s.compute_s),
-            "link_up": dict(s.link_up),
-            "requests": [list(r) for r in s.requests],
-            "extra_stops": dict(s.extra_stops or {}),
-            "applied": {n: [u[0], u[1]] for n, u in out.applied.items()},
-            "robots": robots,
-        })
+            robots[name] = RobotTick(u=tuple(o.u), e=tuple(o.e), z_hat=tuple(o.z_hat), meas=tuple(res.measurement),
+                                     ref=tuple(o.reference), status=o.status, sat=res.saturated)
+        self._put(TOPIC_TICK, s.tick, s.time_s, Tick(
+            tick=s.tick,
+            t=s.time_s,
+            now=s.now,
+            lateness=_finite(s.lateness_s),
+            compute=_finite(s.compute_s),
+            link_up=dict(s.link_up),
+            requests=[(r[0], r[1]) for r in s.requests],
+            extra_stops=dict(s.extra_stops or {}),
+            applied={n: (u[0], u[1]) for n, u in out.applied.items()},
+            robots=robots,
+        ))
         for e in out.events:
-            self._put(TOPIC_EVENT, s.tick, s.time_s, {
-                "tick": e.tick, "time_s": e.time_s, "kind": e.kind, "robot": e.robot, "reason": e.reason,
-            })
+            self._put(TOPIC_EVENT, s.tick, s.time_s, SafetyEvent(
+                tick=e.tick, time_s=e.time_s, kind=e.kind, robot=e.robot, reason=e.reason,
+            ))
+        self._put_view(s)
         self.ticks += 1
         if self.first_tick is None:
             self.first_tick = s.tick
@@ -328,17 +379,18 @@ class SessionRecorder:
         if self.write_error:
             return
         try:
-            self._put(TOPIC_TRUTH, tick, t, {
-                "tick": tick,
-                "poses": {n: [p[0], p[1], p[2]] for n, p in poses.items()},
-                "disturbances": {n: [d[0], d[1]] for n, d in disturbances.items()},
-            })
+            self._put(TOPIC_TRUTH, tick, t, SimTruth(
+                tick=tick,
+                poses={n: (p[0], p[1], p[2]) for n, p in poses.items()},
+                disturbances={n: (d[0], d[1]) for n, d in disturbances.items()},
+            ))
         except _WRITE_ERRORS as exc:
             self._failed(exc, 0)
 
     def close(self) -> None:
-        """Close the log: writes the MCAP summary and footer (idempotent; never raises — a
-        failure is kept in ``write_error``, and what was flushed before stays readable)."""
+        """Close the log: writes the MCAP summary and footer, then finalises it into a chunked,
+        indexed log (idempotent; never raises — a write failure is kept in ``write_error``, and
+        what was flushed before stays readable; a failed finalisation keeps the streamed log)."""
         if self._closed:
             return
         self._closed = True
@@ -352,6 +404,28 @@ class SessionRecorder:
                 self._file.close()
             except OSError as exc:
                 self._failed(exc, 0)
+        if not self.write_error:
+            self._finalise_chunked()
+
+    def _finalise_chunked(self) -> None:
+        """Rewrite the streamed log into a chunked, indexed copy and atomically replace it;
+        on any failure keep the streamed log and say so in session.json (``log_layout``)."""
+        log = self.folder / "log.mcap"
+        tmp = self.folder / "log.mcap.chunking"
+        started = time.perf_counter()
+        try:
+            rewrite_chunked(log, tmp)
+            os.replace(tmp, log)
+            _fsync_dir(self.folder)
+        except (*_WRITE_ERRORS, LabctlError) as exc:
+            self.meta["log_layout"] = f"{LAYOUT_STREAMED}; finalising failed: {type(exc).__name__}: {exc}"
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:
+                pass  # a leftover .chunking file is never read
+            return
+        self.meta["log_layout"] = LAYOUT_CHUNKED
+        self.meta["finalise_s"] = round(time.perf_counter() - started, 4)
 
     def finalize(self, *, faults: Mapping[str, int] | None = None, **result: Any) -> None:
         """Close the log and record in session.json how the run ended (exit code, reason, metrics).
