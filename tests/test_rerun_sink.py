@@ -306,6 +306,6 @@ def test_arena_is_zoomed_to_the_run_and_robots_get_tabs_at_any_count():
     tabs = [c for c in make_blueprint(big).root_container.contents[1].contents]
     assert [t.name for t in tabs] == ["All robots", *names]
     overview = {v.name: v for v in tabs[0].contents}
-    assert "+ /bands/position/**" in overview["position / distance errors [m] (± bands)"].contents
+    assert "+ /bands/position" in overview["position / distance errors [m] (± bands)"].contents
     assert {"ẑ channel 1 (leader x, followers d)", "ẑ channel 2 (leader y, followers α)"} <= set(overview)
     assert all(isinstance(v, rrb.TimeSeriesView) for v in overview.values())

@@ -95,8 +95,13 @@ def recordings(tmp_path_factory):
         clock = RealTimeClock()  # events carry the monotonic clock's seconds, far from k·h
         source, links, _ = build_drivers(profile, clock)
         daemon = Daemon(profile, clock, source, links, install_signal_handlers=False, telemetry=[recorder, sink])
-        hooks = {ESTOP_TICK: lambda d: d.estop("test e-stop"), CLEAR_TICK: lambda d: d.clear_estop("test clear")}
-        daemon._hooks.append(lambda k: hooks[k](daemon) if k in hooks else None)
+        pending = [(ESTOP_TICK, lambda d: d.estop("test e-stop")), (CLEAR_TICK, lambda d: d.clear_estop("test clear"))]
+
+        def hook(k: int) -> None:  # at the first tick at or after each mark: a late tick is skipped, not run
+            while pending and k >= pending[0][0]:
+                pending.pop(0)[1](daemon)
+
+        daemon._hooks.append(hook)
         try:
             outcome = asyncio.run(daemon.run())
         finally:
@@ -122,7 +127,8 @@ def test_rrd_verify_is_clean(recordings, which):
 def test_events_sit_at_their_ticks_control_time(recordings, which):
     profile, session, paths = recordings
     logged = sorted((e["tick"], e["kind"]) for e in session.events)
-    assert (ESTOP_TICK, "estop") in logged and any(k == "clear" for _, k in logged), logged
+    assert any(k == "estop" and t >= ESTOP_TICK for t, k in logged), logged
+    assert any(k == "clear" and t >= CLEAR_TICK for t, k in logged), logged
     assert all(abs(e["time_s"] - e["tick"] * profile.tick_s) > 1.0 for e in session.events), "k·h ≠ daemon clock"
     events = _timelines(paths[which])["/events"]
     got = sorted((row["tick"], row["text"].split()[0]) for row in events)

@@ -40,7 +40,7 @@ Entity paths (``R`` a robot; the leader's series are χ, followers' are d, α)::
     timing/{lateness_ms, compute_ms, telemetry_drops}
     faults/<key, dots as slashes>                fault totals (``TelemetrySample.faults``, ~2 Hz),
                                                  e.g. faults/link/R1/dropped_backpressure
-    bands/{position, distance, angle}/{plus, minus}   ± settling bands (the profile's metrics)
+    bands/{position, distance, angle}           ± settling bands (instances +b, −b; the profile's metrics)
     events                                       safety events (TextLog) at their tick
     formation_graph                              static: who follows whom (GraphNodes/GraphEdges)
     run                                          static: profile, controller, robots (TextDocument)

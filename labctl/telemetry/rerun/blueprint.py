@@ -34,8 +34,8 @@ def make_blueprint(layout: RunLayout) -> "rrb.Blueprint":
     overview = rrb.Grid(
         ts("position / distance errors [m] (± bands)",
            [f"errors/{root}/e_x", f"errors/{root}/e_y"] + [f"errors/{n}/e_d" for n in followers]
-           + ["bands/position/**", "bands/distance/**"]),
-        ts("angle errors α − α* [rad] (± band)", [f"errors/{n}/e_alpha" for n in followers] + ["bands/angle/**"]),
+           + ["bands/position", "bands/distance"]),
+        ts("angle errors α − α* [rad] (± band)", [f"errors/{n}/e_alpha" for n in followers] + ["bands/angle"]),
         ts("d vs d* [m]", [f"formation/{n}/{c}" for n in followers for c in ("d", "d_ref")]),
         ts("ẑ channel 1 (leader x, followers d)", channel_1),
         ts("ẑ channel 2 (leader y, followers α)", channel_2),
@@ -69,13 +69,13 @@ def _robot_tab(rrb, ts, layout: RunLayout, name: str) -> "rrb.Grid":
     """One robot's series: what it tracks vs its reference, its errors (with bands), ẑ, commands."""
     if name == layout.root:
         views = [ts(f"{name}: χ vs χ* [m]", [f"tracking/{name}/**"]),
-                 ts(f"{name}: errors [m] (± band)", [f"errors/{name}/**", "bands/position/**"]),
+                 ts(f"{name}: errors [m] (± band)", [f"errors/{name}/**", "bands/position"]),
                  ts(f"{name}: ẑ (x, y)", [f"estimates/{name}/**"])]
     else:
         views = [ts(f"{name}: d vs d* [m]", [f"formation/{name}/d", f"formation/{name}/d_ref"]),
                  ts(f"{name}: α vs α* [rad]", [f"formation/{name}/alpha", f"formation/{name}/alpha_ref"]),
-                 ts(f"{name}: e_d [m] (± band)", [f"errors/{name}/e_d", "bands/distance/**"]),
-                 ts(f"{name}: e_α [rad] (± band)", [f"errors/{name}/e_alpha", "bands/angle/**"]),
+                 ts(f"{name}: e_d [m] (± band)", [f"errors/{name}/e_d", "bands/distance"]),
+                 ts(f"{name}: e_α [rad] (± band)", [f"errors/{name}/e_alpha", "bands/angle"]),
                  ts(f"{name}: ẑ (d, α)", [f"estimates/{name}/**"])]
     views.append(ts(f"{name}: v [m/s], ω [rad/s]", [f"commands/{name}/**"]))
     return rrb.Grid(*views, grid_columns=3, name=name)

@@ -42,8 +42,8 @@ if TYPE_CHECKING:
     from labctl.profile import Profile
     from labctl.runtime.safety import SafetyEvent
 
-BANDS = (("bands/position", 0, "± position band"), ("bands/distance", 1, "± distance band"),
-         ("bands/angle", 2, "± angle band"))
+BANDS = (("bands/position", 0, "position band"), ("bands/distance", 1, "distance band"),
+         ("bands/angle", 2, "angle band"))
 """(entity path, index into RunLayout.bands, legend) of the settling bands drawn with the errors."""
 
 EVENT_LEVELS = {"estop": "ERROR", "stop": "WARN", "reject": "WARN", "resume": "INFO", "clear": "INFO"}
@@ -121,17 +121,22 @@ class RerunWriter:
             media_type="text/markdown"), static=True)
 
     def _log_bands(self, rr: Any) -> None:
-        """±settling bands as flat lines over the planned run (tick 0 and the last tick)."""
-        lay = self.layout
-        last = max(int(round(lay.duration_s / lay.tick_s)), 1)
-        ticks = np.array([0, last], dtype=np.int64)
-        index = self._index(rr, ticks, ticks * lay.tick_s)
-        for path, band, label in BANDS:
-            value = lay.bands[band]
-            for sign, suffix in ((1.0, "plus"), (-1.0, "minus")):
-                self.stream.log(f"{path}/{suffix}", rr.SeriesLines(colors=[(150, 150, 150)], names=[label], widths=[0.75]),
-                                static=True)
-                self.stream.send_columns(f"{path}/{suffix}", index, rr.Scalars.columns(scalars=[sign * value] * 2))
+        """Styles of the ±settling bands (one entity per band, instances +b and −b)."""
+        for path, _, label in BANDS:
+            self.stream.log(path, rr.SeriesLines(colors=[(150, 150, 150)] * 2, names=[f"+{label}", f"−{label}"],
+                                                 widths=[0.75, 0.75]), static=True)
+
+    def _send_bands(self, rr: Any, ticks: np.ndarray, times_ns: np.ndarray, wall_ns: Optional[np.ndarray]) -> None:
+        """The bands at a block's first and last tick: flat lines that grow with the data (never
+        ahead of it, so a viewer following the run stays at the run's latest tick)."""
+        pick = np.array([0, len(ticks) - 1]) if len(ticks) > 1 else np.array([0])
+        index = [rr.TimeColumn("tick", sequence=ticks[pick]),
+                 rr.TimeColumn("control_time", duration=times_ns[pick].view("timedelta64[ns]"))]
+        if wall_ns is not None:
+            index.append(rr.TimeColumn("wall_time", timestamp=wall_ns[pick].view("datetime64[ns]")))
+        for path, band, _ in BANDS:
+            b = self.layout.bands[band]
+            self.stream.send_columns(path, index, rr.Scalars.columns(scalars=np.tile([b, -b], (len(pick), 1))))
 
     def _series(self, name: str) -> list[tuple[str, str, float]]:
         """(entity path, legend label, line width) of every scalar series of a robot."""
@@ -168,6 +173,7 @@ class RerunWriter:
                 wall_of = dict(zip(ticks.tolist(), wall.tolist()))
             self._send_scalars(ticks, times_ns, self._scalar_columns(rows), wall_ns)
             self._send_arena(rows, ticks, times_ns, wall_ns)
+            self._send_bands(rr, ticks, times_ns, wall_ns)
             self.rows_written += len(rows)
         if events:
             ev_ticks = np.array([e[0] for e in events], dtype=np.int64)
