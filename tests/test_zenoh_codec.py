@@ -176,3 +176,30 @@ def test_build_drivers_from_a_profile_creates_zenoh_adapters_without_opening(exp
     assert set(links) == names and all(isinstance(link, ZenohLink) for link in links.values())
     assert {link.cmd_key for link in links.values()} == {f"labctl/lab/robot/{name}/cmd" for name in names}
     assert context.shared == {}  # nothing opened before open()/start()
+
+
+def test_ros2_link_and_source_options_validate_through_the_plugins():
+    _, link = validate_options(
+        ROBOT_LINKS,
+        "drivers.default_link",
+        {"driver": "zenoh", "connect": ["tcp/127.0.0.1:7447"], "mode": "client", "ros2": {"namespace": "/R1"}},
+    )
+    assert link.ros2.distro == "jazzy" and link.ros2.message == "TwistStamped" and link.status_timeout_s is None
+    _, source = validate_options(
+        POSE_SOURCES, "drivers.pose_source", {"driver": "zenoh", "ros2": {"topics": {"R1": "/R1/odom"}}}
+    )
+    assert source.ros2.message == "Odometry"
+    with pytest.raises(ProfileError, match=r"drivers.default_link.ros2.domain_id"):
+        validate_options(ROBOT_LINKS, "drivers.default_link", {"driver": "zenoh", "ros2": {"domain_id": -1}})
+    with pytest.raises(ProfileError, match=r"drivers.pose_source.ros2.topics"):
+        validate_options(POSE_SOURCES, "drivers.pose_source", {"driver": "zenoh", "ros2": {"topics": {}}})
+
+
+def test_a_ros2_link_watches_the_robots_rmw_zenoh_subscription_token():
+    from labctl.drivers.zenoh_bus.link import ZenohLink
+
+    link = ZenohLink("R1", ZenohLinkOptions(ros2={"namespace": "/R1", "distro": "humble"}), {})
+    assert link.alive_key == (
+        "@ros2_lv/0/*/*/*/MS/*/*/*/%R1%cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported/*"
+    )
+    assert link._ros2.key == "0/R1/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported"
