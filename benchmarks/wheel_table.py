@@ -6,7 +6,7 @@ hard dependencies of ``pyproject.toml`` (markers evaluated for that platform, tr
 dependencies included), then each extra on its own. A cell is the wheel version pip picked, or
 ``NO WHEEL``. Needs the package index (network); takes ~1–2 min.
 
-    python benchmarks/wheel_table.py [--extras mocap] [--markdown]
+    python benchmarks/wheel_table.py [--extras mocap] [--macos 12_0] [--markdown]
 
 Exit 0 when every hard dependency has a wheel on every combination, 1 otherwise.
 """
@@ -31,11 +31,11 @@ PYTHONS = ("3.11", "3.12", "3.13")
 MANYLINUX = [f"manylinux_2_{minor}" for minor in range(35, 16, -1)] + ["manylinux2014"]
 PLATFORMS = {
     # name: (pip --platform tags, sys_platform, platform_machine); Linux: glibc ≤ 2.35
-    # (Raspberry Pi OS 12, Jetson/Ubuntu 22.04); macOS: 12 Monterey (pip adds older macOS tags).
+    # (Raspberry Pi OS 12, Jetson/Ubuntu 22.04); macOS: --macos (12_0, Monterey; pip adds older tags).
     "linux x86_64": ([f"{m}_x86_64" for m in MANYLINUX], "linux", "x86_64"),
     "linux aarch64": ([f"{m}_aarch64" for m in MANYLINUX], "linux", "aarch64"),
-    "macos arm64": (["macosx_12_0_arm64"], "darwin", "arm64"),
-    "macos x86_64": (["macosx_12_0_x86_64"], "darwin", "x86_64"),
+    "macos arm64": (["macosx_{macos}_arm64"], "darwin", "arm64"),
+    "macos x86_64": (["macosx_{macos}_x86_64"], "darwin", "x86_64"),
 }
 NO_WHEEL = "NO WHEEL"
 
@@ -107,13 +107,14 @@ def resolve(reqs: list[Requirement], tags: list[str], python: str) -> dict[str, 
     return cells
 
 
-def table(extras: list[str]) -> tuple[list[str], list[list[str]], int]:
+def table(extras: list[str], macos: str = "12_0") -> tuple[list[str], list[list[str]], int]:
     hard, optional = project_requirements()
     columns = [canonicalize_name(r.name) for r in hard]
     for extra in extras:
         columns += [f"[{extra}] {canonicalize_name(r.name)}" for r in optional[extra]]
     rows, gaps = [], 0
-    for platform, (tags, sys_platform, machine) in PLATFORMS.items():
+    for platform, (tag_patterns, sys_platform, machine) in PLATFORMS.items():
+        tags = [t.format(macos=macos) for t in tag_patterns]
         for python in PYTHONS:
             wanted = applicable(hard, python, sys_platform, machine)
             cells = resolve(wanted, tags, python)
@@ -130,9 +131,10 @@ def table(extras: list[str]) -> tuple[list[str], list[list[str]], int]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--extras", nargs="*", default=["mocap"], help="extras to add as columns")
+    parser.add_argument("--macos", default="12_0", help="oldest macOS to support, as in wheel tags (14_0: Sonoma)")
     parser.add_argument("--markdown", action="store_true", help="a Markdown table (default: aligned text)")
     args = parser.parse_args()
-    header, rows, gaps = table(args.extras)
+    header, rows, gaps = table(args.extras, args.macos)
     if args.markdown:
         print("| " + " | ".join(header) + " |")
         print("|" + "---|" * len(header))

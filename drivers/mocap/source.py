@@ -469,7 +469,7 @@ def _create(options: MocapSourceOptions, context: DriverContext, robot=None) -> 
 
 
 MOTIONCAPTURE = Requirement("motioncapture", extra="mocap")
-"""libmotioncapture is the ``mocap`` extra: it has no wheel for Linux aarch64 (nor macOS < 14)."""
+"""libmotioncapture is the ``mocap`` extra: it has no wheel for Linux aarch64 nor macOS before 14."""
 
 POSE_SOURCE = DriverPlugin(
     MocapSourceOptions,
