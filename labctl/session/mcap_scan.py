@@ -36,7 +36,7 @@ _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time [ns], publis
 _CHANNEL = struct.Struct("<HHI")  # channel id, schema id, topic length
 _CHUNK = struct.Struct("<QQQII")  # start, end time [ns], uncompressed size, crc, compression length
 _CHUNK_LIMIT = 256 << 20
-"""Largest uncompressed chunk [bytes] read (labctl writes ~1 MiB): a larger claim is damage."""
+"""Largest uncompressed chunk [bytes] read (labctl writes 64 KiB): a larger claim is damage."""
 
 
 class McapDamage(LabctlError):

@@ -31,7 +31,7 @@ standing for NaN/±inf):
 Floats are written by orjson (shortest round-trip repr; NaN and ±inf become null, read back
 as NaN). Crash safety: while recording, messages are written unchunked and the file is flushed
 after every batch the telemetry hub hands over (every ~20 ms), so a SIGKILL loses at most the
-last batch. At close the log is finalised: rewritten into a chunked (zstd, ~1 MiB chunks),
+last batch. At close the log is finalised: rewritten into a chunked (zstd, 64 KiB chunks),
 indexed copy with a summary section, fsynced, and atomically put in place of the streamed one
 (which stays if finalising fails; session.json ``log_layout`` says which one is there). JSON
 floats round-trip exactly, so a replay can reproduce commands bit for bit.
@@ -86,7 +86,7 @@ SCHEMAS: dict[str, dict] = {
 
 VIEW_PERIOD_S = 0.05
 """Control time [s] between two Foxglove views of the formation (20 Hz)."""
-CHUNK_BYTES = 1 << 20
+CHUNK_BYTES = 64 << 10
 """Uncompressed size [bytes] of a chunk of the finalised log."""
 LAYOUT_CHUNKED = "chunked (zstd), indexed"
 LAYOUT_STREAMED = "unchunked (streamed)"
