@@ -151,13 +151,17 @@ def test_garbage_flood_on_an_odometry_key_is_counted_and_the_valid_pose_gets_thr
             for i in range(DECODE_MAX // 2):  # fewer than a drain decodes: the valid one is reached
                 peer.put(key, b"\x00\x01\x00\x00" + bytes(i))
             deadline = time.monotonic() + 10
-            frame, slowest = None, 0.0
-            while frame is None and time.monotonic() < deadline:
+            frames, slowest = [], 0.0
+            while time.monotonic() < deadline:  # until the last valid pose is in and the flood counted
                 t = time.monotonic()
                 frame = source.latest()
                 slowest = max(slowest, time.monotonic() - t)
+                if frame is not None:
+                    frames.append(frame)
+                if frames and sum(source.fault_counts().values()) >= DECODE_MAX // 2:
+                    break
                 await asyncio.sleep(0.01)
-            assert frame is not None and frame.poses["R1"].x == 0.5
+            assert frames and all(f.poses["R1"].x == 0.5 for f in frames)
             faults = source.fault_counts()
             assert sum(faults.values()) >= DECODE_MAX // 2, faults
             assert set(faults) <= {"truncated_odometry", "bad_string_in_odometry", "bad_stamp_in_odometry", "backlog"}
