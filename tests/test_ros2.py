@@ -11,26 +11,24 @@ import math
 import re
 import time
 
+import numpy as np
 import pytest
+import zenoh
+import zenoh.ext as zext
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from labctl.drivers.zenoh_bus import codec, ros2, ros2_msgs
+from labctl.drivers.zenoh_bus.link import ZenohLink
+from labctl.drivers.zenoh_bus.options import ZenohLinkOptions, ZenohPoseSourceOptions
+from labctl.drivers.zenoh_bus.pose_source import ZenohPoseSource
+from labctl.drivers.zenoh_bus.session import open_session
 from pydantic import ValidationError
+from rosbags.typesys import Stores, get_typestore
 
-rosbags_typesys = pytest.importorskip("rosbags.typesys")
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
-import zenoh.ext as zext  # noqa: E402
+from labctl.runtime.ports import RobotCommand
+from tests.conftest import free_port
 
-from labctl.drivers.zenoh_bus import codec, ros2, ros2_msgs  # noqa: E402
-from labctl.drivers.zenoh_bus.link import ZenohLink  # noqa: E402
-from labctl.drivers.zenoh_bus.options import ZenohLinkOptions, ZenohPoseSourceOptions  # noqa: E402
-from labctl.drivers.zenoh_bus.pose_source import ZenohPoseSource  # noqa: E402
-from labctl.drivers.zenoh_bus.session import open_session  # noqa: E402
-from labctl.runtime.ports import RobotCommand  # noqa: E402
-
-from tests.conftest import free_port  # noqa: E402
-
-STORE = rosbags_typesys.get_typestore(rosbags_typesys.Stores.ROS2_JAZZY)
+STORE = get_typestore(Stores.ROS2_JAZZY)
 T = STORE.types
 
 # Published values: `ros2 topic info -v` on Jazzy, and rmw_zenoh's docs/design.md (String).
@@ -75,9 +73,7 @@ def _header(stamp: float, frame_id: str):
 
 
 def _pose(x: float, y: float, z: float, yaw: float, scale: float = 1.0):
-    q = T["geometry_msgs/msg/Quaternion"](
-        x=0.0, y=0.0, z=scale * math.sin(yaw / 2), w=scale * math.cos(yaw / 2)
-    )
+    q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=scale * math.sin(yaw / 2), w=scale * math.cos(yaw / 2))
     return T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=x, y=y, z=z), orientation=q)
 
 
@@ -103,8 +99,11 @@ def odometry(x, y, yaw, frame_id="odom", child="base_link", stamp=1_765_800_000.
 @pytest.mark.parametrize("yaw", [0.0, 0.5, -2.0, math.pi - 1e-9, -math.pi / 2])
 @pytest.mark.parametrize("frame_id", ["", "map", "world_frame"])
 def test_pose_stamped_from_rosbags_is_read_exactly(little_endian, yaw, frame_id):
-    raw = bytes(STORE.serialize_cdr(pose_stamped(1.5, -2.25, yaw, frame_id, scale=2.0), ros2.POSE_STAMPED,
-                                    little_endian=little_endian))
+    raw = bytes(
+        STORE.serialize_cdr(
+            pose_stamped(1.5, -2.25, yaw, frame_id, scale=2.0), ros2.POSE_STAMPED, little_endian=little_endian
+        )
+    )
     pose = ros2_msgs.decode_pose_stamped(raw)
     assert (pose.x, pose.y, pose.z, pose.frame_id) == (1.5, -2.25, 0.1, frame_id)
     assert pose.stamp == pytest.approx(1_765_800_000.25, abs=1e-9)
@@ -159,7 +158,10 @@ def test_type_hashes_equal_an_independent_computation(type_name):
 def test_data_keys_match_rmw_zenoh_design_examples():
     chatter = "std_msgs::msg::dds_::String_/RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
     assert ros2.topic_key(0, "/chatter", ros2.STRING, "jazzy") == f"0/chatter/{chatter}"
-    assert ros2.topic_key(0, ros2.qualified_name("/robot1", "chatter"), ros2.STRING, "jazzy") == f"0/robot1/chatter/{chatter}"
+    assert (
+        ros2.topic_key(0, ros2.qualified_name("/robot1", "chatter"), ros2.STRING, "jazzy")
+        == f"0/robot1/chatter/{chatter}"
+    )
     assert ros2.topic_key(0, "/robot1/cmd_vel", ros2.TWIST_STAMPED, "jazzy") == (
         "0/robot1/cmd_vel/geometry_msgs::msg::dds_::TwistStamped_/"
         "RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64"
@@ -193,7 +195,12 @@ def test_attachment_is_zenoh_serializer_layout():
     gid = bytes(range(16))
     raw = ros2.encode_attachment(7, 1_765_800_000_000_000_001, gid)
     assert len(raw) == 33
-    assert raw == zext.z_serialize((zext.Int64(7), zext.Int64(1_765_800_000_000_000_001), [zext.UInt8(b) for b in gid])).to_bytes()
+    assert (
+        raw
+        == zext.z_serialize(
+            (zext.Int64(7), zext.Int64(1_765_800_000_000_000_001), [zext.UInt8(b) for b in gid])
+        ).to_bytes()
+    )
     assert ros2.decode_attachment(raw) == (7, 1_765_800_000_000_000_001, gid)
     assert ros2.decode_attachment(raw[:-1]) is None
 
@@ -206,8 +213,14 @@ def test_ros2_options_defaults_and_errors():
     assert ZenohLinkOptions(ros2={}, status_timeout_s=0.5).status_timeout_s == 0.5
     assert ZenohLinkOptions().status_timeout_s == 0.25
     assert jazzy.ros2.node_name("R-1.a") == "labctl_R_1_a"
-    for bad in ({"namespace": "/1robot"}, {"topic": "cmd vel"}, {"domain_id": 233}, {"message": "Odometry"},
-                {"node": "a/b"}, {"distro": "iron"}):
+    for bad in (
+        {"namespace": "/1robot"},
+        {"topic": "cmd vel"},
+        {"domain_id": 233},
+        {"message": "Odometry"},
+        {"node": "a/b"},
+        {"distro": "iron"},
+    ):
         with pytest.raises(ValidationError):
             ZenohLinkOptions(ros2=bad)
     source = ZenohPoseSourceOptions(ros2={"topics": {"R1": "/R1/odom"}})
@@ -269,7 +282,9 @@ def test_rmw_zenoh_subscriber_gets_commands_with_attachment_and_sees_the_tokens(
                 assert msg.header.frame_id == "base_footprint"
                 stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
                 assert before <= stamp_ns <= after
-                seq, source_ns, gid = zext.z_deserialize(tuple[zext.Int64, zext.Int64, list[zext.UInt8]], zenoh.ZBytes(attachment))
+                seq, source_ns, gid = zext.z_deserialize(
+                    tuple[zext.Int64, zext.Int64, list[zext.UInt8]], zenoh.ZBytes(attachment)
+                )
                 assert seq == i + 1 and source_ns == stamp_ns
                 assert bytes(gid) == ros2.gid_of(link._ros2.publisher_token)
             publishers = [t for t in tokens if "/MP/" in t]

@@ -26,7 +26,7 @@ import hashlib
 import json
 import re
 import struct
-from typing import Literal, NamedTuple, Optional
+from typing import Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -195,8 +195,16 @@ def node_token(domain_id: int, zid: str, node_id: int, namespace: str, node: str
 
 
 def publisher_token(
-    domain_id: int, zid: str, node_id: int, entity_id: int, namespace: str, node: str,
-    fq_topic: str, type_name: str, distro: Distro, qos: Qos,
+    domain_id: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    namespace: str,
+    node: str,
+    fq_topic: str,
+    type_name: str,
+    distro: Distro,
+    qos: Qos,
 ) -> str:
     """The liveliness token of a publisher (kind ``MP``)."""
     ns = mangle(namespace or "/")
@@ -264,9 +272,9 @@ class ZenohRos2LinkOptions(_Ros2Common):
 
     namespace: str = "/"
     topic: str = "cmd_vel"
-    message: Optional[Literal["Twist", "TwistStamped"]] = None
+    message: Literal["Twist", "TwistStamped"] | None = None
     frame_id: str = "base_link"
-    node: Optional[str] = None
+    node: str | None = None
 
     @field_validator("namespace")
     @classmethod
@@ -283,7 +291,7 @@ class ZenohRos2LinkOptions(_Ros2Common):
 
     @field_validator("node")
     @classmethod
-    def _node(cls, value: Optional[str]) -> Optional[str]:
+    def _node(cls, value: str | None) -> str | None:
         if value is not None and not _NAME.match(value):
             raise ValueError(f"node {value!r} is not a ROS 2 node name (letters, digits, '_')")
         return value

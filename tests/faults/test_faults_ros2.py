@@ -12,6 +12,7 @@ costs bounded work per drain, is counted, and the valid pose still gets through.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import signal
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from labctl.drivers.zenoh_bus.link import ZenohLink
 from labctl.drivers.zenoh_bus.options import ZenohLinkOptions, ZenohPoseSourceOptions
 from labctl.drivers.zenoh_bus.pose_source import DECODE_MAX, RING_CAPACITY, ZenohPoseSource
 from labctl.drivers.zenoh_bus.session import open_session
+
 from labctl.runtime.ports import RobotCommand
 from tests.conftest import free_port, stop_processes
 
@@ -105,7 +107,7 @@ def test_killed_ros2_robot_takes_the_link_down_and_a_new_one_brings_it_up():
             stop_processes(procs[1:])
             lines = procs[1].stdout.read().split()
             seqs = [int(x) for x in lines[1::2]]
-            assert seqs and all(b > a for a, b in zip(seqs, seqs[1:]))  # the attachment's sequence number grows
+            assert seqs and all(b > a for a, b in itertools.pairwise(seqs))  # the attachment's sequence number grows
             assert min(seqs) > 1  # the new robot joined mid-stream: no restart of the publisher's count
             print(f"down after SIGKILL in {down_s * 1000:.0f} ms; {len(puts)} puts, slowest {max(puts) * 1000:.2f} ms")
             assert down_s < 5.0
