@@ -144,13 +144,17 @@ def _timed(code: str) -> float:
 # -- a profile needing a missing extra -------------------------------------------------------
 
 HIDE = (
-    "import importlib.util as u, sys\n"
-    "_find = u.find_spec\n"
-    "u.find_spec = lambda name, package=None: None if name.split('.')[0] in {hidden!r} else _find(name, package)\n"
+    "import sys\n"
+    "class Absent:\n"
+    "    def find_spec(self, name, path=None, target=None):\n"
+    "        if name.split('.')[0] in {hidden!r}:\n"
+    "            raise ModuleNotFoundError(f'No module named {{name!r}}', name=name)\n"
+    "sys.meta_path.insert(0, Absent())\n"
     "sys.argv = ['labctl', *{argv!r}]\n"
     "from labctl.__main__ import main\n"
     "main()\n"
 )
+"""Run the CLI as on an install without the ``hidden`` packages (their import fails)."""
 
 
 def test_mocap_profile_without_the_extra_names_it():
@@ -165,6 +169,19 @@ def test_mocap_profile_without_the_extra_names_it():
 def test_the_same_profile_checks_with_the_extra():
     proc = _python(HIDE.format(hidden=(), argv=["check", "lab-vicon-bluetooth-exp1-adrc"]))
     assert proc.returncode == 0, proc.stderr
+
+
+def test_sim_without_rerun_runs_and_its_rerun_flag_names_the_package(tmp_path):
+    """macOS x86_64 installs without rerun-sdk: ``labctl sim`` works, ``--rerun`` says why not (exit 2)."""
+    argv = ["sim", "paper-exp1-adrc", "--duration", "0.5", "--out", str(tmp_path), "--quiet"]
+    plain = _python(HIDE.format(hidden=("rerun",), argv=argv))
+    assert plain.returncode == 0, plain.stderr
+    flagged = _python(HIDE.format(hidden=("rerun",), argv=[*argv, "--rerun"]))
+    assert flagged.returncode == 2, flagged.stdout + flagged.stderr
+    assert "pip install 'rerun-sdk>=0.41,<0.42'" in flagged.stderr and "Traceback" not in flagged.stderr
+    run = _python(HIDE.format(hidden=("rerun",), argv=["run", "paper-exp1-adrc", "--virtual", "--duration", "0.5",
+                                                        "--out", str(tmp_path), "--rerun", "serve"]))
+    assert run.returncode == 2 and "rerun-sdk" in run.stderr, run.stderr
 
 
 def test_missing_hard_dependency_of_a_link_names_the_package(monkeypatch):

@@ -58,6 +58,10 @@ def sim(
     refs = profiles or [DEFAULT_PROFILE]
     try:
         loaded = [with_overrides(resolve_profile(r), duration, seed, controller) for r in refs]
+        if rerun:
+            from labctl.extras import RERUN, require
+
+            require("--rerun", RERUN)
     except LabctlError as exc:
         raise fail_with(exc) from None
     rows, summary, logs, ok = [], [], [], True

@@ -11,7 +11,6 @@ dependencies (``requires``); a profile that picks it on an install without them 
 
 from __future__ import annotations
 
-import importlib.util
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import Any, Callable
@@ -19,10 +18,9 @@ from typing import Any, Callable
 from pydantic import BaseModel, ValidationError
 
 from labctl.errors import ProfileError
+from labctl.extras import MissingDependencyError, Requirement, require
 
-class MissingDependencyError(ProfileError):
-    """A driver the profile picks needs a package this install lacks; the message says how to add it."""
-
+__all__ = ["DriverContext", "DriverPlugin", "MissingDependencyError", "Requirement", "available", "load", "validate_options"]
 
 POSE_SOURCES = "labctl.pose_sources"
 ROBOT_LINKS = "labctl.robot_links"
@@ -39,21 +37,6 @@ class DriverContext:
 
 
 @dataclass(frozen=True)
-class Requirement:
-    """A module a driver imports when it opens, and the pip requirement that provides it:
-    ``labctl[<extra>]`` for an optional extra, else ``install`` (a hard dependency gone missing)."""
-
-    module: str
-    extra: str | None = None
-    install: str | None = None
-
-    def pip_line(self) -> str:
-        if self.extra is not None:
-            return f"pip install 'labctl[{self.extra}]'"
-        return f"pip install '{self.install or self.module}'"
-
-
-@dataclass(frozen=True)
 class DriverPlugin:
     """``options``: the pydantic model of the driver's profile section (with a ``driver`` field);
     ``create(options, context, robot)``: the adapter (robot is None for a pose source);
@@ -63,10 +46,6 @@ class DriverPlugin:
     create: Callable[..., Any]
     summary: str = ""
     requires: tuple[Requirement, ...] = ()
-
-    def missing(self) -> list[Requirement]:
-        """The requirements whose module this interpreter cannot find."""
-        return [r for r in self.requires if importlib.util.find_spec(r.module) is None]
 
 
 def available(group: str) -> dict[str, str]:
@@ -87,11 +66,7 @@ def load(group: str, name: str) -> DriverPlugin:
         raise ProfileError(f"{kind} driver {name!r} ({matches[0].value}) failed to import: {exc}") from None
     if not isinstance(plugin, DriverPlugin):
         raise ProfileError(f"{kind} driver {name!r} ({matches[0].value}) is not a labctl DriverPlugin")
-    missing = plugin.missing()
-    if missing:
-        needs = ", ".join(r.module for r in missing)
-        fixes = " and ".join(dict.fromkeys(r.pip_line() for r in missing))
-        raise MissingDependencyError(f"{kind} driver {name!r} needs {needs}, which this install lacks: {fixes}")
+    require(f"{kind} driver {name!r}", *plugin.requires)
     return plugin
 
 

@@ -21,6 +21,10 @@ def parse_target(text: str):
     """``spawn[:PORT]`` | ``save:PATH.rrd`` | ``serve[:HOST:PORT]`` | ``connect[:URL]`` → RerunTarget."""
     from pydantic import ValidationError
 
+    from labctl.extras import RERUN, require
+
+    require("--rerun", RERUN)
+
     from labctl.telemetry.rerun.target import RerunTarget
 
     mode, _, rest = text.partition(":")
