@@ -39,7 +39,7 @@ def usage_error_line(exc: typer.BadParameter | Exception) -> str:
 def main() -> None:
     """Entry point: run the CLI; user errors exit 2 (usage errors too), one line, no traceback."""
     try:
-        code = app(standalone_mode=False)
+        code = app(prog_name="labctl", standalone_mode=False)
     except LabctlError as exc:
         err_console.print(f"error: {exc}", highlight=False, markup=False)
         sys.exit(EXIT_BAD_INPUT)

@@ -10,13 +10,14 @@ import typer
 from rich.table import Table
 
 from labctl.cli.common import app, console, fail_with
+from labctl.cli.conventions import LabctlTyper, examples
 from labctl.errors import LabctlError
 
-certs_app = typer.Typer(no_args_is_help=True, help="Lab CA and TLS certificates for Zenoh (TLS, mutual TLS).")
+certs_app = LabctlTyper(no_args_is_help=True, help="Lab CA and TLS certificates for Zenoh (TLS, mutual TLS).")
 app.add_typer(certs_app, name="certs")
 
 
-@certs_app.command("init-ca")
+@certs_app.command("init-ca", epilog=examples("labctl certs init-ca lab-ca --lab mylab"))
 def init_ca(
     folder: Annotated[Path, typer.Argument(help="CA folder to create (0700); its ca.key never leaves it.")],
     lab: Annotated[str, typer.Option(help="Lab name, in the CA's common name.")] = "lab",
@@ -32,7 +33,7 @@ def init_ca(
     console.print(f"CA certificate {cert}; private key {folder / pki.CA_KEY} (mode 0600, keep it in this folder)", markup=False)
 
 
-@certs_app.command("issue")
+@certs_app.command("issue", epilog=examples("labctl certs issue lab-ca supervisor --role supervisor --host 192.168.1.10"))
 def issue(
     folder: Annotated[Path, typer.Argument(help="CA folder (from init-ca).")],
     name: Annotated[str, typer.Argument(help="Principal's name: the certificate's common name (e.g. supervisor, agent-R1, robot-R1).")],
@@ -56,7 +57,7 @@ def issue(
     )
 
 
-@certs_app.command("list")
+@certs_app.command("list", epilog=examples("labctl certs list lab-ca"))
 def list_certs(folder: Annotated[Path, typer.Argument(help="CA folder.")]) -> None:
     """List the certificates issued into FOLDER: name, role, hosts, expiry, key privacy."""
     import datetime as dt
@@ -82,7 +83,7 @@ def list_certs(folder: Annotated[Path, typer.Argument(help="CA folder.")]) -> No
     console.print(table)
 
 
-@certs_app.command("endpoint")
+@certs_app.command("endpoint", epilog=examples("labctl certs endpoint lab-ca/agent-R1 tls/127.0.0.1:7460"))
 def endpoint(
     bundle: Annotated[Path, typer.Argument(help="A bundle folder (FOLDER/NAME from issue).")],
     address: Annotated[str, typer.Argument(help="tls/<host>:<port> to connect to.")],

@@ -6,6 +6,7 @@ them, so that ``labctl --help`` and argument errors stay fast."""
 
 from __future__ import annotations
 
+import logging
 import math
 from importlib import resources
 from pathlib import Path
@@ -22,6 +23,8 @@ from labctl.cli.conventions import OUTPUT, LabctlTyper, LogLevel, configure_logg
 from labctl.errors import LabctlError, ProfileError
 from labctl.runtime.keepawake import KeepAwakeMode
 from labctl.suggest import did_you_mean
+
+log = logging.getLogger("labctl.cli")
 
 if TYPE_CHECKING:
     from labctl.metrics import RobotMetrics
@@ -115,9 +118,11 @@ def resolve_profile(ref: str) -> Profile:
     except (OSError, ValueError) as exc:
         raise ProfileError(f"profile {ref[:80]!r}: not a usable path ({getattr(exc, 'strerror', None) or exc})") from None
     if path.suffix in (".yaml", ".yml") or exists:
+        log.debug("profile %r: the file %s", ref, path)
         return load_profile(path)
     known = known_profiles()
     if ref in known:
+        log.debug("profile %r: %s", ref, known[ref])
         return load_profile(known[ref])
     raise ProfileError(
         f"profile {ref[:80]!r}: no such file and no profile of that name{did_you_mean(ref, known)} "

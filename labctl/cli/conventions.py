@@ -90,14 +90,25 @@ def log_level(level: LogLevel, verbose: int, quiet: bool) -> int:
     return n
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time of the record (it may be replaced, e.g. in tests)."""
+
+    @property  # type: ignore[override]
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
 def configure_logging(level: int) -> None:
     """Records of the ``labctl`` loggers (drivers included) at ``level`` and above, one line each on stderr."""
     logger = logging.getLogger("labctl")
     logger.setLevel(level)
-    if not any(getattr(h, "labctl_cli", False) for h in logger.handlers):
-        handler = logging.StreamHandler(sys.stderr)
+    if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
-        handler.labctl_cli = True  # type: ignore[attr-defined]
         logger.addHandler(handler)
         logger.propagate = False
 
