@@ -139,3 +139,45 @@ def test_a_robot_never_seen_is_left_out_of_the_foxglove_view():
     for topic, message in messages.items():
         jsonschema.validate(message, foxglove.SCHEMAS[topic])
     assert messages["/tf"]["transforms"][0]["timestamp"] == {"sec": 1_700_000_000, "nsec": 0}
+
+
+def _recorded(tmp_path: Path, monkeypatch=None, fail: bool = False) -> Path:
+    from labctl.session import recorder as rec
+    from labctl.sim.experiment import simulate
+    from tests.conftest import load
+
+    if fail:
+        def no_space(*_args, **_kwargs):
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(rec, "rewrite_chunked", no_space)
+    profile = load("paper-exp1-adrc", duration_s=1.0)
+    recorder = rec.SessionRecorder(tmp_path / "s", profile, "sim")
+    simulate(profile, recorder=recorder)
+    recorder.finalize(exit_code=0, reason="test")
+    return tmp_path / "s"
+
+
+def test_finalising_copies_every_message_unchanged_with_valid_crcs(tmp_path, monkeypatch):
+    from labctl.session.finalise import rewrite_chunked
+
+    streamed = _recorded(tmp_path / "a", monkeypatch, fail=True) / "log.mcap"
+    monkeypatch.undo()
+    chunked = tmp_path / "chunked.mcap"
+    n = rewrite_chunked(streamed, chunked, SCHEMAS, chunk_bytes=4096)
+    before = [(t, lt, bytes(d)) for t, lt, d in scan_messages(streamed.read_bytes())]
+    assert n == len(before) and [(t, lt, bytes(d)) for t, lt, d in scan_messages(chunked.read_bytes())] == before
+    with open(chunked, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert len(reader.get_summary().chunk_indexes) > 10
+        got = [(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages(log_time_order=False)]
+    assert got == before
+
+
+def test_a_failed_finalisation_keeps_the_streamed_log(tmp_path, monkeypatch):
+    folder = _recorded(tmp_path, monkeypatch, fail=True)
+    meta = json.loads((folder / "session.json").read_text())
+    assert meta["log_layout"].startswith("unchunked (streamed); finalising failed: OSError")
+    assert not (folder / "log.mcap.chunking").exists()
+    session = read_session(folder)
+    assert not session.truncated and len(session.ticks) == 200

@@ -51,7 +51,6 @@ import json
 import math
 import os
 import platform
-import mmap
 import struct
 import sys
 import time
@@ -65,7 +64,7 @@ from labctl import __version__
 from labctl.errors import LabctlError
 from labctl.profile import Profile
 from labctl.session import foxglove
-from labctl.session.mcap_scan import McapDamage, channel_of, scan_records
+from labctl.session.finalise import CHUNK_BYTES, rewrite_chunked
 from labctl.session.schemas import PoseFrame, RobotTick, SafetyEvent, SimTruth, Tick, json_schema
 from labctl.telemetry import TelemetrySample
 
@@ -86,8 +85,6 @@ SCHEMAS: dict[str, dict] = {
 
 VIEW_PERIOD_S = 0.05
 """Control time [s] between two Foxglove views of the formation (20 Hz)."""
-CHUNK_BYTES = 64 << 10
-"""Uncompressed size [bytes] of a chunk of the finalised log."""
 LAYOUT_CHUNKED = "chunked (zstd), indexed"
 LAYOUT_STREAMED = "unchunked (streamed)"
 
@@ -175,47 +172,6 @@ def _fsync_dir(folder: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-
-
-def rewrite_chunked(src: Path, dst: Path, chunk_bytes: int = CHUNK_BYTES) -> int:
-    """Copy labctl's log ``src`` (either layout) into ``dst`` as a chunked (zstd), indexed MCAP
-    with a summary section, every message unchanged and in order, then fsync ``dst``.
-    Returns the messages copied; McapDamage if ``src`` is not whole."""
-    with open(src, "rb") as f:
-        size = os.fstat(f.fileno()).st_size
-        buf = mmap.mmap(f.fileno(), size, access=mmap.ACCESS_READ) if size else b""
-    try:
-        with open(dst, "wb") as out:
-            writer = Writer(out, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
-            writer.start(profile="labctl", library=f"labctl {__version__}")
-            new_id = _register(writer)
-            by_old: dict[int, int] = {}
-            count = 0
-            records = scan_records(buf)
-            for channel, sequence, log_time, publish_time, data, pos in records:
-                if channel < 0:
-                    cid, topic = channel_of(data, pos)
-                    if topic not in new_id:
-                        raise McapDamage(f"channel record at byte {pos} names topic {topic!r}, not one of labctl's", pos)
-                    by_old[cid] = new_id[topic]
-                elif channel in by_old:
-                    writer.add_message(by_old[channel], log_time=log_time, publish_time=publish_time,
-                                       sequence=sequence, data=bytes(data))
-                    count += 1
-                else:
-                    raise McapDamage(f"message at byte {pos} names channel {channel}, which was never declared", pos)
-            data = None
-            records.close()
-            writer.finish()
-            out.flush()
-            os.fsync(out.fileno())
-    finally:
-        if isinstance(buf, mmap.mmap):
-            try:
-                buf.close()
-            except BufferError:
-                pass  # a view into it is still held by a traceback; the collector unmaps it
-    return count
 
 
 class SessionRecorder:
@@ -414,7 +370,8 @@ class SessionRecorder:
         tmp = self.folder / "log.mcap.chunking"
         started = time.perf_counter()
         try:
-            rewrite_chunked(log, tmp)
+            streamed = log.stat().st_size
+            rewrite_chunked(log, tmp, SCHEMAS, CHUNK_BYTES)
             os.replace(tmp, log)
             _fsync_dir(self.folder)
         except (*_WRITE_ERRORS, LabctlError) as exc:
@@ -426,6 +383,7 @@ class SessionRecorder:
             return
         self.meta["log_layout"] = LAYOUT_CHUNKED
         self.meta["finalise_s"] = round(time.perf_counter() - started, 4)
+        self.meta["log_bytes_streamed"] = streamed
 
     def finalize(self, *, faults: Mapping[str, int] | None = None, **result: Any) -> None:
         """Close the log and record in session.json how the run ended (exit code, reason, metrics).
