@@ -213,6 +213,10 @@ def test_ros2_options_defaults_and_errors():
     assert ZenohLinkOptions(ros2={}, status_timeout_s=0.5).status_timeout_s == 0.5
     assert ZenohLinkOptions().status_timeout_s == 0.25
     assert jazzy.ros2.node_name("R-1.a") == "labctl_R_1_a"
+    root = ZenohLinkOptions(ros2={"namespace": "/"}).ros2
+    assert root.namespace_of("R1") == "/" and ros2.qualified_name(root.namespace_of("R1"), "cmd_vel") == "/cmd_vel"
+    by_robot = ZenohLinkOptions(ros2={}).ros2
+    assert by_robot.namespace_of("R2") == "/R2" and by_robot.namespace_of("2-b") == "/_2_b"
     for bad in (
         {"namespace": "/1robot"},
         {"topic": "cmd vel"},

@@ -203,3 +203,13 @@ def test_a_ros2_link_watches_the_robots_rmw_zenoh_subscription_token():
         "@ros2_lv/0/*/*/*/MS/*/*/*/%R1%cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported/*"
     )
     assert link._ros2.key == "0/R1/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported"
+
+
+def test_a_ros2_default_link_gives_each_robot_of_a_profile_its_namespace(exp1_dict):
+    from labctl.profile import parse_profile
+    from labctl.runtime.assembly import build_drivers
+
+    exp1_dict["drivers"] = {"default_link": {"driver": "zenoh", "connect": ["tcp/127.0.0.1:7447"], "ros2": {}}}
+    profile = parse_profile(exp1_dict, "ros2-exp1")
+    _, links, _ = build_drivers(profile, clock=None)
+    assert {name: link._ros2.topic for name, link in links.items()} == {name: f"/{name}/cmd_vel" for name in links}

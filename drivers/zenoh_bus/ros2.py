@@ -263,14 +263,15 @@ class ZenohRos2LinkOptions(_Ros2Common):
     """Commands to a ROS 2 robot on rmw_zenoh (``ros2:`` of a Zenoh link).
 
     distro: ``jazzy`` (type hashes in keys) or ``humble`` (``TypeHashNotSupported``);
-    domain_id: the robot's ``ROS_DOMAIN_ID``; namespace: the robot's namespace (``/R1``; the
-    link's node lives there too); topic: the command topic, relative to the namespace unless
+    domain_id: the robot's ``ROS_DOMAIN_ID``; namespace: the robot's namespace (the link's
+    node lives there too; default ``/<robot>``, so one ``default_link`` serves a formation;
+    ``/`` for a robot at the root); topic: the command topic, relative to the namespace unless
     it starts with '/'; message: ``TwistStamped`` (default on Jazzy, where ``cmd_vel`` is
     stamped) or ``Twist`` (default on Humble); frame_id: the header's frame (TwistStamped);
     node: the link's node name (default ``labctl_<robot>``).
     """
 
-    namespace: str = "/"
+    namespace: str | None = None
     topic: str = "cmd_vel"
     message: Literal["Twist", "TwistStamped"] | None = None
     frame_id: str = "base_link"
@@ -278,8 +279,8 @@ class ZenohRos2LinkOptions(_Ros2Common):
 
     @field_validator("namespace")
     @classmethod
-    def _namespace(cls, value: str) -> str:
-        return "/" + check_name(value, "namespace").strip("/")
+    def _namespace(cls, value: str | None) -> str | None:
+        return None if value is None else "/" + check_name(value, "namespace").strip("/")
 
     @field_validator("topic")
     @classmethod
@@ -307,7 +308,17 @@ class ZenohRos2LinkOptions(_Ros2Common):
         return TWIST if self.message == "Twist" else TWIST_STAMPED
 
     def node_name(self, robot: str) -> str:
-        return self.node or "labctl_" + re.sub(r"[^A-Za-z0-9_]", "_", robot)
+        return self.node or "labctl_" + _ros_token(robot)
+
+    def namespace_of(self, robot: str) -> str:
+        """The namespace for ``robot``: the option, else ``/<robot>`` (characters a ROS name
+        cannot hold become '_')."""
+        return self.namespace if self.namespace is not None else "/" + _ros_token(robot)
+
+
+def _ros_token(name: str) -> str:
+    token = re.sub(r"[^A-Za-z0-9_]", "_", name)
+    return token if not token[:1].isdigit() else "_" + token
 
 
 class ZenohRos2PoseOptions(_Ros2Common):

@@ -30,7 +30,8 @@ class Ros2CommandPublisher:
     def __init__(self, robot: str, options: ros2.ZenohRos2LinkOptions) -> None:
         self.options = options
         self.node = options.node_name(robot)
-        self.topic = ros2.qualified_name(options.namespace, options.topic)
+        self.namespace = options.namespace_of(robot)
+        self.topic = ros2.qualified_name(self.namespace, options.topic)
         self.type_name = options.type_name
         self.key = ros2.topic_key(options.domain_id, self.topic, self.type_name, options.distro)
         self.subscribers = ros2.subscription_selector(options.domain_id, self.topic, self.type_name, options.distro)
@@ -45,9 +46,9 @@ class Ros2CommandPublisher:
         o = self.options
         zid = str(session.info.zid())
         node_id, entity_id = next(_ENTITY_IDS), next(_ENTITY_IDS)
-        self.node_token = ros2.node_token(o.domain_id, zid, node_id, o.namespace, self.node)
+        self.node_token = ros2.node_token(o.domain_id, zid, node_id, self.namespace, self.node)
         self.publisher_token = ros2.publisher_token(
-            o.domain_id, zid, node_id, entity_id, o.namespace, self.node, self.topic, self.type_name, o.distro, QOS
+            o.domain_id, zid, node_id, entity_id, self.namespace, self.node, self.topic, self.type_name, o.distro, QOS
         )
         self.gid = ros2.gid_of(self.publisher_token)
         self._publisher = session.declare_publisher(
