@@ -230,3 +230,18 @@ def test_cli_package_imports_nothing_heavy():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=BASE_ENV)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+def test_readme_quick_reference_names_real_commands_and_options():
+    import re
+
+    from tests.conftest import REPO
+
+    text = (REPO / "README.md").read_text()
+    block = text[text.index("After the first run"):]
+    block = block[block.index("```bash"):block.index("```", block.index("```bash") + 3)]
+    calls = {call for line in block.splitlines()[1:] for call in re.findall(r"labctl((?: -{1,2}[a-z-]+)*) ([a-z]+)", line.split("#")[0])}
+    assert ("", "sessions") in calls and (" -v", "run") in calls
+    for root_opts, command in sorted(calls):
+        proc = labctl_(*root_opts.split(), command, "--help")
+        assert proc.returncode == 0, (root_opts, command, proc.stderr)
