@@ -72,7 +72,7 @@ class ZenohLink:
         self.cmd_vel_key = (
             codec.cmd_vel_key(options.ros2_cmd_vel_namespace) if options.ros2_cmd_vel_namespace else None
         )
-        self._ros2 = Ros2CommandPublisher(robot, options.ros2) if options.ros2 is not None else None
+        self._ros2 = Ros2CommandPublisher(robot, options.ros2, shared) if options.ros2 is not None else None
         if self._ros2 is not None:
             self.alive_key = self._ros2.subscribers
         self._alive_tokens: set[str] = set()

@@ -21,14 +21,17 @@ from . import codec, ros2
 from .ros2_msgs import encode_twist_stamped
 
 QOS = ros2.Qos(reliability=2, durability=2, history=1, depth=1)
-_ENTITY_IDS = itertools.count(1)  # node and entity ids, unique per process (so per session)
+IDS_KEY = "ros2_entity_ids"
+"""DriverContext.shared key of the run's node/entity id counter (ids unique per session, as
+rmw_zenoh's context counter makes them)."""
 
 
 class Ros2CommandPublisher:
     """Commands of one link as a ROS 2 topic; see the module docstring."""
 
-    def __init__(self, robot: str, options: ros2.ZenohRos2LinkOptions) -> None:
+    def __init__(self, robot: str, options: ros2.ZenohRos2LinkOptions, shared: dict) -> None:
         self.options = options
+        self._shared = shared
         self.node = options.node_name(robot)
         self.namespace = options.namespace_of(robot)
         self.topic = ros2.qualified_name(self.namespace, options.topic)
@@ -45,7 +48,8 @@ class Ros2CommandPublisher:
         """Declare the tokens and the publisher (raises zenoh.ZError; the caller undeclares :meth:`entities`)."""
         o = self.options
         zid = str(session.info.zid())
-        node_id, entity_id = next(_ENTITY_IDS), next(_ENTITY_IDS)
+        ids = self._shared.setdefault(IDS_KEY, itertools.count())
+        node_id, entity_id = next(ids), next(ids)
         self.node_token = ros2.node_token(o.domain_id, zid, node_id, self.namespace, self.node)
         self.publisher_token = ros2.publisher_token(
             o.domain_id, zid, node_id, entity_id, self.namespace, self.node, self.topic, self.type_name, o.distro, QOS
