@@ -15,9 +15,19 @@ pick_python() {
 if [ ! -x .venv/bin/python ]; then
     "$(pick_python)" -m venv .venv
 fi
-if ! .venv/bin/python -c "import labctl, pytest, hypothesis" 2>/dev/null || [ "${CI:-}" = "true" ]; then
+# The tests need the mocap extra (libmotioncapture's mock backend). It has no wheel for Linux
+# aarch64: there the install goes on without it and the motion-capture tests skip, except under
+# CI=true, where a missing extra fails the setup.
+if ! .venv/bin/python -c "import labctl, pytest, hypothesis, motioncapture" 2>/dev/null || [ "${CI:-}" = "true" ]; then
     .venv/bin/python -m pip install --quiet --upgrade pip
-    .venv/bin/python -m pip install --quiet -e ".[test,mocap]"
+    if ! .venv/bin/python -m pip install --quiet -e ".[test,mocap]"; then
+        if [ "${CI:-}" = "true" ]; then
+            echo "error: pip install -e '.[test,mocap]' failed" >&2
+            exit 1
+        fi
+        echo "warning: labctl[mocap] (motioncapture) did not install here; the motion-capture tests will skip" >&2
+        .venv/bin/python -m pip install --quiet -e ".[test]"
+    fi
 fi
 # System tools the tests use: socat (a pty pair stands in for /dev/rfcommN) and cc (C codec).
 # Optional for the simulator and the daemon: a failed install (no root, apt busy, no network)

@@ -288,3 +288,9 @@ def test_dockerignore_keeps_the_context_small_and_the_sources_in():
             for f in (REPO / source).rglob("*.py"):
                 if "__pycache__" not in f.parts:
                     assert not _ignored(str(f.relative_to(REPO)), patterns), f
+
+
+def test_setup_installs_what_the_tests_import():
+    """scripts/setup.sh installs the mocap extra beside the test extra (the mocap tests use it)."""
+    setup = (REPO / "scripts" / "setup.sh").read_text()
+    assert '-e ".[test,mocap]"' in setup and "motioncapture" in setup
