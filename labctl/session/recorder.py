@@ -83,8 +83,9 @@ SCHEMAS: dict[str, dict] = {
 }
 """Topic → JSON Schema of its messages (labctl's own, then Foxglove's well-known ones)."""
 
-VIEW_PERIOD_S = 0.05
-"""Control time [s] between two Foxglove views of the formation (20 Hz)."""
+VIEW_PERIOD_S = 0.1
+"""Control time [s] between two Foxglove views of the formation (10 Hz: smooth enough for robots
+at a few tenths of a m/s; the view then adds ~7 µs a tick to the recorder's ~15 µs)."""
 LAYOUT_CHUNKED = "chunked (zstd), indexed"
 LAYOUT_STREAMED = "unchunked (streamed)"
 
