@@ -76,7 +76,7 @@ def report(folder: Path) -> None:
         small_s = _batched(messages, small, chunked=True)
         small_size = small.stat().st_size
         stream_s = _batched(messages, Path(tmp) / "streamed.mcap", chunked=False)
-    mb_h = lambda n: f"{n / hours / 1e6:8.0f} MB/h"  # noqa: E731
+    mb_h = lambda n: f"{n / hours / 1e6:8.0f} MB/h"
     print(f"{folder.name}: {meta['kind']}, {ticks} ticks ({ticks * meta['tick_s']:.1f} s), {len(messages)} messages")
     print(f"  before (labctl topics, streamed) {mb_h(before)}")
     print(f"  streamed now (+ Foxglove view)   {mb_h(streamed)}")

@@ -19,7 +19,8 @@ quaternions about z.
 """
 
 import math
-from typing import Literal, Mapping, Sequence, TypedDict
+from collections.abc import Mapping, Sequence
+from typing import Literal, TypedDict
 
 from labctl.session.schemas import json_schema
 

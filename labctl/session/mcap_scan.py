@@ -20,8 +20,8 @@ caller can fall back to the generic reader. :func:`scan_extent` says how much a 
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 from labctl.errors import LabctlError
 

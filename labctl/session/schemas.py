@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal, NotRequired, TypedDict, Union, get_a
 SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
 NON_FINITE_AS_NULL = "null: the value was not finite (NaN or ±inf) when recorded; read back as NaN"
-MaybeFloat = Annotated[Union[float, None], NON_FINITE_AS_NULL]
+MaybeFloat = Annotated[float | None, NON_FINITE_AS_NULL]
 """A float that may be non-finite; written as null then."""
 
 
@@ -89,7 +89,7 @@ class SafetyEvent(TypedDict):
     tick: int
     time_s: Annotated[float, doc("control time [s]")]
     kind: str
-    robot: Union[str, None]
+    robot: str | None
     reason: str
 
 
@@ -171,5 +171,14 @@ def json_schema(model: type, namespace: str = "labctl") -> dict[str, Any]:
     return {"$schema": SCHEMA_DIALECT, **_object_schema(model, namespace)}
 
 
-__all__ = ["MaybeFloat", "NON_FINITE_AS_NULL", "PoseFrame", "RobotTick", "SafetyEvent", "SimTruth", "Tick",
-           "doc", "json_schema"]
+__all__ = [
+    "NON_FINITE_AS_NULL",
+    "MaybeFloat",
+    "PoseFrame",
+    "RobotTick",
+    "SafetyEvent",
+    "SimTruth",
+    "Tick",
+    "doc",
+    "json_schema",
+]
