@@ -25,7 +25,7 @@ SHIPPED = sorted(p.stem for p in PROFILES.glob("*.yaml"))
 
 def labctl_(*args, env=None, timeout=120, cwd=None):
     full = {**BASE_ENV, "COLUMNS": "200", "PYTHONUNBUFFERED": "1", **(env or {})}
-    return subprocess.run([sys.executable, "-m", "labctl", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "labctl", *args], check=False, capture_output=True, text=True,
                           timeout=timeout, env=full, cwd=cwd)
 
 
@@ -205,14 +205,14 @@ def test_log_level_arithmetic_and_driver_loggers():
 
 def test_progress_only_on_a_terminal_and_not_quiet(monkeypatch):
     from labctl.cli import common
-    from labctl.cli.conventions import OUTPUT
 
+    monkeypatch.setattr(logging.getLogger("labctl"), "level", logging.WARNING)
     monkeypatch.setattr(type(common.err_console), "is_terminal", property(lambda self: True))
     assert not common.progress_bar("x", quiet=False).disable
     assert common.progress_bar("x", quiet=True).disable
-    monkeypatch.setattr(OUTPUT, "quiet", True)
+    monkeypatch.setattr(logging.getLogger("labctl"), "level", logging.ERROR)  # labctl -q
     assert common.progress_bar("x", quiet=False).disable
-    monkeypatch.setattr(OUTPUT, "quiet", False)
+    monkeypatch.setattr(logging.getLogger("labctl"), "level", logging.WARNING)
     monkeypatch.setattr(type(common.err_console), "is_terminal", property(lambda self: False))
     assert common.progress_bar("x", quiet=False).disable
 
@@ -227,7 +227,7 @@ def test_strict_json_has_no_nan():
 def test_cli_package_imports_nothing_heavy():
     code = ("import sys, labctl.cli; heavy = ('numpy', 'scipy', 'matplotlib', 'rerun', 'zenoh', 'pydantic', 'labctl.sim', "
             "'labctl.profile', 'labctl.metrics'); print([m for m in heavy if m in sys.modules])")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=BASE_ENV)
+    proc = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60, env=BASE_ENV)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
 

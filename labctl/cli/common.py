@@ -19,7 +19,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from labctl import settings
-from labctl.cli.conventions import OUTPUT, LabctlTyper, LogLevel, configure_logging, examples, log_level
+from labctl.cli.conventions import LabctlTyper, LogLevel, configure_logging, errors_only, examples, log_level
 from labctl.errors import LabctlError, ProfileError
 from labctl.runtime.keepawake import KeepAwakeMode
 from labctl.suggest import did_you_mean
@@ -82,7 +82,6 @@ def root(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Errors only: no progress bars, no log below error.")] = False,
 ) -> None:
     """Real-time lab control for formations of differential-drive robots."""
-    OUTPUT.quiet = quiet
     configure_logging(log_level(level, verbose, quiet))
 
 
@@ -209,7 +208,7 @@ def progress_bar(label: str, quiet: bool) -> Progress:
     return Progress(
         TextColumn(f"[bold]{escape(label)}[/]"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
         TimeRemainingColumn(), console=err_console, transient=True,
-        disable=quiet or OUTPUT.quiet or not err_console.is_terminal,
+        disable=quiet or errors_only() or not err_console.is_terminal,
     )
 
 

@@ -12,7 +12,6 @@ import json
 import logging
 import math
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -113,14 +112,9 @@ def configure_logging(level: int) -> None:
         logger.propagate = False
 
 
-@dataclass
-class Output:
-    """Process-wide output switches set by the root options."""
-
-    quiet: bool = False
-
-
-OUTPUT = Output()
+def errors_only() -> bool:
+    """True when labctl logs errors only (``-q``, ``--log-level error``): progress bars stay off too."""
+    return logging.getLogger("labctl").getEffectiveLevel() >= logging.ERROR
 
 
 def plain(value: Any) -> Any:

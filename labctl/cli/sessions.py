@@ -23,7 +23,6 @@ from labctl.cli.common import (
     human,
     metrics_table,
     progress_bar,
-    sessions_option,
     write_figures_progress,
 )
 from labctl.cli.conventions import emit_json, examples
