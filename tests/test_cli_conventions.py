@@ -245,3 +245,39 @@ def test_readme_quick_reference_names_real_commands_and_options():
     for root_opts, command in sorted(calls):
         proc = labctl_(*root_opts.split(), command, "--help")
         assert proc.returncode == 0, (root_opts, command, proc.stderr)
+
+
+def test_report_shows_progress_on_a_terminal(session, tmp_path):
+    """stderr on a real pseudo-terminal: the progress bar is drawn there (stdout stays clean)."""
+    import pty
+    import select
+
+    _, folder = session
+    master, slave = pty.openpty()
+    env = {**BASE_ENV, "COLUMNS": "120", "TERM": "xterm"}
+    proc = subprocess.Popen([sys.executable, "-m", "labctl", "report", folder, "--out", str(tmp_path / "r")],
+                            stdout=subprocess.PIPE, stderr=slave, env=env)
+    os.close(slave)
+    seen = b""
+    try:
+        while True:  # bounded: ends at EOF of the pty (the process exited) or after 240 s of silence
+            ready, _, _ = select.select([master], [], [], 240)
+            if not ready:
+                break
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:  # EIO: the child closed the terminal
+                break
+            if not chunk:
+                break
+            seen += chunk
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        os.close(master)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, seen.decode(errors="replace")
+    text = seen.decode(errors="replace")
+    assert "figures" in text and "━" in text.split("report:")[0]  # the bar, before the closing line
+    assert b"Tracking errors" in out
