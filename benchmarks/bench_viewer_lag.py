@@ -33,7 +33,7 @@ from typing import Iterator, Optional
 from urllib.parse import quote
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from viewer_cdp import Chromium, CdpError  # noqa: E402
+from viewer_cdp import CdpError, Chromium
 
 REPO = Path(__file__).resolve().parent.parent
 PROBES_S = (10.0, 30.0, 60.0)
@@ -210,6 +210,9 @@ def measure(tree: Path, label: str, args: argparse.Namespace, work: Path,
                     p.kill()
                     p.wait()
         run_log.close()
+    if run.returncode not in (0, None):
+        tail = (work / f"run-{label}.log").read_text()[-2000:]
+        raise RuntimeError(f"labctl run ({label}) exited with code {run.returncode}:\n{tail}")
     session = next(out.iterdir())
     for probe, run_t in zip(probes, _run_time_at(session, [p["mono"] for p in probes])):
         probe["run_s"] = run_t
@@ -223,6 +226,9 @@ def _worktree(rev: str, work: Path) -> Path:
     path = work / f"tree-{rev.replace('/', '_').replace('~', '-')}"
     subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), rev],
                    check=True, capture_output=True, text=True)
+    # the venv's editable install maps labctl.drivers to this checkout's drivers/: point the
+    # worktree's labctl at its own drivers/ so the old tree runs its own code throughout
+    (path / "labctl" / "drivers").symlink_to(Path("..") / "drivers")
     return path
 
 
@@ -257,7 +263,7 @@ def main() -> None:
     print(f"{'tree':<8} {'after open [s]':>14} {'run [s]':>8} {'viewer [s]':>10} {'latest [s]':>10} {'lag [s]':>8}")
     for r in results:
         for p in r["probes"]:
-            f = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
+            f = lambda v: "—" if v is None else f"{v:.2f}"
             print(f"{r['label']:<8} {p['after_open_s']:>14g} {f(p['run_s']):>8} {f(p['cursor']):>10} "
                   f"{f(p['latest']):>10} {f(p['lag_s']):>8}")
     if args.json:

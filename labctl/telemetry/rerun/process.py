@@ -64,9 +64,9 @@ class RerunTelemetry:
     and returns; the writer then finishes on its own within ``flush_timeout_s +
     disconnect_timeout_s`` (hard cap ``watchdog_s``); :meth:`wait_closed` waits for that.
 
-    ``flush_s`` [s]: live sinks get a block this often — one chunk per entity per block, and a
-    web viewer on a software rasterizer ingests only ~50–60 chunks/s (benchmarks/bench_viewer_lag.py),
-    so 1 s (≈46 chunks/s for three robots) is what it keeps up with. ``file_block_s`` [s]: ticks
+    ``flush_s`` [s]: live sinks get a block this often, one chunk per entity per block (≈46
+    chunks/s for three robots at 1 s, ≈230 at 0.2 s): a viewer's cost grows with chunks, not
+    rows (benchmarks/bench_viewer_lag.py). ``file_block_s`` [s]: ticks
     per ``.rrd`` block (default :func:`file_block_for`).
 
     Fault counters (:meth:`fault_counts`): ``dropped_hub``, ``dropped_send`` (samples),
