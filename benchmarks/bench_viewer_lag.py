@@ -177,7 +177,8 @@ def measure(tree: Path, label: str, args: argparse.Namespace, work: Path,
     try:
         _wait_listening(grpc, run, 60.0)
         url = f"rerun+http://127.0.0.1:{grpc}/proxy"
-        host = subprocess.Popen([shutil.which("rerun") or str(Path(sys.executable).with_name("rerun")), "--serve-web",
+        rerun_bin = Path(__import__("rerun_cli").__file__).with_name("rerun")  # not the wrapper script,
+        host = subprocess.Popen([str(rerun_bin), "--serve-web",  # whose child would outlive a terminate
                                  "--bind", "127.0.0.1", "--web-viewer-port", str(web), url],
                                 env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         procs.append(host)

@@ -25,6 +25,8 @@ from labctl.telemetry.rerun.viewer import listening
 from tests.conftest import free_port, load, stop_processes
 
 RERUN_CLI = Path(sys.executable).with_name("rerun")
+RERUN_BIN = Path(__import__("rerun_cli").__file__).with_name("rerun")
+"""The binary itself: the ``rerun`` script is a wrapper whose child outlives a terminate."""
 ESTOP_TICK, CLEAR_TICK = 150, 260
 
 
@@ -81,7 +83,7 @@ def recordings(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setenv("RERUN_ANALYTICS", "0")
     mp.setenv("CI", "1")
-    server = subprocess.Popen([str(RERUN_CLI), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
+    server = subprocess.Popen([str(RERUN_BIN), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
                                "--save", str(live)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 30
