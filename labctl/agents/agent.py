@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from labctl.agents.bus import (
-    undeclare_all,
+    release_node_session,
     AgentReport,
     DropCounter,
     agent_alive_key,
@@ -46,8 +46,6 @@ LEADER_AGENT_LOST = "leader_agent_lost"
 NOT_STARTED = "waiting_for_supervisor_start"
 JOINING = "agent_joining"
 LEADER_JOINING = "leader_agent_joining"
-UNDECLARE_TIMEOUT_S = 0.1
-"""Longest wait [s] for the bus entities' undeclaration at close."""
 CONTROL_QUERY_PERIOD_S = 0.5
 """How often [s] an agent without a start time asks the supervisor's control queryable."""
 
@@ -203,20 +201,9 @@ class AgentNode:
 
     async def close(self) -> None:
         """Undeclare (bounded: a stuck session is left to its pool) and release the session."""
-        from labctl.drivers.zenoh_bus.session import CallTimedOut, bounded_call, pool_of
-
         declared, self._declared = list(self._declared), []
         session, self._session = self._session, None
-        if session is None:
-            return
-        pool = pool_of(self.context.shared)
-        if not pool.is_stuck(session):
-            try:
-                await bounded_call(lambda: undeclare_all(declared), UNDECLARE_TIMEOUT_S, "agent undeclare")
-            except CallTimedOut:
-                self.drops.drop("undeclare timed out at close")
-                pool.mark_stuck(session)
-        await pool.release(self.options)
+        await release_node_session(self.context, self.options, session, declared, self.drops, "agent")
 
 
 async def _wait_for_start(node: AgentNode, timeout_s: float) -> None:

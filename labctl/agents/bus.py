@@ -112,6 +112,29 @@ def decode_telemetry(
     return AgentReport(key_robot, data["tick"], hlc, local_hlc, data)
 
 
+UNDECLARE_TIMEOUT_S = 0.1
+"""Undeclaring a node's Zenoh entities at close may take this long [s]; then the session is
+marked stuck and left to its pool."""
+
+
+async def release_node_session(context: Any, options: Any, session: Any, declared: list[Any], drops: DropCounter,
+                               what: str) -> None:
+    """Close one node's use of a pooled Zenoh session: undeclare its entities (bounded; a stuck
+    session is marked and skipped) and release the session to its pool."""
+    from labctl.drivers.zenoh_bus.session import CallTimedOut, bounded_call, pool_of
+
+    if session is None:
+        return
+    pool = pool_of(context.shared)
+    if not pool.is_stuck(session):
+        try:
+            await bounded_call(lambda: undeclare_all(declared), UNDECLARE_TIMEOUT_S, f"{what} undeclare")
+        except CallTimedOut:
+            drops.drop("undeclare timed out at close")
+            pool.mark_stuck(session)
+    await pool.release(options)
+
+
 def undeclare_all(declared: list[Any]) -> None:
     """Undeclare Zenoh entities newest first and forget them; a failure on a closing session is ignored
     so it cannot hide how the run ended."""

@@ -18,8 +18,8 @@ from typing import Any
 
 import orjson
 
-from labctl.agents.agent import UNDECLARE_TIMEOUT_S, bus_options
-from labctl.agents.bus import undeclare_all, AgentReport, DropCounter, agent_alive_key, agent_telemetry_key, control_key, decode_telemetry
+from labctl.agents.agent import bus_options
+from labctl.agents.bus import release_node_session, AgentReport, DropCounter, agent_alive_key, agent_telemetry_key, control_key, decode_telemetry
 from labctl.core.control import ControlOutput
 from labctl.core.formation import RobotResult
 from labctl.profile import Profile
@@ -187,17 +187,6 @@ class AgentSupervisor:
 
     async def close(self) -> None:
         """Undeclare (bounded: a stuck session is left to its pool) and release the session."""
-        from labctl.drivers.zenoh_bus.session import CallTimedOut, bounded_call, pool_of
-
         declared, self._declared = list(self._declared), []
         session, self._session = self._session, None
-        if session is None:
-            return
-        pool = pool_of(self.context.shared)
-        if not pool.is_stuck(session):
-            try:
-                await bounded_call(lambda: undeclare_all(declared), UNDECLARE_TIMEOUT_S, "supervisor undeclare")
-            except CallTimedOut:
-                self.drops.drop("undeclare timed out at close")
-                pool.mark_stuck(session)
-        await pool.release(self.options)
+        await release_node_session(self.context, self.options, session, declared, self.drops, "supervisor")
