@@ -154,6 +154,8 @@ def emulators():
         yield start
     finally:
         for emu in started:
+            if emu.proc.poll() is None:
+                emu.proc.send_signal(signal.SIGCONT)  # a test may have stopped it
             emu.stop()
 
 

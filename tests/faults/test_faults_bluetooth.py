@@ -36,6 +36,7 @@ from labctl.drivers.bluetooth.codec import FrameType
 from labctl.drivers.bluetooth.link import STOP_HEADROOM, BluetoothLink, BluetoothLinkOptions
 from tests.conftest import PROFILES, stop_processes
 from tests.test_bluetooth_link import SOCAT, EmulatorProcess, PtyPair, await_for, command, health_if, wait_for
+from tests.test_bluetooth_link import emulators, pair  # noqa: F401 - shared fixtures
 
 pytestmark = pytest.mark.skipif(SOCAT is None, reason="socat is not installed (Debian package socat)")
 
@@ -86,33 +87,6 @@ class LoopProbe:
         assert self.over <= max(3, self.wakeups // 100)
 
 
-@pytest.fixture
-def pair(tmp_path):
-    ptys = PtyPair(tmp_path)
-    ptys.start()
-    try:
-        yield ptys
-    finally:
-        ptys.kill()
-
-
-@pytest.fixture
-def emulators():
-    started: list[EmulatorProcess] = []
-
-    def start(port: Path, robot_id: int = 1, *extra: str) -> EmulatorProcess:
-        emu = EmulatorProcess(port, robot_id, *extra)
-        started.append(emu)
-        emu.wait_open()
-        return emu
-
-    try:
-        yield start
-    finally:
-        for emu in started:
-            if emu.proc.poll() is None:
-                emu.proc.send_signal(signal.SIGCONT)
-            emu.stop()
 
 
 def _receipts(path: Path) -> list[tuple[int, int, int]]:
