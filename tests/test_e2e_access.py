@@ -138,6 +138,17 @@ def test_agents_experiment_with_the_policy_on_gives_the_metrics_of_the_open_run(
         assert abs(acl[name] - open_[name]) <= tolerance, (name, acl[name], open_[name])
 
 
+def _open_files(pid: int) -> list[str]:
+    """What a process's file descriptors point at (an fd closed while listing is skipped)."""
+    found = []
+    for n in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            found.append(os.readlink(f"/proc/{pid}/fd/{n}"))
+        except FileNotFoundError:
+            continue
+    return found
+
+
 def _readable_secrets(root) -> list[str]:
     """Files under ``root`` that hold any of the passwords."""
     found = []
@@ -177,7 +188,7 @@ def test_a_sigkilled_supervisor_leaves_no_credentials_behind(tmp_path):
                     break
             assert "access control: on" in line, f"the supervisor did not start (exit {sup.poll()})"
             # while it runs: the dictionary is no file (a memfd of the process), nothing in TMPDIR
-            fds = [os.readlink(f"/proc/{sup.pid}/fd/{n}") for n in os.listdir(f"/proc/{sup.pid}/fd")]
+            fds = _open_files(sup.pid)
             assert any(fd.startswith("/memfd:labctl-zenoh-users") for fd in fds), fds
             assert _readable_secrets(tmp) == [] and _readable_secrets(out) == []
             sup.send_signal(signal.SIGKILL)

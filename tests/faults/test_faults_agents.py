@@ -57,7 +57,7 @@ def _wait(predicate, timeout_s: float, what: str) -> None:
 
 def test_a_restarted_agent_rejoins_the_running_experiment(tmp_path):
     port = free_port()
-    path, data = _profile(tmp_path, port, duration_s=24.0)
+    path, data = _profile(tmp_path, port, duration_s=36.0)  # room for a slow restart on a busy machine
     endpoint = f"tcp/127.0.0.1:{port}"
     procs: list[subprocess.Popen] = []
     agents: dict[str, subprocess.Popen] = {}
