@@ -181,3 +181,21 @@ def test_a_failed_finalisation_keeps_the_streamed_log(tmp_path, monkeypatch):
     assert not (folder / "log.mcap.chunking").exists()
     session = read_session(folder)
     assert not session.truncated and len(session.ticks) == 200
+
+
+def test_close_never_rewrites_and_an_interrupted_run_keeps_its_streamed_log(tmp_path):
+    """``close`` runs on the daemon's loop inside its shutdown budget: it must not do the chunked
+    rewrite (11–27 s per hour of log); an interrupted run is not rewritten at all."""
+    from labctl.session import recorder as rec
+    from labctl.sim.experiment import simulate
+    from tests.conftest import load
+
+    profile = load("paper-exp1-adrc", duration_s=0.5)
+    recorder = rec.SessionRecorder(tmp_path / "s", profile, "sim")
+    simulate(profile, recorder=recorder)
+    recorder.close()
+    assert recorder.meta["log_layout"] == rec.LAYOUT_STREAMED
+    recorder.finalize(exit_code=143, reason="SIGTERM")
+    meta = json.loads((tmp_path / "s" / "session.json").read_text())
+    assert meta["log_layout"] == rec.LAYOUT_STREAMED and meta["status"] == "interrupted"
+    assert read_session(tmp_path / "s").ticks

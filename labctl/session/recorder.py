@@ -31,9 +31,11 @@ standing for NaN/±inf):
 Floats are written by orjson (shortest round-trip repr; NaN and ±inf become null, read back
 as NaN). Crash safety: while recording, messages are written unchunked and the file is flushed
 after every batch the telemetry hub hands over (every ~20 ms), so a SIGKILL loses at most the
-last batch. At close the log is finalised: rewritten into a chunked (zstd, 64 KiB chunks),
-indexed copy with a summary section, fsynced, and atomically put in place of the streamed one
-(which stays if finalising fails; session.json ``log_layout`` says which one is there). JSON
+last batch. ``close`` (on the daemon's loop) only ends the streamed file; ``finalize`` (after
+the run, off the loop) of a run that ended by itself rewrites it into a chunked (zstd, 64 KiB
+chunks), indexed copy with a summary section, fsynced, and atomically put in place of the
+streamed one (which stays if finalising fails, or when the run was interrupted; session.json
+``log_layout`` says which one is there). JSON
 floats round-trip exactly, so a replay can reproduce commands bit for bit.
 
 Failure safety: a write error (disk full, file gone) never reaches the tick — the recorder
@@ -88,6 +90,10 @@ VIEW_PERIOD_S = 0.1
 at a few tenths of a m/s; the view then adds ~7 µs a tick to the recorder's ~15 µs)."""
 LAYOUT_CHUNKED = "chunked (zstd), indexed"
 LAYOUT_STREAMED = "unchunked (streamed)"
+CHUNK_AFTER_EXIT_CODES = (0, 1)
+"""Runs that ended by themselves (completed, diverged) get the chunked rewrite at
+:meth:`SessionRecorder.finalize` (11–27 s per hour of log); an interrupted, faulted or
+pre-flight-failed run keeps its streamed log (complete and readable) so it exits at once."""
 
 
 class SessionError(LabctlError, ValueError):
@@ -345,9 +351,10 @@ class SessionRecorder:
             self._failed(exc, 0)
 
     def close(self) -> None:
-        """Close the log: writes the MCAP summary and footer, then finalises it into a chunked,
-        indexed log (idempotent; never raises — a write failure is kept in ``write_error``, and
-        what was flushed before stays readable; a failed finalisation keeps the streamed log)."""
+        """Close the streamed log: writes the MCAP summary and footer (idempotent; never raises —
+        a write failure is kept in ``write_error``, and what was flushed before stays readable).
+        Cheap: the daemon calls it on its event loop, inside its shutdown budget. The chunked
+        rewrite happens in :meth:`finalize`, after the run."""
         if self._closed:
             return
         self._closed = True
@@ -361,8 +368,6 @@ class SessionRecorder:
                 self._file.close()
             except OSError as exc:
                 self._failed(exc, 0)
-        if not self.write_error:
-            self._finalise_chunked()
 
     def _finalise_chunked(self) -> None:
         """Rewrite the streamed log into a chunked, indexed copy and atomically replace it;
@@ -396,6 +401,8 @@ class SessionRecorder:
         unfinished).
         """
         self.close()
+        if not self.write_error and result.get("exit_code") in CHUNK_AFTER_EXIT_CODES and self.meta["log_layout"] == LAYOUT_STREAMED:
+            self._finalise_chunked()
         counts = {str(k): int(v) for k, v in (faults or {}).items()}
         counts.update({k: v for k, v in self.fault_counts().items() if v})
         tick_s = self.profile.tick_s
