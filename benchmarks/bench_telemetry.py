@@ -43,7 +43,7 @@ from labctl.runtime.clock import RealTimeClock, restore_normal_priority, try_rea
 from labctl.runtime.daemon import EXIT_OK, Daemon
 from labctl.runtime.keepawake import KeepAwakeMode, start_if_wanted
 from labctl.session.recorder import SessionRecorder
-from labctl.telemetry.rerun_sink import RerunTarget, RerunTelemetry
+from labctl.telemetry.rerun import RerunTarget, RerunTelemetry
 
 PROFILE = Path(__file__).resolve().parent.parent / "profiles" / "paper-exp1-adrc.yaml"
 

@@ -18,7 +18,7 @@ from pydantic import ValidationError
 from labctl.runtime.assembly import build_drivers
 from labctl.runtime.clock import VirtualClock
 from labctl.runtime.daemon import EXIT_OK, Daemon
-from labctl.telemetry.rerun_sink import RerunTarget, RerunTelemetry, log_runlog
+from labctl.telemetry.rerun import RerunTarget, RerunTelemetry, log_runlog
 from tests.conftest import load
 
 RERUN_CLI = Path(sys.executable).with_name("rerun")

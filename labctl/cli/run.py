@@ -154,7 +154,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
     consumers: list = [recorder]
     rerun_sink = None
     if target is not None:
-        from labctl.telemetry.rerun_sink import RerunTelemetry
+        from labctl.telemetry.rerun import RerunTelemetry
 
         rerun_sink = RerunTelemetry(p, target, recording_name=folder.name)
         rerun_sink.start()

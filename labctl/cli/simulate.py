@@ -99,7 +99,7 @@ def sim(
         if rerun:
             import rerun as rr
 
-            from labctl.telemetry.rerun_sink import log_runlog
+            from labctl.telemetry.rerun import log_runlog
 
             stream = rr.RecordingStream(application_id="labctl", recording_id=folder.name)
             stream.save(str(folder / "telemetry.rrd"))
