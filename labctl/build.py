@@ -49,6 +49,7 @@ def build_plant(profile: Profile) -> Plant:
         substeps=spec.substeps,
         motor_time_constant_s=spec.motor_time_constant_s,
         command_delay_ticks=spec.command_delay_ticks,
+        wheel_speed_scale=spec.wheel_speed_scale,
         position_noise_m=spec.position_noise_m,
         heading_noise_rad=spec.heading_noise_rad,
         slip=SlipModel(spec.slip.longitudinal, spec.slip.lateral, spec.slip.variation, spec.slip.period_s),

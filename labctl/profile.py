@@ -164,11 +164,17 @@ class SlopeSpec(_Model):
 
 
 class PlantSpec(_Model):
-    """Simulated plant (eq. 1 with slip, slopes, noise, motor lag, command delay)."""
+    """The plant model (eq. 1 with slip, slopes, noise, motor lag, command delay, wheel-speed scale).
+
+    The simulator runs it; for a real lab it describes the real robots (measured, or written by
+    ``labctl identify``). motor_time_constant_s [s]; command_delay_ticks [ticks] between a
+    command and its wheels; wheel_speed_scale [-] real wheel speed per commanded wheel speed.
+    """
 
     substeps: int = Field(default=2, ge=1, le=100)
     motor_time_constant_s: bounded(0.0, 10.0) = 0.02
     command_delay_ticks: int = Field(default=0, ge=0, le=200)
+    wheel_speed_scale: Annotated[float, Field(gt=0.1, le=10.0)] = 1.0
     position_noise_m: bounded(0.0, 1.0) = 0.0005
     heading_noise_rad: bounded(0.0, math.pi) = 0.002
     slip: SlipSpec = SlipSpec()

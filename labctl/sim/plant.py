@@ -3,7 +3,8 @@
 Per robot, per integration substep dt = h / substeps:
 
 1. the command (v, ω) issued ``command_delay_ticks`` ticks ago becomes wheel-speed
-   targets, clamped to the wheels' physical limit [rad/s];
+   targets, scaled by ``wheel_speed_scale`` (the real wheels' speed per commanded speed: motor
+   gain, radius error) and clamped to the wheels' physical limit [rad/s];
 2. the wheels follow their targets through a first-order motor lag (time constant τ [s],
    integrated exactly);
 3. the body moves as ξ̇ = G(θ) u + φ (eq. 1), integrated with the midpoint heading, where
@@ -99,6 +100,7 @@ class PlantConfig:
     substeps: int = 2
     motor_time_constant_s: float = 0.02
     command_delay_ticks: int = 0
+    wheel_speed_scale: float = 1.0
     position_noise_m: float = 0.0005
     heading_noise_rad: float = 0.002
     slip: SlipModel = field(default_factory=SlipModel)
@@ -158,12 +160,13 @@ class Plant:
         has_slip = bool(slip.longitudinal or slip.lateral)
         slopes = cfg.slopes
         lag = self._lag
+        scale = cfg.wheel_speed_scale
         cos, sin = math.cos, math.sin
         for robot in self.robots.values():
             v_cmd, w_cmd = robot.queue.popleft()
             inv_r, half_b, half_r, r_over_b, wmax = robot.consts
-            target_r = (v_cmd + half_b * w_cmd) * inv_r
-            target_l = (v_cmd - half_b * w_cmd) * inv_r
+            target_r = (v_cmd + half_b * w_cmd) * inv_r * scale
+            target_l = (v_cmd - half_b * w_cmd) * inv_r * scale
             if target_r > wmax:
                 target_r = wmax
             elif target_r < -wmax:
