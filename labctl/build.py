@@ -16,6 +16,7 @@ def build_formation_controller(profile: Profile) -> FormationController:
     h = profile.tick_s
     l = profile.geometry.front_point_l
     lg, fg = profile.leader_gains, profile.follower_gains
+    view_margin = profile.safety.out_of_view_margin_rad
     leader_law: LeaderLaw
     if profile.controller == "adrc":
         leader_law = LeaderADRC(l, h, lg.zeta, lg.omega, lg.wbar, lg.extended_states)
@@ -25,10 +26,10 @@ def build_formation_controller(profile: Profile) -> FormationController:
     for name in graph.followers():
         if profile.controller == "adrc":
             follower_laws[name] = FollowerADRC(
-                l, h, fg.zeta, fg.omega, fg.wbar, fg.extended_states, profile.singular_margin
+                l, h, fg.zeta, fg.omega, fg.wbar, fg.extended_states, profile.singular_margin, view_margin
             )
         else:
-            follower_laws[name] = FollowerPI(l, h, profile.pi_gains.wbar, profile.singular_margin)
+            follower_laws[name] = FollowerPI(l, h, profile.pi_gains.wbar, profile.singular_margin, view_margin)
     wheels = profile.geometry.wheels()
     return FormationController(
         graph,

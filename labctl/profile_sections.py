@@ -32,8 +32,10 @@ class SafetySpec(_Model):
 
     stale_pose_s: a body without a fresh frame for this long stops its robot and its followers;
     max_body_speed_mps / max_body_turn_rate_rad_s: faster apparent motion is a rejected jump;
-    wheel_accel_max [rad/s²]; min_distance_m between robot centres; resume: 'auto' (after
-    resume_hold_s all clear) or 'manual' (every stop latches until cleared).
+    wheel_accel_max [rad/s²]; min_distance_m between robot centres; stop_on_out_of_view with
+    out_of_view_margin_rad: a follower whose leader is past |α| = π/2 + margin [rad] is stopped
+    (labctl.core.kinematics.leader_in_view); resume: 'auto' (after resume_hold_s all clear) or
+    'manual' (every stop latches until cleared).
     """
 
     stale_pose_s: positive(10.0) = 0.05
@@ -43,6 +45,7 @@ class SafetySpec(_Model):
     geofence: Optional[GeofenceSpec] = GeofenceSpec()
     min_distance_m: bounded(0.0, 100.0) = 0.1
     stop_on_out_of_view: bool = True
+    out_of_view_margin_rad: bounded(0.0, 1.0) = 0.25
     resume: Literal["auto", "manual"] = "auto"
     resume_hold_s: bounded(0.0, MAX_DURATION_S) = 0.2
 

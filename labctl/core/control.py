@@ -21,7 +21,9 @@ from labctl.core.kinematics import (
     PairMeasurement,
     Pose,
     Vector2,
+    VIEW_MARGIN_RAD,
     front_point,
+    leader_in_view,
     wrap_angle,
 )
 from labctl.core.observer import ChannelState, DiscreteGPIO
@@ -31,9 +33,6 @@ STATUS_OK = "ok"
 STATUS_OUT_OF_VIEW = "out_of_view"
 STATUS_SINGULAR = "singular"
 
-VIEW_LIMIT_RAD = math.pi / 2.0 + 0.1
-"""|α| beyond which the leader counts as out of view (set (7)); 0.1 rad past π/2 so the
-paper's α* = π/2 does not flicker in and out with measurement noise."""
 
 
 @dataclass(frozen=True)
@@ -200,7 +199,8 @@ class FollowerADRC(_GpioLaw):
     """Follower ADRC: u_i = B_ij⁻¹ (K_i e_ij + Φ̂_ij) (eq. 14), K_i = W̄_i² (eq. 16), GPIO of eq. (11).
 
     Uses only η_ij = (d, α). When |det B_ij| < ``singular_margin`` (Proposition 1) the
-    command is a stop and the status says ``singular`` instead of dividing by ~0.
+    command is a stop and the status says ``singular`` instead of dividing by ~0; past
+    |α| = π/2 + ``view_margin_rad`` the status says ``out_of_view`` (kinematics.leader_in_view).
 
     Reference steps (like α* = π/2 → π/4): e = η − η* jumps by −Δη* at a known instant, so
     the observer's ê is shifted by the same amount instead of reading the step as a
@@ -230,17 +230,19 @@ class FollowerADRC(_GpioLaw):
         wbar: Vector2 = (1.2, 1.2),
         extended_states: int = 1,
         singular_margin: float = 0.05,
+        view_margin_rad: float = VIEW_MARGIN_RAD,
     ) -> None:
         super().__init__(h, zeta, omega, wbar, extended_states)
         self.l = l
         self.singular_margin = singular_margin
+        self.view_margin_rad = view_margin_rad
 
     def compute(
         self, state: tuple[ChannelState, ChannelState], eta: PairMeasurement, eta_ref: PairMeasurement
     ) -> ControlOutput:
         """Command for the follower measuring η = (d [m], α [rad]) with reference η*."""
         z_hat = (state[0][1], state[1][1])
-        return _follower_command(z_hat, self.k, eta, eta_ref, self.l, self.singular_margin)
+        return _follower_command(z_hat, self.k, eta, eta_ref, self.l, self.singular_margin, self.view_margin_rad)
 
 
 def _follower_command(
@@ -250,6 +252,7 @@ def _follower_command(
     eta_ref: PairMeasurement,
     l: float,
     singular_margin: float,
+    view_margin_rad: float = VIEW_MARGIN_RAD,
 ) -> ControlOutput:
     """u = B_ij⁻¹ (K e + correction) (eq. 14 / PI of section 4.1) with the Proposition 1 guard.
 
@@ -265,7 +268,7 @@ def _follower_command(
     det = -(l_d + c)
     if abs(det) < singular_margin:
         return ControlOutput((0.0, 0.0), e, correction, STATUS_SINGULAR, minus_b, reference)
-    status = STATUS_OK if abs(alpha) <= VIEW_LIMIT_RAD else STATUS_OUT_OF_VIEW
+    status = STATUS_OK if leader_in_view(alpha, view_margin_rad) else STATUS_OUT_OF_VIEW
     r0 = k[0] * e[0] + correction[0]
     r1 = k[1] * e[1] + correction[1]
     u = ((b22 * r0 - b12 * r1) / det, (b11 * r1 - b21 * r0) / det)
@@ -316,10 +319,20 @@ class LeaderPI(_PiLaw):
 class FollowerPI(_PiLaw):
     """Follower PI: u_i = B_ij⁻¹ (K_P e + K_I ∫e) (section 4.1); singular guard as in FollowerADRC."""
 
-    def __init__(self, l: float, h: float, wbar: Vector2 = (1.2, 1.2), singular_margin: float = 0.05) -> None:
+    def __init__(
+        self,
+        l: float,
+        h: float,
+        wbar: Vector2 = (1.2, 1.2),
+        singular_margin: float = 0.05,
+        view_margin_rad: float = VIEW_MARGIN_RAD,
+    ) -> None:
         super().__init__(h, wbar)
         self.l = l
         self.singular_margin = singular_margin
+        self.view_margin_rad = view_margin_rad
 
     def compute(self, state: Vector2, eta: PairMeasurement, eta_ref: PairMeasurement) -> ControlOutput:
-        return _follower_command(self._integral_term(state), self.kp, eta, eta_ref, self.l, self.singular_margin)
+        return _follower_command(
+            self._integral_term(state), self.kp, eta, eta_ref, self.l, self.singular_margin, self.view_margin_rad
+        )

@@ -91,9 +91,21 @@ def pair_determinant(eta: PairMeasurement, l: float) -> float:
     return -(l / eta.d + math.cos(eta.alpha))
 
 
-def leader_in_view(alpha: float) -> bool:
-    """True when the leader is in the follower's half-plane of view: α outside the set (7), cos α ≥ 0."""
-    return math.cos(alpha) >= 0.0
+VIEW_MARGIN_RAD = 0.25
+"""Default margin [rad] of the out-of-view rule past the paper's α* = π/2 (see ``leader_in_view``)."""
+
+
+def leader_in_view(alpha: float, margin_rad: float = VIEW_MARGIN_RAD) -> bool:
+    """The out-of-view rule: the leader is in view while |α| ≤ π/2 + margin [rad].
+
+    The set (7) of Proposition 1 is cos α < 0 (the leader behind the follower's axis); the
+    paper's own α* = π/2 sits on its border, so the rule allows ``margin_rad`` past it for the
+    transients and measurement noise around α* = π/2 (|α| − π/2 peaks at 0.08–0.10 rad with
+    0.5–2 mm noise in the paper's experiments). The default 0.25 rad stays below the near-singular
+    band of the paper's formations (|l/d + cos α| < 0.05 begins at π/2 + 0.36 rad for l = 0.1 m,
+    d = 0.25 m), so a leader that drifts behind is named out of view before B_ij degenerates.
+    """
+    return abs(wrap_angle(alpha)) <= 0.5 * math.pi + margin_rad
 
 
 def is_near_singular(eta: PairMeasurement, l: float, margin: float) -> bool:
