@@ -23,7 +23,7 @@ from labctl.core.references import Circle, FormationSchedule, Lemniscate, Polyli
 from labctl.errors import ConfigurationError, ProfileError
 from labctl.profile_loading import load_yaml_text, read_profile_text
 from labctl.profile_sections import (  # GeofenceSpec, LinkSection: re-exported with the other sections
-    AgentsSpec, DriverSection, DriversSpec, GeofenceSpec, LinkSection, SafetySpec, describe_error,
+    AgentsSpec, CertificateSpec, DriverSection, DriversSpec, GeofenceSpec, LinkSection, SafetySpec, describe_error,
 )
 from labctl.profile_types import (
     MAX_DURATION_S, MAX_ROBOT_TICKS, MAX_ROBOTS, MIN_TICK_S, Angle, Bandwidth, Coordinate, Fraction, Gain, Period,
@@ -85,12 +85,17 @@ class FormationSegment(_Model):
 
 
 class AdrcGains(_Model):
-    """Observer (ζ, ω [rad/s]) per channel (eqs. 13, 23) and control W̄ [rad/s]^½ (eqs. 16, 27)."""
+    """Observer (ζ, ω [rad/s]) per channel (eqs. 13, 23) and control W̄ [rad/s]^½ (eqs. 16, 27).
+
+    saturation_aware: hold the disturbance estimates ẑ while the applied command differs from
+    the computed one (wheel saturation, safety limits) — conditional integration; off in the paper.
+    """
 
     zeta: GainPair
     omega: tuple[Bandwidth, Bandwidth]
     wbar: GainPair = (1.2, 1.2)
     extended_states: int = Field(default=1, ge=1, le=4)
+    saturation_aware: bool = False
 
 
 class PiGains(_Model):
@@ -220,6 +225,7 @@ class Profile(_Model):
     drivers: DriversSpec = DriversSpec()
     agents: AgentsSpec = AgentsSpec()
     metrics: MetricsSpec = MetricsSpec()
+    certificate: CertificateSpec = CertificateSpec()
     insecure: bool = False
     """Accept listening beyond loopback without authentication (labctl.security): warned at every start, recorded."""
 

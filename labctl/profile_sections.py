@@ -50,6 +50,17 @@ class SafetySpec(_Model):
     resume_hold_s: bounded(0.0, MAX_DURATION_S) = 0.2
 
 
+class CertificateSpec(_Model):
+    """Limits of the loop certificate (labctl.stability): every robot's channel must have a closed-loop
+    spectral radius <= max_spectral_radius [-] and at least these gain [dB], phase [deg] and delay
+    [ticks] margins, or ``sim``, ``run`` and ``agent`` refuse the profile (``--allow-uncertified``)."""
+
+    max_spectral_radius: bounded(0.0, 1.0, low_open=True) = 0.9995
+    min_gain_margin_db: bounded(0.0, 60.0) = 6.0
+    min_phase_margin_deg: bounded(0.0, 90.0) = 30.0
+    min_delay_margin_ticks: bounded(0.0, 1000.0) = 1.0
+
+
 class DriverSection(BaseModel):
     """One driver's section: ``driver`` names it (entry point); the other fields are its options,
     validated by the driver's own model when the run is assembled."""
