@@ -19,14 +19,15 @@ def build_formation_controller(profile: Profile) -> FormationController:
     view_margin = profile.safety.out_of_view_margin_rad
     leader_law: LeaderLaw
     if profile.controller == "adrc":
-        leader_law = LeaderADRC(l, h, lg.zeta, lg.omega, lg.wbar, lg.extended_states)
+        leader_law = LeaderADRC(l, h, lg.zeta, lg.omega, lg.wbar, lg.extended_states, lg.saturation_aware)
     else:
         leader_law = LeaderPI(l, h, profile.pi_gains.wbar)
     follower_laws: dict[str, FollowerLaw] = {}
     for name in graph.followers():
         if profile.controller == "adrc":
             follower_laws[name] = FollowerADRC(
-                l, h, fg.zeta, fg.omega, fg.wbar, fg.extended_states, profile.singular_margin, view_margin
+                l, h, fg.zeta, fg.omega, fg.wbar, fg.extended_states, profile.singular_margin, view_margin,
+                fg.saturation_aware,
             )
         else:
             follower_laws[name] = FollowerPI(l, h, profile.pi_gains.wbar, profile.singular_margin, view_margin)

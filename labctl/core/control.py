@@ -113,9 +113,20 @@ def follower_error(eta: PairMeasurement, eta_ref: PairMeasurement) -> Vector2:
 
 
 class _GpioLaw:
-    """Shared ADRC machinery: two GPIO channels and the proportional gain K = W̄² (eqs. 16, 27)."""
+    """Shared ADRC machinery: two GPIO channels and the proportional gain K = W̄² (eqs. 16, 27).
 
-    def __init__(self, h: float, zeta: Vector2, omega: Vector2, wbar: Vector2, extended_states: int) -> None:
+    The observers are always fed the command actually applied (after wheel saturation and the
+    safety supervisor), so ẑ never winds up on a command that was not executed. With
+    ``saturation_aware`` they also hold the disturbance estimates ẑ (conditional integration)
+    on ticks where the applied command differs from the computed one; ê still advances.
+    """
+
+    saturation_aware: bool = False
+
+    def __init__(
+        self, h: float, zeta: Vector2, omega: Vector2, wbar: Vector2, extended_states: int, saturation_aware: bool = False
+    ) -> None:
+        self.saturation_aware = saturation_aware
         zeta = _check_pair("zeta", zeta)
         omega = _check_pair("omega", omega)
         wbar = _check_pair("wbar", wbar)
@@ -138,7 +149,13 @@ class _GpioLaw:
         self, state: tuple[ChannelState, ChannelState], out: ControlOutput, u_applied: Vector2
     ) -> tuple[ChannelState, ChannelState]:
         """Advance both channels with the applied command u [v m/s, ω rad/s]: x ← Ad x + Bd (b, e)."""
-        return self._advance(state[0], state[1], out, u_applied)
+        return self._held(state[0], state[1], self._advance(state[0], state[1], out, u_applied), out, u_applied)
+
+    def _held(self, x0: ChannelState, x1: ChannelState, new: tuple[ChannelState, ChannelState], out: ControlOutput, u: Vector2):
+        """With ``saturation_aware``, the new states with ẑ held at x0/x1's when u ≠ the computed command."""
+        if not self.saturation_aware or u == out.u:
+            return new
+        return ((new[0][0],) + x0[1:], (new[1][0],) + x1[1:])
 
     def _advance(self, x0: ChannelState, x1: ChannelState, out: ControlOutput, u: Vector2) -> tuple[ChannelState, ChannelState]:
         (m11, m12), (m21, m22) = out.input_matrix
@@ -172,8 +189,9 @@ class LeaderADRC(_GpioLaw):
         omega: Vector2 = (40.0, 40.0),
         wbar: Vector2 = (1.2, 1.2),
         extended_states: int = 1,
+        saturation_aware: bool = False,
     ) -> None:
-        super().__init__(h, zeta, omega, wbar, extended_states)
+        super().__init__(h, zeta, omega, wbar, extended_states, saturation_aware)
         self.l = l
 
     def compute(self, state: tuple[ChannelState, ChannelState], pose: Pose, reference: Vector2) -> ControlOutput:
@@ -218,7 +236,7 @@ class FollowerADRC(_GpioLaw):
             shift_a = wrap_angle(out.reference[1] - previous[1])
             ch_d = (ch_d[0] - shift_d,) + ch_d[1:]
             ch_a = (ch_a[0] - shift_a,) + ch_a[1:]
-        ch_d, ch_a = self._advance(ch_d, ch_a, out, u_applied)
+        ch_d, ch_a = self._held(ch_d, ch_a, self._advance(ch_d, ch_a, out, u_applied), out, u_applied)
         return (ch_d, ch_a, out.reference)
 
     def __init__(
@@ -231,8 +249,9 @@ class FollowerADRC(_GpioLaw):
         extended_states: int = 1,
         singular_margin: float = 0.05,
         view_margin_rad: float = VIEW_MARGIN_RAD,
+        saturation_aware: bool = False,
     ) -> None:
-        super().__init__(h, zeta, omega, wbar, extended_states)
+        super().__init__(h, zeta, omega, wbar, extended_states, saturation_aware)
         self.l = l
         self.singular_margin = singular_margin
         self.view_margin_rad = view_margin_rad
