@@ -288,3 +288,25 @@ def apply_sets(profile: Profile, sets: list[str], controller: str | None) -> Pro
         data["controller"] = controller
     data["name"] = f"{profile.name[:56]}-what-if"
     return parse_profile(data, "what-if profile (--set/--controller)")
+
+
+AllowUncertified = Annotated[bool, typer.Option(
+    "--allow-uncertified",
+    help="Start even when the loop certificate (labctl check) fails: warned, and recorded in session.json.")]
+
+
+def certificate_gate(profile: Profile, allow_uncertified: bool) -> dict:
+    """The loop certificate (labctl.stability) before anything starts: raises
+    :class:`labctl.stability.UncertifiedLoopError` (exit 2) for an unstable or below-margin loop,
+    unless ``allow_uncertified`` (then one warning on stderr). Returns what session.json records."""
+    from labctl.stability import UncertifiedLoopError, certify_profile
+
+    cert = certify_profile(profile)
+    refusal = cert.refusal()
+    if refusal is not None and not allow_uncertified:
+        raise UncertifiedLoopError(
+            f"{refusal} (labctl check shows every loop; --allow-uncertified starts it anyway)"
+        )
+    if refusal is not None:
+        err_console.print(f"[bold yellow]WARNING:[/] {escape(refusal)} (started with --allow-uncertified)", highlight=False)
+    return {**cert.record(), "allowed_uncertified": refusal is not None}

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
-from typing import Annotated
+import math
+from dataclasses import asdict
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.markup import escape
+from rich.table import Table
 
 from labctl.errors import LabctlError
 from labctl.cli.common import (
@@ -22,24 +25,36 @@ from labctl.cli.common import (
 )
 from labctl.cli.conventions import emit_json, examples
 
-CHECK_KEYS = ("profile", "formation", "pose_source", "links")
+if TYPE_CHECKING:
+    from labctl.stability import ProfileCertificate
+
+CHECK_KEYS = ("profile", "formation", "pose_source", "links", "certificate")
 DRIVERS_KEYS = ("pose_sources", "robot_links")
 
 
 @app.command(epilog=examples("labctl check paper-exp2-pi", "labctl check my-lab.yaml --json > resolved.json",
-                                     json_keys=f"{', '.join(CHECK_KEYS)} (formation: leader, tracks, children, order)."))
+                                     json_keys=f"{', '.join(CHECK_KEYS)} (formation: leader, tracks, children, order; "
+                                               "certificate: passed, limits, loops)."))
 def check(
     profile: Annotated[str, typer.Argument(help="Profile file or profile name (labctl profile list).")],
     as_json: JsonFlag = False,
 ) -> None:
-    """Validate a profile; print it resolved (with defaults) and its formation graph."""
+    """Validate a profile; print it resolved (with defaults), its formation graph and its loop certificate.
+
+    The certificate (labctl.stability): per robot and channel, the closed-loop spectral radius and the
+    gain, phase and delay margins of controller + observer + the profile's plant model, judged against
+    the profile's ``certificate`` limits. Exit 2 when a loop fails it (``sim``, ``run`` and ``agent``
+    refuse such a profile unless ``--allow-uncertified``).
+    """
     from labctl.runtime.assembly import check_drivers
+    from labctl.stability import UncertifiedLoopError, certify_profile
 
     try:
         p = resolve_profile(profile)
         check_drivers(p)
     except LabctlError as exc:
         raise fail_with(exc) from None
+    cert = certify_profile(p)
     graph = p.graph()
     links = {name: p.link_section(name).driver for name in graph.order}
     if as_json:
@@ -49,6 +64,7 @@ def check(
                           "children": {name: list(graph.children[name]) for name in graph.order}, "order": list(graph.order)},
             "pose_source": p.drivers.pose_source.driver,
             "links": links,
+            "certificate": certificate_json(cert),
         })
     out = human(as_json)
     if not as_json:
@@ -62,6 +78,45 @@ def check(
     out.print(f"[bold]pose source[/]: {p.drivers.pose_source.driver}")
     for name in graph.order:
         out.print(f"[bold]link[/] {name}: {links[name]} (body {escape(repr(p.body_of(name)))})")
+    out.print(certificate_table(cert, p.tick_s))
+    refusal = cert.refusal()
+    if refusal is not None:
+        raise fail_with(UncertifiedLoopError(refusal))
+
+
+def certificate_json(cert: ProfileCertificate) -> dict:
+    """The certificate as JSON data: verdict, limits, and per loop its gains, radius, margins and reasons."""
+    loops = []
+    for loop in cert.loops:
+        row = {k: v for k, v in asdict(loop).items() if k != "gains"}
+        row["gains"] = None if loop.gains is None else asdict(loop.gains)
+        loops.append(row)
+    return {"passed": cert.passed, "limits": cert.limits, "loops": loops}
+
+
+def _margin(value: float, fmt: str) -> str:
+    return "∞" if math.isinf(value) else format(value, fmt)
+
+
+def certificate_table(cert: ProfileCertificate, tick_s: float) -> Table:
+    """One row per robot and channel: gains, spectral radius, margins, verdict."""
+    lim = cert.limits
+    title = (f"Loop certificate (limits: ρ ≤ {lim['max_spectral_radius']:g}, gain ≥ {lim['min_gain_margin_db']:g} dB, "
+             f"phase ≥ {lim['min_phase_margin_deg']:g}°, delay ≥ {lim['min_delay_margin_ticks']:g} ticks)")
+    table = Table(title=escape(title), header_style="bold")
+    for col, right in (("robot", False), ("channel", False), ("gains", False), ("ρ", True), ("gain [dB]", True),
+                       ("gain ↓ [dB]", True), ("phase [°]", True), ("delay [ms]", True), ("delay [ticks]", True),
+                       ("crossover [Hz]", True), ("verdict", False)):
+        table.add_column(escape(col), justify="right" if right else "left")
+    for loop in cert.loops:
+        table.add_row(
+            loop.robot, loop.channel, escape(loop.gains.describe() if loop.gains else ""),
+            f"{loop.spectral_radius:.4f}", _margin(loop.gain_margin_db, ".1f"), _margin(loop.gain_reduction_margin_db, ".1f"),
+            _margin(loop.phase_margin_deg, ".1f"), _margin(loop.delay_margin_s * 1e3, ".1f"),
+            _margin(loop.delay_margin_ticks, ".2f"), _margin(loop.crossover_hz, ".2f"),
+            "[green]pass[/]" if loop.passed else f"[red]FAIL[/] {escape('; '.join(loop.reasons))}",
+        )
+    return table
 
 
 @profile_app.command("schema", epilog=examples("labctl profile schema > profile.schema.json"))

@@ -17,7 +17,9 @@ from labctl import settings
 from labctl.errors import LabctlError, ProfileError
 from labctl.runtime.keepawake import KeepAwakeMode
 from labctl.cli.common import (
+    AllowUncertified,
     app,
+    certificate_gate,
     console,
     err_console,
     fail_with,
@@ -55,6 +57,7 @@ def run(
     rerun: Annotated[Optional[str], typer.Option(help="Live Rerun: spawn[:PORT] (native viewer; needs a display) | save:PATH.rrd | serve[:HOST:PORT] | connect[:URL] (written off the tick, in a child process).")] = None,
     keep_cpu_awake: Annotated[KeepAwakeMode, keep_awake_option()] = KeepAwakeMode.auto,
     insecure_rerun: Annotated[bool, typer.Option("--insecure-rerun", help="Allow --rerun serve beyond loopback (Rerun's server has no authentication): warned and recorded.")] = False,
+    allow_uncertified: AllowUncertified = False,
 ) -> None:
     """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
 
@@ -63,7 +66,8 @@ def run(
     SIGINT/SIGTERM stop every robot and exit (130/143) in every phase; SIGUSR1 latches the e-stop,
     SIGUSR2 clears it.
     """
-    run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake, insecure_rerun)
+    run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake, insecure_rerun,
+                allow_uncertified)
 
 
 def security_gate(p: Profile, role: str, rerun_target=None, insecure_rerun: bool = False):
@@ -85,7 +89,7 @@ def warn_insecure(exposure) -> None:
 
 
 def run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake,
-                insecure_rerun: bool = False) -> None:
+                insecure_rerun: bool = False, allow_uncertified: bool = False) -> None:
     """``labctl run`` after argument parsing. Until the daemon's loop takes them over, SIGINT and
     SIGTERM raise :class:`labctl.runtime.signals.Interrupted` (see ``labctl.__main__``)."""
     import asyncio
@@ -100,6 +104,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
         if duration is not None:
             p = with_overrides(p, duration, None, None)
         check_drivers(p)
+        certificate = certificate_gate(p, allow_uncertified)
         from labctl.session.playback import parse_target
 
         target = None if rerun is None else parse_target(rerun)
@@ -144,7 +149,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
 
     try:
         folder = new_session_dir(out, p.name)
-        meta = {"mode": mode, "dry_run": dry_run, "security": exposure.record()}
+        meta = {"mode": mode, "dry_run": dry_run, "security": exposure.record(), "certificate": certificate}
         if p.agents.robots:
             meta.update(controlled=central, agents=list(p.agents.robots))
         recorder = SessionRecorder(folder, p, "run", meta)
@@ -298,6 +303,7 @@ def agent(
     duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick.")] = True,
     keep_cpu_awake: Annotated[KeepAwakeMode, keep_awake_option()] = KeepAwakeMode.auto,
+    allow_uncertified: AllowUncertified = False,
 ) -> None:
     """Run one robot's controller (leader or follower) in its own process, on the Zenoh bus."""
     import asyncio
@@ -315,6 +321,7 @@ def agent(
         check_drivers(agent_profile(p))
         if robot not in p.agents.robots:
             raise ProfileError(f"--robot {robot!r}: not listed in agents.robots {p.agents.robots}")
+        certificate = certificate_gate(p, allow_uncertified)
         exposure = security_gate(p, "agent")
     except LabctlError as exc:
         raise fail_with(exc) from None
@@ -330,7 +337,7 @@ def agent(
     clock = RealTimeClock()
     awake = keep_awake(keep_cpu_awake, False)
     try:
-        outcome, folder = asyncio.run(run_agent(p, robot, clock, out, on_event=event, session_meta={"security": exposure.record()}))
+        outcome, folder = asyncio.run(run_agent(p, robot, clock, out, on_event=event, session_meta={"security": exposure.record(), "certificate": certificate}))
     except LabctlError as exc:
         raise fail_with(exc) from None
     finally:

@@ -13,9 +13,11 @@ import typer
 from labctl.errors import LabctlError
 from labctl.cli.common import (
     DEFAULT_PROFILE,
+    AllowUncertified,
     EXIT_DIVERGED,
     JsonFlag,
     app,
+    certificate_gate,
     err_console,
     fail_with,
     human,
@@ -49,6 +51,7 @@ def sim(
     rerun: Annotated[bool, typer.Option("--rerun", help="Also save each run as telemetry.rrd in its session (open with `rerun FILE`).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
     as_json: JsonFlag = False,
+    allow_uncertified: AllowUncertified = False,
 ) -> None:
     """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
     from labctl.metrics import metrics_to_json, profile_metrics
@@ -58,6 +61,7 @@ def sim(
     refs = profiles or [DEFAULT_PROFILE]
     try:
         loaded = [with_overrides(resolve_profile(r), duration, seed, controller) for r in refs]
+        certificates = [certificate_gate(p, allow_uncertified) for p in loaded]
         if rerun:
             from labctl.extras import RERUN, require
 
@@ -65,10 +69,10 @@ def sim(
     except LabctlError as exc:
         raise fail_with(exc) from None
     rows, summary, logs, ok = [], [], [], True
-    for profile in loaded:
+    for profile, certificate in zip(loaded, certificates):
         try:
             folder = new_session_dir(out, profile.name)
-            recorder = SessionRecorder(folder, profile, "sim") if record else None
+            recorder = SessionRecorder(folder, profile, "sim", {"certificate": certificate}) if record else None
         except (OSError, SessionError) as exc:
             raise fail_with(SessionError(f"cannot create a session under {out}: {exc}")) from None
         with progress_bar(profile.name, quiet) as bar:

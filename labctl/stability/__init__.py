@@ -7,7 +7,9 @@ a profile that fails it (``--allow-uncertified`` overrides).
 """
 
 from labctl.stability.certificate import (
-    Analysis, LoopCertificate, LoopGains, ProfileCertificate, analyse_loop, certify_profile,
+    Analysis, LoopCertificate, LoopGains, ProfileCertificate, UncertifiedLoopError, analyse_loop, certify_profile,
 )
 
-__all__ = ["Analysis", "LoopCertificate", "LoopGains", "ProfileCertificate", "analyse_loop", "certify_profile"]
+__all__ = [
+    "Analysis", "LoopCertificate", "LoopGains", "ProfileCertificate", "UncertifiedLoopError", "analyse_loop", "certify_profile",
+]

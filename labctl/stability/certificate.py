@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from labctl.errors import ConfigurationError
 from labctl.stability.loop import (
     adrc_controller, channel_plant, closed_loop, loop_transfer, pi_controller, spectral_radius,
 )
@@ -20,6 +21,10 @@ from labctl.stability.margins import loop_margins
 if TYPE_CHECKING:
     from labctl.profile import Profile
     from labctl.profile_sections import CertificateSpec
+
+class UncertifiedLoopError(ConfigurationError):
+    """A profile's loop is unstable or below the certificate's margins (``sim``, ``run``, ``agent`` refuse it)."""
+
 
 LEADER_CHANNELS = ("x", "y")
 FOLLOWER_CHANNELS = ("d", "alpha")
@@ -79,6 +84,18 @@ class ProfileCertificate:
     def failures(self) -> list[LoopCertificate]:
         return [loop for loop in self.loops if not loop.passed]
 
+    def refusal(self) -> str | None:
+        """One line naming the first failing loop (robot, channel, gains, margin), or None when certified."""
+        failed = self.failures()
+        if not failed:
+            return None
+        more = f"; and {len(failed) - 1} more loop{'s' if len(failed) > 2 else ''}" if len(failed) > 1 else ""
+        return f"profile {self.profile}: loop not certified: {failed[0].summary()}{more}"
+
+    def record(self) -> dict:
+        """What a session records: verdict, limits and the failing loops' summaries."""
+        return {"passed": self.passed, "limits": self.limits, "failures": [loop.summary() for loop in self.failures()]}
+
 
 @dataclass(frozen=True)
 class Analysis:
@@ -111,13 +128,13 @@ def analyse_loop(gains: LoopGains, h: float, lag_s: float, delay_ticks: int, sca
 
 
 def judge(analysis: Analysis, limits: CertificateSpec) -> list[str]:
-    """The limits a loop misses, worded for a user ("" for none)."""
+    """The limits a loop misses, worded for a user (empty when it passes; an unstable loop: that alone)."""
     a = analysis
+    if not a.spectral_radius < 1.0:  # no margin to speak of: the one reason
+        where = f" (phase margin {a.phase_margin_deg:.1f}° at {a.crossover_hz:.1f} Hz)" if math.isfinite(a.crossover_hz) else ""
+        return [f"unstable: closed-loop spectral radius {a.spectral_radius:.4f} >= 1{where}"]
     reasons = []
-    if not a.spectral_radius < 1.0:
-        reasons.append(f"unstable: closed-loop spectral radius {a.spectral_radius:.4f} >= 1"
-                       + (f" (oscillates at {a.crossover_hz:.1f} Hz)" if math.isfinite(a.crossover_hz) else ""))
-    elif a.spectral_radius > limits.max_spectral_radius:
+    if a.spectral_radius > limits.max_spectral_radius:
         reasons.append(f"spectral radius {a.spectral_radius:.4f} > certificate.max_spectral_radius {limits.max_spectral_radius:g}")
     if a.gain_margin_db < limits.min_gain_margin_db:
         reasons.append(f"gain margin {a.gain_margin_db:.1f} dB < certificate.min_gain_margin_db {limits.min_gain_margin_db:g}")
