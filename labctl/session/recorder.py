@@ -48,48 +48,47 @@ faulted, failed pre-flight or recorded nothing) and records how it ended: ``stat
 
 from __future__ import annotations
 
+import collections
 import datetime as _dt
 import json
+import marshal
 import math
 import os
 import platform
-import struct
+import select
+import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any, Mapping
 
-import orjson
-from mcap.writer import CompressionType, Writer
-
 from labctl import __version__
 from labctl.errors import LabctlError
 from labctl.profile import Profile
-from labctl.session import foxglove
 from labctl.session.finalise import CHUNK_BYTES, rewrite_chunked
-from labctl.session.schemas import PoseFrame, RobotTick, SafetyEvent, SimTruth, Tick, json_schema
+from labctl.session.schemas import PoseFrame, RobotTick, SafetyEvent, SimTruth, Tick
+from labctl.session.writer import (
+    HEADER,
+    SCHEMAS,
+    TOPIC_EVENT,
+    TOPIC_FRAME,
+    TOPIC_TICK,
+    TOPIC_TRUTH,
+    WRITE_ERRORS as _WRITE_ERRORS,
+    write_json_atomically as _write_json_atomically,
+)
 from labctl.telemetry import TelemetrySample
 
 FORMAT = "labctl-session"
 FORMAT_VERSION = 1
-
-TOPIC_FRAME = "/labctl/frame"
-TOPIC_TICK = "/labctl/tick"
-TOPIC_TRUTH = "/labctl/truth"
-TOPIC_EVENT = "/labctl/event"
-
-MODELS: dict[str, type] = {TOPIC_FRAME: PoseFrame, TOPIC_TICK: Tick, TOPIC_TRUTH: SimTruth, TOPIC_EVENT: SafetyEvent}
-SCHEMAS: dict[str, dict] = {
-    **{topic: json_schema(model) for topic, model in MODELS.items()},
-    **foxglove.SCHEMAS,
-}
-"""Topic → JSON Schema of its messages (labctl's own, then Foxglove's well-known ones)."""
 
 VIEW_PERIOD_S = 0.1
 """Control time [s] between two Foxglove views of the formation (10 Hz: smooth enough for robots
 at a few tenths of a m/s; the view then adds ~7 µs a tick to the recorder's ~15 µs)."""
 LAYOUT_CHUNKED = "chunked (zstd), indexed"
 LAYOUT_STREAMED = "unchunked (streamed)"
+REALTIME_KINDS = ("run", "agent")
+"""Session kinds whose recorder never waits for its writer (it drops and counts instead)."""
 CHUNK_AFTER_EXIT_CODES = (0, 1)
 """Runs that ended by themselves (completed, diverged) get the chunked rewrite at
 :meth:`SessionRecorder.finalize` (11–27 s per hour of log); an interrupted, faulted or
@@ -112,11 +111,6 @@ def status_of(exit_code: object) -> str:
     return STATUS_BY_EXIT.get(exit_code, f"ended (exit {exit_code})")
 
 
-_WRITE_ERRORS = (OSError, ValueError, TypeError, OverflowError, struct.error)
-"""What writing a record can raise: the file (OSError; ValueError once closed), orjson
-(JSONEncodeError is a TypeError) and the MCAP framing (struct.error, OverflowError)."""
-
-
 def versions() -> dict[str, str]:
     """Versions of what shaped a run's numbers."""
     import numpy
@@ -131,12 +125,6 @@ def versions() -> dict[str, str]:
 
 def _finite(v: float) -> float | None:
     return v if math.isfinite(v) else None
-
-
-def _write_json_atomically(path: Path, data: Mapping[str, Any]) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
 
 
 def new_session_dir(root: Path, profile_name: str) -> Path:
@@ -164,15 +152,6 @@ def new_session_dir(root: Path, profile_name: str) -> Path:
             n += 1
 
 
-def _register(writer: Writer) -> dict[str, int]:
-    """Register every topic's schema and channel (JSON messages, JSON Schema); topic → channel id."""
-    channels = {}
-    for topic, schema in SCHEMAS.items():
-        sid = writer.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
-        channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-    return channels
-
-
 def _fsync_dir(folder: Path) -> None:
     fd = os.open(folder, os.O_RDONLY)
     try:
@@ -181,21 +160,94 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-class SessionRecorder:
-    """A TelemetryConsumer that writes the session log incrementally.
+PIPE_BYTES = 1 << 20
+"""Capacity asked for the pipe to the writer process [bytes] (~1300 ticks of 3 robots)."""
 
-    Its queue is long (``queue_length`` ticks, default 60 s at 200 Hz): a recording should never
-    drop; if it ever does, the drops are counted in session.json.
+
+def _start_writer(folder: Path, params: Mapping[str, Any]) -> subprocess.Popen:
+    """Start the writer process of ``folder`` (its own session: a Ctrl-C reaches only the run,
+    which then ends the log), give it its parameters and make its input pipe non-blocking."""
+    import labctl
+
+    env = dict(os.environ)
+    root = str(Path(labctl.__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.Popen([sys.executable, "-m", "labctl.session.writer", str(folder)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, env=env, start_new_session=True, close_fds=True)
+    pipe = proc.stdin.fileno()  # type: ignore[union-attr]
+    try:
+        import fcntl
+
+        fcntl.fcntl(pipe, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except (ImportError, OSError, AttributeError):
+        pass  # the default 64 KiB pipe; the backlog holds the rest
+    os.write(pipe, (json.dumps(params) + "\n").encode())
+    os.set_blocking(pipe, False)
+    return proc
+
+
+def _pack_sample(records: list[tuple], s: TelemetrySample) -> None:
+    """Append a tick's records (frame, tick, events) as plain dicts and tuples (what marshal packs)."""
+    out = s.out
+    frame = s.frame
+    if frame is not None:
+        record = PoseFrame(
+            tick=s.tick,
+            frame_number=frame.frame_number,
+            receive_time=frame.receive_time,
+            capture_time=frame.capture_time,
+            poses={b: (p[0], p[1], p[2]) for b, p in frame.poses.items()},
+        )
+        if frame.stamps:  # per-body sender stamps [counter, capture s or null, receive s]
+            record["stamps"] = {b: (st[0], st[1], st[2]) for b, st in frame.stamps.items()}
+        if frame.capture_on_daemon_clock:
+            record["capture_on_daemon_clock"] = True
+        records.append((TOPIC_FRAME, s.tick, s.time_s, record))
+    robots = {}
+    for name, res in out.results.items():
+        o = res.output
+        robots[name] = RobotTick(u=tuple(o.u), e=tuple(o.e), z_hat=tuple(o.z_hat), meas=tuple(res.measurement),
+                                 ref=tuple(o.reference), status=o.status, sat=res.saturated)
+    records.append((TOPIC_TICK, s.tick, s.time_s, Tick(
+        tick=s.tick,
+        t=s.time_s,
+        now=s.now,
+        lateness=_finite(s.lateness_s),
+        compute=_finite(s.compute_s),
+        link_up=dict(s.link_up),
+        requests=[(r[0], r[1]) for r in s.requests],
+        extra_stops=dict(s.extra_stops or {}),
+        applied={n: (u[0], u[1]) for n, u in out.applied.items()},
+        robots=robots,
+    )))
+    for e in out.events:
+        records.append((TOPIC_EVENT, s.tick, s.time_s, SafetyEvent(
+            tick=e.tick, time_s=e.time_s, kind=e.kind, robot=e.robot, reason=e.reason,
+        )))
+
+
+
+class SessionRecorder:
+    """A TelemetryConsumer that hands the session log to its writer process (:mod:`labctl.session.writer`).
+
+    On the caller's loop, ``consume`` only turns each tick into plain dicts (a few µs a tick),
+    packs them into one block and writes the block to the writer's pipe without blocking.
+    Blocks the pipe cannot take yet wait in memory, at most ``queue_length`` ticks (default
+    60 s at 200 Hz); beyond that a real-time recorder (``lossless=False``) drops the new block
+    and counts its ticks (``writer_drops``), a lossless one (the default; simulation, replay)
+    waits for the writer instead.
     """
 
     name = "recorder"
 
     def __init__(self, folder: Path, profile: Profile, kind: str, extra: Mapping[str, Any] | None = None,
-                 queue_length: int = 12000) -> None:
+                 queue_length: int = 12000, lossless: bool | None = None) -> None:
         self.folder = Path(folder)
         self.profile = profile
         self.queue_length = queue_length
+        self.lossless = kind not in REALTIME_KINDS if lossless is None else lossless
         self.dropped = 0
+        self.writer_drops = 0
         self.ticks = 0
         self.frames = 0
         self.first_tick: int | None = None
@@ -204,12 +256,16 @@ class SessionRecorder:
         self.lost = 0
         self.finalize_error = ""
         self.origin_ns = time.time_ns()
+        self._records: list[tuple] = []
+        self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()
+        self._backlog_ticks = 0
+        self._sent = 0
+        self._closed = False
         graph = profile.graph()
-        self._view = foxglove.FormationView(graph.order, graph.leader_of,
-                                            {n: profile.body_of(n) for n in graph.order},
-                                            profile.geometry.front_point_l)
-        self._view_every = max(1, round(VIEW_PERIOD_S / profile.tick_s))
-        self._views = 0
+        view = {"names": list(graph.order), "leader_of": dict(graph.leader_of),
+                "body_of": {n: profile.body_of(n) for n in graph.order},
+                "front_point_l": profile.geometry.front_point_l,
+                "every": max(1, round(VIEW_PERIOD_S / profile.tick_s))}
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
             (self.folder / "profile.json").write_text(profile.model_dump_json(indent=2))
@@ -230,51 +286,87 @@ class SessionRecorder:
                 **dict(extra or {}),
             }
             _write_json_atomically(self.folder / "session.json", self.meta)
-            self._file = open(self.folder / "log.mcap", "wb")
+            self._proc = _start_writer(self.folder, {"origin_ns": self.origin_ns, "view": view})
         except OSError as exc:
             raise SessionError(f"cannot write session folder {self.folder}: {exc.strerror or exc}") from None
-        self._writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)
-        self._writer.start(profile="labctl", library=f"labctl {__version__}")
-        self._channels = _register(self._writer)
-        self._closed = False
-
-    def _put(self, topic: str, tick: int, t: float, payload: Mapping[str, Any]) -> None:
-        ns = self.origin_ns + int(round(t * 1e9))
-        self._writer.add_message(
-            self._channels[topic], log_time=ns, publish_time=ns, sequence=tick & 0xFFFFFFFF,
-            data=orjson.dumps(payload),
-        )
-
-    def _put_view(self, s: TelemetrySample) -> None:
-        """The formation in Foxglove's schemas, every ``VIEW_PERIOD_S`` of control time."""
-        if s.frame is not None:
-            self._view.see(s.frame.poses)
-        if s.tick % self._view_every:
-            return
-        ns = self.origin_ns + int(round(s.time_s * 1e9))
-        refs = {name: res.output.reference for name, res in s.out.results.items()}
-        for topic, message in self._view.messages(ns, refs).items():
-            self._writer.add_message(self._channels[topic], log_time=ns, publish_time=ns,
-                                     sequence=self._views & 0xFFFFFFFF, data=orjson.dumps(message))
-        self._views += 1
+        self._pipe = self._proc.stdin.fileno()  # type: ignore[union-attr]
 
     def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
-        """Write a batch (frames, ticks, events), then flush to the OS; never raises (see ``write_error``)."""
+        """Pack a batch (frames, ticks, events) into one block for the writer; never blocks a
+        real-time recorder, never raises (see ``write_error``)."""
         self.dropped += dropped
-        if self.write_error:
+        if self.write_error or self._closed:
             self.lost += len(samples)
             return
-        before = (self.ticks, self.frames, self.first_tick, self.last_tick)
+        records = self._records
+        for s in samples:
+            _pack_sample(records, s)
+        self._records = []
+        self._hand_over(records, len(samples))
+
+    def write_truth(self, tick: int, t: float, poses: Mapping[str, Any], disturbances: Mapping[str, Any]) -> None:
+        """Simulation ground truth for a tick (not available in the lab), sent with the next block."""
+        if self.write_error or self._closed:
+            return
+        self._records.append((TOPIC_TRUTH, tick, t, SimTruth(
+            tick=tick,
+            poses={n: (p[0], p[1], p[2]) for n, p in poses.items()},
+            disturbances={n: (d[0], d[1]) for n, d in disturbances.items()},
+        )))
+
+    def _put(self, topic: str, tick: int, t: float, payload: Mapping[str, Any]) -> None:
+        """Queue one raw record (topic, tick, control time [s], plain dict) for the next block."""
+        self._records.append((topic, tick, t, dict(payload)))
+
+    def _hand_over(self, records: list[tuple], n_ticks: int) -> None:
+        """Queue a block behind the backlog and write what the pipe takes now."""
+        if self._backlog_ticks + n_ticks > self.queue_length and self._backlog:
+            if not self.lossless:
+                self.writer_drops += n_ticks  # the writer is behind by a whole queue: drop, never wait
+                self._pump()
+                return
+            self._pump(block=True)
         try:
-            for s in samples:
-                self._write_sample(s)
-            self._file.flush()
-        except _WRITE_ERRORS as exc:  # the batch did not reach the disk: count it lost, not written
-            self.ticks, self.frames, self.first_tick, self.last_tick = before
-            self._failed(exc, len(samples))
+            body = marshal.dumps(records)
+        except ValueError as exc:  # a value marshal cannot pack: count the block lost
+            self._failed(exc, n_ticks)
+            return
+        self._backlog.append((HEADER.pack(len(body)) + body, n_ticks))
+        self._backlog_ticks += n_ticks
+        for r in records:
+            if r[0] == TOPIC_TICK:
+                self.ticks += 1
+                if self.first_tick is None:
+                    self.first_tick = r[1]
+                self.last_tick = r[1]
+            elif r[0] == TOPIC_FRAME:
+                self.frames += 1
+        self._pump()
+
+    def _pump(self, block: bool = False) -> None:
+        """Write backlog blocks into the pipe until it is full (or empty with ``block``)."""
+        while self._backlog:
+            data, n = self._backlog[0]
+            if block:
+                select.select([], [self._pipe], [], 1.0)
+            try:
+                self._sent += os.write(self._pipe, memoryview(data)[self._sent:])
+            except BlockingIOError:
+                if not block:
+                    return
+                continue
+            except OSError as exc:  # the writer process is gone
+                self._failed(exc, self._backlog_ticks)
+                self._backlog.clear()
+                self._backlog_ticks = 0
+                return
+            if self._sent == len(data):
+                self._backlog.popleft()
+                self._backlog_ticks -= n
+                self._sent = 0
 
     def _failed(self, exc: BaseException, lost: int) -> None:
-        """Stop writing after the first write error; keep what is on disk; say so once."""
+        """Stop recording after the first error; keep what is on disk; say so once."""
         self.lost += lost
         if self.write_error:
             return
@@ -282,92 +374,53 @@ class SessionRecorder:
         sys.stderr.write(f"session: recording stopped, {self.folder / 'log.mcap'}: {self.write_error}\n")
         sys.stderr.flush()
         self.meta["recorder_error"] = self.write_error
-        try:
-            _write_json_atomically(self.folder / "session.json", self.meta)
-        except OSError:
-            pass  # the same disk; finalize tries again and reports it
 
     def fault_counts(self) -> dict[str, int]:
-        """Recorder faults by cause: telemetry samples dropped before the recorder, ticks not
-        written after a write error, write errors (0 or 1: writing stops at the first)."""
-        return {"recorder.dropped": self.dropped, "recorder.lost": self.lost,
-                "recorder.write_error": int(bool(self.write_error))}
+        """Recorder faults by cause: telemetry samples dropped before the recorder, ticks
+        dropped because the writer process was a whole queue behind, ticks not written after a
+        write error, write errors (0 or 1: writing stops at the first)."""
+        return {"recorder.dropped": self.dropped, "recorder.writer_drops": self.writer_drops,
+                "recorder.lost": self.lost, "recorder.write_error": int(bool(self.write_error))}
 
-    def _write_sample(self, s: TelemetrySample) -> None:
-        out = s.out
-        frame = s.frame
-        if frame is not None:
-            record = PoseFrame(
-                tick=s.tick,
-                frame_number=frame.frame_number,
-                receive_time=frame.receive_time,
-                capture_time=frame.capture_time,
-                poses={b: (p[0], p[1], p[2]) for b, p in frame.poses.items()},
-            )
-            if frame.stamps:  # per-body sender stamps [counter, capture s or null, receive s]
-                record["stamps"] = {b: (st[0], st[1], st[2]) for b, st in frame.stamps.items()}
-            if frame.capture_on_daemon_clock:
-                record["capture_on_daemon_clock"] = True
-            self._put(TOPIC_FRAME, s.tick, s.time_s, record)
-            self.frames += 1
-        robots = {}
-        for name, res in out.results.items():
-            o = res.output
-            robots[name] = RobotTick(u=tuple(o.u), e=tuple(o.e), z_hat=tuple(o.z_hat), meas=tuple(res.measurement),
-                                     ref=tuple(o.reference), status=o.status, sat=res.saturated)
-        self._put(TOPIC_TICK, s.tick, s.time_s, Tick(
-            tick=s.tick,
-            t=s.time_s,
-            now=s.now,
-            lateness=_finite(s.lateness_s),
-            compute=_finite(s.compute_s),
-            link_up=dict(s.link_up),
-            requests=[(r[0], r[1]) for r in s.requests],
-            extra_stops=dict(s.extra_stops or {}),
-            applied={n: (u[0], u[1]) for n, u in out.applied.items()},
-            robots=robots,
-        ))
-        for e in out.events:
-            self._put(TOPIC_EVENT, s.tick, s.time_s, SafetyEvent(
-                tick=e.tick, time_s=e.time_s, kind=e.kind, robot=e.robot, reason=e.reason,
-            ))
-        self._put_view(s)
-        self.ticks += 1
-        if self.first_tick is None:
-            self.first_tick = s.tick
-        self.last_tick = s.tick
-
-    def write_truth(self, tick: int, t: float, poses: Mapping[str, Any], disturbances: Mapping[str, Any]) -> None:
-        """Simulation ground truth for a tick (not available in the lab); never raises."""
-        if self.write_error:
-            return
-        try:
-            self._put(TOPIC_TRUTH, tick, t, SimTruth(
-                tick=tick,
-                poses={n: (p[0], p[1], p[2]) for n, p in poses.items()},
-                disturbances={n: (d[0], d[1]) for n, d in disturbances.items()},
-            ))
-        except _WRITE_ERRORS as exc:
-            self._failed(exc, 0)
-
-    def close(self) -> None:
-        """Close the streamed log: writes the MCAP summary and footer (idempotent; never raises —
-        a write failure is kept in ``write_error``, and what was flushed before stays readable).
-        Cheap: the daemon calls it on its event loop, inside its shutdown budget. The chunked
-        rewrite happens in :meth:`finalize`, after the run."""
+    def close(self, timeout_s: float = 60.0) -> None:
+        """Hand over the backlog, end the input of the writer process and wait for it to end the
+        MCAP file (idempotent; never raises — a write failure is kept in ``write_error``).
+        The chunked rewrite happens in :meth:`finalize`, after the run."""
         if self._closed:
             return
         self._closed = True
+        if self._records and not self.write_error:
+            self._hand_over(self._records, 0)
+        self._pump(block=True)
         try:
-            if not self.write_error:
-                self._writer.finish()
-        except _WRITE_ERRORS as exc:
-            self._failed(exc, 0)
-        finally:
-            try:
-                self._file.close()
-            except OSError as exc:
-                self._failed(exc, 0)
+            self._proc.stdin.close()  # type: ignore[union-attr]
+        except OSError:
+            pass  # the writer is gone; its counts say what it wrote
+        try:
+            self._proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        with self._proc.stdout:  # type: ignore[union-attr]  # one short line: never fills the pipe
+            out = self._proc.stdout.read()  # type: ignore[union-attr]
+        self._adopt(out)
+
+    def _adopt(self, out: bytes) -> None:
+        """Take the writer's own counts (what reached the file) over the handed-over ones."""
+        try:
+            counts = json.loads(out.decode().strip().splitlines()[-1])
+        except (ValueError, IndexError, UnicodeDecodeError):
+            self._failed(RuntimeError(f"the writer process ended without its counts (exit {self._proc.returncode})"),
+                         self.ticks)
+            return
+        handed = self.ticks
+        self.ticks, self.frames = int(counts["ticks"]), int(counts["frames"])
+        self.first_tick, self.last_tick = counts["first_tick"], counts["last_tick"]
+        if counts["write_error"]:
+            self.lost += max(int(counts["lost"]), handed - self.ticks)
+            if not self.write_error:  # the writer said it on stderr already
+                self.write_error = str(counts["write_error"])
+                self.meta["recorder_error"] = self.write_error
 
     def _finalise_chunked(self) -> None:
         """Rewrite the streamed log into a chunked, indexed copy and atomically replace it;

@@ -1,0 +1,211 @@
+"""The session log's writer process: MCAP encoding off the tick and off the simulation's path.
+
+:class:`labctl.session.recorder.SessionRecorder` runs on the daemon's loop (or in the
+simulation's loop); all it does there is turn each tick into plain dicts and tuples, pack a
+block of them with :mod:`marshal` and hand the block to this process through a pipe. This
+process (``python -m labctl.session.writer FOLDER``, its parameters as one JSON line on
+stdin) decodes each block, writes its messages into ``log.mcap`` (JSON, orjson), adds the
+Foxglove views and flushes the file after every block, so a SIGKILLed run loses at most the
+blocks still in the pipe. On end of input (the recorder closed, or its process died) it ends
+the MCAP file (summary, footer) and prints its counts as one JSON line on stdout.
+
+Pipe framing: each block is a 4-byte little-endian length, then ``marshal.dumps(list)`` of
+records ``(topic, tick, t, payload)`` (t = control time [s]; payload a plain dict).
+
+A write error (disk full, file gone) stops the writing: what is on disk stays, the error is
+said once on stderr and recorded in session.json, the remaining ticks are counted as lost.
+"""
+
+from __future__ import annotations
+
+import json
+import marshal
+import os
+import struct
+import sys
+from pathlib import Path
+from typing import Any, BinaryIO, Mapping
+
+import orjson
+from mcap.writer import CompressionType, Writer
+
+from labctl import __version__
+from labctl.session import foxglove
+from labctl.session.schemas import PoseFrame, SafetyEvent, SimTruth, Tick, json_schema
+
+TOPIC_FRAME = "/labctl/frame"
+TOPIC_TICK = "/labctl/tick"
+TOPIC_TRUTH = "/labctl/truth"
+TOPIC_EVENT = "/labctl/event"
+
+MODELS: dict[str, type] = {TOPIC_FRAME: PoseFrame, TOPIC_TICK: Tick, TOPIC_TRUTH: SimTruth, TOPIC_EVENT: SafetyEvent}
+SCHEMAS: dict[str, dict] = {
+    **{topic: json_schema(model) for topic, model in MODELS.items()},
+    **foxglove.SCHEMAS,
+}
+"""Topic → JSON Schema of its messages (labctl's own, then Foxglove's well-known ones)."""
+
+WRITE_ERRORS = (OSError, ValueError, TypeError, OverflowError, struct.error)
+"""What writing a record can raise: the file (OSError; ValueError once closed), orjson
+(JSONEncodeError is a TypeError) and the MCAP framing (struct.error, OverflowError)."""
+
+HEADER = struct.Struct("<I")
+"""Length prefix of a block in the pipe."""
+
+
+def register(writer: Writer) -> dict[str, int]:
+    """Register every topic's schema and channel (JSON messages, JSON Schema); topic → channel id."""
+    channels = {}
+    for topic, schema in SCHEMAS.items():
+        sid = writer.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+        channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+    return channels
+
+
+def write_json_atomically(path: Path, data: Mapping[str, Any]) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+class LogWriter:
+    """Writes records into a streamed (unchunked) MCAP file, flushing after every block.
+
+    ``view``: the Foxglove view parameters (``names``, ``leader_of``, ``body_of``,
+    ``front_point_l`` [m], ``every`` [ticks]); ``origin_ns``: Unix-epoch ns of control time 0.
+    """
+
+    def __init__(self, folder: Path, origin_ns: int, view: Mapping[str, Any]) -> None:
+        self.folder = Path(folder)
+        self.origin_ns = origin_ns
+        self._view = foxglove.FormationView(view["names"], view["leader_of"], view["body_of"], view["front_point_l"])
+        self._view_every = int(view["every"])
+        self._views = 0
+        self.ticks = 0
+        self.frames = 0
+        self.first_tick: int | None = None
+        self.last_tick: int | None = None
+        self.lost = 0
+        self.write_error = ""
+        self._file: BinaryIO | None = None
+        try:
+            self._file = open(self.folder / "log.mcap", "wb")
+            self._writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)
+            self._writer.start(profile="labctl", library=f"labctl {__version__}")
+            self._channels = register(self._writer)
+            self._file.flush()
+        except WRITE_ERRORS as exc:
+            self._failed(exc)
+
+    def _put(self, topic: str, tick: int, t: float, payload: Mapping[str, Any]) -> None:
+        ns = self.origin_ns + int(round(t * 1e9))
+        self._writer.add_message(self._channels[topic], log_time=ns, publish_time=ns,
+                                 sequence=tick & 0xFFFFFFFF, data=orjson.dumps(payload))
+
+    def _put_view(self, tick: int, t: float, payload: Mapping[str, Any]) -> None:
+        """The formation in Foxglove's schemas, every ``every`` ticks."""
+        if tick % self._view_every:
+            return
+        ns = self.origin_ns + int(round(t * 1e9))
+        refs = {name: r["ref"] for name, r in payload["robots"].items()}
+        for topic, message in self._view.messages(ns, refs).items():
+            self._writer.add_message(self._channels[topic], log_time=ns, publish_time=ns,
+                                     sequence=self._views & 0xFFFFFFFF, data=orjson.dumps(message))
+        self._views += 1
+
+    def write_block(self, records: list) -> None:
+        """Write one block of records and flush; after a write error only count lost ticks."""
+        if self.write_error:
+            self.lost += sum(1 for r in records if r[0] == TOPIC_TICK)
+            return
+        before = (self.ticks, self.frames, self.first_tick, self.last_tick)
+        try:
+            for topic, tick, t, payload in records:
+                if topic == TOPIC_FRAME:
+                    self._view.see(payload["poses"])
+                    self.frames += 1
+                self._put(topic, tick, t, payload)
+                if topic == TOPIC_TICK:
+                    self._put_view(tick, t, payload)
+                    self.ticks += 1
+                    if self.first_tick is None:
+                        self.first_tick = tick
+                    self.last_tick = tick
+            self._file.flush()  # type: ignore[union-attr]  # set whenever write_error is not
+        except WRITE_ERRORS as exc:  # the block did not reach the disk: count it lost, not written
+            self.ticks, self.frames, self.first_tick, self.last_tick = before
+            self.lost += sum(1 for r in records if r[0] == TOPIC_TICK)
+            self._failed(exc)
+
+    def _failed(self, exc: BaseException) -> None:
+        """Stop writing after the first write error; keep what is on disk; say so once."""
+        if self.write_error:
+            return
+        self.write_error = f"{type(exc).__name__}: {exc}"
+        sys.stderr.write(f"session: recording stopped, {self.folder / 'log.mcap'}: {self.write_error}\n")
+        sys.stderr.flush()
+        try:
+            meta = json.loads((self.folder / "session.json").read_text())
+            meta["recorder_error"] = self.write_error
+            write_json_atomically(self.folder / "session.json", meta)
+        except (OSError, ValueError):
+            pass  # the same disk; the recorder's finalize tries again and reports it
+
+    def close(self) -> None:
+        """End the MCAP file (summary and footer) and close it; never raises."""
+        try:
+            if not self.write_error and self._file is not None:
+                self._writer.finish()
+        except WRITE_ERRORS as exc:
+            self._failed(exc)
+        finally:
+            try:
+                if self._file is not None:
+                    self._file.close()
+            except OSError as exc:
+                self._failed(exc)
+
+    def counts(self) -> dict[str, Any]:
+        return {"ticks": self.ticks, "frames": self.frames, "first_tick": self.first_tick,
+                "last_tick": self.last_tick, "lost": self.lost, "write_error": self.write_error}
+
+
+def read_blocks(stream: BinaryIO):
+    """Yield the record lists of the blocks on ``stream`` until end of input (or a cut-off block)."""
+    while True:
+        head = stream.read(HEADER.size)
+        if len(head) < HEADER.size:
+            return
+        (n,) = HEADER.unpack(head)
+        body = stream.read(n)
+        if len(body) < n:
+            return
+        yield marshal.loads(body)
+
+
+def main(argv: list[str]) -> int:
+    """The writer process: parameters as the first line of stdin, then blocks until end of input."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the recorder's process decides when the log ends
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # never compete with the tick
+        except OSError:
+            pass
+    stdin = sys.stdin.buffer
+    params = json.loads(stdin.readline())
+    writer = LogWriter(Path(argv[0]), int(params["origin_ns"]), params["view"])
+    try:
+        for records in read_blocks(stdin):
+            writer.write_block(records)
+    except (EOFError, ValueError, TypeError) as exc:  # a block marshal cannot read: end the log here
+        writer._failed(exc)
+    writer.close()
+    sys.stdout.write(json.dumps(writer.counts()) + "\n")
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
