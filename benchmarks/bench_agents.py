@@ -1,6 +1,7 @@
 """Agents on Zenoh: message latency between agents, CPU per agent, supervisor cost vs agent count.
 
     .venv/bin/python benchmarks/bench_agents.py [--seconds 10] [--counts 3,10,30]
+    .venv/bin/python benchmarks/bench_agents.py --fleet [--layouts 3:3,10:10,30:30,30:3] [--before REV]
 
 1. Latency: an agent's telemetry (the real payload, labctl.agents.bus.encode_telemetry) from a
    publisher process through the supervisor's router to a follower agent's subscriber, at 200 Hz
@@ -9,6 +10,19 @@
    200 Hz each) into a real AgentSupervisor (router) whose 5 ms loop merges every agent's newest
    report into the tick output, as `labctl run` in supervisor mode does: supervisor CPU (% of one
    core), merge time per tick (median, p99), reports received vs sent.
+3. Fleet (``--fleet``): real processes on one host, as in the lab — the supervisor
+   (``labctl run``, Zenoh router), one robot process per robot and the agents
+   (``labctl agent``), for ``--seconds``: layouts ``N:P`` = N robots (a chain behind one
+   circling leader) in P agent processes. Per layout: missed ticks per agent process (median,
+   max; the engine's count, else the session's tick gaps), the supervisor's missed ticks and
+   CPU (% of one core, middle half of its run), telemetry latency p99 (a probe subscribed to
+   three robots' telemetry: receive time minus the message's HLC stamp), and whether every
+   process started and closed cleanly (exit 0, no traceback). ``--before REV`` runs the same
+   single-robot layouts from a git worktree of REV too, interleaved round by round.
+
+    .venv/bin/python benchmarks/bench_agents.py --fleet --layouts 3:3,10:10,30:30,30:6,30:3 \\
+        --seconds 30 --rounds 2 --before HEAD~1
+
 Loopback only, scouting off.
 """
 
@@ -17,13 +31,22 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
+import os
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import orjson
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from tests.conftest import stop_processes  # noqa: E402
 
 PUBLISHER = r'''
 import json, sys, time, orjson, zenoh
@@ -118,11 +141,249 @@ def bench_supervisor(n: int, seconds: float) -> dict:
     }
 
 
+REPO = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
+PROBED = 3
+"""Robots whose telemetry the latency probe subscribes to (first, middle, last of the chain)."""
+
+
+def fleet_profile(n: int, port: int, folder: Path) -> tuple[Path, dict]:
+    """The zenoh-agents profile with a chain of ``n`` robots (R0 circles, R{i} follows R{i-1} at
+    d = 0.25 m, α = π/2, so the chain stands radially outside the circle), on router ``port``."""
+    data = yaml.safe_load((REPO / "profiles" / "zenoh-agents-exp1-adrc.yaml").read_text())
+    endpoint = [f"tcp/127.0.0.1:{port}"]
+    robots = [{"name": "R0", "trajectory": {"kind": "circle", "center": [0.0, 0.0], "radius": 0.5, "period_s": 30.0,
+                                            "clockwise": True}, "initial_pose": [0.52, 0.0, -1.5]}]
+    robots += [{"name": f"R{i}", "follows": f"R{i - 1}", "formation": [{"d": 0.25, "alpha": math.pi / 2}],
+                "initial_pose": [0.52 + 0.25 * i, 0.0, -1.5]} for i in range(1, n)]
+    data.update(name=f"fleet-{n}", robots=robots, safety={"geofence": {"x": [-20.0, 20.0], "y": [-20.0, 20.0]}})
+    for key in ("pose_source", "default_link"):
+        data["drivers"][key]["listen"] = endpoint
+        data["agents"]["drivers"][key]["connect"] = endpoint
+    data["agents"]["supervisor_bus"]["listen"] = endpoint
+    data["agents"]["bus"]["connect"] = endpoint
+    data["agents"]["robots"] = [r["name"] for r in robots]
+    data["metrics"]["windows_s"] = [[0.0, 5.0]]
+    path = folder / f"fleet-{n}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path, data
+
+
+def _wait_listening(port: int, timeout_s: float) -> None:
+    """Until the supervisor's router accepts connections on ``port`` (as an operator starts it first)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+
+
+def _cpu_s(pid: int) -> float | None:
+    """user + system CPU time [s] of a live process (None once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class LatencyProbe:
+    """A Zenoh client on the router subscribed to a few robots' agent telemetry: receive time
+    minus the message's HLC stamp [s] (one host: the same wall clock)."""
+
+    def __init__(self, endpoint: str, robots: list[str]) -> None:
+        import zenoh
+
+        c = zenoh.Config()
+        for key, value in (("mode", "client"), ("connect/endpoints", [endpoint]),
+                           ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False)):
+            c.insert_json5(key, json.dumps(value))
+        self.latencies: list[float] = []
+        self.session = zenoh.open(c)
+        self.subs = [self.session.declare_subscriber(f"labctl/lab/agent/{r}/telemetry", self._on) for r in robots]
+
+    def _on(self, sample) -> None:
+        try:
+            hlc = orjson.loads(bytes(sample.payload))["hlc"]
+        except (KeyError, ValueError):
+            return
+        self.latencies.append(time.time() - hlc / 1e9)
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        self.session.close()
+
+
+def _missed(meta: dict) -> int | None:
+    """Missed ticks of one session: the engine's count when recorded, else the gaps between its
+    first and last recorded tick less what the recorder dropped."""
+    stats = meta.get("ticks_stats")
+    if isinstance(stats, dict) and "missed" in stats:
+        return int(stats["missed"])
+    if meta.get("first_tick") is None:
+        return None
+    return int(meta["last_tick"] - meta["first_tick"] + 1 - meta["ticks"] - (meta.get("recorder_drops") or 0))
+
+
+def _session_meta(root: Path) -> dict:
+    found = sorted(root.glob("*/session.json")) if root.exists() else []
+    return json.loads(found[0].read_text()) if found else {}
+
+
+def _clean(stderr: str) -> bool:
+    return "Traceback" not in stderr and "Error" not in stderr
+
+
+def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, agent_args: list[str]) -> dict:
+    """One fleet run (see the module docstring); ``tree``: a checkout to run instead of this one."""
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    work.mkdir(parents=True)
+    path, data = fleet_profile(n, port, work)
+    env = dict(ENV, PYTHONPATH=str(tree)) if tree is not None else ENV
+    py = [sys.executable, "-m"]
+    names = [r["name"] for r in data["robots"]]
+    groups = [names[i * n // p:(i + 1) * n // p] for i in range(p)]
+    procs: list[subprocess.Popen] = []
+    cpu: dict[int, list[tuple[float, float]]] = {}
+    probe = None
+    try:
+        sup = subprocess.Popen(py + ["labctl", "run", str(path), "--out", str(work / "sup"), "--no-keyboard",
+                                     "--duration", str(seconds)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+        procs.append(sup)
+        _wait_listening(port, 60.0)
+        for r in data["robots"]:
+            procs.append(subprocess.Popen(
+                py + ["labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--mode", "client", "--connect", endpoint,
+                      "--no-scouting", "--pose", ",".join(str(v) for v in r["initial_pose"])],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        agents = []
+        for i, group in enumerate(groups):
+            robots = [a for r in group for a in ("--robot", r)]
+            agents.append(subprocess.Popen(
+                py + ["labctl", "agent", str(path), *robots, "--out", str(work / f"agent-{i}"),
+                      "--duration", str(seconds + 60), *agent_args],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env))
+        procs += agents
+        probe = LatencyProbe(endpoint, [names[0], names[n // 2], names[-1]][:PROBED])
+        started = time.monotonic()
+        deadline = started + seconds + 120
+        while sup.poll() is None and time.monotonic() < deadline:
+            now = time.monotonic()
+            for proc in [sup, *agents]:
+                c = _cpu_s(proc.pid)
+                if c is not None:
+                    cpu.setdefault(proc.pid, []).append((now, c))
+            time.sleep(0.5)
+        sup_err = sup.communicate(timeout=30)[1] if sup.poll() is None else sup.stderr.read()
+        agent_errs = []
+        for a in agents:
+            try:
+                agent_errs.append(a.communicate(timeout=30)[1])
+            except subprocess.TimeoutExpired:
+                agent_errs.append("did not exit within 30 s of the supervisor (Error)")
+    finally:
+        if probe is not None:
+            probe.close()
+        stop_processes(procs)
+    (work / "stderr-supervisor.txt").write_text(sup_err)
+    for i, e in enumerate(agent_errs):
+        (work / f"stderr-agent-{i}.txt").write_text(e)
+    sup_meta = _session_meta(work / "sup")
+    missed = [_missed(_session_meta(work / f"agent-{i}")) for i in range(p)]
+    known = [m for m in missed if m is not None]
+    lat = np.asarray(probe.latencies[len(probe.latencies) // 10:]) if probe is not None else np.asarray([])
+    samples = cpu.get(sup.pid, [])
+    middle = [s for s in samples if samples[0][0] + (samples[-1][0] - samples[0][0]) / 4 <= s[0]
+              <= samples[0][0] + 3 * (samples[-1][0] - samples[0][0]) / 4] if len(samples) > 4 else []
+    sup_cpu = 100 * (middle[-1][1] - middle[0][1]) / (middle[-1][0] - middle[0][0]) if len(middle) > 1 else float("nan")
+    agent_cpu = []
+    for a in agents:
+        s = cpu.get(a.pid, [])
+        mid = [x for x in s if middle and middle[0][0] <= x[0] <= middle[-1][0]]
+        if len(mid) > 1:
+            agent_cpu.append(100 * (mid[-1][1] - mid[0][1]) / (mid[-1][0] - mid[0][0]))
+    stats = sup_meta.get("ticks_stats") or {}
+    return {
+        "robots": n, "agents": p, "tree": "before" if tree is not None else "after", "args": " ".join(agent_args),
+        "missed_median": float(np.median(known)) if known else None, "missed_max": max(known) if known else None,
+        "agents_without_ticks": len(missed) - len(known),
+        "ticks_per_agent": int(round(seconds / data["tick_s"])),
+        "sup_missed": stats.get("missed"), "sup_cpu_pct": sup_cpu,
+        "agent_cpu_pct_median": float(np.median(agent_cpu)) if agent_cpu else float("nan"),
+        "latency_p99_ms": 1e3 * float(np.quantile(lat, 0.99)) if lat.size else float("nan"),
+        "latency_median_ms": 1e3 * float(np.median(lat)) if lat.size else float("nan"),
+        "sup_exit": sup.returncode, "sup_clean": _clean(sup_err), "sup_reason": sup_meta.get("reason"),
+        "agent_exits": sorted({a.returncode for a in agents}),
+        "agents_clean": sum(_clean(e) for e in agent_errs),
+        "problems": ([sup_err.strip().splitlines()[-1]] if not _clean(sup_err) and sup_err.strip() else [])
+                    + sorted({e.strip().splitlines()[-1] for e in agent_errs if not _clean(e) and e.strip()})[:3],
+    }
+
+
+def _worktree(rev: str, work: Path) -> Path:
+    path = work / "before-tree"
+    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), rev],
+                   check=True, capture_output=True, text=True)
+    (path / "labctl" / "drivers").symlink_to(Path("..") / "drivers")  # the venv maps labctl.drivers to this checkout
+    return path
+
+
+def fleet_main(args) -> None:
+    layouts = [tuple(int(v) for v in item.split(":")) for item in args.layouts.split(",")]
+    variants = [(None, [])] + [(None, v.split()) for v in args.variants]
+    work = Path(tempfile.mkdtemp(prefix="bench-fleet-", dir=args.keep))
+    before = _worktree(args.before, work) if args.before else None
+    results = []
+    try:
+        for rnd in range(args.rounds):
+            for n, p in layouts:
+                runs = list(variants)
+                if before is not None and n == p:
+                    runs.insert(0, (before, []))
+                for tree, extra in runs:
+                    tag = f"r{rnd}-{n}-{p}-{'b' if tree else 'a'}-{len(results)}"
+                    r = run_fleet(n, p, args.seconds, work / tag, tree, extra)
+                    r["round"] = rnd
+                    results.append(r)
+                    print(json.dumps(r), flush=True)
+    finally:
+        if before is not None:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(before)], capture_output=True)
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+    print()
+    print("| tree | robots / agent processes | agent options | missed ticks per agent, median / max (of N) | supervisor missed | supervisor CPU % | agent CPU % (median) | telemetry p99 [ms] | start + close ok |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in results:
+        ok = r["sup_exit"] == 0 and r["sup_clean"] and r["agent_exits"] == [0] and r["agents_clean"] == r["agents"]
+        print(f"| {r['tree']} | {r['robots']} / {r['agents']} | {r['args'] or 'default'} | {r['missed_median']} / {r['missed_max']} "
+              f"(of {r['ticks_per_agent']}) | {r['sup_missed']} | {r['sup_cpu_pct']:.1f} | {r['agent_cpu_pct_median']:.1f} | "
+              f"{r['latency_p99_ms']:.1f} | {'yes' if ok else _failure(r)} |")
+
+
+def _failure(r: dict) -> str:
+    return "NO: " + "; ".join(r["problems"])[:160] + f" (supervisor exit {r['sup_exit']}, agents {r['agent_exits']})"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--counts", default="3,10,30")
+    parser.add_argument("--fleet", action="store_true", help="real processes: supervisor, robots and agents")
+    parser.add_argument("--layouts", default="3:3,10:10,30:30,30:6,30:3", help="N:P = N robots in P agent processes")
+    parser.add_argument("--variants", action="append", default=[],
+                        help="more agent options to run each layout with, e.g. '--timer spin' (repeatable)")
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--keep", help="keep the runs' sessions and stderr in a new folder under this one")
+    parser.add_argument("--before", help="git revision to run the N:N layouts from too (a temporary git worktree)")
     args = parser.parse_args()
+    if args.fleet:
+        fleet_main(args)
+        return
     print("agents | telemetry latency median / p99 [ms] | supervisor CPU % | merge median / p99 [µs] | received / sent | publisher CPU % per agent")
     for n in (int(c) for c in args.counts.split(",")):
         r = bench_supervisor(n, args.seconds)

@@ -499,4 +499,4 @@ def test_agent_callbacks_after_close_are_ignored():
     node = AgentNode(profile, "R1", context)
     node._on_leader_telemetry(Sample())
     node.consume([], 0)
-    assert supervisor.reports == {} and node.leader_report is None
+    assert supervisor.reports == {} and all(w.report is None for w in node.leaders.values())

@@ -1,31 +1,39 @@
-"""``labctl agent PROFILE --robot NAME``: one robot's controller in its own process.
+"""``labctl agent PROFILE --robot NAME [--robot NAME …]``: robots' controllers in one agent process.
 
 The agent runs the same tick engine, ControlTick and safety supervisor as the daemon, for its
-own robot only (``controlled = [robot]``, leader chain 'direct': it needs its own pose and its
-leader's). Poses come from the profile's pose source (Zenoh in a distributed lab), commands go
-to the robot's own link (any driver). On the bus (labctl.agents.bus) it declares a liveliness
-token, publishes its telemetry every tick, follows the supervisor's start/stop, and stops its
-robot when its leader's agent is gone or silent longer than ``agents.leader_timeout_s``.
-It writes its own session, which ``labctl replay`` verifies bit for bit like any other.
+own robots only (``controlled = robots``, leader chain 'direct': each needs its own pose and its
+leader's), one tick for all of them. Poses come from the profile's pose source (Zenoh in a
+distributed lab), commands go to each robot's own link (any driver). On the bus
+(labctl.agents.bus) each robot declares its liveliness token and publishes its telemetry every
+tick; the process follows the supervisor's start/stop; a robot whose leader runs in another
+agent process stops when that leader's agent is gone or silent longer than
+``agents.leader_timeout_s`` (:class:`AgentNode`). It writes its own session, which
+``labctl replay`` verifies bit for bit like any other.
 
 Joining a running experiment (an agent restarted mid-run): the agent asks the supervisor's
 queryable on ``labctl/<lab>/control`` for the experiment's start time (every
 ``CONTROL_QUERY_PERIOD_S`` until it has one), so its ticks keep the common index
-``k = (t − start)/h``. While its controller has no state for its robot (observers initialised
-from fresh poses) the robot is held stopped (``agent_joining``); its followers' agents hold
-theirs while it reports that reason (``leader_agent_joining``). Both then resume through the
-safety supervisor's normal rule (``resume_hold_s`` of all clear).
+``k = (t − start)/h``. While its controller has no state for a robot (observers initialised
+from fresh poses) that robot is held stopped (``agent_joining``); its followers hold theirs
+while it reports that reason (``leader_agent_joining``; in the same process they stop with it,
+``leader_stopped``). All then resume through the safety supervisor's normal rule
+(``resume_hold_s`` of all clear).
+
+Robots in one process share one reference clock τ (ControlTick's: it pauses while any of them
+is stopped, as in the central daemon); robots in separate processes each have their own.
 """
 
 from __future__ import annotations
 
 import asyncio
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+import orjson
+
 from labctl.agents.bus import (
-    release_node_session,
     AgentReport,
     DropCounter,
     agent_alive_key,
@@ -33,11 +41,14 @@ from labctl.agents.bus import (
     control_key,
     decode_telemetry,
     encode_telemetry,
+    release_node_session,
+    robot_of_key,
 )
 from labctl.errors import ProfileError
 from labctl.profile import Profile
 from labctl.runtime.assembly import build_drivers
 from labctl.runtime.daemon import Daemon, RunOutcome
+from labctl.runtime.ports import DriverError
 from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import LEADER_STOPPED
 from labctl.telemetry import TelemetrySample
@@ -48,6 +59,8 @@ JOINING = "agent_joining"
 LEADER_JOINING = "leader_agent_joining"
 CONTROL_QUERY_PERIOD_S = 0.5
 """How often [s] an agent without a start time asks the supervisor's control queryable."""
+OPEN_RETRY_S = 0.25
+"""Pause [s] between attempts to reach the bus at start."""
 
 
 def bus_options(profile: Profile, supervisor: bool = False):
@@ -67,49 +80,102 @@ def agent_profile(profile: Profile) -> Profile:
     return profile.model_copy(update={"drivers": profile.agents.drivers})
 
 
+@dataclass
+class LeaderWatch:
+    """What this process knows of one leader whose controller runs in another agent process.
+    Written on Zenoh's threads, read by the tick."""
+
+    alive: bool = False
+    report: AgentReport | None = None
+    seen_at: float | None = None
+    """When its last valid telemetry arrived [s, time.monotonic]."""
+
+    def stop_reason(self, now: float, timeout_s: float) -> str | None:
+        """Why its followers must stop at ``now`` [s], None when they may move."""
+        if not self.alive or self.seen_at is None or now - self.seen_at > timeout_s:
+            return LEADER_AGENT_LOST
+        report = self.report
+        if report is not None and JOINING in (report.data.get("stopped") or ()):
+            return LEADER_JOINING
+        if report is not None and report.data.get("stopped"):  # followers of a stopped robot stop
+            return LEADER_STOPPED
+        return None
+
+
 class AgentNode:
-    """One agent's presence on the bus. Callbacks store; the tick reads (never blocks)."""
+    """One agent process's presence on the bus, for one or several robots. Callbacks store;
+    the tick reads (never blocks).
+
+    Each robot keeps its own keys (liveliness token, telemetry). A robot whose leader runs in
+    another agent process watches that leader on the bus (its token, its telemetry, silence
+    longer than ``agents.leader_timeout_s``); a robot whose leader is in this process reads it
+    directly: the safety supervisor of the shared tick stops a follower on the tick its leader
+    stops (:data:`labctl.runtime.safety.LEADER_STOPPED`). Either way every robot's controller
+    uses only its own measurements (its pose and its leader's, eq. 3).
+    """
 
     name = "agent-bus"
     queue_length = 400
 
-    def __init__(self, profile: Profile, robot: str, context: DriverContext) -> None:
+    def __init__(self, profile: Profile, robots: list[str] | str, context: DriverContext) -> None:
         self.profile = profile
-        self.robot = robot
+        self.robots = [robots] if isinstance(robots, str) else list(robots)
         self.context = context
         self.lab = profile.agents.lab
-        self.leader = profile.graph().leader_of[robot]
-        self.leader_has_agent = self.leader is not None and self.leader in profile.agents.robots
+        leader_of = profile.graph().leader_of
+        self.external_leader = {
+            r: leader for r in self.robots
+            if (leader := leader_of[r]) is not None and leader in profile.agents.robots and leader not in self.robots
+        }
+        """Robot → its leader, for robots whose leader's controller runs in another agent process."""
+        self.leaders = {leader: LeaderWatch() for leader in self.external_leader.values()}
         self.options = bus_options(profile)
         self.drops = DropCounter()
-        self.leader_alive = False
-        self.leader_report: AgentReport | None = None
-        self.leader_seen_at: float | None = None
         self.started = not profile.agents.wait_for_start
         self.start_unix: float | None = None
         self.stop_requested: str | None = None
-        self.joining = False
-        """True for an agent that started ticking after the experiment's start (restarted mid-run)."""
-        self.has_state: Callable[[], bool] = lambda: True
-        """Whether the controller has state for this robot (set by run_agent)."""
+        self.joining: set[str] = set()
+        """Robots held until their controller has state (the agent started after the experiment's start)."""
+        self.has_state: Callable[[str], bool] = lambda robot: True
+        """Whether the controller has state for a robot (set by run_agent)."""
         self._session = None
+        self._closed = False
         self._declared: list[Any] = []
+        self._publishers: dict[str, Any] = {}
         self._last_tick: dict[str, int] = {}
 
-    async def open(self) -> None:
+    async def open(self, timeout_s: float = 0.0) -> None:
+        """Open the bus session, retrying for up to ``timeout_s`` [s] while its endpoint cannot
+        be reached (the supervisor's router may come up after its agents), and declare the keys."""
         from labctl.drivers.zenoh_bus.session import pool_of
 
-        self._session = await pool_of(self.context.shared).acquire(self.options)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self._session = await pool_of(self.context.shared).acquire(self.options)
+                break
+            except DriverError:
+                if time.monotonic() + OPEN_RETRY_S > deadline:
+                    raise
+                self.drops.drop("bus not reachable yet at start (retried)")
+                await asyncio.sleep(OPEN_RETRY_S)
         s = self._session
-        self._declared.append(s.liveliness().declare_token(agent_alive_key(self.lab, self.robot)))
-        self._publisher = s.declare_publisher(agent_telemetry_key(self.lab, self.robot))
-        self._declared.append(self._publisher)
+        for robot in self.robots:
+            self._publishers[robot] = s.declare_publisher(agent_telemetry_key(self.lab, robot))
+            self._declared.append(self._publishers[robot])
         self._declared.append(s.declare_subscriber(control_key(self.lab), self._on_control))
-        if self.leader_has_agent:
-            self._declared.append(
-                s.liveliness().declare_subscriber(agent_alive_key(self.lab, self.leader), self._on_leader_alive, history=True)
-            )
-            self._declared.append(s.declare_subscriber(agent_telemetry_key(self.lab, self.leader), self._on_leader_telemetry))
+        for leader in self.leaders:
+            self._declared.append(s.liveliness().declare_subscriber(
+                agent_alive_key(self.lab, leader), self._on_leader_alive, history=True))
+            self._declared.append(s.declare_subscriber(agent_telemetry_key(self.lab, leader), self._on_leader_telemetry))
+
+    async def announce(self) -> None:
+        """Declare each robot's liveliness token: this agent is ready (its drivers are open)."""
+        session = self._session
+        if session is None:
+            return
+        for robot in self.robots:
+            self._declared.append(session.liveliness().declare_token(agent_alive_key(self.lab, robot)))
 
     def query_control(self) -> None:
         """Ask the supervisor's control queryable for the experiment's state (the reply comes
@@ -128,6 +194,8 @@ class AgentNode:
             self.drops.drop("control query failed")
 
     def _on_control_reply(self, reply) -> None:
+        if self._closed:
+            return
         sample = reply.ok
         if sample is None:
             self.drops.drop("control query answered with an error")
@@ -135,8 +203,8 @@ class AgentNode:
         self._on_control(sample)
 
     def _on_control(self, sample) -> None:
-        import orjson
-
+        if self._closed:  # Zenoh's threads may call in after close, even while the interpreter exits
+            return
         try:
             data = orjson.loads(bytes(sample.payload))
             run = bool(data["run"])
@@ -152,113 +220,153 @@ class AgentNode:
             self.stop_requested = str(data.get("reason", "supervisor stopped the experiment"))
 
     def _on_leader_alive(self, sample) -> None:
+        if self._closed:
+            return
         import zenoh
 
-        self.leader_alive = sample.kind == zenoh.SampleKind.PUT
+        watch = self.leaders.get(robot_of_key(sample.key_expr))
+        if watch is not None:
+            watch.alive = sample.kind == zenoh.SampleKind.PUT
 
     def _on_leader_telemetry(self, sample) -> None:
         session = self._session
-        if session is None:  # a sample that raced the close
+        if session is None or self._closed:  # a sample that raced the close
+            return
+        leader = robot_of_key(sample.key_expr)
+        watch = self.leaders.get(leader)
+        if watch is None:
+            self.drops.drop(f"telemetry from robot {leader!r} that no robot here follows")
             return
         local = session.new_timestamp().get_time_as_ntp64().as_nanos()
         report = decode_telemetry(
-            bytes(sample.payload), self.leader, {self.leader}, self._last_tick, local,
+            bytes(sample.payload), leader, {leader}, self._last_tick, local,
             self.profile.agents.future_tolerance_s, self.drops,
         )
         if report is not None:
-            self._last_tick[self.leader] = report.tick
-            self.leader_report = report
-            self.leader_seen_at = time.monotonic()
+            self._last_tick[leader] = report.tick
+            watch.report = report
+            watch.seen_at = time.monotonic()
+
+    def mark_joining(self) -> None:
+        """Hold every robot of this process until its controller has state (a late join)."""
+        self.joining = set(self.robots)
 
     def extra_stops(self, k: int) -> dict[str, str] | None:
-        """Stops decided on the bus for this tick (read by the tick, never blocks)."""
+        """Stops decided on the bus for this tick, per robot (read by the tick, never blocks)."""
         if not self.started:
-            return {self.robot: NOT_STARTED}
-        if self.joining:  # this robot's own state first: its leader's reasons follow once it has one
-            if not self.has_state():
-                return {self.robot: JOINING}
-            self.joining = False
-        if self.leader_has_agent:
-            seen = self.leader_seen_at
-            silent = seen is None or time.monotonic() - seen > self.profile.agents.leader_timeout_s
-            if not self.leader_alive or silent:
-                return {self.robot: LEADER_AGENT_LOST}
-            report = self.leader_report
-            if report is not None and JOINING in (report.data.get("stopped") or ()):
-                return {self.robot: LEADER_JOINING}
-            if report is not None and report.data.get("stopped"):  # followers of a stopped robot stop
-                return {self.robot: LEADER_STOPPED}
-        return None
+            return dict.fromkeys(self.robots, NOT_STARTED)
+        stops: dict[str, str] = {}
+        if self.joining:  # a robot's own state first: its leader's reasons follow once it has one
+            self.joining = {r for r in self.joining if not self.has_state(r)}
+            stops.update(dict.fromkeys(self.joining, JOINING))
+        now = time.monotonic()
+        timeout = self.profile.agents.leader_timeout_s
+        for robot, leader in self.external_leader.items():
+            if robot not in stops and (reason := self.leaders[leader].stop_reason(now, timeout)) is not None:
+                stops[robot] = reason
+        return stops or None
 
-    # TelemetryConsumer: publish each tick off the tick path
+    # TelemetryConsumer: publish each tick off the tick path, one message per robot on its own key
     def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
         session = self._session
         if session is None:
             return
         for s in samples:
-            hlc = session.new_timestamp().get_time_as_ntp64().as_nanos()
-            self._publisher.put(encode_telemetry(self.robot, hlc, s))
+            for robot, publisher in self._publishers.items():
+                hlc = session.new_timestamp().get_time_as_ntp64().as_nanos()
+                publisher.put(encode_telemetry(robot, hlc, s))
 
     async def close(self) -> None:
         """Undeclare (bounded: a stuck session is left to its pool) and release the session."""
+        self._closed = True
         declared, self._declared = list(self._declared), []
         session, self._session = self._session, None
+        self._publishers = {}
         await release_node_session(self.context, self.options, session, declared, self.drops, "agent")
 
 
-async def _wait_for_start(node: AgentNode, timeout_s: float) -> None:
-    """Until the start time is known (from the control key or the supervisor's queryable) or
-    ``timeout_s`` [s] passed; asks the queryable every ``CONTROL_QUERY_PERIOD_S``."""
-    deadline = time.monotonic() + timeout_s
-    next_query = 0.0
-    while node.start_unix is None and time.monotonic() < deadline:
-        if time.monotonic() >= next_query:
-            node.query_control()
-            next_query = time.monotonic() + CONTROL_QUERY_PERIOD_S
-        await asyncio.sleep(0.01)
+class StartWait:
+    """The agent's pre-flight condition "the supervisor gave the start time": asks the
+    supervisor's control queryable every ``CONTROL_QUERY_PERIOD_S`` until it has one."""
+
+    def __init__(self, node: AgentNode) -> None:
+        self.node = node
+        self._next_query = 0.0
+
+    def __call__(self) -> str | None:
+        if self.node.start_unix is not None:
+            return None
+        now = time.monotonic()
+        if now >= self._next_query:
+            self.node.query_control()
+            self._next_query = now + CONTROL_QUERY_PERIOD_S
+        return "no start time from the supervisor yet"
 
 
 def _tick_zero(node: AgentNode, tick_s: float) -> float:
     """Tick 0 of the experiment on this process's monotonic clock [s]; marks a late join
-    (tick 0 more than a tick ago) so the robot is held until its controller has state."""
+    (tick 0 more than a tick ago) so the robots are held until their controller has state."""
     start = time.monotonic() + (node.start_unix - time.time())
     if start < time.monotonic() - tick_s:
-        node.joining = True
+        node.mark_joining()
     return start
 
 
-async def run_agent(profile: Profile, robot: str, clock, session_root: Path, status=None, on_event=None,
+def agent_folder_name(profile_name: str, robots: list[str]) -> str:
+    """The session folder stem of an agent: its robots, the first and a count beyond three."""
+    names = "-".join(robots) if len(robots) <= 3 else f"{robots[0]}-and-{len(robots) - 1}-more"
+    return f"{profile_name}-agent-{names}"
+
+
+async def run_agent(profile: Profile, robots: list[str] | str, clock, session_root: Path, status=None, on_event=None,
                     session_meta=None) -> tuple[RunOutcome, Path]:
-    """Run one agent until the profile's duration ends, the supervisor stops it, or a signal;
-    ``session_meta``: extra session.json keys (e.g. the CLI's security review)."""
+    """Run one agent process for ``robots`` (one tick for all of them) until the profile's
+    duration ends, the supervisor stops it, or a signal; ``session_meta``: extra session.json
+    keys (e.g. the CLI's security review).
+
+    Start: the bus session opens first (retried while the supervisor's router is not up yet,
+    for ``drivers.preflight_timeout_s``), then the drivers; only then does each robot declare
+    its liveliness token, so the supervisor's "every agent alive" means every agent is ready
+    and its start lead covers only the pose check. Pre-flight then waits for poses, links and
+    the supervisor's start time (with ``wait_for_start``: 3 × ``preflight_timeout_s`` in all).
+    """
+    from labctl.agents.access import install_agent_access
     from labctl.session.recorder import SessionRecorder, new_session_dir
 
-    if robot not in profile.agents.robots:
-        raise ProfileError(f"--robot {robot!r}: not in agents.robots {profile.agents.robots}")
-    from labctl.agents.access import install_agent_access
-
+    robots = [robots] if isinstance(robots, str) else list(dict.fromkeys(robots))
+    unknown = [r for r in robots if r not in profile.agents.robots]
+    if not robots or unknown:
+        raise ProfileError(f"--robot {', '.join(unknown) or '(none)'}: not in agents.robots {profile.agents.robots}")
     profile = agent_profile(profile)
-    source, links, context = build_drivers(profile, clock, robots=[robot])
-    install_agent_access(profile, context.shared, robot)
-    node = AgentNode(profile, robot, context)
-    folder = new_session_dir(session_root, f"{profile.name}-agent-{robot}")
+    if profile.agents.access_control is not None and len(robots) > 1:
+        raise ProfileError("agents.access_control: one robot per agent process (each agent authenticates as its robot); "
+                           f"got --robot {', '.join(robots)}")
+    source, links, context = build_drivers(profile, clock, robots=robots)
+    install_agent_access(profile, context.shared, robots[0])
+    node = AgentNode(profile, robots, context)
+    folder = new_session_dir(session_root, agent_folder_name(profile.name, robots))
+    single = {"robot": robots[0]} if len(robots) == 1 else {}
     recorder = SessionRecorder(
-        folder, profile, "agent", {"robot": robot, "controlled": [robot], "leader_chain": "direct", **(session_meta or {})}
+        folder, profile, "agent", {**single, "controlled": robots, "leader_chain": "direct", **(session_meta or {})}
     )
+    wait = profile.agents.wait_for_start
+    run_profile = profile
+    if wait:  # the supervisor's start is one more pre-flight condition: as long as before for it
+        drivers = profile.drivers.model_copy(update={"preflight_timeout_s": 3 * profile.drivers.preflight_timeout_s})
+        run_profile = profile.model_copy(update={"drivers": drivers})
     daemon = Daemon(
-        profile, clock, source, links, controlled=[robot], leader_chain="direct", extra_stops=node.extra_stops,
+        run_profile, clock, source, links, controlled=robots, leader_chain="direct", extra_stops=node.extra_stops,
         telemetry=[recorder, node], context=context, status=status, on_event=on_event,
         tick_hooks=[lambda k: daemon.request_stop(f"supervisor: {node.stop_requested}") if node.stop_requested else None],
+        preflight_checks=[StartWait(node)] if wait else None, open_extra=node.announce,
+        start_at=(lambda: _tick_zero(node, profile.tick_s)) if wait else None,
     )
-    node.has_state = lambda: robot in daemon.tick.state
+    node.has_state = lambda robot: robot in daemon.tick.state
     try:
-        await node.open()
-        if profile.agents.wait_for_start:
-            await _wait_for_start(node, 3 * profile.drivers.preflight_timeout_s)
-            if node.start_unix is not None:
-                daemon.start_at = lambda: _tick_zero(node, profile.tick_s)
+        await node.open(profile.drivers.preflight_timeout_s)
         outcome = await daemon.run()
     finally:
         await node.close()
-    recorder.finalize(exit_code=outcome.exit_code, reason=outcome.reason, bus_drops=node.drops.counts)
+    recorder.finalize(exit_code=outcome.exit_code, reason=outcome.reason, bus_drops=node.drops.counts,
+                      ticks_stats=None if outcome.stats is None else asdict(outcome.stats))
     return outcome, folder

@@ -35,6 +35,12 @@ def control_key(lab: str) -> str:
     return f"labctl/{lab}/control"
 
 
+def robot_of_key(key: object) -> str:
+    """The ``<robot>`` chunk of an agent key (``labctl/<lab>/agent/<robot>/…``), "" if none."""
+    parts = str(key).split("/")
+    return parts[3] if len(parts) > 3 else ""
+
+
 def hlc_seconds(hlc_ns: int) -> float:
     """An HLC timestamp [ns since the Unix epoch] as seconds."""
     return hlc_ns / NS_PER_S
@@ -147,7 +153,8 @@ def undeclare_all(declared: list[Any]) -> None:
 
 
 def encode_telemetry(robot: str, hlc: int, sample) -> bytes:
-    """One agent tick (a TelemetrySample of its own daemon) as the telemetry payload."""
+    """One robot's part of an agent tick (a TelemetrySample of its own daemon) as its telemetry
+    payload: only that robot's command, pose and stop reasons."""
     out = sample.out
     res = out.results.get(robot)
     pose = out.fresh.get(robot)
@@ -161,7 +168,7 @@ def encode_telemetry(robot: str, hlc: int, sample) -> bytes:
         "compute": sample.compute_s if math.isfinite(sample.compute_s) else None,
         "applied": [applied[0], applied[1]],
         "pose": None if pose is None else [pose[0], pose[1], pose[2]],
-        "stopped": sorted({*(sample.extra_stops or {}).values(), *out.stopped.get(robot, ())}),
+        "stopped": sorted({*filter(None, [(sample.extra_stops or {}).get(robot)]), *out.stopped.get(robot, ())}),
     }
     if res is not None:
         o = res.output

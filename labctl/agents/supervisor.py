@@ -19,7 +19,16 @@ from typing import Any
 import orjson
 
 from labctl.agents.agent import bus_options
-from labctl.agents.bus import release_node_session, AgentReport, DropCounter, agent_alive_key, agent_telemetry_key, control_key, decode_telemetry
+from labctl.agents.bus import (
+    AgentReport,
+    DropCounter,
+    agent_alive_key,
+    agent_telemetry_key,
+    control_key,
+    decode_telemetry,
+    release_node_session,
+    robot_of_key,
+)
 from labctl.core.control import ControlOutput
 from labctl.core.formation import RobotResult
 from labctl.profile import Profile
@@ -47,6 +56,9 @@ class AgentSupervisor:
         self._last_tick: dict[str, int] = {}
         self._lock = threading.Lock()
         self._session = None
+        self._closed = False
+        """Set first thing at close: Zenoh's threads may still call in (even while the
+        interpreter exits, after a close that timed out); every callback then returns at once."""
         self._declared: list[Any] = []
         self._events: list[tuple[str, str | None, str]] = []
         self._control = orjson.dumps({"run": False, "reason": "supervisor: not started yet", "by": "supervisor"})
@@ -65,6 +77,8 @@ class AgentSupervisor:
 
     def _on_control_query(self, query) -> None:
         """Answer with the newest control message (Zenoh's thread; one small reply)."""
+        if self._closed:
+            return
         import zenoh
 
         self.control_queries += 1
@@ -73,15 +87,12 @@ class AgentSupervisor:
         except zenoh.ZError:
             self.drops.drop("control query reply failed")
 
-    @staticmethod
-    def _robot_of(key: str) -> str:
-        parts = str(key).split("/")
-        return parts[3] if len(parts) > 3 else ""
-
     def _on_alive(self, sample) -> None:
+        if self._closed:
+            return
         import zenoh
 
-        robot = self._robot_of(sample.key_expr)
+        robot = robot_of_key(sample.key_expr)
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 if robot not in self.agents:
@@ -97,9 +108,9 @@ class AgentSupervisor:
 
     def _on_telemetry(self, sample) -> None:
         session = self._session
-        if session is None:  # a sample that raced the close
+        if session is None or self._closed:  # a sample that raced the close
             return
-        robot = self._robot_of(sample.key_expr)
+        robot = robot_of_key(sample.key_expr)
         local = session.new_timestamp().get_time_as_ntp64().as_nanos()
         report = decode_telemetry(
             bytes(sample.payload), robot, set(self.agents), self._last_tick, local,
@@ -187,6 +198,7 @@ class AgentSupervisor:
 
     async def close(self) -> None:
         """Undeclare (bounded: a stuck session is left to its pool) and release the session."""
+        self._closed = True
         declared, self._declared = list(self._declared), []
         session, self._session = self._session, None
         await release_node_session(self.context, self.options, session, declared, self.drops, "supervisor")

@@ -15,6 +15,7 @@ from rich.table import Table
 
 from labctl import settings
 from labctl.errors import LabctlError, ProfileError
+from labctl.runtime.clock import TimerMode
 from labctl.runtime.keepawake import KeepAwakeMode
 from labctl.cli.common import (
     AllowUncertified,
@@ -295,23 +296,35 @@ def finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: st
 
 
 
-@app.command(epilog=examples("labctl agent zenoh-agents-exp1-adrc --robot R2   # with: labctl run zenoh-agents-exp1-adrc"))
+TIMER_HELP = ("How the tick waits: sleep (the kernel timer alone: ~0.1 ms lateness, no CPU between ticks) | "
+              "spin (wakes 0.5 ms early and spins: µs lateness, 10 % of a core at 5 ms).")
+
+
+@app.command(epilog=examples("labctl agent zenoh-agents-exp1-adrc --robot R2   # with: labctl run zenoh-agents-exp1-adrc",
+                             "labctl agent zenoh-agents-exp1-adrc --robot R2 --robot R1   # two robots, one tick"))
 def agent(
     profile: Annotated[str, typer.Argument(help="Profile file or profile name (with an agents: section).")],
-    robot: Annotated[str, typer.Option("--robot", help="The robot whose controller this agent runs.")],
+    robot: Annotated[list[str], typer.Option("--robot", help="A robot whose controller this agent runs (repeatable: one tick for all).")],
     out: Annotated[Path, sessions_option("Sessions folder for this agent's own session.")] = settings.DEFAULT_SESSIONS,
     duration: Annotated[Optional[float], typer.Option(help="Run for this long [s] instead of the profile's duration_s.")] = None,
     realtime_priority: Annotated[bool, typer.Option(help="Try SCHED_FIFO for the tick.")] = True,
-    keep_cpu_awake: Annotated[KeepAwakeMode, keep_awake_option()] = KeepAwakeMode.auto,
+    keep_cpu_awake: Annotated[KeepAwakeMode, typer.Option(
+        envvar=settings.KEEP_CPU_AWAKE, case_sensitive=False,
+        help="Pin the tick to the CPU with the fewest labctl ticks, with a SCHED_IDLE spinner there unless one runs "
+             "already, so a virtual CPU never halts between ticks (auto: only in a virtual machine).")] = KeepAwakeMode.auto,
+    timer: Annotated[TimerMode, typer.Option(case_sensitive=False, help=TIMER_HELP)] = TimerMode.sleep,
     allow_uncertified: AllowUncertified = False,
 ) -> None:
-    """Run one robot's controller (leader or follower) in its own process, on the Zenoh bus."""
+    """Run robots' controllers (leaders or followers) in one process, on the Zenoh bus: one per
+    robot, or several with one tick (each robot keeps its own keys and leader rules)."""
     import asyncio
 
     from labctl.agents.agent import run_agent
     from labctl.runtime.assembly import check_drivers
-    from labctl.runtime.clock import RealTimeClock, try_realtime_priority
+    from labctl.runtime.clock import realtime_clock, try_realtime_priority
+    from labctl.runtime.keepawake import start_if_wanted
 
+    robots = list(dict.fromkeys(robot))
     try:
         p = resolve_profile(profile)
         if duration is not None:
@@ -319,14 +332,17 @@ def agent(
         from labctl.agents.agent import agent_profile
 
         check_drivers(agent_profile(p))
-        if robot not in p.agents.robots:
-            raise ProfileError(f"--robot {robot!r}: not listed in agents.robots {p.agents.robots}")
+        unknown = [r for r in robots if r not in p.agents.robots]
+        if unknown:
+            raise ProfileError(f"--robot {', '.join(unknown)}: not listed in agents.robots {p.agents.robots}")
         certificate = certificate_gate(p, allow_uncertified)
         exposure = security_gate(p, "agent")
     except LabctlError as exc:
         raise fail_with(exc) from None
     fifo = try_realtime_priority() if realtime_priority else False
-    err_console.print(f"[bold]labctl agent[/] {p.name} --robot {robot}: tick {p.tick_s * 1e3:g} ms{' (SCHED_FIFO)' if fifo else ''}")
+    named = " ".join(f"--robot {r}" for r in robots)
+    err_console.print(f"[bold]labctl agent[/] {p.name} {named}: tick {p.tick_s * 1e3:g} ms, timer {timer.value}"
+                      f"{' (SCHED_FIFO)' if fifo else ''}")
     warn_insecure(exposure)
 
     from labctl.runtime.operator import format_event
@@ -334,15 +350,19 @@ def agent(
     def event(e) -> None:
         err_console.print("  " + format_event(e, p.tick_s), highlight=False, markup=False)
 
-    clock = RealTimeClock()
-    awake = keep_awake(keep_cpu_awake, False)
+    clock = realtime_clock(timer)
+    awake = start_if_wanted(keep_cpu_awake, spread=True)
+    if awake is not None:
+        shared = "" if awake.procs else " (sharing the spinner already there)"
+        err_console.print(f"tick pinned to CPU {awake.cpus[0]}, kept awake by a SCHED_IDLE spinner{shared} "
+                          f"(--keep-cpu-awake {keep_cpu_awake.value}; see --help)")
     try:
-        outcome, folder = asyncio.run(run_agent(p, robot, clock, out, on_event=event, session_meta={"security": exposure.record(), "certificate": certificate}))
+        outcome, folder = asyncio.run(run_agent(p, robots, clock, out, on_event=event, session_meta={"security": exposure.record(), "certificate": certificate}))
     except LabctlError as exc:
         raise fail_with(exc) from None
     finally:
         if awake is not None:
             awake.stop()
         clock.close()
-    err_console.print(f"agent {robot} ended: {outcome.reason} (exit {outcome.exit_code}); session {folder}")
+    err_console.print(f"agent {', '.join(robots)} ended: {outcome.reason} (exit {outcome.exit_code}); session {folder}")
     raise typer.Exit(outcome.exit_code)

@@ -11,6 +11,7 @@ import ctypes
 import math
 import os
 import time
+from enum import Enum
 from types import TracebackType
 from typing import Protocol, runtime_checkable
 
@@ -19,7 +20,9 @@ from labctl.errors import ConfigurationError
 __all__ = [
     "Clock",
     "RealTimeClock",
+    "TimerMode",
     "VirtualClock",
+    "realtime_clock",
     "restore_normal_priority",
     "try_realtime_priority",
 ]
@@ -106,6 +109,30 @@ class _TimerFd:
             raise OSError(err, f"timerfd_settime: {os.strerror(err)}")
 
 
+class TimerMode(str, Enum):
+    """How a real-time clock waits for a tick's deadline.
+
+    spin: the timerfd wakes it ``SPIN_LEAD_S`` early and it spins the rest (lateness a few µs;
+    costs ``SPIN_LEAD_S / h`` of a core, 10 % at 5 ms, whether the tick needs it or not).
+    sleep: the timerfd alone (lateness the kernel's wake-up, ~50–100 µs; no CPU between ticks):
+    for processes that do not need µs lateness and share cores with many others (agents).
+    """
+
+    spin = "spin"
+    sleep = "sleep"
+
+
+SPIN_LEAD_S = 0.5e-3
+"""How long before a deadline [s] a spinning clock stops sleeping."""
+
+
+def realtime_clock(mode: TimerMode | str = TimerMode.spin) -> RealTimeClock:
+    """The real-time clock for ``mode`` (see :class:`TimerMode`)."""
+    if TimerMode(mode) == TimerMode.sleep:
+        return RealTimeClock(lead_s=0.0, fallback_lead_s=0.0)
+    return RealTimeClock(lead_s=SPIN_LEAD_S)
+
+
 class RealTimeClock:
     """Wall-clock time from ``time.monotonic`` (CLOCK_MONOTONIC on Linux).
 
@@ -113,13 +140,13 @@ class RealTimeClock:
     ``lead_s`` before the deadline, then spins the last stretch to the exact deadline. Without
     a timerfd (not Linux, or a loop without ``add_reader``) it waits with ``loop.call_at``,
     armed ``fallback_lead_s`` early to absorb the loop's millisecond rounding, then spins.
-    Every call yields to the event loop at least once, even when the deadline has passed.
+    With both leads 0 it only sleeps (:func:`realtime_clock`, ``TimerMode.sleep``). Every call yields to the event loop at least once, even when the deadline has passed.
     Call :meth:`close` (or use ``with``) to release the timerfd.
     """
 
     def __init__(
         self,
-        lead_s: float = 0.5e-3,
+        lead_s: float = SPIN_LEAD_S,
         fallback_lead_s: float = 1.5e-3,
         use_timerfd: bool = True,
     ) -> None:

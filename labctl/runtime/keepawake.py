@@ -17,6 +17,11 @@ to gain: ``auto`` starts it only when the CPU reports a hypervisor.
 
 The spinner exits when its parent does (PR_SET_PDEATHSIG, and a parent check every few
 milliseconds), so a killed daemon leaves none behind.
+
+Many labctl processes on one host (agents, ``spread``): each tick is pinned to the CPU with the
+fewest labctl ticks already pinned (read from /proc), and a CPU that already has a labctl
+spinner gets no second one. Without it every process pinned itself and its spinner to the same
+(highest) CPU: 30 agents on one CPU of two (issue 14).
 """
 
 from __future__ import annotations
@@ -55,9 +60,74 @@ def wanted(mode: KeepAwakeMode) -> bool:
     return mode == KeepAwakeMode.on or (mode == KeepAwakeMode.auto and hypervisor_present())
 
 
-def start_if_wanted(mode: KeepAwakeMode | str) -> CpuKeepAwake | None:
-    """Spinners started if ``mode`` asks for them on this machine, else None."""
-    return CpuKeepAwake().start() if wanted(KeepAwakeMode(mode)) else None
+def start_if_wanted(mode: KeepAwakeMode | str, spread: bool = False) -> CpuKeepAwake | None:
+    """Spinners started if ``mode`` asks for them on this machine, else None; ``spread``: the
+    tick goes to the CPU with the fewest labctl ticks pinned, sharing a spinner already there."""
+    if not wanted(KeepAwakeMode(mode)):
+        return None
+    if not spread:
+        return CpuKeepAwake().start()
+    cpu = choose_cpu(os.sched_getaffinity(0), pinned_ticks())
+    return CpuKeepAwake([cpu], share=True).start()
+
+
+def choose_cpu(allowed: set[int], pinned: dict[int, int]) -> int:
+    """The allowed CPU with the fewest ticks pinned to it; ties go to the highest-numbered."""
+    return min(sorted(allowed, reverse=True), key=lambda cpu: pinned.get(cpu, 0))
+
+
+def _is_labctl(argv: list[str]) -> bool:
+    return any(a == "labctl" or a.endswith("/labctl") for a in argv[:3]) or "labctl.__main__" in argv[:3]
+
+
+def _argv(pid_dir: Path) -> list[str]:
+    try:
+        return pid_dir.joinpath("cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return []
+
+
+def _single_cpu(pid_dir: Path) -> int | None:
+    """The one CPU a process is pinned to, None when it may run on several (or is gone)."""
+    try:
+        text = pid_dir.joinpath("status").read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("Cpus_allowed_list:"):
+            value = line.split(":", 1)[1].strip()
+            return int(value) if value.isdigit() else None
+    return None
+
+
+def pinned_ticks(proc: Path = Path("/proc"), me: int | None = None) -> dict[int, int]:
+    """How many other labctl processes (``labctl run``/``agent``) are pinned to each CPU."""
+    me = os.getpid() if me is None else me
+    counts: dict[int, int] = {}
+    for pid_dir in proc.iterdir():
+        if not pid_dir.name.isdigit() or int(pid_dir.name) == me:
+            continue
+        argv = _argv(pid_dir)
+        if not _is_labctl(argv) or not ({"run", "agent"} & set(argv[:4])):
+            continue
+        cpu = _single_cpu(pid_dir)
+        if cpu is not None:
+            counts[cpu] = counts.get(cpu, 0) + 1
+    return counts
+
+
+def spinner_cpus(proc: Path = Path("/proc")) -> set[int]:
+    """CPUs on which a labctl keep-awake spinner runs (any parent)."""
+    cpus: set[int] = set()
+    for pid_dir in proc.iterdir():
+        if not pid_dir.name.isdigit():
+            continue
+        argv = _argv(pid_dir)
+        if "labctl.runtime.keepawake" in argv[:3]:
+            i = argv.index("labctl.runtime.keepawake")
+            if i + 1 < len(argv) and argv[i + 1].isdigit():
+                cpus.add(int(argv[i + 1]))
+    return cpus
 
 
 class CpuKeepAwake:
@@ -65,18 +135,21 @@ class CpuKeepAwake:
 
     ``cpus``: where to spin (default: the highest-numbered CPU this thread may use). With
     ``pin_caller`` the calling thread — and threads and processes it starts afterwards — runs
-    on the first of them until ``stop``.
+    on the first of them until ``stop``. ``share``: no spinner on a CPU where a labctl spinner
+    already runs (it keeps that CPU awake for every process pinned there while its owner lives).
     """
 
-    def __init__(self, cpus: list[int] | None = None, pin_caller: bool = True) -> None:
+    def __init__(self, cpus: list[int] | None = None, pin_caller: bool = True, share: bool = False) -> None:
         self.cpus = [max(os.sched_getaffinity(0))] if cpus is None else list(cpus)
         self.pin_caller = pin_caller
+        self.share = share
         self.procs: list[subprocess.Popen] = []
         self._caller_affinity: set[int] | None = None
 
     def start(self) -> CpuKeepAwake:
         parent = str(os.getpid())
-        for cpu in self.cpus:
+        busy = spinner_cpus() if self.share else set()
+        for cpu in (c for c in self.cpus if c not in busy):
             self.procs.append(
                 subprocess.Popen(
                     [sys.executable, "-m", "labctl.runtime.keepawake", str(cpu), parent],
