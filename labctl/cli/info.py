@@ -78,7 +78,7 @@ def check(
     out.print(f"[bold]pose source[/]: {p.drivers.pose_source.driver}")
     for name in graph.order:
         out.print(f"[bold]link[/] {name}: {links[name]} (body {escape(repr(p.body_of(name)))})")
-    out.print(certificate_table(cert, p.tick_s))
+    out.print(certificate_table(cert))
     refusal = cert.refusal()
     if refusal is not None:
         raise fail_with(UncertifiedLoopError(refusal))
@@ -98,19 +98,26 @@ def _margin(value: float, fmt: str) -> str:
     return "∞" if math.isinf(value) else format(value, fmt)
 
 
-def certificate_table(cert: ProfileCertificate, tick_s: float) -> Table:
-    """One row per robot and channel: gains, spectral radius, margins, verdict."""
+def _names(robots: list[str], shown: int = 6) -> str:
+    return ", ".join(robots[:shown]) + (f", … ({len(robots) - shown} more)" if len(robots) > shown else "")
+
+
+def certificate_table(cert: ProfileCertificate) -> Table:
+    """One row per channel and gains (robots with the same loop share a row): radius, margins, verdict."""
     lim = cert.limits
     title = (f"Loop certificate (limits: ρ ≤ {lim['max_spectral_radius']:g}, gain ≥ {lim['min_gain_margin_db']:g} dB, "
              f"phase ≥ {lim['min_phase_margin_deg']:g}°, delay ≥ {lim['min_delay_margin_ticks']:g} ticks)")
     table = Table(title=escape(title), header_style="bold")
-    for col, right in (("robot", False), ("channel", False), ("gains", False), ("ρ", True), ("gain [dB]", True),
+    for col, right in (("robots", False), ("channel", False), ("gains", False), ("ρ", True), ("gain [dB]", True),
                        ("gain ↓ [dB]", True), ("phase [°]", True), ("delay [ms]", True), ("delay [ticks]", True),
                        ("crossover [Hz]", True), ("verdict", False)):
         table.add_column(escape(col), justify="right" if right else "left")
+    rows: dict[tuple, list] = {}
     for loop in cert.loops:
+        rows.setdefault((loop.channel, loop.gains), [loop, []])[1].append(loop.robot)
+    for loop, robots in rows.values():
         table.add_row(
-            loop.robot, loop.channel, escape(loop.gains.describe() if loop.gains else ""),
+            escape(_names(robots)), loop.channel, escape(loop.gains.describe() if loop.gains else ""),
             f"{loop.spectral_radius:.4f}", _margin(loop.gain_margin_db, ".1f"), _margin(loop.gain_reduction_margin_db, ".1f"),
             _margin(loop.phase_margin_deg, ".1f"), _margin(loop.delay_margin_s * 1e3, ".1f"),
             _margin(loop.delay_margin_ticks, ".2f"), _margin(loop.crossover_hz, ".2f"),
