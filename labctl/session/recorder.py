@@ -59,12 +59,14 @@ import select
 import subprocess
 import sys
 import time
+from array import array
 from pathlib import Path
 from typing import Any, Mapping
 
 from labctl import __version__
 from labctl.errors import LabctlError
 from labctl.profile import Profile
+from labctl.session import packing
 from labctl.session.finalise import CHUNK_BYTES, rewrite_chunked
 from labctl.session.schemas import PoseFrame, RobotTick, SafetyEvent, SimTruth, Tick
 from labctl.session.writer import (
@@ -257,6 +259,11 @@ class SessionRecorder:
         self.finalize_error = ""
         self.origin_ns = time.time_ns()
         self._records: list[tuple] = []
+        self._rows = array("d")
+        self._segments: list[tuple] = []
+        self._open = ""
+        self._layout: packing.Layout | None = None
+        self._truth_keys: tuple[str, ...] = ()
         self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()
         self._backlog_ticks = 0
         self._sent = 0
@@ -298,49 +305,96 @@ class SessionRecorder:
         if self.write_error or self._closed:
             self.lost += len(samples)
             return
-        records = self._records
+        counts = (self.ticks, self.frames, self.first_tick, self.last_tick)
         for s in samples:
-            _pack_sample(records, s)
-        self._records = []
-        self._hand_over(records, len(samples))
+            self._pack(s)
+        self._hand_over(len(samples), counts)
+
+    def _pack(self, s: TelemetrySample) -> None:
+        """One sample as a row of doubles (:mod:`labctl.session.packing`) or, if it holds
+        what a row cannot, as plain records."""
+        if s.frame is not None:
+            self.frames += 1
+        self.ticks += 1
+        if self.first_tick is None:
+            self.first_tick = s.tick
+        self.last_tick = s.tick
+        if packing.fits(s):
+            layout = packing.layout_of(s, self._layout)
+            if layout is not self._layout or self._open != "t":
+                self._cut()
+                self._layout, self._open = layout, "t"
+            start = len(self._rows)
+            try:
+                packing.pack_tick(self._rows, s, layout)
+                return
+            except (TypeError, KeyError, IndexError):  # a value a row cannot hold: plain records
+                del self._rows[start:]
+        self._cut()
+        self._open = "r"
+        _pack_sample(self._records, s)
 
     def write_truth(self, tick: int, t: float, poses: Mapping[str, Any], disturbances: Mapping[str, Any]) -> None:
         """Simulation ground truth for a tick (not available in the lab), sent with the next block."""
         if self.write_error or self._closed:
             return
-        self._records.append((TOPIC_TRUTH, tick, t, SimTruth(
-            tick=tick,
-            poses={n: (p[0], p[1], p[2]) for n, p in poses.items()},
-            disturbances={n: (d[0], d[1]) for n, d in disturbances.items()},
-        )))
+        keys = tuple(poses)
+        if self._open != "x" or keys != self._truth_keys:
+            self._cut()
+            self._truth_keys, self._open = keys, "x"
+        start = len(self._rows)
+        try:
+            packing.pack_truth(self._rows, tick, t, keys, poses, disturbances)
+        except (TypeError, KeyError, IndexError):
+            del self._rows[start:]
+            self._put(TOPIC_TRUTH, tick, t, SimTruth(
+                tick=tick,
+                poses={n: (p[0], p[1], p[2]) for n, p in poses.items()},
+                disturbances={n: (d[0], d[1]) for n, d in disturbances.items()},
+            ))
 
     def _put(self, topic: str, tick: int, t: float, payload: Mapping[str, Any]) -> None:
         """Queue one raw record (topic, tick, control time [s], plain dict) for the next block."""
+        if self._open != "r":
+            self._cut()
+            self._open = "r"
         self._records.append((topic, tick, t, dict(payload)))
 
-    def _hand_over(self, records: list[tuple], n_ticks: int) -> None:
-        """Queue a block behind the backlog and write what the pipe takes now."""
+    def _cut(self) -> None:
+        """End the open segment of the next block (tick rows, truth rows or plain records)."""
+        if self._open == "t" and self._rows:
+            self._segments.append(("t", tuple(self._layout), self._rows.tobytes()))
+        elif self._open == "x" and self._rows:
+            self._segments.append(("x", self._truth_keys, self._rows.tobytes()))
+        elif self._open == "r" and self._records:
+            self._segments.append(("r", self._records))
+        self._rows = array("d")
+        self._records = []
+        self._open = ""
+
+    def _hand_over(self, n_ticks: int, counts: tuple = ()) -> None:
+        """Queue the packed segments as one block behind the backlog; write what the pipe takes now."""
+        self._cut()
+        segments, self._segments = self._segments, []
+        if not segments:
+            return
         if self._backlog_ticks + n_ticks > self.queue_length and self._backlog:
             if not self.lossless:
                 self.writer_drops += n_ticks  # the writer is behind by a whole queue: drop, never wait
+                if counts:
+                    self.ticks, self.frames, self.first_tick, self.last_tick = counts
                 self._pump()
                 return
             self._pump(block=True)
         try:
-            body = marshal.dumps(records)
+            body = marshal.dumps(segments)
         except ValueError as exc:  # a value marshal cannot pack: count the block lost
+            if counts:
+                self.ticks, self.frames, self.first_tick, self.last_tick = counts
             self._failed(exc, n_ticks)
             return
         self._backlog.append((HEADER.pack(len(body)) + body, n_ticks))
         self._backlog_ticks += n_ticks
-        for r in records:
-            if r[0] == TOPIC_TICK:
-                self.ticks += 1
-                if self.first_tick is None:
-                    self.first_tick = r[1]
-                self.last_tick = r[1]
-            elif r[0] == TOPIC_FRAME:
-                self.frames += 1
         self._pump()
 
     def _pump(self, block: bool = False) -> None:
@@ -389,8 +443,8 @@ class SessionRecorder:
         if self._closed:
             return
         self._closed = True
-        if self._records and not self.write_error:
-            self._hand_over(self._records, 0)
+        if not self.write_error:
+            self._hand_over(0)
         self._pump(block=True)
         try:
             self._proc.stdin.close()  # type: ignore[union-attr]

@@ -10,7 +10,8 @@ blocks still in the pipe. On end of input (the recorder closed, or its process d
 the MCAP file (summary, footer) and prints its counts as one JSON line on stdout.
 
 Pipe framing: each block is a 4-byte little-endian length, then ``marshal.dumps(list)`` of
-records ``(topic, tick, t, payload)`` (t = control time [s]; payload a plain dict).
+segments: tick rows and truth rows (:mod:`labctl.session.packing`) or plain records
+``(topic, tick, t, payload)`` (t = control time [s]; payload a plain dict).
 
 A write error (disk full, file gone) stops the writing: what is on disk stays, the error is
 said once on stderr and recorded in session.json, the remaining ticks are counted as lost.
@@ -170,6 +171,22 @@ class LogWriter:
                 "last_tick": self.last_tick, "lost": self.lost, "write_error": self.write_error}
 
 
+def records_of(segments: list) -> list:
+    """The records of a block's segments: tick rows, truth rows (:mod:`labctl.session.packing`)
+    or plain records, in order."""
+    from labctl.session import packing
+
+    records: list = []
+    for seg in segments:
+        if seg[0] == "t":
+            records += packing.unpack_ticks(seg[2], packing.Layout(*seg[1]))
+        elif seg[0] == "x":
+            records += packing.unpack_truths(seg[2], seg[1])
+        else:
+            records += seg[1]
+    return records
+
+
 def read_blocks(stream: BinaryIO):
     """Yield the record lists of the blocks on ``stream`` until end of input (or a cut-off block)."""
     while True:
@@ -197,8 +214,8 @@ def main(argv: list[str]) -> int:
     params = json.loads(stdin.readline())
     writer = LogWriter(Path(argv[0]), int(params["origin_ns"]), params["view"])
     try:
-        for records in read_blocks(stdin):
-            writer.write_block(records)
+        for segments in read_blocks(stdin):
+            writer.write_block(records_of(segments))
     except (EOFError, ValueError, TypeError) as exc:  # a block marshal cannot read: end the log here
         writer._failed(exc)
     writer.close()

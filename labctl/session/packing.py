@@ -1,0 +1,167 @@
+"""Ticks as rows of doubles: what the recorder hands its writer process, and back to records.
+
+On the tick path the recorder copies each tick's numbers into one flat ``array('d')`` row
+(:func:`pack_tick`, a few µs); the writer process turns a block of rows back into the very
+records the session log holds (:func:`unpack_ticks`), so the JSON written is the same as if
+the records had been built on the tick. A row's layout is fixed by a :class:`Layout` (the
+key order of the frame's poses, of link_up, of the controllers' results and of the applied
+commands); a tick whose keys differ starts a new layout, and a tick with anything a row
+cannot hold (sender stamps, e-stop requests, extra stops, safety events, an unknown status)
+is packed as plain records instead (:func:`fits`).
+
+Row of a tick: tick, t [s], now [s], lateness [s], compute [s], has_frame, frame_number,
+receive_time [s], capture_time [s] (NaN: unknown), then x, y, θ per frame key, link_up (0/1)
+per link key, per result key u (2), e (2), z_hat (2), meas (2), ref (2), status code,
+saturated (0/1), and v, ω per applied key. NaN stands for a non-finite value (written null).
+Truth rows: tick, t, then x, y, θ and the two disturbances per key.
+"""
+
+from __future__ import annotations
+
+import math
+from array import array
+from typing import Any, NamedTuple
+
+from labctl.session.schemas import PoseFrame, RobotTick, SimTruth, Tick
+
+STATUSES = ("ok", "out_of_view", "singular", "no_data")
+STATUS_CODE = {s: float(i) for i, s in enumerate(STATUSES)}
+HEAD = 9
+PER_POSE = 3
+PER_RESULT = 12
+PER_APPLIED = 2
+PER_TRUTH = 5
+
+
+class Layout(NamedTuple):
+    """Key order of a block of tick rows."""
+
+    frame: tuple[str, ...]
+    link: tuple[str, ...]
+    results: tuple[str, ...]
+    applied: tuple[str, ...]
+
+    @property
+    def width(self) -> int:
+        return (HEAD + PER_POSE * len(self.frame) + len(self.link) + PER_RESULT * len(self.results)
+                + PER_APPLIED * len(self.applied))
+
+
+def layout_of(s: Any, previous: Layout | None) -> Layout:
+    """The layout a sample's row needs (the previous one when its keys are the same)."""
+    frame = previous.frame if previous is not None else ()
+    if s.frame is not None:
+        frame = tuple(s.frame.poses)
+    out = s.out
+    new = Layout(frame, tuple(s.link_up), tuple(out.results), tuple(out.applied))
+    return previous if new == previous else new
+
+
+def fits(s: Any) -> bool:
+    """Whether a sample packs as a row: nothing a row cannot hold."""
+    f = s.frame
+    if f is not None and (f.stamps or f.capture_on_daemon_clock):
+        return False
+    if s.requests or s.extra_stops or s.out.events:
+        return False
+    return all(r.output.status in STATUS_CODE for r in s.out.results.values())
+
+
+def pack_tick(row: array, s: Any, layout: Layout) -> None:
+    """Append a sample's row (its keys are ``layout``'s: see :func:`layout_of`)."""
+    nan = math.nan
+    out = s.out
+    f = s.frame
+    if f is None:
+        vals = [s.tick, s.time_s, s.now, s.lateness_s, s.compute_s, 0.0, nan, nan, nan]
+        vals += [nan] * (PER_POSE * len(layout.frame))
+    else:
+        ct = f.capture_time
+        vals = [s.tick, s.time_s, s.now, s.lateness_s, s.compute_s, 1.0, f.frame_number, f.receive_time,
+                nan if ct is None else ct]
+        poses = f.poses
+        for b in layout.frame:
+            p = poses[b]
+            vals += (p[0], p[1], p[2])
+    link_up = s.link_up
+    vals += [link_up[n] for n in layout.link]
+    results = out.results
+    for n in layout.results:
+        res = results[n]
+        o = res.output
+        u, e, z, m, r = o.u, o.e, o.z_hat, res.measurement, o.reference
+        vals += (u[0], u[1], e[0], e[1], z[0], z[1], m[0], m[1], r[0], r[1], STATUS_CODE[o.status], res.saturated)
+    applied = out.applied
+    for n in layout.applied:
+        a = applied[n]
+        vals += (a[0], a[1])
+    row.extend(vals)
+
+
+def pack_truth(row: array, tick: int, t: float, keys: tuple[str, ...], poses: Any, disturbances: Any) -> None:
+    """Append a truth row: tick, t, then per key x, y, θ [m, m, rad] and the disturbance pair."""
+    vals = [tick, t]
+    for n in keys:
+        p, d = poses[n], disturbances[n]
+        vals += (p[0], p[1], p[2], d[0], d[1])
+    row.extend(vals)
+
+
+def _f(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def unpack_ticks(data: bytes, layout: Layout) -> list[tuple[str, int, float, dict]]:
+    """The records (topic, tick, t, payload) of a block of tick rows, in order."""
+    from labctl.session.writer import TOPIC_FRAME, TOPIC_TICK
+
+    rows = memoryview(data).cast("d")
+    width = layout.width
+    out: list[tuple[str, int, float, dict]] = []
+    nf, nl = len(layout.frame), len(layout.link)
+    for i in range(0, len(rows), width):
+        v = rows[i:i + width].tolist()
+        tick, t = int(v[0]), v[1]
+        if v[5]:
+            j = HEAD
+            out.append((TOPIC_FRAME, tick, t, PoseFrame(
+                tick=tick, frame_number=int(v[6]), receive_time=v[7], capture_time=_f(v[8]),
+                poses={b: (v[j + 3 * k], v[j + 3 * k + 1], v[j + 3 * k + 2]) for k, b in enumerate(layout.frame)},
+            )))
+        j = HEAD + PER_POSE * nf
+        link_up = {n: bool(v[j + k]) for k, n in enumerate(layout.link)}
+        j += nl
+        robots = {}
+        for n in layout.results:
+            robots[n] = RobotTick(u=(v[j], v[j + 1]), e=(v[j + 2], v[j + 3]), z_hat=(v[j + 4], v[j + 5]),
+                                  meas=(v[j + 6], v[j + 7]), ref=(v[j + 8], v[j + 9]),
+                                  status=STATUSES[int(v[j + 10])], sat=bool(v[j + 11]))
+            j += PER_RESULT
+        applied = {}
+        for n in layout.applied:
+            applied[n] = (v[j], v[j + 1])
+            j += PER_APPLIED
+        out.append((TOPIC_TICK, tick, t, Tick(
+            tick=tick, t=t, now=v[2], lateness=_f(v[3]), compute=_f(v[4]), link_up=link_up, requests=[],
+            extra_stops={}, applied=applied, robots=robots,
+        )))
+    return out
+
+
+def unpack_truths(data: bytes, keys: tuple[str, ...]) -> list[tuple[str, int, float, dict]]:
+    """The truth records of a block of truth rows, in order."""
+    from labctl.session.writer import TOPIC_TRUTH
+
+    rows = memoryview(data).cast("d")
+    width = 2 + PER_TRUTH * len(keys)
+    out = []
+    for i in range(0, len(rows), width):
+        v = rows[i:i + width].tolist()
+        tick = int(v[0])
+        poses, dist = {}, {}
+        for k, n in enumerate(keys):
+            j = 2 + PER_TRUTH * k
+            poses[n] = (v[j], v[j + 1], v[j + 2])
+            dist[n] = (v[j + 3], v[j + 4])
+        out.append((TOPIC_TRUTH, tick, v[1], SimTruth(tick=tick, poses=poses, disturbances=dist)))
+    return out
