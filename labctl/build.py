@@ -8,6 +8,7 @@ from labctl.core.control import FollowerADRC, FollowerPI, LeaderADRC, LeaderPI
 from labctl.core.formation import FollowerLaw, FormationController, LeaderLaw
 from labctl.profile import Profile
 from labctl.sim.plant import Plant, PlantConfig, SlipModel, SlopeRegion
+from labctl.sim.plant_array import ArrayPlant, make_plant
 
 
 def build_formation_controller(profile: Profile) -> FormationController:
@@ -43,8 +44,9 @@ def build_formation_controller(profile: Profile) -> FormationController:
     )
 
 
-def build_plant(profile: Profile) -> Plant:
-    """The simulated floor with the profile's robots at their initial poses."""
+def build_plant(profile: Profile, vectorised: bool | None = None) -> Plant | ArrayPlant:
+    """The simulated floor with the profile's robots at their initial poses (arrays for large
+    formations: :func:`labctl.sim.plant_array.make_plant`; ``vectorised`` forces a path)."""
     spec = profile.plant
     config = PlantConfig(
         h=profile.tick_s,
@@ -69,4 +71,4 @@ def build_plant(profile: Profile) -> Plant:
     )
     wheels = profile.geometry.wheels()
     poses = profile.initial_poses()
-    return Plant(config, {name: (poses[name], wheels) for name in profile.graph().order})
+    return make_plant(config, {name: (poses[name], wheels) for name in profile.graph().order}, vectorised)
