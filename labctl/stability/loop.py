@@ -14,6 +14,11 @@ command b_k is computed from e_k and the observer state x_k, sent, and — after
 command delay — held by the plant over one tick. The observer advances with the command it
 sent: x_{k+1} = Ad x_k + Bd (b_k, e_k) (labctl.core.observer), so the loop broken at the plant
 input has the controller's own b inside the controller.
+
+The plant is the continuous one (a real robot). The simulator (labctl.sim.plant) integrates it in
+``substeps`` steps per tick with the wheel speed at the end of each step, a little less lag: with
+its default 2 substeps the paper's m = 3 leader has ρ ≈ 0.99997 instead of 1.0066 (still
+oscillating, on the nonlinear floor); with 20 substeps it agrees with this model.
 """
 
 from __future__ import annotations

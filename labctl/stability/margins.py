@@ -11,8 +11,10 @@ is stable (check the spectral radius first):
 - delay margin [s]: phase margin [rad] / crossover frequency ω_c [rad/s], the smallest one; in
   ticks it is that over h (an extra delay of that many ticks makes the loop marginally stable).
 
-Frequencies run over a log grid from 10⁻³·π/h to the Nyquist frequency π/h [rad/s]; crossings
-are located between grid points by linear interpolation in log ω.
+Frequencies run over a log grid from 10⁻⁴·π/h to the Nyquist frequency π/h [rad/s]; crossings
+are located between grid points by linear interpolation in log ω. Below that band the loop gain
+of an integrating loop loses digits (poles at z = 1, |z − 1| ~ ωh), and a loop crossing over
+there has ρ ≳ 1 − 3·10⁻⁴ anyway: the spectral-radius limit judges it.
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-GRID_POINTS = 1500
+GRID_POINTS = 2000
+LOWEST = 1e-4
+"""The grid's lowest frequency as a fraction of the Nyquist frequency π/h."""
 
 
 @dataclass(frozen=True)
@@ -39,7 +43,7 @@ class Margins:
 
 def _grid(h: float) -> np.ndarray:
     nyquist = math.pi / h
-    return np.geomspace(1e-3 * nyquist, nyquist * (1.0 - 1e-9), GRID_POINTS)
+    return np.geomspace(LOWEST * nyquist, nyquist * (1.0 - 1e-9), GRID_POINTS)
 
 
 def _crossings(values: np.ndarray, log_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
