@@ -1,0 +1,277 @@
+"""Simulation speed against formation size, before/after, and where the time of a tick goes.
+
+    .venv/bin/python benchmarks/bench_sim_scale.py [--robots 3 10 30 100] [--rounds 3] [--duration 10]
+        [--baseline REV] [--after REV] [--breakdown 100] [--phases]
+
+1. Real-time factor of ``labctl sim`` for generated chains of N robots (``labctl profile generate
+   chain``): loop only (``simulate()`` in a warm process, no session log) and end to end (the
+   ``labctl sim FILE`` command, session log on, as a user runs it). Median and p99 over
+   ``--rounds`` interleaved rounds. With ``--baseline REV`` the same profiles also run on a git
+   worktree of REV (same venv), side by side in each round: the before/after table (``--after
+   REV``: a worktree of REV instead of the working tree, which holds others' unfinished edits).
+2. ``--breakdown N``: one N-robot chain run with per-stage timers (plant, tick, run log,
+   recorder) and a cProfile of the tick split by module (controller, supervisor, plant, ...).
+3. ``--phases``: ``labctl sim paper-exp1-adrc`` end to end by phase (imports, profile, loop with
+   and without the recorder, metrics, runlog.npz, session finalise).
+
+The machine is shared: read medians, compare only columns measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import os
+import pstats
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+
+LOOP_SCRIPT = """
+import json, sys, time, gc
+from labctl.profile import load_profile
+from labctl.sim.experiment import simulate
+profile = load_profile(sys.argv[1])
+simulate(profile.model_copy(update={"duration_s": min(profile.duration_s, 1.0)}))  # warm-up
+t0 = time.perf_counter()
+simulate(profile)
+print(json.dumps({"wall": time.perf_counter() - t0}))
+"""
+
+
+def _tree_env(tree: Path) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(tree)
+    env.pop("PYTHONSTARTUP", None)
+    return env
+
+
+def loop_wall(tree: Path, profile_path: Path) -> float:
+    """Wall time [s] of simulate() alone in a fresh process of ``tree``."""
+    out = subprocess.run([sys.executable, "-c", LOOP_SCRIPT, str(profile_path)], capture_output=True, text=True,
+                         cwd=tree, env=_tree_env(tree), check=True, timeout=3600)
+    return json.loads(out.stdout.strip().splitlines()[-1])["wall"]
+
+
+def e2e_wall(tree: Path, profile_ref: str, sessions: Path) -> float:
+    """Wall time [s] of the whole ``labctl sim`` command (session log on) of ``tree``."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "labctl", "sim", profile_ref, "--out", str(sessions), "-q", "--json"],
+                   capture_output=True, text=True, cwd=tree, env=_tree_env(tree), check=True, timeout=3600)
+    return time.perf_counter() - t0
+
+
+def _median_p99(xs: list[float]) -> tuple[float, float]:
+    xs = sorted(xs)
+    return statistics.median(xs), xs[min(len(xs) - 1, int(round(0.99 * (len(xs) - 1))))]
+
+
+def bench_scale(robots: list[int], rounds: int, duration: float, baseline: str | None, after: str | None,
+                work: Path) -> None:
+    from labctl.formations import FormationRequest, generate_profile
+
+    trees = {}
+    for label, rev in ((f"before {baseline}", baseline), (f"after {after}", after)):
+        if rev:
+            wt = work / f"tree-{len(trees)}"
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(wt), rev], check=True,
+                           capture_output=True)
+            trees[label] = wt
+    if not after:
+        trees["working tree"] = ROOT
+    profiles = {}
+    for n in robots:
+        path = work / f"chain-{n}.yaml"
+        path.write_text(yaml.safe_dump(generate_profile(FormationRequest("chain", n, duration_s=duration))))
+        profiles[n] = path
+    loop: dict = {(t, n): [] for t in trees for n in robots}
+    e2e: dict = {(t, n): [] for t in trees for n in robots}
+    exp1: dict = {t: [] for t in trees}
+    try:
+        for r in range(rounds):
+            for tree_name, tree in trees.items():
+                for n in robots:
+                    loop[tree_name, n].append(loop_wall(tree, profiles[n]))
+                    e2e[tree_name, n].append(e2e_wall(tree, str(profiles[n]), work / "sessions"))
+                exp1[tree_name].append(e2e_wall(tree, "paper-exp1-adrc", work / "sessions"))
+            print(f"round {r + 1}/{rounds} done", file=sys.stderr)
+    finally:
+        for tree in trees.values():
+            if tree != ROOT:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False,
+                               capture_output=True)
+    print(f"== labctl sim of an N-robot chain ({duration:.0f} s simulated), real-time factor = simulated / wall, "
+          f"median (p99) of {rounds} rounds ==")
+    print(f"{'robots':>6s} | " + " | ".join(f"{t + ' loop':>24s} | {t + ' end to end':>24s}" for t in trees))
+    for n in robots:
+        cells = []
+        for t in trees:
+            for series in (loop[t, n], e2e[t, n]):
+                med, p99 = _median_p99(series)
+                cells.append(f"{duration / med:7.1f}x ({med:6.2f} s, {p99:6.2f})")
+        print(f"{n:6d} | " + " | ".join(f"{c:>24s}" for c in cells))
+    for t in trees:
+        med, p99 = _median_p99(exp1[t])
+        print(f"paper-exp1-adrc end to end, {t}: median {med:.3f} s, p99 {p99:.3f} s ({30.0 / med:.0f}x real time)")
+
+
+CATEGORIES = (  # (label, path fragments) in the order they are tried
+    ("plant", ("labctl/sim/plant",)),
+    ("sim world/loop", ("labctl/sim/",)),
+    ("controller", ("labctl/core/",)),
+    ("supervisor", ("labctl/runtime/safety", "labctl/runtime/pose_", "labctl/runtime/proximity")),
+    ("tick glue", ("labctl/runtime/",)),
+    ("run log", ("labctl/runlog",)),
+    ("session log", ("labctl/session/", "labctl/telemetry/", "/mcap/")),
+)
+
+
+def _category(filename: str) -> str:
+    for label, parts in CATEGORIES:
+        if any(p in filename for p in parts):
+            return label
+    return "builtins/numpy/other"
+
+
+def breakdown(n: int, duration: float, record: bool, work: Path) -> None:
+    """Per-stage timers over one run, then cProfile self time by module category."""
+    from labctl.formations import FormationRequest, generate_profile
+    from labctl.gcpause import collector_paused
+    from labctl.profile import parse_profile
+    from labctl.session.recorder import SessionRecorder, new_session_dir
+    from labctl.sim.experiment import SimulatedLab
+
+    profile = parse_profile(generate_profile(FormationRequest("chain", n, duration_s=duration)))
+    recorder = SessionRecorder(new_session_dir(work / "sessions", profile.name), profile, "sim") if record else None
+    lab = SimulatedLab(profile, recorder)
+    world, tick = lab.world, lab.tick
+    stages = dict.fromkeys(("plant", "tick (controller + supervisor)", "run log", "recorder"), 0.0)
+    clock = time.perf_counter
+    ticks = profile.n_ticks()
+    import gc
+
+    with collector_paused():
+        for k in range(ticks):
+            t0 = clock()
+            frame = world.frame(k)
+            t1 = clock()
+            out = tick.run(k, frame, lab.link_up)
+            t2 = clock()
+            world.apply(out.applied)
+            disturbances = world.disturbances()
+            t3 = clock()
+            lab.log.record(out, frame.poses, world.last_truth, disturbances)
+            t4 = clock()
+            if recorder is not None:
+                from labctl.telemetry import TelemetrySample
+
+                lab._pending.append(TelemetrySample(k, out.time_s, out.time_s, 0.0, float("nan"), frame, lab.link_up, (), out))
+                recorder.write_truth(k, out.time_s, world.last_truth, disturbances)
+                if len(lab._pending) >= lab.batch:
+                    lab.flush()
+            t5 = clock()
+            stages["plant"] += (t1 - t0) + (t3 - t2)
+            stages["tick (controller + supervisor)"] += t2 - t1
+            stages["run log"] += t4 - t3
+            stages["recorder"] += t5 - t4
+            if k % 200 == 0:
+                gc.collect(0)
+    lab.flush()
+    total = sum(stages.values())
+    print(f"== where a tick goes: {n}-robot chain, {ticks} ticks, recorder {'on' if record else 'off'} "
+          f"(stage timers; total {total / ticks * 1e6:.0f} us/tick, {duration / total:.1f}x real time) ==")
+    for label, t in stages.items():
+        print(f"  {label:32s} {t / ticks * 1e6:8.1f} us/tick  {100 * t / total:5.1f} %")
+    lab2 = SimulatedLab(profile)
+    prof = cProfile.Profile()
+    prof.enable()
+    for k in range(min(ticks, 400)):
+        lab2.step(k)
+    prof.disable()
+    stats = pstats.Stats(prof)
+    by_cat: dict[str, float] = {}
+    for (filename, _, _), (_, _, tottime, _, _) in stats.stats.items():  # type: ignore[attr-defined]
+        by_cat[_category(filename)] = by_cat.get(_category(filename), 0.0) + tottime
+    all_t = sum(by_cat.values())
+    print(f"  cProfile self time by module ({min(ticks, 400)} ticks, no recorder; the profiler inflates Python code):")
+    for label, t in sorted(by_cat.items(), key=lambda kv: -kv[1]):
+        print(f"    {label:30s} {100 * t / all_t:5.1f} %")
+
+
+PHASES_SCRIPT = """
+import json, time
+t0 = time.perf_counter()
+import labctl.cli
+t1 = time.perf_counter()
+from pathlib import Path
+from labctl.cli.common import resolve_profile
+from labctl.metrics import metrics_to_json, profile_metrics
+from labctl.session.recorder import SessionRecorder, new_session_dir
+from labctl.sim.experiment import simulate
+t2 = time.perf_counter()
+p = resolve_profile("paper-exp1-adrc")
+t3 = time.perf_counter()
+simulate(p)
+t4 = time.perf_counter()
+folder = new_session_dir(Path(__import__("sys").argv[1]), p.name)
+rec = SessionRecorder(folder, p, "sim")
+log = simulate(p, None, rec)
+t5 = time.perf_counter()
+metrics_to_json(profile_metrics(log, p))
+t6 = time.perf_counter()
+log.save_npz(folder / "runlog.npz")
+t7 = time.perf_counter()
+rec.finalize(exit_code=0, reason="simulation completed", metrics={})
+t8 = time.perf_counter()
+print(json.dumps({"import labctl.cli": t1 - t0, "import sim, metrics, recorder": t2 - t1, "load profile": t3 - t2,
+                  "loop, no session log": t4 - t3, "loop with the session log": t5 - t4, "metrics": t6 - t5,
+                  "runlog.npz": t7 - t6, "session finalise": t8 - t7}))
+"""
+
+
+def phases(rounds: int, work: Path) -> None:
+    runs = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "pass"], check=True)
+        start = time.perf_counter() - t0
+        out = subprocess.run([sys.executable, "-c", PHASES_SCRIPT, str(work / "sessions")], capture_output=True,
+                             text=True, check=True, env=_tree_env(ROOT), timeout=600)
+        runs.append({"python start": start, **json.loads(out.stdout.strip().splitlines()[-1])})
+    print(f"== labctl sim paper-exp1-adrc by phase (median of {rounds} runs, separate processes) ==")
+    for key in runs[0]:
+        print(f"  {key:32s} {statistics.median(r[key] for r in runs) * 1e3:7.1f} ms")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--robots", type=int, nargs="+", default=[3, 10, 30, 100])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run")
+    parser.add_argument("--baseline", help="git revision to compare against (a worktree)")
+    parser.add_argument("--after", help="git revision to measure instead of the working tree (a worktree)")
+    parser.add_argument("--breakdown", type=int, metavar="N", help="stage timers and a profile of an N-robot chain")
+    parser.add_argument("--phases", action="store_true", help="paper-exp1-adrc end to end by phase")
+    parser.add_argument("--skip-scale", action="store_true")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-sim-scale-") as tmp:
+        work = Path(tmp)
+        if not args.skip_scale:
+            bench_scale(args.robots, args.rounds, args.duration, args.baseline, args.after, work)
+        if args.breakdown:
+            breakdown(args.breakdown, args.duration, False, work)
+            breakdown(args.breakdown, args.duration, True, work)
+        if args.phases:
+            phases(args.rounds, work)
+
+
+if __name__ == "__main__":
+    main()
