@@ -156,3 +156,42 @@ def test_cli_profile_generate(tmp_path):
     proc = subprocess.run([*labctl, "profile", "generate", "tree", "--robots", "0"],
                           capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "--robots 0" in proc.stderr
+
+
+def test_closed_loop_on_the_array_plant_matches_the_scalar_plant(monkeypatch):
+    profile = parse_profile(generate_profile(FormationRequest("tree", 20, branching=3, duration_s=1.0, seed=4)))
+    array_log = simulate(profile)
+    monkeypatch.setattr("labctl.sim.plant_array.ARRAY_MIN_ROBOTS", 10**6)
+    scalar_log = simulate(profile)
+    for key in ("pose_true", "pose_measured", "command", "disturbance"):
+        np.testing.assert_allclose(getattr(array_log, key), getattr(scalar_log, key), rtol=0.0, atol=1e-12)
+
+
+def test_sim_world_holds_commands_per_robot_on_the_array_plant():
+    from labctl.sim.world import SimWorld
+
+    world = SimWorld(parse_profile(generate_profile(FormationRequest("grid", 16, duration_s=1.0))))
+    assert isinstance(world.plant, ArrayPlant)
+    world.apply({"R3": (0.2, 0.5), "nobody": (1.0, 1.0)})
+    world.apply({"R4": (0.1, 0.0)})
+    world.frame(1)
+    expected = np.zeros((16, 2))
+    expected[3], expected[4] = (0.2, 0.5), (0.1, 0.0)
+    np.testing.assert_array_equal(world._rows, expected)
+
+
+class _ArrayCommands(dict):
+    """Applied commands that also carry their arrays (as the array tick's views do)."""
+
+    def __init__(self, names, v, w):
+        super().__init__({n: (float(a), float(b)) for n, a, b in zip(names, v, w)})
+        self.v, self.w = v, w
+
+
+def test_array_plant_takes_whole_command_arrays():
+    robots = {f"R{i}": (Pose(float(i), 0.0, 0.0), WHEELS) for i in range(5)}
+    plant = ArrayPlant(PlantConfig(), robots)
+    v, w = np.linspace(0.0, 0.4, 5), np.linspace(-1.0, 1.0, 5)
+    np.testing.assert_array_equal(plant.command_rows(_ArrayCommands(plant.names, v, w)), np.stack((v, w), axis=1))
+    assert plant.command_rows(_ArrayCommands(plant.names[::-1], v, w)) is None  # other order: per name
+    assert plant.command_rows({"R1": (0.1, 0.0)}) is None

@@ -96,8 +96,22 @@ class ArrayPlant:
 
     def apply(self, commands: Mapping[str, Vector2]) -> None:
         """Issue (v [m/s], ω [rad/s]) per robot for the coming tick; robots not named get a stop."""
-        flat = chain.from_iterable(map(commands.get, self.names, repeat(self._zero)))
-        self.apply_array(np.fromiter(flat, float, 2 * len(self.names)).reshape(-1, 2))
+        rows = self.command_rows(commands)
+        if rows is None:
+            flat = chain.from_iterable(map(commands.get, self.names, repeat(self._zero)))
+            rows = np.fromiter(flat, float, 2 * len(self.names)).reshape(-1, 2)
+        self.apply_array(rows)
+
+    def command_rows(self, commands: Mapping[str, Vector2]) -> np.ndarray | None:
+        """(n, 2) commands in ``names`` order when ``commands`` carries them as arrays (``v``, ``w``
+        [m/s, rad/s] over every robot, as the array tick's applied commands do), else None."""
+        v, w = getattr(commands, "v", None), getattr(commands, "w", None)
+        n = len(self.names)
+        if not (isinstance(v, np.ndarray) and isinstance(w, np.ndarray) and v.shape == w.shape == (n,)):
+            return None
+        if len(commands) != n or list(commands) != self.names:
+            return None
+        return np.stack((v, w), axis=1)
 
     def apply_array(self, commands: np.ndarray) -> None:
         """Issue commands as an (n, 2) array of (v [m/s], ω [rad/s]) in ``names`` order."""
