@@ -13,7 +13,7 @@ from typing import Annotated
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-MAX_ROBOTS = 500
+MAX_ROBOTS = 5000  # formations up to thousands (the array tick; benchmarks/bench_tick_scale.py runs 3000)
 MAX_DURATION_S = 3600.0
 MIN_TICK_S = 1e-4
 MAX_TICK_S = 0.1

@@ -26,10 +26,18 @@ from typing import Mapping, NamedTuple
 
 from labctl.build import build_formation_controller
 from labctl.core.formation import RobotResult
+from labctl.core.formation_array import ArrayFormationController, array_unsupported
 from labctl.core.kinematics import Pose, Vector2
 from labctl.profile import Profile
 from labctl.runtime.ports import PoseFrame, RobotCommand
 from labctl.runtime.safety import SafetyEvent, SafetyLimits, SafetySupervisor
+from labctl.runtime.safety_array import ArraySafetySupervisor
+from labctl.runtime.tick_views import Applied, ControllerState, FreshPoses, Results
+
+ARRAY_MIN_ROBOTS = 8
+"""From this many robots on, ``path="auto"`` runs the array tick (measured crossover: see
+benchmarks/bench_tick_scale.py); below it the scalar tick is faster."""
+PATHS = ("auto", "scalar", "array")
 
 
 class TickOutput(NamedTuple):
@@ -63,10 +71,30 @@ def safety_limits(profile: Profile) -> SafetyLimits:
     )
 
 
-class ControlTick:
-    """Formation controller + safety supervisor for one profile."""
+def choose_path(path: str, n_robots: int, unsupported: str | None) -> str:
+    """'scalar' or 'array' for ``path`` ('auto' picks by size; a law the array path lacks → scalar)."""
+    if path not in PATHS:
+        raise ValueError(f"tick path {path!r}: expected one of {PATHS}")
+    if path == "scalar" or unsupported is not None:
+        return "scalar"
+    if path == "array":
+        return "array"
+    return "array" if n_robots >= ARRAY_MIN_ROBOTS else "scalar"
 
-    def __init__(self, profile: Profile, controlled: list[str] | None = None, leader_chain: str = "full") -> None:
+
+class ControlTick:
+    """Formation controller + safety supervisor for one profile.
+
+    Two implementations of the same equations: the scalar tick (per robot, Python floats) and
+    the array tick (numpy over all robots, :mod:`labctl.core.formation_array`,
+    :mod:`labctl.runtime.safety_array`); ``path`` picks one ('auto': by size,
+    :data:`ARRAY_MIN_ROBOTS`; a control-law option the array path does not implement always
+    runs scalar — ``array_unsupported`` says which). ``self.path`` is the one in use.
+    """
+
+    def __init__(
+        self, profile: Profile, controlled: list[str] | None = None, leader_chain: str = "full", path: str = "auto"
+    ) -> None:
         """``controlled``: robots this tick computes and commands (default: all — the central
         daemon; an agent controls one)."""
         self.profile = profile
@@ -74,13 +102,34 @@ class ControlTick:
         self.controller = build_formation_controller(profile)
         self.graph = self.controller.graph
         self.controlled = None if controlled is None else set(controlled)
-        self.supervisor = SafetySupervisor(
-            safety_limits(profile), self.graph, self.controller.geometry, self.h, controlled, leader_chain
-        )
-        self.state: dict[str, object] = {}
+        n_controlled = len(self.graph.order) if controlled is None else len(self.controlled)  # type: ignore[arg-type]
+        self.path = choose_path(path, n_controlled, array_unsupported(self.controller))
+        limits = safety_limits(profile)
+        if self.path == "array":
+            self.array_controller = ArrayFormationController(self.controller, self.controlled)
+            self.supervisor = ArraySafetySupervisor(  # type: ignore[assignment]
+                limits, self.graph, self.controller.geometry, self.h, controlled, leader_chain
+            )
+            sup = self.supervisor
+            self._views = (sup.names, sup.index)
+            self._state_view = ControllerState(sup.names, sup.index, self.array_controller)
+        else:
+            self.supervisor = SafetySupervisor(limits, self.graph, self.controller.geometry, self.h, controlled, leader_chain)
+        self._state: dict[str, object] = {}
         self._ref_ticks = 0
         self._last_k: int | None = None
         self._all_moved = False
+
+    @property
+    def state(self) -> Mapping[str, object]:
+        """Controller state per robot with one (scalar form; on the array path a read-only view)."""
+        return self._state_view if self.path == "array" else self._state
+
+    @state.setter
+    def state(self, value: dict[str, object]) -> None:
+        if self.path == "array":
+            raise ValueError("the array tick's controller state cannot be replaced")
+        self._state = value
 
     def run(
         self,
@@ -98,14 +147,35 @@ class ControlTick:
             self._ref_ticks += k - last
         self._last_k = k
         tau = self._ref_ticks * self.h
+        if self.path == "array":
+            return self._run_array(k, t, tau, now, frame, link_up, extra_stops)
         sup = self.supervisor
         fresh = sup.ingest(frame, k, now)
-        self.state, results = self.controller.compute(self.state, tau, fresh, only=self.controlled)
+        self._state, results = self.controller.compute(self._state, tau, fresh, only=self.controlled)
         applied = sup.decide(k, now, fresh, results, link_up, extra_stops)
-        self.state = self.controller.update(self.state, results, applied)
+        self._state = self.controller.update(self._state, results, applied)
         stopped = sup.state.stopped
         self._all_moved = not stopped
         return TickOutput(k, t, fresh, results, applied, sup.drain_events(), tau, dict(stopped) if stopped else {})
+
+    def _run_array(self, k, t, tau, now, frame, link_up, extra_stops) -> TickOutput:
+        """The same tick over arrays; the output's mappings are views (see :mod:`.tick_views`)."""
+        sup: ArraySafetySupervisor = self.supervisor  # type: ignore[assignment]
+        ctrl = self.array_controller
+        fresh = sup.ingest(frame, k, now)
+        gate = sup.poses
+        x, y, theta = gate.x.copy(), gate.y.copy(), gate.theta.copy()
+        out = ctrl.compute(tau, x, y, theta, fresh)
+        v, w = sup.decide(k, now, fresh, x, y, out, link_up, extra_stops)
+        ctrl.update(out, v, w)
+        any_stopped = sup.state.any_stopped()
+        self._all_moved = not any_stopped
+        names, index = self._views
+        return TickOutput(
+            k, t, FreshPoses(names, index, fresh, x, y, theta, gate.order), Results(names, index, out),
+            Applied(names, index, sup.controlled, v, w), sup.drain_events(), tau,
+            sup.state.stopped if any_stopped else {},
+        )
 
     def command(self, name: str, k: int, applied: Vector2) -> RobotCommand:
         """The wire-level command for one robot: (v, ω) and wheel speeds [rad/s]."""
