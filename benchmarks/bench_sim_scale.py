@@ -1,7 +1,7 @@
 """Simulation speed against formation size, before/after, and where the time of a tick goes.
 
     .venv/bin/python benchmarks/bench_sim_scale.py [--robots 3 10 30 100] [--rounds 3] [--duration 10]
-        [--baseline REV] [--after REV] [--breakdown 100] [--phases]
+        [--baseline REV] [--after REV] [--breakdown 100] [--phases] [--crossover [N ...]] [--skip-scale]
 
 1. Real-time factor of ``labctl sim`` for generated chains of N robots (``labctl profile generate
    chain``): loop only (``simulate()`` in a warm process, no session log) and end to end (the
@@ -11,7 +11,8 @@
    REV``: a worktree of REV instead of the working tree, which holds others' unfinished edits).
 2. ``--breakdown N``: one N-robot chain run with per-stage timers (plant, tick, run log,
    recorder) and a cProfile of the tick split by module (controller, supervisor, plant, ...).
-3. ``--phases``: ``labctl sim paper-exp1-adrc`` end to end by phase (imports, profile, loop with
+3. ``--crossover``: the plant alone, scalar against array, by size (where ARRAY_MIN_ROBOTS comes from).
+4. ``--phases``: ``labctl sim paper-exp1-adrc`` end to end by phase (imports, profile, loop with
    and without the recorder, metrics, runlog.npz, session finalise).
 
 The machine is shared: read medians, compare only columns measured in the same run.
@@ -206,6 +207,40 @@ def breakdown(n: int, duration: float, record: bool, work: Path) -> None:
         print(f"    {label:30s} {100 * t / all_t:5.1f} %")
 
 
+def crossover(sizes: list[int], rounds: int, ticks: int = 300) -> None:
+    """Plant time per tick [us] (commands in, poses and disturbances out, as SimWorld uses it), scalar
+    against array, interleaved; the paper's plant settings (slip, delay 1)."""
+    import numpy as np
+
+    from labctl.cli.common import resolve_profile
+    from labctl.formations import FormationRequest, generate_profile
+    from labctl.profile import parse_profile
+    from labctl.build import build_plant
+
+    paper = resolve_profile("paper-exp1-adrc").plant.model_dump()
+    samples: dict = {(n, vec): [] for n in sizes for vec in (False, True)}
+    for _ in range(rounds):
+        for n in sizes:
+            data = generate_profile(FormationRequest("chain", n))
+            data["plant"] = paper
+            profile = parse_profile(data)
+            for vec in (False, True):
+                plant = build_plant(profile, vec)
+                commands = {name: (0.2, 0.1) for name in plant.names}
+                rows = np.tile((0.2, 0.1), (n, 1))
+                t0 = time.perf_counter()
+                for _ in range(ticks):
+                    plant.apply_array(rows) if vec else plant.apply(commands)  # type: ignore[union-attr]
+                    plant.advance()
+                    plant.observe()
+                    plant.disturbances()
+                samples[n, vec].append((time.perf_counter() - t0) / ticks)
+    print(f"== plant per tick, scalar vs array (median of {rounds} interleaved rounds of {ticks} ticks) ==")
+    for n in sizes:
+        s, a = statistics.median(samples[n, False]), statistics.median(samples[n, True])
+        print(f"  {n:5d} robots: scalar {s * 1e6:8.1f} us, array {a * 1e6:8.1f} us  ({s / a:4.2f}x)")
+
+
 PHASES_SCRIPT = """
 import json, time
 t0 = time.perf_counter()
@@ -260,6 +295,7 @@ def main() -> None:
     parser.add_argument("--after", help="git revision to measure instead of the working tree (a worktree)")
     parser.add_argument("--breakdown", type=int, metavar="N", help="stage timers and a profile of an N-robot chain")
     parser.add_argument("--phases", action="store_true", help="paper-exp1-adrc end to end by phase")
+    parser.add_argument("--crossover", type=int, nargs="*", metavar="N", help="plant scalar vs array at these sizes")
     parser.add_argument("--skip-scale", action="store_true")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-sim-scale-") as tmp:
@@ -269,6 +305,8 @@ def main() -> None:
         if args.breakdown:
             breakdown(args.breakdown, args.duration, False, work)
             breakdown(args.breakdown, args.duration, True, work)
+        if args.crossover is not None:
+            crossover(args.crossover or [3, 6, 9, 12, 16, 24, 32, 100, 300], args.rounds)
         if args.phases:
             phases(args.rounds, work)
 

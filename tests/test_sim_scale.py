@@ -160,6 +160,7 @@ def test_cli_profile_generate(tmp_path):
 
 def test_closed_loop_on_the_array_plant_matches_the_scalar_plant(monkeypatch):
     profile = parse_profile(generate_profile(FormationRequest("tree", 20, branching=3, duration_s=1.0, seed=4)))
+    monkeypatch.setattr("labctl.sim.plant_array.ARRAY_MIN_ROBOTS", 1)
     array_log = simulate(profile)
     monkeypatch.setattr("labctl.sim.plant_array.ARRAY_MIN_ROBOTS", 10**6)
     scalar_log = simulate(profile)
@@ -167,9 +168,10 @@ def test_closed_loop_on_the_array_plant_matches_the_scalar_plant(monkeypatch):
         np.testing.assert_allclose(getattr(array_log, key), getattr(scalar_log, key), rtol=0.0, atol=1e-12)
 
 
-def test_sim_world_holds_commands_per_robot_on_the_array_plant():
+def test_sim_world_holds_commands_per_robot_on_the_array_plant(monkeypatch):
     from labctl.sim.world import SimWorld
 
+    monkeypatch.setattr("labctl.sim.plant_array.ARRAY_MIN_ROBOTS", 1)
     world = SimWorld(parse_profile(generate_profile(FormationRequest("grid", 16, duration_s=1.0))))
     assert isinstance(world.plant, ArrayPlant)
     world.apply({"R3": (0.2, 0.5), "nobody": (1.0, 1.0)})

@@ -25,8 +25,9 @@ from labctl.core.control import WheelGeometry
 from labctl.core.kinematics import Pose, Vector2
 from labctl.sim.plant import Plant, PlantConfig
 
-ARRAY_MIN_ROBOTS = 12
-"""Smallest formation the array plant serves (benchmarks/bench_sim_scale.py: the crossover)."""
+ARRAY_MIN_ROBOTS = 32
+"""Smallest formation the array plant serves: ``benchmarks/bench_sim_scale.py --crossover`` puts the
+break-even at 30-60 robots (numpy's fixed cost per operation against ~4 us per robot in Python)."""
 
 _TWO_PI = 2.0 * math.pi
 _pose = partial(tuple.__new__, Pose)  # Pose from a 3-sequence without the Python-level __new__
