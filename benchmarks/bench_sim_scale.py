@@ -149,6 +149,7 @@ def breakdown(n: int, duration: float, record: bool, work: Path) -> None:
     from labctl.profile import parse_profile
     from labctl.session.recorder import SessionRecorder, new_session_dir
     from labctl.sim.experiment import SimulatedLab
+    from labctl.telemetry import TelemetrySample
 
     profile = parse_profile(generate_profile(FormationRequest("chain", n, duration_s=duration)))
     recorder = SessionRecorder(new_session_dir(work / "sessions", profile.name), profile, "sim") if record else None
@@ -172,8 +173,6 @@ def breakdown(n: int, duration: float, record: bool, work: Path) -> None:
             lab.log.record(out, frame.poses, world.last_truth, disturbances)
             t4 = clock()
             if recorder is not None:
-                from labctl.telemetry import TelemetrySample
-
                 lab._pending.append(TelemetrySample(k, out.time_s, out.time_s, 0.0, float("nan"), frame, lab.link_up, (), out))
                 recorder.write_truth(k, out.time_s, world.last_truth, disturbances)
                 if len(lab._pending) >= lab.batch:
@@ -186,8 +185,12 @@ def breakdown(n: int, duration: float, record: bool, work: Path) -> None:
             if k % 200 == 0:
                 gc.collect(0)
     lab.flush()
+    if recorder is not None:
+        t0 = clock()
+        recorder.finalize(exit_code=0, reason="benchmark", metrics={})
+        stages["recorder"] += clock() - t0
     total = sum(stages.values())
-    print(f"== where a tick goes: {n}-robot chain, {ticks} ticks, recorder {'on' if record else 'off'} "
+    print(f"== where a tick goes: {n}-robot chain, {ticks} ticks, recorder {'on (finalise included)' if record else 'off'} "
           f"(stage timers; total {total / ticks * 1e6:.0f} us/tick, {duration / total:.1f}x real time) ==")
     for label, t in stages.items():
         print(f"  {label:32s} {t / ticks * 1e6:8.1f} us/tick  {100 * t / total:5.1f} %")

@@ -8,7 +8,7 @@ a clock, so a run depends only on the profile and its seed.
 
 from __future__ import annotations
 
-from typing import Callable, Mapping
+from typing import TYPE_CHECKING, Callable, Mapping
 
 import gc
 import math
@@ -20,9 +20,11 @@ from labctl.profile import Profile
 from labctl.runlog import RunLog, RunLogBuilder
 from labctl.runtime.control_tick import ControlTick
 from labctl.runtime.safety import SafetyEvent
-from labctl.session.recorder import SessionRecorder
 from labctl.sim.world import SimWorld
 from labctl.telemetry import TelemetrySample
+
+if TYPE_CHECKING:  # the recorder (and its MCAP writer) is imported by whoever records
+    from labctl.session.recorder import SessionRecorder
 
 
 class SimulatedLab:
