@@ -1,6 +1,6 @@
 """Validation of ``labctl identify``: sessions simulated with known plants, identified, re-simulated.
 
-For each case the paper's experiment 1 (ADRC, 30 s) is simulated with a known motor lag τ,
+For each case the paper's experiment 1 (ADRC, 30 s; one case experiment 2 with its ramp) is simulated with a known motor lag τ,
 command delay, wheel-speed scale and slip and recorded as a session (log.mcap, as
 ``labctl sim`` writes it); the session is identified from its log (commands and measured
 poses only, never the simulator's truth); then the session's profile with the identified plant
@@ -48,13 +48,15 @@ CASES = [
     (0.02, 1, 1.0, STRONG_SLIP),
     (0.01, 3, 0.9, STRONG_SLIP),
     (0.04, 0, 1.1, NO_SLIP),
+    (0.02, 1, 1.0, PAPER_SLIP, "paper-exp2-adrc"),  # the 10° ramp: slopes taken as known from the profile
 ]
 QUICK = [CASES[0], CASES[1], CASES[4], CASES[9]]
 
 
-def case_profile(tau: float, delay: int, scale: float, slip: dict, duration: float, seed: int) -> Profile:
-    base = resolve_profile("paper-exp1-adrc").model_dump(mode="json")
-    base.update(duration_s=duration, seed=seed, name=f"ident-t{tau:g}-d{delay}-s{scale:g}")
+def case_profile(tau: float, delay: int, scale: float, slip: dict, duration: float, seed: int,
+                 name: str = "paper-exp1-adrc") -> Profile:
+    base = resolve_profile(name).model_dump(mode="json")
+    base.update(duration_s=duration, seed=seed, name=f"ident-{name[6:10]}-t{tau:g}-d{delay}-s{scale:g}")
     base["plant"].update(motor_time_constant_s=tau, command_delay_ticks=delay, wheel_speed_scale=scale, slip=dict(slip))
     return parse_profile(base, "validation case")
 
@@ -97,8 +99,8 @@ def within(name: str, true: float, got: float) -> bool:
 
 
 def run_case(case, duration: float, seed: int, root: Path, replicates: int) -> dict:
-    tau, delay, scale, slip = case
-    profile = case_profile(tau, delay, scale, slip, duration, seed)
+    tau, delay, scale, slip, *name = case
+    profile = case_profile(tau, delay, scale, slip, duration, seed, *name)
     folder, log = record(profile, root)
     t0 = time.process_time()
     session_profile, result, _ = identify_session(folder, replicates=replicates)
@@ -122,7 +124,8 @@ def run_case(case, duration: float, seed: int, root: Path, replicates: int) -> d
     same_dev, same_key = worst_ratio(session_rms, same)
     other_dev, other_key = worst_ratio(other_true, other)
     return {
-        "case": {"tau": tau, "delay": delay, "scale": scale, "slip": slip, "seed": seed, "duration_s": duration},
+        "case": {"profile": profile.name, "tau": tau, "delay": delay, "scale": scale, "slip": slip, "seed": seed,
+                 "duration_s": duration},
         "params": params, "identify_cpu_s": cpu,
         "resim_same_seed": {"worst": same_dev, "metric": same_key},
         "resim_other_seed": {"worst": other_dev, "metric": other_key},
@@ -148,7 +151,7 @@ def print_table(rows: list[dict]) -> None:
     for r in rows:
         c = r["case"]
         s = c["slip"]
-        true = f"{c['tau']:g}, {c['delay']}, {c['scale']:g}, {s['longitudinal']:g}/{s['lateral']:g}/{s['variation']:g}/{s['period_s']:g}"
+        true = ("exp2 ramp: " if "exp2" in c["profile"] else "") + f"{c['tau']:g}, {c['delay']}, {c['scale']:g}, {s['longitudinal']:g}/{s['lateral']:g}/{s['variation']:g}/{s['period_s']:g}"
         cells = []
         for name in cols:
             p = r["params"].get(name)
@@ -175,7 +178,7 @@ def main() -> int:
                 rows.append(row)
                 print(f"case {row['case']['tau']:g}/{row['case']['delay']}/{row['case']['scale']:g} seed {seed}: "
                       f"{'ok' if row['ok'] else 'FAIL'} ({row['identify_cpu_s']:.1f} s CPU)", file=sys.stderr, flush=True)
-    print(f"identification validation: paper-exp1-adrc, {duration:g} s runs, seeds 1..{args.seeds}; 95 % CI: "
+    print(f"identification validation: paper-exp1-adrc (and exp2 with its ramp), {duration:g} s runs, seeds 1..{args.seeds}; 95 % CI: "
           "moving-block bootstrap (2 s segments); re-sim Δ: worst |RMS ratio − 1| over leader position, follower d and α, all windows\n")
     print_table(rows)
     passed = sum(r["ok"] for r in rows)

@@ -132,3 +132,10 @@ def test_a_run_without_motion_is_refused():
     pose = np.zeros((n, 1, 3)) + 1e-4 * np.random.default_rng(0).standard_normal((n, 1, 3))
     with pytest.raises(IdentificationError, match="where a robot moves"):
         identify(prepare(np.zeros((n, 1, 2)), pose, wheels), replicates=20)
+
+
+def test_a_delay_at_the_searched_limit_is_refused():
+    profile = case_profile(0.02, 3, 1.0, NO_SLIP, duration=8.0)
+    log = simulate(profile)
+    with pytest.raises(IdentificationError, match="--max-delay"):
+        identify(prepare(log.command, log.pose_measured, wheels_of(profile)), max_delay=1, replicates=20)

@@ -57,6 +57,7 @@ def identify(
     out: Annotated[Optional[Path], typer.Option("--out", help=f"Where to write the plant section (default: SESSION/{PLANT_FILE}).")] = None,
     profile_out: Annotated[Optional[Path], typer.Option("--profile-out", help="Also write the session's profile with the identified plant (for labctl sim).")] = None,
     replicates: Annotated[int, typer.Option(help="Bootstrap replicates for the confidence intervals.", min=20, max=5000)] = 200,
+    max_delay: Annotated[int, typer.Option(help="Largest command delay searched [ticks].", min=1, max=200)] = 8,
     as_json: JsonFlag = False,
 ) -> None:
     """Estimate the plant from a recorded session: motor lag τ [s], command delay [ticks], wheel-speed
@@ -65,7 +66,7 @@ def identify(
     from labctl.identification.session import identified_profile, identify_session, plant_section
 
     try:
-        profile, result, robots = identify_session(session, replicates=replicates)
+        profile, result, robots = identify_session(session, replicates=replicates, max_delay=max_delay)
         plant = plant_section(profile, result)
         plant_data = plant.model_dump(mode="json")
         plant_file = out or Path(session) / PLANT_FILE

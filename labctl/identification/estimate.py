@@ -58,7 +58,7 @@ class Identification:
 
 @dataclass
 class _Candidates:
-    """The stored fits of one delay: τ values (sorted) and the per-block sums as matrices (τ, blocks)."""
+    """The stored fits of one delay: τ values (sorted) and the per-segment sums as matrices (τ, segments)."""
 
     taus: list[float]
     fits: list[BlockFit]
@@ -68,7 +68,7 @@ class _Candidates:
 
 
 def _costs(mats: tuple[np.ndarray, ...], fit: BlockFit, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cost and scale of every candidate for weights (replicates, blocks): arrays (replicates, τ)."""
+    """Cost and scale of every candidate for weights (replicates, segments): arrays (replicates, τ)."""
     sxx, sxy, syy, rss_p = mats
     wxx, wxy, wyy, wrp = (weights @ m.T for m in (sxx, sxy, syy, rss_p))
     s = wxy / np.where(wxx > 0, wxx, np.inf)
@@ -109,7 +109,7 @@ def _search(fitter: BlockFitter, max_delay: int, scale: float) -> list[_Candidat
 
 
 def _choose(groups: list[_Candidates], mats: list[tuple[np.ndarray, ...]], weights: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Per replicate row of ``weights``: (delay, τ, scale, position RSS share, heading RSS share)."""
+    """Per replicate row of ``weights``: delay, τ [s], scale and the residuals' std (position [m], heading [rad])."""
     reps = weights.shape[0]
     best_j = np.full(reps, np.inf)
     delay, tau, scale = np.zeros(reps, dtype=int), np.zeros(reps), np.zeros(reps)
@@ -139,7 +139,7 @@ def identify(
     data: RunData,
     block_ticks: int = 100,
     segment_ticks: int = 400,
-    max_delay: int = 6,
+    max_delay: int = 8,
     replicates: int = 200,
     seed: int = 0,
     slip_prior: tuple[float, float] = (0.0, 6.0),
@@ -174,6 +174,8 @@ def identify(
         speed=at.travel_m * s_at / scale / (block_ticks * h),
         weight=at.travel_m,
     )
+    if d_hat == max_delay:
+        raise IdentificationError(f"the best delay is the largest searched ({max_delay} ticks): raise max_delay (labctl identify --max-delay)")
     duration = fitter.m * h
     periods = candidate_periods(duration, block_ticks * h)
     n_robots = data.command.shape[1]

@@ -38,12 +38,15 @@ class IdentificationError(LabctlError, ValueError):
 class RunData:
     """What the fit uses of a run: commands (ticks, robots, 2) = (v [m/s], ω [rad/s]), applied;
     body poses (ticks, robots, 3) [m, m, rad] as measured (heading unwrapped); ``fresh``
-    (ticks, robots): the pose is a new measurement (not held from an earlier frame)."""
+    (ticks, robots): the pose is a new measurement (not held from an earlier frame); ``drift``
+    (ticks, robots, 2) [m, world frame]: known displacement per tick besides the wheels' (the
+    profile's slopes), subtracted from the measured motion."""
 
     command: np.ndarray
     pose: np.ndarray
     fresh: np.ndarray
     wheels: Wheels
+    drift: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -63,7 +66,7 @@ class BlockFit:
     position_n: int
 
 
-def prepare(command: np.ndarray, pose: np.ndarray, wheels: Wheels) -> RunData:
+def prepare(command: np.ndarray, pose: np.ndarray, wheels: Wheels, drift: np.ndarray | None = None) -> RunData:
     """RunData from a run log's applied commands and measured body poses; a missing command
     (NaN) holds the previous one (as the simulated floor does), a missing pose is not fresh."""
     command = np.array(command, dtype=float)
@@ -82,7 +85,7 @@ def prepare(command: np.ndarray, pose: np.ndarray, wheels: Wheels) -> RunData:
         ok = np.flatnonzero(finite[:, j])
         if ok.size:
             pose[ok, j, 2] = np.unwrap(pose[ok, j, 2])
-    return RunData(command, pose, fresh, wheels)
+    return RunData(command, pose, fresh, wheels, None if drift is None else np.nan_to_num(np.asarray(drift, dtype=float)))
 
 
 def _smooth(x: np.ndarray, width: int) -> np.ndarray:
@@ -136,7 +139,10 @@ class BlockFitter:
         mid = 0.5 * (mid + np.concatenate([mid[1:], mid[-1:]]))
         self.cos, self.sin = np.cos(mid[: self.m]), np.sin(mid[: self.m])
         self.theta = self._centred(heading[: self.m], seg_mask, segment_ticks)
-        self.xy = self._centred(np.nan_to_num(data.pose[: self.m, :, :2]), block_mask, block_ticks)
+        xy = np.nan_to_num(data.pose[: self.m, :, :2])
+        if data.drift is not None:
+            xy = xy - (np.cumsum(data.drift, axis=0) - data.drift)[: self.m]
+        self.xy = self._centred(xy, block_mask, block_ticks)
         self.seg_of_block = np.cumsum(self.used.ravel()).reshape(self.used.shape) - 1
 
     def _blocks(self, x: np.ndarray, length: int | None = None) -> np.ndarray:
@@ -198,7 +204,7 @@ class BlockFitter:
 
 
 def cost(fit: BlockFit, weights: np.ndarray | None = None) -> tuple[float, float]:
-    """(concentrated −2 log-likelihood up to a constant, scale s) for block weights (default all 1)."""
+    """(concentrated −2 log-likelihood up to a constant, scale s) for segment weights (default all 1)."""
     w = np.ones(fit.sxx.size) if weights is None else weights
     sxx, sxy, syy = (w * fit.sxx).sum(), (w * fit.sxy).sum(), (w * fit.syy).sum()
     if sxx <= 0.0:

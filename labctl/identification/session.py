@@ -4,7 +4,8 @@ A session's log holds, per tick, the applied commands and the pose frame the tic
 (labctl.session.reader); only those are used — never the simulator's ground truth, so a
 ``labctl sim`` session is identified exactly as a ``labctl run`` one. The plant section is the
 session profile's own with the identified fields replaced; slopes and substeps are kept (the
-fit does not identify slopes: their drift shows in the φ statistics).
+fit does not identify slopes: it takes the profile's slopes as known, subtracts their drift from
+the measured motion, and what is left over shows in the slip and φ statistics).
 """
 
 from __future__ import annotations
@@ -37,16 +38,34 @@ def session_data(path: str | Path) -> tuple[Profile, RunData, list[str]]:
     g = session.profile.geometry
     wheels = Wheels(g.wheel_radius, g.wheel_base, g.wheel_speed_max, session.profile.tick_s, session.profile.plant.substeps)
     keep = np.flatnonzero(commanded)
-    data = prepare(log.command[:, keep], log.pose_measured[:, keep], wheels)
+    pose = log.pose_measured[:, keep]
+    data = prepare(log.command[:, keep], pose, wheels, slope_drift(session.profile, pose))
     return session.profile, data, [log.names[i] for i in keep]
 
 
-def identify_session(path: str | Path, replicates: int = 200, seed: int = 0) -> tuple[Profile, Identification, list[str]]:
-    """Identify a session's plant (labctl.identification.estimate.identify)."""
+def slope_drift(profile: Profile, pose: np.ndarray) -> np.ndarray | None:
+    """The displacement per tick [m, world frame] the profile's slopes give at the measured poses
+    (ticks, robots, 3), as the simulator evaluates it (at the start of each tick); None without slopes."""
+    from labctl.build import build_plant
+
+    slopes = build_plant(profile).config.slopes
+    if not slopes:
+        return None
+    drift = np.zeros(pose.shape[:2] + (2,))
+    for k in range(pose.shape[0]):
+        for j in range(pose.shape[1]):
+            x, y = pose[k, j, 0], pose[k, j, 1]
+            if np.isfinite(x) and np.isfinite(y):
+                drift[k, j] = [sum(c) for c in zip(*(s.drift(x, y) for s in slopes))]
+    return drift * profile.tick_s
+
+
+def identify_session(path: str | Path, replicates: int = 200, max_delay: int = 8, seed: int = 0) -> tuple[Profile, Identification, list[str]]:
+    """Identify a session's plant (labctl.identification.estimate.identify), delays 0..max_delay ticks."""
     profile, data, robots = session_data(path)
     slip = profile.plant.slip
     try:
-        result = identify(data, replicates=replicates, seed=seed, slip_prior=(0.0, slip.period_s))
+        result = identify(data, max_delay=max_delay, replicates=replicates, seed=seed, slip_prior=(0.0, slip.period_s))
     except IdentificationError as exc:
         raise IdentificationError(f"{path}: {exc}") from None
     return profile, result, robots
