@@ -1,6 +1,6 @@
 """Validation of ``labctl identify``: sessions simulated with known plants, identified, re-simulated.
 
-For each case the paper's experiment 1 (ADRC, 30 s; one case experiment 2 with its ramp) is simulated with a known motor lag τ,
+For each case the paper's experiment 1 (ADRC, 30 s; one case with the PI baseline, one experiment 2 with its ramp) is simulated with a known motor lag τ,
 command delay, wheel-speed scale and slip and recorded as a session (log.mcap, as
 ``labctl sim`` writes it); the session is identified from its log (commands and measured
 poses only, never the simulator's truth); then the session's profile with the identified plant
@@ -48,6 +48,8 @@ CASES = [
     (0.02, 1, 1.0, STRONG_SLIP),
     (0.01, 3, 0.9, STRONG_SLIP),
     (0.04, 0, 1.1, NO_SLIP),
+    (0.04, 3, 1.0, PAPER_SLIP),
+    (0.02, 1, 1.0, PAPER_SLIP, "paper-exp1-pi"),  # the PI baseline's commands
     (0.02, 1, 1.0, PAPER_SLIP, "paper-exp2-adrc"),  # the 10° ramp: slopes taken as known from the profile
 ]
 QUICK = [CASES[0], CASES[1], CASES[4], CASES[9]]
@@ -56,7 +58,7 @@ QUICK = [CASES[0], CASES[1], CASES[4], CASES[9]]
 def case_profile(tau: float, delay: int, scale: float, slip: dict, duration: float, seed: int,
                  name: str = "paper-exp1-adrc") -> Profile:
     base = resolve_profile(name).model_dump(mode="json")
-    base.update(duration_s=duration, seed=seed, name=f"ident-{name[6:10]}-t{tau:g}-d{delay}-s{scale:g}")
+    base.update(duration_s=duration, seed=seed, name=f"ident-{name.removeprefix('paper-')}-t{tau:g}-d{delay}-s{scale:g}")
     base["plant"].update(motor_time_constant_s=tau, command_delay_ticks=delay, wheel_speed_scale=scale, slip=dict(slip))
     return parse_profile(base, "validation case")
 
@@ -151,7 +153,8 @@ def print_table(rows: list[dict]) -> None:
     for r in rows:
         c = r["case"]
         s = c["slip"]
-        true = ("exp2 ramp: " if "exp2" in c["profile"] else "") + f"{c['tau']:g}, {c['delay']}, {c['scale']:g}, {s['longitudinal']:g}/{s['lateral']:g}/{s['variation']:g}/{s['period_s']:g}"
+        label = c["profile"].split("-t")[0].removeprefix("ident-")
+        true = ("" if label == "exp1-adrc" else f"{label}: ") + f"{c['tau']:g}, {c['delay']}, {c['scale']:g}, {s['longitudinal']:g}/{s['lateral']:g}/{s['variation']:g}/{s['period_s']:g}"
         cells = []
         for name in cols:
             p = r["params"].get(name)
@@ -178,7 +181,7 @@ def main() -> int:
                 rows.append(row)
                 print(f"case {row['case']['tau']:g}/{row['case']['delay']}/{row['case']['scale']:g} seed {seed}: "
                       f"{'ok' if row['ok'] else 'FAIL'} ({row['identify_cpu_s']:.1f} s CPU)", file=sys.stderr, flush=True)
-    print(f"identification validation: paper-exp1-adrc (and exp2 with its ramp), {duration:g} s runs, seeds 1..{args.seeds}; 95 % CI: "
+    print(f"identification validation: paper-exp1-adrc unless named (exp1-pi, exp2-adrc with its ramp), {duration:g} s runs, seeds 1..{args.seeds}; 95 % CI: "
           "moving-block bootstrap (2 s segments); re-sim Δ: worst |RMS ratio − 1| over leader position, follower d and α, all windows\n")
     print_table(rows)
     passed = sum(r["ok"] for r in rows)

@@ -39,9 +39,9 @@ class SlipStats:
 
 
 def candidate_periods(duration_s: float, block_s: float) -> np.ndarray:
-    """Periods [s] the periodogram scans: 4 blocks up to half the run, 80 log-spaced values."""
+    """Periods [s] the periodogram scans: 4 blocks up to ¾ of the run, 80 log-spaced values."""
     lo = 4.0 * block_s
-    hi = max(0.5 * duration_s, 1.01 * lo)
+    hi = max(0.75 * duration_s, 1.01 * lo)
     return np.geomspace(lo, hi, 80)
 
 
