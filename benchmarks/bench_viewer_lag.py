@@ -37,6 +37,11 @@ from viewer_cdp import CdpError, Chromium
 
 REPO = Path(__file__).resolve().parent.parent
 PROBES_S = (10.0, 30.0, 60.0)
+FPS_JS = """new Promise(done => { let n = 0; const t0 = performance.now();
+  const step = () => { n++; const dt = performance.now() - t0;
+    if (dt < 2000) requestAnimationFrame(step); else done(1000 * n / dt); };
+  requestAnimationFrame(step); })"""
+"""Frames the page draws per second over 2 s (requestAnimationFrame callbacks)."""
 
 
 # -- the viewer's state: a tiny protobuf reader -----------------------------------------------
@@ -193,6 +198,7 @@ def measure(tree: Path, label: str, args: argparse.Namespace, work: Path,
             try:
                 raw = browser.evaluate("window._handle ? Array.from(window._handle.viewer_state()) : null")
                 times = viewer_times(bytes(raw)) if raw else {"cursor": None, "latest": None}
+                times["fps"] = browser.evaluate(FPS_JS)
             except CdpError as exc:
                 times = {"cursor": None, "latest": None, "error": str(exc)}
             probes.append({"after_open_s": at, "mono": mono, **times})
@@ -261,12 +267,13 @@ def main() -> None:
             if tree != REPO:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], capture_output=True)
         shutil.rmtree(work, ignore_errors=True)
-    print(f"{'tree':<8} {'after open [s]':>14} {'run [s]':>8} {'viewer [s]':>10} {'latest [s]':>10} {'lag [s]':>8}")
+    print(f"{'tree':<8} {'after open [s]':>14} {'run [s]':>8} {'viewer [s]':>10} {'latest [s]':>10} {'lag [s]':>8}"
+          f" {'fps':>5}")
     for r in results:
         for p in r["probes"]:
             f = lambda v: "—" if v is None else f"{v:.2f}"
             print(f"{r['label']:<8} {p['after_open_s']:>14g} {f(p['run_s']):>8} {f(p['cursor']):>10} "
-                  f"{f(p['latest']):>10} {f(p['lag_s']):>8}")
+                  f"{f(p['latest']):>10} {f(p['lag_s']):>8} {f(p.get('fps')):>5}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
 

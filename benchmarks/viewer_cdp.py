@@ -53,7 +53,10 @@ class WebSocket:
 
     def _read(self, n: int) -> bytes:
         while len(self._buf) < n:
-            chunk = self.sock.recv(1 << 20)
+            try:
+                chunk = self.sock.recv(1 << 20)
+            except TimeoutError:
+                raise CdpError("the page did not answer in time (its main thread is busy)") from None
             if not chunk:
                 raise CdpError("websocket closed")
             self._buf += chunk

@@ -48,7 +48,7 @@ def _run(profile, sink, hooks=None):
 
 
 def _read(path: Path) -> dict[str, dict[int, object]]:
-    """entity path → {tick: value}; scalar series give floats, text logs all lines of a tick."""
+    """entity path → {tick: value}; scalars give the list of instances, text logs all lines of a tick."""
     import pyarrow as pa
     from rerun.chunk import RrdReader
 
@@ -71,8 +71,17 @@ def _read(path: Path) -> dict[str, dict[int, object]]:
             if column == "TextLog:text":
                 series[k] = (series.get(k, "") + "\n" + v[0]).strip()
             else:
-                series[k] = v[0]
+                series[k] = v
     return out
+
+
+def _series(data: dict, profile, robot, quantity: str) -> dict[int, float]:
+    """One series of ``_read``'s data: {tick: value} of (robot, quantity)'s instance."""
+    from labctl.telemetry.rerun import RunLayout
+    from labctl.telemetry.rerun.series import scalar_entities, series_index
+
+    path, i = series_index(scalar_entities(RunLayout.from_profile(profile)))[robot, quantity]
+    return {k: v[i] for k, v in data[f"/{path}"].items()}
 
 
 def _verify(path: Path) -> subprocess.CompletedProcess:
@@ -119,18 +128,20 @@ def test_rrd_holds_errors_and_estimates_at_the_right_ticks(live_run):
         i = log.index(name)
         chans = ("x", "y") if name == graph.root else ("d", "alpha")
         for c, suffix in enumerate(chans):
-            for group, arr in (("errors", log.error), ("estimates", log.z_hat)):
-                key = f"/{group}/{name}/{'e' if group == 'errors' else 'z'}_{suffix}"
+            for prefix, arr in (("e", log.error), ("z", log.z_hat)):
+                series = _series(data, profile, name, f"{prefix}_{suffix}")
                 expected = {k: float(arr[k, i, c]) for k in range(n_ticks) if np.isfinite(arr[k, i, c])}
-                assert len(expected) > 0.9 * n_ticks, key
-                assert data[key] == expected, key  # bit-for-bit float64, same ticks
+                assert len(expected) > 0.9 * n_ticks, (name, prefix, suffix)
+                assert series == expected, (name, prefix, suffix)  # bit-for-bit float64, same ticks
         k = n_ticks // 2
-        assert data[f"/commands/{name}/v"][k] == log.command[k, i, 0]
+        assert _series(data, profile, name, "v")[k] == log.command[k, i, 0]
     follower = graph.followers()[0]
     j = log.index(follower)
-    assert data[f"/formation/{follower}/d"][100] == log.measurement[100, j, 0]
-    assert data[f"/formation/{follower}/alpha_ref"][100] == log.reference[100, j, 1]
-    assert set(data["/timing/lateness_ms"]) == set(range(n_ticks))
+    assert _series(data, profile, follower, "d")[100] == log.measurement[100, j, 0]
+    assert _series(data, profile, follower, "alpha_ref")[100] == log.reference[100, j, 1]
+    assert set(data["/timing"]) == set(range(n_ticks))
+    band = profile.metrics.distance_band_m
+    assert data["/errors/distance"][100][-2:] == [band, -band]  # the ± band beside the followers' errors
 
 
 def test_safety_events_are_text_log_entries_at_their_tick(live_run):
@@ -160,7 +171,7 @@ def test_replay_of_the_runlog_gives_the_same_series_as_live(live_run, tmp_path):
     assert _verify(path).returncode == 0
     live, replay = _read(live_path), _read(path)
     compared = [p for p in live if not p.startswith("/timing")]
-    assert len(compared) >= 3 * 10 + 1
+    assert len(compared) >= 10 + 1
     for p in compared:
         assert replay[p] == live[p], p
     assert not any(p.startswith("/timing") for p in replay)  # a RunLog has no tick timing
@@ -245,7 +256,9 @@ class _WithFaults(RerunTelemetry):
         super().consume([s._replace(faults=faults(s.tick)) for s in samples], dropped)
 
 
-def test_fault_totals_are_scalar_series_under_faults(tmp_path):
+def test_fault_totals_are_instances_of_one_faults_entity(tmp_path):
+    from rerun.chunk import RrdReader
+
     profile = _profile(duration_s=1.0)
     path = tmp_path / "faults.rrd"
     sink = _WithFaults(profile, RerunTarget(mode="save", path=path), queue_length=100_000)
@@ -255,11 +268,32 @@ def test_fault_totals_are_scalar_series_under_faults(tmp_path):
     assert sink.wait_closed(30) and sink.writer_exit_code == 0
     assert _verify(path).returncode == 0
     data = _read(path)
-    ticks = range(0, 200, 50)
-    assert data["/faults/link/R1/dropped_backpressure"] == {k: float(2 * (k // 50)) for k in ticks}
-    assert data["/faults/pose_source/stale"] == {k: float(k // 50) for k in ticks}
-    assert data["/faults/safety/geofence"] == {150: 1.0}
-    assert not any(p.startswith("/faults") and k % 50 for p in data for k in data[p])
+    # instances in order of first appearance; a key keeps its instance
+    assert data["/faults"] == {0: [0.0, 0.0], 50: [2.0, 1.0], 100: [4.0, 2.0], 150: [6.0, 3.0, 1.0]}
+    names = [c.to_record_batch() for c in RrdReader(path).stream() if c.entity_path == "/faults" and c.is_static]
+    legend = names[-1].column(names[-1].schema.names.index("SeriesLines:names")).to_pylist()[0]
+    assert legend == ["link.R1.dropped_backpressure", "pose_source.stale", "safety.geofence"]
+
+
+def _views(node):
+    import rerun.blueprint as rrb
+
+    for child in getattr(node, "contents", None) or []:
+        if isinstance(child, rrb.View):
+            yield child
+        else:
+            yield from _views(child)
+
+
+def _chain(n: int):
+    """A layout of ``n`` robots, a chain behind R1, on the paper profile's path."""
+    from labctl.telemetry.rerun import RunLayout
+
+    layout = RunLayout.from_profile(_profile())
+    names = tuple(f"R{i}" for i in range(1, n + 1))
+    return RunLayout(names=names, leader_of={m: (None if i == 0 else names[i - 1]) for i, m in enumerate(names)},
+                     root="R1", front_point_l=0.05, tick_s=0.005, geofence=None,
+                     reference_path=layout.reference_path, duration_s=10.0)
 
 
 def test_blueprint_has_one_faults_time_series_view():
@@ -267,31 +301,64 @@ def test_blueprint_has_one_faults_time_series_view():
 
     from labctl.telemetry.rerun import RunLayout, make_blueprint
 
-    def views(node):
-        for child in getattr(node, "contents", None) or []:
-            if isinstance(child, rrb.View):
-                yield child
-            else:
-                yield from views(child)
-
-    found = [v for v in views(make_blueprint(RunLayout.from_profile(_profile())).root_container) if v.name == "faults"]
+    found = [v for v in _views(make_blueprint(RunLayout.from_profile(_profile())).root_container) if v.name == "faults"]
     assert len(found) == 1 and isinstance(found[0], rrb.TimeSeriesView)
-    assert found[0].contents == ["+ /faults/**"]
+    assert found[0].contents == ["+ /faults"]
 
 
-def test_fault_keys_become_safe_entity_paths():
-    from labctl.telemetry.rerun.layout import fault_entity
-
-    assert fault_entity("link.R1.dropped_backpressure") == "faults/link/R1/dropped_backpressure"
-    assert fault_entity("safety.reject: nan pose") == "faults/safety/reject__nan_pose"
-    assert fault_entity("..") == "faults/_"
-
-
-def test_arena_is_zoomed_to_the_run_and_robots_get_tabs_at_any_count():
-    import numpy as np
+@pytest.mark.parametrize("robots", [3, 12])
+def test_every_time_series_view_shows_a_bounded_trailing_window(robots):
     import rerun.blueprint as rrb
 
-    from labctl.telemetry.rerun import RunLayout, make_blueprint
+    from labctl.telemetry.rerun import make_blueprint
+    from labctl.telemetry.rerun.blueprint import WINDOW_S
+
+    layout = _chain(robots)
+    views = [v for v in _views(make_blueprint(layout).root_container) if isinstance(v, rrb.TimeSeriesView)]
+    assert len(views) > robots
+    for view in views:
+        ranges = _ranges(view)
+        assert set(ranges) == {"control_time", "wall_time", "tick"}, view.name
+        assert ranges["control_time"] == (-round(WINDOW_S * 1e9), 0), view.name
+        assert ranges["wall_time"] == (-round(WINDOW_S * 1e9), 0), view.name
+        assert ranges["tick"] == (-round(WINDOW_S / layout.tick_s), 0), view.name
+
+
+def _ranges(view) -> dict[str, tuple[int, int]]:
+    """timeline → (start, end) of a view's visible time ranges, both relative to the cursor
+    (fails on any other boundary kind: an unbounded view would draw the whole run)."""
+    ranges = view.properties["VisibleTimeRanges"].ranges
+    arrow = ranges.as_arrow_array().field("range")
+    for side in ("start", "end"):
+        union = arrow.field(side)
+        kinds = {union.type.field(union.type.type_codes.index(code)).name for code in union.type_codes.to_pylist()}
+        assert kinds == {"CursorRelative"}, (view.name, side, kinds)
+    return {r["timeline"]: (r["range"]["start"], r["range"]["end"]) for r in ranges.as_arrow_array().to_pylist()}
+
+
+def test_a_12_robot_layout_keeps_the_entity_count_and_gives_each_robot_its_tab():
+    from labctl.telemetry.rerun import make_blueprint
+    from labctl.telemetry.rerun.series import scalar_entities, series_index
+
+    small, big = scalar_entities(_chain(3)), scalar_entities(_chain(12))
+    assert [e.path for e in small] == [e.path for e in big]  # one chunk per quantity per flush at any count
+    index = series_index(big)
+    assert index["R12", "e_d"] == ("errors/distance", 10) and index["R1", "z_x"] == ("estimates/channel_1", 0)
+    rows = np.arange(2 * _chain(12).width, dtype=float).reshape(2, -1)
+    for e in big:
+        assert e.values(rows).shape == (2, len(e.labels))
+    tabs = make_blueprint(_chain(12)).root_container.contents[1].contents
+    assert [t.name for t in tabs] == ["All robots", *(f"R{i}" for i in range(1, 13))]
+    r7 = {v.contents[0]: v for v in tabs[7].contents}
+    view = r7["+ /errors/distance"]
+    mask = [n == "R7" for n in (f"R{i}" for i in range(2, 13))] + [True, True]  # R7's line and the bands
+    assert next(e for e in big if e.path == "errors/distance").visible_for("R7") == mask
+    (visualizer,) = view.visualizer_overrides.values()
+    assert "visible_series" in repr(visualizer) and repr(mask).replace(" ", "") in repr(visualizer).replace(" ", "").replace("\n", "")
+
+
+def test_arena_is_zoomed_to_the_run():
+    from labctl.telemetry.rerun import RunLayout
 
     layout = RunLayout.from_profile(_profile())
     (x0, x1), (y0, y1) = layout.arena_bounds()
@@ -299,13 +366,3 @@ def test_arena_is_zoomed_to_the_run_and_robots_get_tabs_at_any_count():
     assert (x1 - x0) * (y1 - y0) < 0.5 * (gx1 - gx0) * (gy1 - gy0)  # well inside the geofence
     pts = np.vstack([layout.reference_path, np.array(layout.initial_xy)])
     assert (pts[:, 0] >= x0).all() and (pts[:, 0] <= x1).all() and (pts[:, 1] >= y0).all() and (pts[:, 1] <= y1).all()
-    names = tuple(f"R{i}" for i in range(1, 13))  # 12 robots: a chain behind R1
-    big = RunLayout(names=names, leader_of={n: (None if i == 0 else names[i - 1]) for i, n in enumerate(names)},
-                    root="R1", front_point_l=0.05, tick_s=0.005, geofence=None,
-                    reference_path=layout.reference_path, duration_s=10.0)
-    tabs = [c for c in make_blueprint(big).root_container.contents[1].contents]
-    assert [t.name for t in tabs] == ["All robots", *names]
-    overview = {v.name: v for v in tabs[0].contents}
-    assert "+ /bands/position" in overview["position / distance errors [m] (± bands)"].contents
-    assert {"ẑ channel 1 (leader x, followers d)", "ẑ channel 2 (leader y, followers α)"} <= set(overview)
-    assert all(isinstance(v, rrb.TimeSeriesView) for v in overview.values())

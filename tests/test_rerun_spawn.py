@@ -103,7 +103,7 @@ def test_run_spawns_the_viewer_and_streams_to_it(standin, tmp_path):
     assert "error" not in result.stderr.lower().replace("errors", ""), result.stderr
     assert wall < 60, f"the run took {wall:.1f} s"
     got = _viewer_data(rrd, launches[0]["pid"])
-    assert {"/arena/robots/R1", "/errors/R3/e_x", "/estimates/R1/z_d", "/run"} <= got
+    assert {"/arena/robots", "/errors/position", "/estimates/channel_1", "/run"} <= got
 
 
 def test_replay_spawns_the_viewer_and_returns(standin, tmp_path):
@@ -118,7 +118,7 @@ def test_replay_spawns_the_viewer_and_returns(standin, tmp_path):
     assert "played" in result.stderr
     launches = _launches(log)
     assert len(launches) == 1 and launches[0]["argv"][:2] == ["--port", str(port)]
-    assert "/arena/robots/R1" in _viewer_data(rrd, launches[0]["pid"])
+    assert "/arena/robots" in _viewer_data(rrd, launches[0]["pid"])
 
 
 @pytest.mark.parametrize("command", ["run", "replay"])

@@ -24,34 +24,37 @@ The writer outlives ``close()`` by a bounded time so a saved ``.rrd`` is complet
 the daemon exits right after (and when the daemon is SIGKILLed, the writer sees EOF and still
 finishes the file). :meth:`RerunTelemetry.wait_closed` waits for it.
 
-Entity paths (``R`` a robot; the leader's series are χ, followers' are d, α)::
+Entity paths: few, and as many for 12 robots as for 3, so a flush is ~13 chunks (a chunk per
+entity); robots are instances, in formation order (``R`` a robot; the leader's series are χ,
+followers' d, α; legends name each instance)::
 
     arena/geofence, arena/reference              static: arena rectangle, leader's χ*(t) [m]
-    arena/robots/R                               axle midpoint (x, y) [m; world frame]
-    arena/front_points/R                         front point χ = (x + l cos θ, y + l sin θ) [m]
-    arena/reference_point                        the leader's χ*(k·h) [m]
-    arena/links/R                                arrow follower χ → leader χ [m]
-    arena/trails/R                               recent χ as a line strip
-    formation/R/{d, d_ref, alpha, alpha_ref}     follower: d, d* [m]; α, α* [rad]
-    tracking/R/{chi_x, chi_x_ref, chi_y, chi_y_ref}   leader: χ, χ* [m]
-    errors/R/{e_x, e_y} | errors/R/{e_d, e_alpha}     leader χ − χ* [m] | follower d − d* [m], α − α* [rad]
-    commands/R/{v, omega}                        applied (v [m/s], ω [rad/s])
-    estimates/R/{z_x, z_y} | estimates/R/{z_d, z_alpha}   disturbance estimates Φ̂ per channel
-    timing/{lateness_ms, compute_ms, telemetry_drops}
-    faults/<key, dots as slashes>                fault totals (``TelemetrySample.faults``, ~2 Hz),
-                                                 e.g. faults/link/R1/dropped_backpressure
-    bands/{position, distance, angle}           ± settling bands (instances +b, −b; the profile's metrics)
+    arena/robots                                 Points2D: axle midpoints (x, y), then front points
+                                                 χ = (x + l cos θ, y + l sin θ), then the leader's
+                                                 χ*(k·h) [m; world frame]; Arrows2D: follower χ → leader χ
+    arena/trails                                 recent χ as a line strip per robot
+    tracking/<leader>                            χx, χx*, χy, χy* [m]
+    errors/position                              leader χ − χ* (x, y) [m], ± position band
+    errors/distance, errors/angle                followers' d − d* [m] / α − α* [rad], ± band
+    formation/distance, formation/angle          followers' d, d* [m] / α, α* [rad]
+    estimates/channel_1, estimates/channel_2     ẑ per channel: leader x / y, followers d / α
+    commands/v, commands/omega                   applied v [m/s], ω [rad/s] per robot
+    timing                                       tick lateness [ms], compute [ms], telemetry drops
+    faults                                       fault totals (``TelemetrySample.faults``, ~2 Hz),
+                                                 one instance per key (e.g. link.R1.dropped_backpressure)
     events                                       safety events (TextLog) at their tick
     formation_graph                              static: who follows whom (GraphNodes/GraphEdges)
     run                                          static: profile, controller, robots (TextDocument)
+
+(:mod:`.series` maps (robot, quantity) to (entity, instance).)
 
 Time lines: ``tick`` (sequence k), ``control_time`` (duration k·h [s]) and ``wall_time``
 (timestamp: live, the daemon clock mapped to Unix time; replay, the session's start plus its
 daemon clock). Events and fault totals sit at their tick's k·h on every time line.
 
-Modules: target (where to), layout (rows, packing), blueprint, writer (rows → stream, RunLog
-replay), wire (messages on the socket), child (the writer process), process (RerunTelemetry),
-viewer (spawning the native viewer).
+Modules: target (where to), layout (rows, packing), series (scalar entities), blueprint,
+writer (rows → stream, RunLog replay), wire (messages on the socket), child (the writer
+process), process (RerunTelemetry), viewer (spawning the native viewer).
 """
 
 from __future__ import annotations

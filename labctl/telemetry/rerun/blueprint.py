@@ -1,55 +1,64 @@
 """The default Rerun blueprint of a run: the arena zoomed to where the run happens, the safety
 events under it, and on the right an overview of every robot (errors with their settling
 bands, ẑ per channel, commands, timing and faults) beside one tab per robot, so the layout
-stays readable with 10+ robots."""
+stays readable with 10+ robots.
+
+Every time-series view shows a trailing window (``window_s`` before the time cursor, on each
+time line): what a view draws stays bounded however long the run, so a live viewer keeps up
+(drawing all history made it fall further behind the longer it ran)."""
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
 from labctl.telemetry.rerun.layout import RunLayout
+from labctl.telemetry.rerun.series import SeriesEntity, scalar_entities
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
+WINDOW_S = 15.0
+"""Trailing window [s] of the time-series views (the time panel still holds the whole run)."""
 
-def make_blueprint(layout: RunLayout) -> "rrb.Blueprint":
-    """Arena (from above, bounded by :meth:`RunLayout.arena_bounds`) over the safety events on
-    the left; tabs on the right: "all robots" (a grid of the run's time series) and one per robot."""
+
+def time_ranges(layout: RunLayout, window_s: float = WINDOW_S) -> list["rrb.VisibleTimeRange"]:
+    """``window_s`` [s] before the cursor up to it on ``control_time``, ``wall_time`` and ``tick``."""
     import rerun.blueprint as rrb
 
-    names = layout.names
-    followers = [n for n in names if layout.leader_of[n] is not None]
-    root = layout.root
+    cursor = rrb.TimeRangeBoundary.cursor_relative
+    ticks = max(int(round(window_s / layout.tick_s)), 1)
+    return [rrb.VisibleTimeRange("control_time", start=cursor(seconds=-window_s), end=cursor()),
+            rrb.VisibleTimeRange("wall_time", start=cursor(seconds=-window_s), end=cursor()),
+            rrb.VisibleTimeRange("tick", start=cursor(seq=-ticks), end=cursor())]
 
-    def ts(title: str, paths: list[str]) -> "rrb.TimeSeriesView":
+
+def make_blueprint(layout: RunLayout, window_s: float = WINDOW_S) -> "rrb.Blueprint":
+    """Arena (from above, bounded by :meth:`RunLayout.arena_bounds`) over the safety events on
+    the left; tabs on the right: "All robots" (one view per quantity) and one per robot."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    ranges = time_ranges(layout, window_s)
+    entities = scalar_entities(layout)
+
+    def ts(title: str, paths: list[str], overrides: dict | None = None) -> "rrb.TimeSeriesView":
         return rrb.TimeSeriesView(name=title, origin="/", contents=[f"+ /{p}" for p in paths] or ["- /**"],
-                                  plot_legend=rrb.PlotLegend(corner="RightBottom"))
+                                  plot_legend=rrb.PlotLegend(corner="RightBottom"), time_ranges=ranges,
+                                  overrides=overrides)
+
+    def robot_tab(name: str) -> "rrb.Grid":
+        """The robot's series only: the quantity views with the other robots' lines hidden."""
+        mine: list[SeriesEntity] = [e for e in entities if name in e.robots]
+        views = [ts(f"{name}: {e.title}", [e.path],
+                    {f"/{e.path}": rr.SeriesLines.from_fields(visible_series=e.visible_for(name))}) for e in mine]
+        return rrb.Grid(*views, grid_columns=3, name=name)
 
     x_range, y_range = layout.arena_bounds()
     arena = rrb.Spatial2DView(name="Arena (top view) [m]", origin="/arena",
                               visual_bounds=rrb.VisualBounds2D(x_range=list(x_range), y_range=list(y_range)))
-    channel_1 = [f"estimates/{root}/z_x"] + [f"estimates/{n}/z_d" for n in followers]
-    channel_2 = [f"estimates/{root}/z_y"] + [f"estimates/{n}/z_alpha" for n in followers]
-    overview = rrb.Grid(
-        ts("position / distance errors [m] (± bands)",
-           [f"errors/{root}/e_x", f"errors/{root}/e_y"] + [f"errors/{n}/e_d" for n in followers]
-           + ["bands/position", "bands/distance"]),
-        ts("angle errors α − α* [rad] (± band)", [f"errors/{n}/e_alpha" for n in followers] + ["bands/angle"]),
-        ts("d vs d* [m]", [f"formation/{n}/{c}" for n in followers for c in ("d", "d_ref")]),
-        ts("ẑ channel 1 (leader x, followers d)", channel_1),
-        ts("ẑ channel 2 (leader y, followers α)", channel_2),
-        ts("α vs α* [rad]", [f"formation/{n}/{c}" for n in followers for c in ("alpha", "alpha_ref")]),
-        ts("v [m/s]", [f"commands/{n}/v" for n in names]),
-        ts("ω [rad/s]", [f"commands/{n}/omega" for n in names]),
-        ts(f"{root}: χ vs χ* [m]", [f"tracking/{root}/**"]),
-        ts("tick timing [ms] / drops", ["timing/**"]),
-        ts("faults", ["faults/**"]),
-        grid_columns=3,
-        name="All robots",
-    )
-    per_robot = [_robot_tab(rrb, ts, layout, n) for n in names]
-    right = rrb.Tabs(overview, *per_robot, active_tab=0, name="Time series")
+    overview = rrb.Grid(*(ts(e.title, [e.path]) for e in entities), ts("faults", ["faults"]),
+                        grid_columns=3, name="All robots")
+    right = rrb.Tabs(overview, *(robot_tab(n) for n in layout.names), active_tab=0, name="Time series")
     lower = rrb.Tabs(
         rrb.TextLogView(name="Safety events", origin="/events"),
         rrb.GraphView(name="Formation", origin="/formation_graph"),
@@ -63,19 +72,3 @@ def make_blueprint(layout: RunLayout) -> "rrb.Blueprint":
         rrb.SelectionPanel(state="hidden"),
         rrb.BlueprintPanel(state="hidden"),
     )
-
-
-def _robot_tab(rrb, ts, layout: RunLayout, name: str) -> "rrb.Grid":
-    """One robot's series: what it tracks vs its reference, its errors (with bands), ẑ, commands."""
-    if name == layout.root:
-        views = [ts(f"{name}: χ vs χ* [m]", [f"tracking/{name}/**"]),
-                 ts(f"{name}: errors [m] (± band)", [f"errors/{name}/**", "bands/position"]),
-                 ts(f"{name}: ẑ (x, y)", [f"estimates/{name}/**"])]
-    else:
-        views = [ts(f"{name}: d vs d* [m]", [f"formation/{name}/d", f"formation/{name}/d_ref"]),
-                 ts(f"{name}: α vs α* [rad]", [f"formation/{name}/alpha", f"formation/{name}/alpha_ref"]),
-                 ts(f"{name}: e_d [m] (± band)", [f"errors/{name}/e_d", "bands/distance"]),
-                 ts(f"{name}: e_α [rad] (± band)", [f"errors/{name}/e_alpha", "bands/angle"]),
-                 ts(f"{name}: ẑ (d, α)", [f"estimates/{name}/**"])]
-    views.append(ts(f"{name}: v [m/s], ω [rad/s]", [f"commands/{name}/**"]))
-    return rrb.Grid(*views, grid_columns=3, name=name)

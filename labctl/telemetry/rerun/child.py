@@ -29,6 +29,9 @@ from labctl.telemetry.rerun.writer import RerunWriter
 
 ENTRY = "import sys; from labctl.telemetry.rerun.child import writer_process_main; writer_process_main(sys.argv[1:])"
 """The ``python -c`` code that runs the writer process."""
+WRITER_NICE = 10
+"""Niceness the writer adds to itself, all its threads included (rerun's encoder, file and gRPC
+threads): telemetry yields the CPU to the control loop."""
 
 
 def make_sinks(target: RerunTarget) -> tuple[list, Optional[str], Optional[str]]:
@@ -170,10 +173,6 @@ class _Writer:
         The writer polls instead of waiting on the socket, so the daemon's ``send`` never wakes
         a process (a wake-up can preempt the sender on a busy CPU) and each flush is one block.
         """
-        try:
-            os.nice(10)  # best effort: telemetry yields the CPU to the control loop
-        except OSError:
-            pass
         self.attach_file()
         self.attacher = threading.Thread(target=self.attach, name="rerun-attach", daemon=True)
         self.attacher.start()
@@ -245,6 +244,10 @@ class _Writer:
 def writer_process_main(argv: Optional[Sequence[str]] = None) -> None:
     """Entry of the writer process: ``argv[0]`` is the fd of its end of the socket pair."""
     args = list(sys.argv[1:] if argv is None else argv)
+    try:  # before any SDK thread exists: Linux nice is per thread, and threads inherit it
+        os.nice(WRITER_NICE)
+    except OSError:  # best effort
+        pass
     sock = socket.socket(fileno=int(args[0]))
     sock.setblocking(True)
     frames = wire.FrameReader()

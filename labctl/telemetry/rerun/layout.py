@@ -11,7 +11,6 @@ code, saturated, link up. Fault totals travel beside the rows (:func:`fault_samp
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Optional, Sequence
 
@@ -180,11 +179,8 @@ def event_tuple(e: "SafetyEvent") -> tuple[int, float, str, Optional[str], str]:
     return (e.tick, e.time_s, e.kind, e.robot, e.reason)
 
 
-
 FaultSample = tuple[int, float, dict[str, int]]
 """(tick k, k·h [s], fault totals by flat key) of a sample that carried fault totals."""
-
-_UNSAFE = re.compile(r"[^A-Za-z0-9_\-]")
 
 
 def fault_sample(s: TelemetrySample) -> Optional[FaultSample]:
@@ -192,10 +188,3 @@ def fault_sample(s: TelemetrySample) -> Optional[FaultSample]:
     if not s.faults:
         return None
     return (s.tick, s.time_s, {str(k): int(v) for k, v in s.faults.items()})
-
-
-def fault_entity(key: str) -> str:
-    """``link.R1.dropped_backpressure`` → ``faults/link/R1/dropped_backpressure``; characters an
-    entity path part cannot hold become ``_``."""
-    parts = [_UNSAFE.sub("_", p) for p in key.split(".") if p]
-    return "faults/" + "/".join(parts or ["_"])

@@ -64,10 +64,11 @@ class RerunTelemetry:
     and returns; the writer then finishes on its own within ``flush_timeout_s +
     disconnect_timeout_s`` (hard cap ``watchdog_s``); :meth:`wait_closed` waits for that.
 
-    ``flush_s`` [s]: live sinks get a block this often, one chunk per entity per block (≈46
-    chunks/s for three robots at 1 s, ≈230 at 0.2 s): a viewer's cost grows with chunks, not
-    rows (benchmarks/bench_viewer_lag.py). ``file_block_s`` [s]: ticks
-    per ``.rrd`` block (default :func:`file_block_for`).
+    ``flush_s`` [s]: live sinks get a block this often, one chunk per entity per block; the
+    entities do not grow with the robot count (16 for 3 or 12 robots, :class:`.writer.RerunWriter`),
+    so 0.25 s is ≈64 chunks/s and a viewer sees the run ≤ ~0.3 s late: a viewer's cost grows
+    with chunks, not rows (benchmarks/bench_viewer_lag.py, bench_rerun_chunks.py).
+    ``file_block_s`` [s]: ticks per ``.rrd`` block (default :func:`file_block_for`).
 
     Fault counters (:meth:`fault_counts`): ``dropped_hub``, ``dropped_send`` (samples),
     ``writer_stalls``, ``writer_deaths``, ``writer_garbage``, ``writer_start_failed``,
@@ -85,7 +86,7 @@ class RerunTelemetry:
         *,
         recording_id: Optional[str] = None,
         queue_length: Optional[int] = None,
-        flush_s: float = 1.0,
+        flush_s: float = 0.25,
         file_block_s: Optional[float] = None,
         max_pending_bytes: int = 8 * 1024 * 1024,
         socket_buffer_bytes: int = 4 * 1024 * 1024,
