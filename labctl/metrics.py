@@ -63,35 +63,118 @@ def clip_windows(windows: list[tuple[float, float]], end_s: float, tick_s: float
     return out
 
 
-def _settling(t: np.ndarray, err: np.ndarray, band: float, starts: list[float], end: float) -> dict[str, float | None]:
-    out: dict[str, float | None] = {}
-    starts = [t0 for t0 in starts if t0 <= end] or starts[:1]
-    bounds = starts[1:] + [end + 1e-9]
-    for t0, t1 in zip(starts, bounds):
-        sel = (t >= t0) & (t < t1)
-        seg_t, seg_e = t[sel], np.abs(err[sel])
-        key = f"from {t0:g}s"
-        if seg_t.size == 0:
-            out[key] = None
-            continue
-        outside = np.flatnonzero(~(seg_e <= band))
-        if outside.size == 0:
-            out[key] = 0.0
-        elif outside[-1] == seg_t.size - 1:
-            out[key] = None
-        else:
-            out[key] = float(seg_t[outside[-1] + 1] - t0)
-    return out
+class _Signal:
+    """One error signal's running metrics, fed block by block in time order.
+
+    Per raw window [t0, t1): sum of e², count and max |e| over the finite samples; per
+    reference segment [starts[i], starts[i+1]) (the last one open-ended): whether any sample
+    was outside the band (NaN counts as outside), whether the latest one was, and the time of
+    the first sample after the latest outside one.
+    """
+
+    def __init__(self, name: str, unit: str, windows: list[tuple[float, float]], band: float,
+                 starts: list[float]) -> None:
+        self.name, self.unit, self.band = name, unit, band
+        self.windows = windows
+        self.sum_sq = [0.0] * len(windows)
+        self.count = [0] * len(windows)
+        self.max_abs = [-math.inf] * len(windows)
+        self.starts = starts
+        self.bounds = starts[1:] + [math.inf]
+        self.seen = [0] * len(starts)
+        self.outside = [False] * len(starts)
+        self.last_outside = [False] * len(starts)
+        self.settle_t: list[float | None] = [None] * len(starts)
+
+    def update(self, t: np.ndarray, err: np.ndarray) -> None:
+        finite = np.isfinite(err)
+        for k, (w0, w1) in enumerate(self.windows):
+            x = err[(t >= w0) & (t < w1) & finite]
+            if x.size:
+                self.sum_sq[k] += float(np.sum(x**2))
+                self.count[k] += int(x.size)
+                self.max_abs[k] = max(self.max_abs[k], float(np.max(np.abs(x))))
+        for k, (t0, t1) in enumerate(zip(self.starts, self.bounds)):
+            sel = (t >= t0) & (t < t1)
+            seg_t, seg_e = t[sel], np.abs(err[sel])
+            if not seg_t.size:
+                continue
+            self.seen[k] += int(seg_t.size)
+            outside = np.flatnonzero(~(seg_e <= self.band))
+            if outside.size:
+                self.outside[k] = True
+                self.last_outside[k] = bool(outside[-1] == seg_t.size - 1)
+                self.settle_t[k] = None if self.last_outside[k] else float(seg_t[outside[-1] + 1])
+            elif self.last_outside[k]:
+                self.last_outside[k] = False
+                self.settle_t[k] = float(seg_t[0])
+
+    def result(self, end: float, end_s: float, tick_s: float) -> SignalMetrics:
+        """The metrics of the run so far: windows clipped to ``end_s`` [s], segments that start
+        after the last sample ``end`` [s] left out (see :func:`compute_metrics`)."""
+        rms, mx = {}, {}
+        for k, w in enumerate(self.windows):
+            clipped = clip_windows([w], end_s, tick_s)
+            if not clipped:
+                continue
+            key = window_key(clipped[0])
+            n = self.count[k]
+            rms[key] = math.sqrt(self.sum_sq[k] / n) if n else math.nan
+            mx[key] = self.max_abs[k] if n else math.nan
+        settling: dict[str, float | None] = {}
+        kept = [k for k, t0 in enumerate(self.starts) if t0 <= end] or [0][:len(self.starts)]
+        for k in kept:
+            t0 = self.starts[k]
+            if not self.seen[k] or self.last_outside[k]:
+                value = None
+            elif not self.outside[k]:
+                value = 0.0
+            else:
+                value = float(self.settle_t[k] - t0)  # type: ignore[operator]
+            settling[f"from {t0:g}s"] = value
+        return SignalMetrics(self.name, self.unit, rms, mx, settling)
 
 
-def _signal(name, unit, t, err, windows, band, starts, end) -> SignalMetrics:
-    rms, mx = {}, {}
-    for w in windows:
-        sel = (t >= w[0]) & (t < w[1]) & np.isfinite(err)
-        key = window_key(w)
-        rms[key] = float(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() else math.nan
-        mx[key] = float(np.max(np.abs(err[sel]))) if sel.any() else math.nan
-    return SignalMetrics(name, unit, rms, mx, _settling(t, err, band, starts, end))
+class RunMetrics:
+    """Metrics of a run computed as it goes: feed ``update(t, error)`` blocks of rows in time
+    order (t [s], error [tick, robot, 2] in ``names`` order); ``result()`` at any point.
+    Memory: a few numbers per window and segment, whatever the run's length."""
+
+    def __init__(self, names: list[str], leader_of: dict[str, str | None], tick_s: float,
+                 windows: list[tuple[float, float]], position_band_m: float, distance_band_m: float,
+                 angle_band_rad: float, segment_starts: dict[str, list[float]] | None = None) -> None:
+        self.names, self.leader_of, self.tick_s = list(names), dict(leader_of), float(tick_s)
+        self.end: float | None = None
+        self.signals: list[list[_Signal]] = []
+        for name in self.names:
+            if self.leader_of[name] is None:
+                self.signals.append([_Signal("position", "m", list(windows), position_band_m, [0.0])])
+                continue
+            starts = list((segment_starts or {}).get(name, [0.0]))
+            self.signals.append([_Signal("distance", "m", list(windows), distance_band_m, starts),
+                                 _Signal("angle", "rad", list(windows), angle_band_rad, starts)])
+
+    def update(self, t: np.ndarray, error: np.ndarray) -> None:
+        if not t.size:
+            return
+        self.end = float(t[-1])
+        for i, signals in enumerate(self.signals):
+            e = error[:, i, :]
+            if self.leader_of[self.names[i]] is None:
+                signals[0].update(t, np.hypot(e[:, 0], e[:, 1]))
+            else:
+                signals[0].update(t, e[:, 0])
+                signals[1].update(t, e[:, 1])
+
+    def result(self) -> list[RobotMetrics]:
+        end = 0.0 if self.end is None else self.end
+        end_s = 0.0 if self.end is None else self.end + self.tick_s
+        out = []
+        for name, signals in zip(self.names, self.signals):
+            leader = self.leader_of[name]
+            role = "leader" if leader is None else "follower"
+            out.append(RobotMetrics(name, role, leader, [s.result(end, end_s, self.tick_s) for s in signals]))
+        return out
 
 
 def compute_metrics(
@@ -106,27 +189,14 @@ def compute_metrics(
 
     Windows are clipped to the run (see :func:`clip_windows`): a 10 s run's [0, 30] s window is
     reported as ``0-10s``, its [20, 30] s window not at all; reference segments that start after
-    the run's last row have no settling entry.
+    the run's last row have no settling entry. Computed over the log in blocks
+    (:meth:`RunLog.blocks`) by :class:`RunMetrics`: memory independent of the run's length.
     """
-    t = log.t
-    end = float(t[-1]) if t.size else 0.0
-    windows = clip_windows(list(windows), run_end_s(log), float(log.tick_s))
-    out = []
-    for i, name in enumerate(log.names):
-        leader = log.leader_of[name]
-        e = log.error[:, i, :]
-        if leader is None:
-            pos = np.hypot(e[:, 0], e[:, 1])
-            signals = [_signal("position", "m", t, pos, windows, position_band_m, [0.0], end)]
-            out.append(RobotMetrics(name, "leader", None, signals))
-            continue
-        starts = (segment_starts or {}).get(name, [0.0])
-        signals = [
-            _signal("distance", "m", t, e[:, 0], windows, distance_band_m, starts, end),
-            _signal("angle", "rad", t, e[:, 1], windows, angle_band_rad, starts, end),
-        ]
-        out.append(RobotMetrics(name, "follower", leader, signals))
-    return out
+    acc = RunMetrics(log.names, log.leader_of, log.tick_s, list(windows), position_band_m, distance_band_m,
+                     angle_band_rad, segment_starts)
+    for block in log.blocks():
+        acc.update(block.t, block.error)
+    return acc.result()
 
 
 def metrics_to_json(metrics: list[RobotMetrics]) -> list[dict]:

@@ -14,10 +14,10 @@ from typing import Annotated
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 MAX_ROBOTS = 5000  # formations up to thousands (the array tick; benchmarks/bench_tick_scale.py runs 3000)
-MAX_DURATION_S = 3600.0
+MAX_DURATION_S = 86400.0  # 24 h: the run log spills to disk and metrics go block by block (bounded memory)
 MIN_TICK_S = 1e-4
 MAX_TICK_S = 0.1
-MAX_ROBOT_TICKS = 4_000_000  # robots x ticks the run log holds (176 bytes each: ~0.7 GB)
+MAX_ROBOT_TICKS = 100_000_000  # robots x ticks of one run (its spilled run log: 176 bytes each on disk, ~17.6 GB)
 MAX_SEED = 2**32 - 1
 MAX_COORDINATE_M = 1000.0
 MAX_ANGLE_RAD = 4 * math.pi

@@ -1,16 +1,28 @@
-"""In-memory log of a closed-loop run, one row per tick, and its compact on-disk form (.npz).
+"""Log of a closed-loop run, one row per tick, and its compact on-disk form (.npz).
 
 Arrays are indexed [tick, robot, ...] in the order of ``names`` (formation order, leader
 first). Units: see each field.
+
+Runs of any length: :class:`RunLogBuilder` keeps at most ``spill_bytes`` of rows in memory
+and appends the rest to unlinked temporary files; the :class:`RunLog` of a spilled run maps
+those files read-only (its arrays are views of the mapping). Consumers that go over the whole
+run in :meth:`RunLog.blocks` (metrics, :meth:`RunLog.save_npz`, the divergence check) hold
+one block at a time, and the pages of each block are released after it, so their memory
+does not grow with the run's length.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import mmap
+import tempfile
+import zipfile
 from array import array
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -45,6 +57,8 @@ class RunLog:
     status: np.ndarray
     saturated: np.ndarray
     meta: dict = field(default_factory=dict)
+    maps: tuple[mmap.mmap, ...] = field(default=(), repr=False, compare=False)
+    """Read-only mappings the arrays of a spilled run view (released block by block)."""
 
     ARRAYS = (
         "t", "pose_true", "pose_measured", "command", "u_raw", "measurement",
@@ -54,15 +68,50 @@ class RunLog:
     def index(self, name: str) -> int:
         return self.names.index(name)
 
-    def save_npz(self, path: Path) -> None:
-        header = {
+    BLOCK_TICKS = 1 << 15
+    """Ticks per block of :meth:`blocks` (32768 ticks: ~17 MB for 3 robots)."""
+
+    def blocks(self, ticks: int | None = None) -> Iterator["RunLog"]:
+        """The run in consecutive blocks of ``ticks`` rows (views, not copies); the pages of a
+        mapped run are released after each block, so going over a run holds one block."""
+        n = len(self.t)
+        step = max(1, int(ticks or max(1, self.BLOCK_TICKS * 3 // max(1, len(self.names)))))
+        for i in range(0, n, step):
+            yield replace(self, maps=(), **{k: getattr(self, k)[i:i + step] for k in self.ARRAYS})
+            self.release()
+        if not n:
+            yield self
+
+    def release(self) -> None:
+        """Drop the resident pages of the mapped files (they are read again when touched)."""
+        for m in self.maps:
+            if hasattr(mmap, "MADV_DONTNEED") and len(m):
+                m.madvise(mmap.MADV_DONTNEED)
+
+    def _header(self) -> str:
+        return json.dumps({
             "names": self.names,
             "leader_of": self.leader_of,
             "controller": self.controller,
             "tick_s": self.tick_s,
             "meta": self.meta,
-        }
-        np.savez_compressed(path, header=json.dumps(header), **{k: getattr(self, k) for k in self.ARRAYS})
+        })
+
+    def save_npz(self, path: Path) -> None:
+        """Write the run as .npz (compressed); a spilled run is written block by block."""
+        if not self.maps:
+            np.savez_compressed(path, header=self._header(), **{k: getattr(self, k) for k in self.ARRAYS})
+            return
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
+            with zf.open("header.npy", "w") as f:
+                np.lib.format.write_array(f, np.asarray(self._header()))
+            for key in self.ARRAYS:
+                whole = getattr(self, key)
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array_header_2_0(f, {"descr": np.lib.format.dtype_to_descr(whole.dtype),
+                                                             "fortran_order": False, "shape": whole.shape})
+                    for block in self.blocks():
+                        f.write(np.ascontiguousarray(getattr(block, key)).tobytes())
 
     @classmethod
     def load_npz(cls, path: Path) -> "RunLog":
@@ -83,22 +132,29 @@ class RunLogBuilder:
     """Collects ticks cheaply on the tick path, arrays at the end.
 
     Each robot's row is copied into one flat C array of doubles, so the tick's Python
-    objects are freed at once instead of accumulating (the run's memory stays flat).
-    Row layout per robot: pose_measured (3), pose_true (3), then the pairs in ``PAIRS`` order
-    (2 each), status code, saturated.
+    objects are freed at once instead of accumulating. Row layout per robot: pose_measured
+    (3), pose_true (3), then the pairs in ``PAIRS`` order (2 each), status code, saturated.
+    Once the rows in memory reach ``spill_bytes`` they are appended to unlinked temporary
+    files (times, rows, status codes, saturation flags), so the memory of a run stays flat
+    whatever its length; its disk use is ~176 bytes per robot-tick.
     """
 
     PAIRS = ("command", "u_raw", "measurement", "reference", "error", "z_hat", "disturbance")
     NAN_PAIR = (float("nan"), float("nan"))
     WIDTH = 3 + 3 + 2 * len(PAIRS) + 2
+    SPILL_BYTES = 4 << 20
 
-    def __init__(self, names: list[str], leader_of: dict[str, str | None], controller: str, tick_s: float):
+    def __init__(self, names: list[str], leader_of: dict[str, str | None], controller: str, tick_s: float,
+                 spill_bytes: int | None = None):
         self.names = names
         self.leader_of = leader_of
         self.controller = controller
         self.tick_s = tick_s
         self.t = array("d")
         self.rows = array("d")
+        self.spilled = 0
+        self._spill_at = max(self.WIDTH * len(names), (spill_bytes or self.SPILL_BYTES) // 8)
+        self._files: tuple[BinaryIO, ...] = ()
 
     def record(self, out, measured, truth=None, disturbances=None) -> None:
         """Append one tick (a ControlTick TickOutput) with the measured and, if known, true poses."""
@@ -122,24 +178,69 @@ class RunLogBuilder:
             d = disturbances[name] if disturbances is not None else (nan, nan)
             append((pm[0], pm[1], pm[2], pt[0], pt[1], pt[2], cmd[0], cmd[1], u[0], u[1], m[0], m[1],
                     r[0], r[1], e[0], e[1], z[0], z[1], d[0], d[1], STATUS_CODES[o.status], res.saturated))
+        if len(self.rows) >= self._spill_at:
+            self._spill()
+
+    def _spill(self) -> None:
+        """Append the rows in memory to the temporary files and start afresh."""
+        if not self._files:
+            self._files = tuple(tempfile.TemporaryFile(prefix=f"labctl-runlog-{k}-") for k in ("t", "rows", "st", "sat"))
+        n = len(self.t)
+        if not n:
+            return
+        table = np.frombuffer(self.rows, dtype=float).reshape(n, len(self.names), self.WIDTH)
+        ft, frows, fst, fsat = self._files
+        ft.write(memoryview(self.t).cast("B"))
+        frows.write(memoryview(self.rows).cast("B"))
+        fst.write(table[:, :, -2].astype(np.int8).tobytes())
+        fsat.write(table[:, :, -1].astype(bool).tobytes())
+        del table
+        self.spilled += n
+        self.t = array("d")
+        self.rows = array("d")
 
     def __len__(self) -> int:
-        return len(self.t)
+        return self.spilled + len(self.t)
 
     def build(self, meta: dict | None = None) -> RunLog:
+        """The run's arrays: in memory for a short run, views of the mapped files for a spilled one."""
+        if self._files:
+            self._spill()
+            return self._build_mapped(meta)
         n, r = len(self.t), len(self.names)
         table = np.frombuffer(self.rows, dtype=float).reshape(n, r, self.WIDTH) if n else np.zeros((0, r, self.WIDTH))
-        pairs = {key: table[:, :, 6 + 2 * i : 8 + 2 * i].copy() for i, key in enumerate(self.PAIRS)}
+        return self._from_table(np.frombuffer(self.t, dtype=float).copy(), table, table[:, :, -2].astype(np.int8),
+                                table[:, :, -1].astype(bool), meta, copy=True)
+
+    def _build_mapped(self, meta: dict | None) -> RunLog:
+        n, r = self.spilled, len(self.names)
+        maps = []
+        for f in self._files:
+            f.flush()
+            maps.append(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
+        t = np.frombuffer(maps[0], dtype=float)
+        table = np.frombuffer(maps[1], dtype=float).reshape(n, r, self.WIDTH)
+        status = np.frombuffer(maps[2], dtype=np.int8).reshape(n, r)
+        saturated = np.frombuffer(maps[3], dtype=bool).reshape(n, r)
+        log = self._from_table(t, table, status, saturated, meta, copy=False)
+        log.maps = tuple(maps)
+        return log
+
+    def _from_table(self, t, table, status, saturated, meta, copy: bool) -> RunLog:
+        def cut(a: np.ndarray) -> np.ndarray:
+            return a.copy() if copy else a
+
+        pairs = {key: cut(table[:, :, 6 + 2 * i : 8 + 2 * i]) for i, key in enumerate(self.PAIRS)}
         return RunLog(
             names=self.names,
             leader_of=self.leader_of,
             controller=self.controller,
             tick_s=self.tick_s,
-            t=np.frombuffer(self.t, dtype=float).copy(),
-            pose_measured=table[:, :, 0:3].copy(),
-            pose_true=table[:, :, 3:6].copy(),
-            status=table[:, :, -2].astype(np.int8),
-            saturated=table[:, :, -1].astype(bool),
+            t=t,
+            pose_measured=cut(table[:, :, 0:3]),
+            pose_true=cut(table[:, :, 3:6]),
+            status=status,
+            saturated=saturated,
             meta=dict(meta or {}),
             **pairs,
         )

@@ -27,6 +27,7 @@ from labctl.cli import app
 from labctl.errors import ProfileError
 from labctl.profile import Profile, load_profile, parse_profile
 from labctl.profile_loading import MAX_PROFILE_BYTES, load_yaml_text
+from labctl.profile_types import MAX_ROBOT_TICKS
 from labctl.runtime.assembly import check_drivers
 from tests.conftest import PROFILES, profile_dict
 
@@ -75,12 +76,12 @@ CLASSES = [
     ("deep-block-nesting", BASE + "".join("  " * i + f"k{i}:\n" for i in range(100)) + "  " * 100 + "x: 1\n",
      ["nesting depth 33"]),
     ("5000-digit-integer", BASE.replace("seed: 1", "seed: 1" + "0" * 4999), ["seed", "5000 characters", "at most 40"]),
-    ("duration-1e308", _with(duration_s=1e308), ["duration_s = 1e+308", "less than or equal to 3600"]),
-    ("duration-1e9", _with(duration_s=1e9), ["duration_s = 1000000000.0", "less than or equal to 3600"]),
+    ("duration-1e308", _with(duration_s=1e308), ["duration_s = 1e+308", "less than or equal to 86400"]),
+    ("duration-1e9", _with(duration_s=1e9), ["duration_s = 1000000000.0", "less than or equal to 86400"]),
     ("duration-inf", _with(duration_s=math.inf), ["duration_s = inf", "finite"]),
     ("tick-1e-9", _with(tick_s=1e-9), ["tick_s = 1e-09", "[0.0001, 0.1]"]),
     ("tick-nan", _with(tick_s=math.nan), ["tick_s = nan", "finite"]),
-    ("robot-ticks", _with(duration_s=3600.0, tick_s=0.0002), ["duration_s = 3600.0", "robot-ticks"]),
+    ("robot-ticks", _with(duration_s=86400.0, tick_s=0.0002), ["duration_s = 86400.0", "robot-ticks"]),
     ("3000-robot-chain", _chain(3000), ["expands to more than 30000 YAML nodes"]),
     ("600-robot-chain", _chain(600), ["robots", "at most 500 items"]),
     ("gains-1e300", _nested(["leader_gains", "omega"], [1e300, 40.0]), ["leader_gains.omega.0 = 1e+300", "less than"]),
@@ -414,7 +415,7 @@ def test_mutated_profiles_are_valid_or_refused_naming_the_field(content):
             profile.graph()
             profile.initial_poses()
             profile.schedules()
-            assert 0 < profile.n_ticks() <= 4_000_000
+            assert 0 < profile.n_ticks() <= MAX_ROBOT_TICKS
             profile.model_dump_json()
         assert time.perf_counter() - t0 < 5.0, "one profile took over 5 s to load"
         result = CliRunner().invoke(app, ["check", str(path)])

@@ -198,9 +198,14 @@ def run_is_bounded(log: RunLog) -> bool:
     """True when every recorded error is finite and below 10 (m or rad): the run did not diverge."""
     import numpy as np
 
-    e = log.error
-    finite = e[np.isfinite(e)]
-    return bool(finite.size) and bool(np.all(np.abs(finite) < 10.0))
+    any_finite = False
+    for block in log.blocks():  # one block at a time: flat memory for runs of any length
+        e = block.error
+        finite = e[np.isfinite(e)]
+        any_finite |= bool(finite.size)
+        if not np.all(np.abs(finite) < 10.0):
+            return False
+    return any_finite
 
 
 def progress_bar(label: str, quiet: bool) -> Progress:
