@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import yaml
 
+from labctl.core.control import WheelGeometry
+from labctl.core.kinematics import Pose
 from labctl.identification import IdentificationError, Wheels, identify, prepare
 from labctl.identification.model import body_travel, tick_travel, wheel_targets
 from labctl.profile import PlantSpec, load_profile, parse_profile
 from labctl.session.recorder import SessionRecorder, new_session_dir
 from labctl.sim.experiment import simulate
 from labctl.sim.plant import Plant, PlantConfig
-from labctl.core.control import WheelGeometry
-from labctl.core.kinematics import Pose
 from tests.conftest import profile_dict
 
 NO_SLIP = {"longitudinal": 0.0, "lateral": 0.0, "variation": 0.0, "period_s": 6.0}

@@ -122,7 +122,7 @@ def _choose(groups: list[_Candidates], mats: list[tuple[np.ndarray, ...]], weigh
                 i = int(np.argmin(j[r]))
                 best_j[r], delay[r], tau[r], scale[r] = jr, d, t, s[r, i]
                 w = weights[r]
-                sxx, sxy, syy, rp = (mm[i] for mm in m)
+                _, sxy, syy, rp = (mm[i] for mm in m)
                 rss[r] = ((w @ rp) / (w.sum() / w.size * group.fits[i].position_n),
                           (w @ syy - s[r, i] * (w @ sxy)) / (w.sum() / w.size * group.fits[i].heading_n))
     return delay, tau, scale, np.sqrt(np.maximum(rss, 0.0))

@@ -25,7 +25,6 @@ import numpy as np
 from labctl.errors import LabctlError
 from labctl.identification.model import Wheels, body_travel, tick_travel, wheel_targets
 
-
 MIN_BLOCK_TRAVEL_M = 0.002
 """A block is fitted only if its commands move the robot at least this far [m] (2 mm: 4× the noise)."""
 

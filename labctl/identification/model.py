@@ -61,9 +61,9 @@ def tick_travel(targets: np.ndarray, tau: float, delay: int, wheels: Wheels) -> 
     a, s = lag_factors(tau, wheels)
     start = np.zeros_like(shifted)
     if a > 0.0:
-        length = min(n_ticks, int(math.ceil(math.log(1e-12) / math.log(a))) + 1)
+        length = min(n_ticks, math.ceil(math.log(1e-12) / math.log(a)) + 1)
         kernel = (1.0 - a) * a ** np.arange(length)
-        size = 1 << int(math.ceil(math.log2(n_ticks + length)))
+        size = 1 << math.ceil(math.log2(n_ticks + length))
         spectrum = np.fft.rfft(shifted, size, axis=0) * np.fft.rfft(kernel, size)[:, None, None]
         start[1:] = np.fft.irfft(spectrum, size, axis=0)[: n_ticks - 1]
     else:

@@ -81,7 +81,7 @@ def plant_section(profile: Profile, result: Identification) -> PlantSpec:
     data = profile.plant.model_dump(mode="json")
     for name in PLANT_FIELDS:
         value = result.value(name)
-        data[name] = int(round(value)) if name == "command_delay_ticks" else _round(max(value, 0.0))
+        data[name] = round(value) if name == "command_delay_ticks" else _round(max(value, 0.0))
     data["slip"] = {name: _round(result.value(f"slip.{name}")) for name in SLIP_FIELDS}
     data["slip"]["longitudinal"] = max(data["slip"]["longitudinal"], 0.0)
     data["slip"]["variation"] = min(max(data["slip"]["variation"], 0.0), 1.0)
