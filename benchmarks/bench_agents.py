@@ -252,7 +252,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     try:
         sup = subprocess.Popen(py + ["labctl", "run", str(path), "--out", str(work / "sup"), "--no-keyboard",
                                      "--duration", str(seconds)],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+                               stdout=subprocess.DEVNULL, stderr=(work / "stderr-supervisor.txt").open("w"), env=env)
         procs.append(sup)
         _wait_listening(port, 60.0)
         for r in data["robots"]:
@@ -266,9 +266,9 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
             agents.append(subprocess.Popen(
                 py + ["labctl", "agent", str(path), *robots, "--out", str(work / f"agent-{i}"),
                       "--duration", str(seconds + 60), *agent_args],
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env))
+                stdout=subprocess.DEVNULL, stderr=(work / f"stderr-agent-{i}.txt").open("w"), env=env))
         procs += agents
-        probe = LatencyProbe(endpoint, [names[0], names[n // 2], names[-1]][:PROBED])
+        probe = LatencyProbe(endpoint, [names[0], names[n // 2], names[-1]][:PROBED]) if not os.environ.get("NOPROBE") else None
         started = time.monotonic()
         deadline = started + seconds + 120
         while sup.poll() is None and time.monotonic() < deadline:
@@ -278,20 +278,20 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
                 if c is not None:
                     cpu.setdefault(proc.pid, []).append((now, c))
             time.sleep(0.5)
-        sup_err = sup.communicate(timeout=30)[1] if sup.poll() is None else sup.stderr.read()
-        agent_errs = []
+        sup.wait(timeout=30)
+        late = []
         for a in agents:
             try:
-                agent_errs.append(a.communicate(timeout=30)[1])
+                a.wait(timeout=30)
             except subprocess.TimeoutExpired:
-                agent_errs.append("did not exit within 30 s of the supervisor (Error)")
+                late.append(a)
     finally:
         if probe is not None:
             probe.close()
         stop_processes(procs)
-    (work / "stderr-supervisor.txt").write_text(sup_err)
-    for i, e in enumerate(agent_errs):
-        (work / f"stderr-agent-{i}.txt").write_text(e)
+    sup_err = (work / "stderr-supervisor.txt").read_text()
+    agent_errs = [(work / f"stderr-agent-{i}.txt").read_text() + (" (Error: did not exit within 30 s of the supervisor)"
+                                                                 if a in late else "") for i, a in enumerate(agents)]
     sup_meta = _session_meta(work / "sup")
     missed = [_missed(_session_meta(work / f"agent-{i}")) for i in range(p)]
     known = [m for m in missed if m is not None]

@@ -142,6 +142,16 @@ def set_points(lay: Layout) -> list[tuple[float, float]]:
     return out
 
 
+def bend_sum(lay: Layout, sp: list[tuple[float, float]]) -> float:
+    """max over robots of Σ d² [m²] along the links from the leader to it. Each follower holds (d, α)
+    in its own frame, whose heading on a curve of radius R lags its leader's by about d/R, so a
+    robot drifts ~Σd²/R from the rigid layout; neighbours on different branches drift differently."""
+    acc = [0.0] * len(lay.parent)
+    for i in range(1, len(lay.parent)):
+        acc[i] = acc[lay.parent[i]] + sp[i][0] ** 2
+    return max(acc)
+
+
 def _path_shape(path: Path) -> tuple[float, float, float, float]:
     """For the unit-size path: (lap length [m], loop length before it meets itself [m], smallest
     radius of curvature [m], half-height [m] of its bounding box)."""
@@ -164,10 +174,12 @@ def generate_profile(req: FormationRequest, wheel_radius: float = 0.045, wheel_s
     half_width = float(np.max(np.abs(lay.points[:, 1])))
     length = float(-np.min(lay.points[:, 0]))
     reach = float(np.max(np.hypot(lay.points[:, 0], lay.points[:, 1])))
+    bend = bend_sum(lay, sp)
     lap1, loop1, radius1, half_height1 = _path_shape(req.path)
     size = max(
         (1.5 * (length + 2.0 * half_width) + REACH_MARGIN_M) / loop1,  # the tail clears the loop before the head returns
         (3.0 * half_width + 0.5) / radius1,  # the outermost robot rides at most ~1.3x the leader's speed
+        bend / (2.0 * req.spacing_m) / radius1,  # on the curve the formation bends by ~Σd²/R: half a spacing
         0.5,
     )
     curve = size * radius1

@@ -14,19 +14,22 @@ from labctl.runtime.ports import PoseFrame
 from tests.conftest import PROFILES
 
 
-def formation_profile(n: int, kind: str = "chain", seed: int = 0, controller: str = "adrc", **overrides) -> Profile:
-    """paper-exp1's settings with N robots: a chain (each follows the previous) or a random tree."""
+def formation_profile(
+    n: int, kind: str = "chain", seed: int = 0, controller: str = "adrc", d: float = 0.25, alpha_max: float = 1.4, **overrides
+) -> Profile:
+    """paper-exp1's settings with N robots: a chain (each follows the previous) or a random tree;
+    followers keep d [m] at α uniform in ±alpha_max [rad], then 1.2 d at −α from τ = 0.5 s."""
     data = yaml.safe_load((PROFILES / "paper-exp1-adrc.yaml").read_text())
     rng = np.random.default_rng(seed)
     robots = [dict(data["robots"][0], name="R0", initial_pose=[0.0, 0.0, 0.0])]
     for i in range(1, n):
         parent = i - 1 if kind == "chain" else int(rng.integers(0, i))
-        alpha = float(rng.uniform(-1.4, 1.4))
+        alpha = float(rng.uniform(-alpha_max, alpha_max))
         robots.append(
             {
                 "name": f"R{i}",
                 "follows": f"R{parent}",
-                "formation": [{"from_s": 0.0, "d": 0.25, "alpha": alpha}, {"from_s": 0.5, "d": 0.3, "alpha": -alpha}],
+                "formation": [{"from_s": 0.0, "d": d, "alpha": alpha}, {"from_s": 0.5, "d": 1.2 * d, "alpha": -alpha}],
                 "initial_pose": [0.3 * i, 0.0, 0.0],
             }
         )
@@ -52,6 +55,28 @@ def formation_poses(profile: Profile, rng: np.random.Generator, spread: float = 
         cy = xyt[j, 1] + l * math.sin(xyt[j, 2]) - ref.d * math.sin(theta - ref.alpha)
         xyt[index[name]] = (cx - l * math.cos(theta), cy - l * math.sin(theta), theta)
     return xyt + rng.normal(0.0, spread, xyt.shape)
+
+
+def lattice_poses(profile: Profile, spacing: float) -> np.ndarray:
+    """Poses (N, 3) in graph order on a lattice: depth k of the tree at x = −k·spacing, the robots of
+    a depth side by side in y; each follower faces its leader (α ≈ 0). No two robots closer than
+    ``spacing`` [m]: nothing stops for minimum distance."""
+    graph = profile.graph()
+    index = {name: i for i, name in enumerate(graph.order)}
+    xyt = np.zeros((len(graph.order), 3))
+    depth = {graph.root: 0}
+    width: dict[int, int] = {}
+    for name in graph.order:
+        leader = graph.leader_of[name]
+        k = depth[name] = 0 if leader is None else depth[leader] + 1
+        rank = width.get(k, 0)
+        width[k] = rank + 1
+        i = index[name]
+        xyt[i, 0], xyt[i, 1] = -k * spacing, rank * spacing
+        if leader is not None:
+            j = index[leader]
+            xyt[i, 2] = math.atan2(xyt[j, 1] - xyt[i, 1], xyt[j, 0] - xyt[i, 0])
+    return xyt
 
 
 def frame_of(names: list[str], xyt: np.ndarray, k: int, t: float, drop: np.ndarray | None = None) -> PoseFrame:

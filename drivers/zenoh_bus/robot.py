@@ -23,7 +23,7 @@ and token and receives only its own commands (docs/zenoh-access-control.md).
 
 ``--stats-out PATH`` writes, at exit, a JSON summary: counters, the one-way command latency
 ``t_receive − t`` of every command [s] (valid on one host: both ends use CLOCK_MONOTONIC),
-and the process's CPU time.
+the process's CPU time, and every command as received ``[arrival [s, monotonic], t, v, ω, stop]``.
 """
 
 from __future__ import annotations
@@ -107,6 +107,7 @@ class RobotProcess:
         self.rx = 0
         self.rejected: dict[str, int] = {}
         self.latencies: list[float] = []
+        self.received: list[tuple[float, float, float, float, bool]] = []
         self._keep_latencies = args.stats_out is not None
         self._running = True
         self._status_pub = None
@@ -130,6 +131,7 @@ class RobotProcess:
         self.rx += 1
         if self._keep_latencies and len(self.latencies) < 1_000_000:
             self.latencies.append(now - cmd.t)
+            self.received.append((now, cmd.t, cmd.v, cmd.omega, cmd.stop))
         self._publish_status()
 
     def _publish_status(self) -> None:
@@ -219,7 +221,7 @@ class RobotProcess:
         }
         if args.stats_out:
             with open(args.stats_out, "w") as f:
-                json.dump({**summary, "latencies_s": self.latencies}, f)
+                json.dump({**summary, "latencies_s": self.latencies, "received": self.received}, f)
         print(json.dumps(summary), flush=True)
         return 0
 

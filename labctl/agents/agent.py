@@ -26,6 +26,7 @@ is stopped, as in the central daemon); robots in separate processes each have th
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -52,6 +53,8 @@ from labctl.runtime.ports import DriverError
 from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import LEADER_STOPPED
 from labctl.telemetry import TelemetrySample
+
+log = logging.getLogger(__name__)
 
 LEADER_AGENT_LOST = "leader_agent_lost"
 NOT_STARTED = "waiting_for_supervisor_start"
@@ -154,9 +157,11 @@ class AgentNode:
             try:
                 self._session = await pool_of(self.context.shared).acquire(self.options)
                 break
-            except DriverError:
+            except DriverError as exc:
                 if time.monotonic() + OPEN_RETRY_S > deadline:
                     raise
+                if "bus not reachable yet at start (retried)" not in self.drops.counts:
+                    log.warning("agent: %s; retrying for up to %.0f s", exc, timeout_s)
                 self.drops.drop("bus not reachable yet at start (retried)")
                 await asyncio.sleep(OPEN_RETRY_S)
         s = self._session

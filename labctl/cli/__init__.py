@@ -17,6 +17,7 @@ from typer._click.exceptions import ClickException
 from labctl.cli import simulate, run, sessions, info  # noqa: F401, I001 - registers the commands, in help order
 from labctl.cli import certs  # noqa: F401 - registers labctl certs
 from labctl.cli import identify  # noqa: F401 - registers labctl identify
+from labctl.cli import tune  # noqa: F401 - registers labctl tune
 from labctl.cli import profile_generate  # noqa: F401 - registers labctl profile generate
 from labctl.cli.common import EXIT_BAD_INPUT, app, err_console, known_profiles, resolve_profile
 from labctl.errors import LabctlError

@@ -75,9 +75,18 @@ def _law_signature(law: FollowerADRC | FollowerPI) -> tuple:
     return (law.h, law.kp, law.ki, law.l, law.singular_margin, law.view_margin_rad)
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """kinematics.wrap_angle over an array: (a + π) mod 2π − π [rad], the same floating-point steps."""
-    return np.mod(a + math.pi, TWO_PI) - math.pi
+def wrap_array(a: np.ndarray) -> np.ndarray:
+    """kinematics.wrap_angle over an array: (a + π) mod 2π − π [rad], bit for bit.
+
+    Python's float ``%`` is C ``fmod`` (exact), plus 2π where the remainder is negative and +0.0
+    for a zero remainder; written out, it costs a third of ``np.mod``."""
+    m = np.fmod(a + math.pi, TWO_PI)
+    m[m < 0.0] += TWO_PI
+    m[m == 0.0] = 0.0
+    return m - math.pi
+
+
+_wrap = wrap_array
 
 
 class ScheduleTable:

@@ -15,7 +15,8 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
-from labctl.core.kinematics import TWO_PI, Pose
+from labctl.core.formation_array import wrap_array
+from labctl.core.kinematics import Pose
 from labctl.runtime.pose_checks import (
     CAPTURE_AHEAD,
     CAPTURE_NOT_ADVANCING,
@@ -65,6 +66,11 @@ class PoseArray(Mapping[str, Pose]):
 
     def __len__(self) -> int:
         return int(np.count_nonzero(self.present))
+
+
+def _pick(v, mask: np.ndarray):
+    """v[mask] for a per-sample array; a frame-wide scalar as it is."""
+    return v if np.ndim(v) == 0 else v[mask]
 
 
 class ArrayPoseGate:
@@ -135,16 +141,14 @@ class ArrayPoseGate:
         return idx[known], flat[known, 0], flat[known, 1], flat[known, 2], pos, unknown
 
     def _stamps(self, frame: PoseFrame, idx: np.ndarray):
-        """Per sample (counter, capture [s], receive [s], has capture)."""
+        """(counter, capture [s], receive [s], has capture): scalars for a frame's own stamps,
+        arrays per sample when the frame has per-body ``stamps``."""
         m = len(idx)
         stamps = frame.stamps
         c0 = frame.capture_time
         if stamps is None:
-            n = np.full(m, frame.frame_number, dtype=np.int64)
-            r = np.full(m, float(frame.receive_time))
-            if c0 is None:
-                return n, r.copy(), r, np.zeros(m, dtype=bool)
-            return n, np.full(m, float(c0)), r, np.ones(m, dtype=bool)
+            r = float(frame.receive_time)
+            return int(frame.frame_number), (r if c0 is None else float(c0)), r, c0 is not None
         n = np.empty(m, dtype=np.int64)
         c = np.empty(m)
         r = np.empty(m)
@@ -238,7 +242,7 @@ class ArrayPoseGate:
             prev = self.prev[:, idx]
             dt = c - capture
             dt = np.where(dt < h, h, dt)
-            turn = np.mod(th - prev[2] + math.pi, TWO_PI) - math.pi
+            turn = wrap_array(th - prev[2])
             jump = (use_prev & ((np.hypot(x - prev[0], y - prev[1]) > self.v_max * dt) | (np.abs(turn) > self.w_max * dt)))
             cause[jump] = _CAUSE[POSE_JUMP]
         rejected = cause >= 0
@@ -253,10 +257,10 @@ class ArrayPoseGate:
         if began.any():
             self.order = np.concatenate((self.order, a[began]))
         self.exists[a] = True
-        self.counter[a], self.capture[a], self.receive[a] = n[ok], c[ok], r[ok]
+        self.counter[a], self.capture[a], self.receive[a] = _pick(n, ok), _pick(c, ok), _pick(r, ok)
         self.prev[0, a], self.prev[1, a], self.prev[2, a] = x[ok], y[ok], th[ok]
         if not odc:
-            self._note_offsets(a, o[ok], r[ok])
+            self._note_offsets(a, np.broadcast_to(o, ok.shape)[ok], np.broadcast_to(r, ok.shape)[ok])
         rec_ok = recovering[ok]
         streak_ok = streak[ok] + rec_ok
         done = rec_ok & (streak_ok >= self.resume_samples)
@@ -268,7 +272,7 @@ class ArrayPoseGate:
         self.streak[a] = streak_ok
         t = a[take]
         self.x[t], self.y[t], self.theta[t] = x[ok][take], y[ok][take], th[ok][take]
-        self.mapped[t] = c[ok][take] + o_eff[ok][take]
+        self.mapped[t] = np.broadcast_to(c, ok.shape)[ok][take] + o_eff[ok][take]
 
     def _note_offsets(self, a: np.ndarray, o: np.ndarray, r: np.ndarray) -> None:
         """BodyTrack.note_offset for every accepted sample: the windowed minimum of o = r − c [s]."""
