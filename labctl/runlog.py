@@ -68,8 +68,8 @@ class RunLog:
     def index(self, name: str) -> int:
         return self.names.index(name)
 
-    BLOCK_TICKS = 1 << 15
-    """Ticks per block of :meth:`blocks` (32768 ticks: ~17 MB for 3 robots)."""
+    BLOCK_TICKS = 1 << 12
+    """Ticks per block of :meth:`blocks` for 3 robots (scaled by 3 / robots): ~2 MB of rows."""
 
     def blocks(self, ticks: int | None = None) -> Iterator["RunLog"]:
         """The run in consecutive blocks of ``ticks`` rows (views, not copies); the pages of a
