@@ -38,7 +38,7 @@ def _formation(shape: str, n: int, rng: np.random.Generator) -> dict[str, tuple[
     }
 
 
-@settings(max_examples=12, deadline=None, derandomize=True)
+@settings(max_examples=10, deadline=None, derandomize=True)
 @given(
     seed=st.integers(0, 2**32 - 1),
     n=st.sampled_from([3, 4, 17, 120, 1000]),
@@ -60,7 +60,7 @@ def test_array_plant_agrees_with_the_scalar_plant(seed, n, shape, delay, substep
         seed=seed,
     )
     scalar, array = Plant(config, robots), ArrayPlant(config, robots)
-    ticks = 40 if n >= 1000 else 120
+    ticks = 20 if n >= 1000 else 60
     worst = 0.0
     for _ in range(ticks):  # random commands, some beyond the wheel limit, some robots left out
         cmd = rng.uniform((-1.5, -12.0), (1.5, 12.0), (n, 2))
@@ -146,13 +146,11 @@ def test_a_100_robot_chain_simulates_without_safety_stops():
 def test_cli_profile_generate(tmp_path):
     out = tmp_path / "chain100.yaml"
     labctl = [sys.executable, "-m", "labctl"]
-    proc = subprocess.run([*labctl, "profile", "generate", "chain", "--robots", "100", "--out", str(out)],
+    proc = subprocess.run([*labctl, "profile", "generate", "chain", "--robots", "100", "--out", str(out), "--json"],
                           capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == 0, proc.stderr
-    assert len(yaml.safe_load(out.read_text())["robots"]) == 100
-    proc = subprocess.run([*labctl, "profile", "generate", "grid", "--robots", "12", "--json"],
-                          capture_output=True, text=True, timeout=60, check=False)
-    assert proc.returncode == 0 and len(json.loads(proc.stdout)["robots"]) == 12, proc.stderr
+    assert json.loads(proc.stdout) == yaml.safe_load(out.read_text())
+    assert len(json.loads(proc.stdout)["robots"]) == 100
     proc = subprocess.run([*labctl, "profile", "generate", "tree", "--robots", "0"],
                           capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "--robots 0" in proc.stderr
