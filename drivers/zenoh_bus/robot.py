@@ -12,8 +12,11 @@ It declares its liveliness token ``labctl/<lab>/robot/<robot>/alive``, takes com
 * ``labctl/<lab>/pose/<robot>`` — its pose every step, as a motion-capture bridge would.
 
 Watchdog: no valid command for ``--watchdog`` seconds (0.25 s, KEYS.md) → wheels commanded to
-zero and ``stopped: true``. A ``stop: true`` command stops it too. Undecodable or non-finite
-commands are counted by cause (first of each cause reported on stderr) and ignored.
+zero and ``stopped: true``. A ``stop: true`` command stops it too. A command that arrives later
+than the watchdog (``--stale-after``) beyond the quickest recent one is stale (:class:`StaleCommands`:
+e.g. held in a sender's buffer through a partition): counted, not applied, not acked.
+Undecodable or non-finite commands are counted by cause (first of each cause reported on
+stderr) and ignored.
 SIGTERM/SIGINT: a final stopped status, token undeclared, session closed (waited for at most
 0.3 s), exit 0.
 
@@ -23,7 +26,7 @@ and token and receives only its own commands (docs/zenoh-access-control.md).
 
 ``--stats-out PATH`` writes, at exit, a JSON summary: counters, the one-way command latency
 ``t_receive − t`` of every command [s] (valid on one host: both ends use CLOCK_MONOTONIC),
-the process's CPU time, and every command as received ``[arrival [s, monotonic], t, v, ω, stop]``.
+the process's CPU time, and every command it applied ``[arrival [s, monotonic], t, v, ω, stop]``.
 """
 
 from __future__ import annotations
@@ -73,6 +76,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--rate", type=float, default=200.0, help="integration and pose rate [Hz]")
     p.add_argument("--status-period", type=float, default=0.05, help="status heartbeat period [s]")
     p.add_argument("--watchdog", type=float, default=WATCHDOG_S, help="stop after this long without a command [s]")
+    p.add_argument("--stale-after", type=float, default=None,
+                   help="a command arriving this much later than the quickest recent one is not applied [s] "
+                        "(default: the watchdog; 0: off)")
     p.add_argument("--wheel-radius", type=float, default=0.045)
     p.add_argument("--wheel-base", type=float, default=0.25)
     p.add_argument("--wheel-speed-max", type=float, default=30.0)
@@ -84,6 +90,38 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if not args.rate > 0 or not args.status_period > 0 or not args.watchdog > 0:
         p.error("--rate, --status-period and --watchdog must be positive")
     return args
+
+
+class StaleCommands:
+    """Which commands arrive too late to apply, without synchronised clocks.
+
+    A command's ``arrival − cmd.t`` is its one-way delay plus the constant difference of the
+    two clocks; its excess over the smallest such value of the last one to two windows of
+    ``window_s`` [s] is how much later than the quickest recent command it arrived. More than
+    ``max_age_s`` [s] is stale (e.g. held in the sender's TCP buffer while a link was cut, then
+    delivered in a burst when it healed). A ``seq`` that goes back is a new sender (an agent
+    restarted elsewhere, another clock): the baseline starts again. Clock drift over a window
+    is microseconds.
+    """
+
+    def __init__(self, max_age_s: float, window_s: float = 30.0) -> None:
+        self.max_age_s = max_age_s
+        self.window_s = window_s
+        self._min = self._previous_min = math.inf
+        self._window_start = -math.inf
+        self._seq = 0
+
+    def stale(self, arrival_s: float, sent_s: float, seq: int) -> bool:
+        if seq <= self._seq:
+            self._min = self._previous_min = math.inf
+        self._seq = seq
+        offset = arrival_s - sent_s
+        if offset - min(self._min, self._previous_min) > self.max_age_s:
+            return True
+        if arrival_s - self._window_start > self.window_s and math.isfinite(self._min):
+            self._previous_min, self._min, self._window_start = self._min, math.inf, arrival_s
+        self._min = min(self._min, offset)
+        return False
 
 
 class RobotProcess:
@@ -108,6 +146,8 @@ class RobotProcess:
         self.rejected: dict[str, int] = {}
         self.latencies: list[float] = []
         self.received: list[tuple[float, float, float, float, bool]] = []
+        stale_after = args.watchdog if args.stale_after is None else args.stale_after
+        self.stale = StaleCommands(stale_after) if stale_after > 0 else None
         self._keep_latencies = args.stats_out is not None
         self._running = True
         self._status_pub = None
@@ -120,11 +160,11 @@ class RobotProcess:
         try:
             cmd = codec.decode_command(sample.payload.to_bytes())
         except codec.PayloadError as exc:
-            count = self.rejected.get(exc.cause, 0) + 1
-            self.rejected[exc.cause] = count
-            if count == 1:
-                message = f"robot {self.name}: rejected a command ({exc}); counting further ones"
-                print(message, file=sys.stderr, flush=True)
+            self._reject(exc.cause, f"robot {self.name}: rejected a command ({exc}); counting further ones")
+            return
+        if self.stale is not None and self.stale.stale(now, cmd.t, cmd.seq):
+            self._reject("stale", f"robot {self.name}: a command arrived {now - cmd.t:.3f} s after it was sent "
+                                  "(later than the watchdog beyond the quickest recent one): not applied; counting further ones")
             return
         with self._lock:  # arrival order is the host's order (one publisher, one reliable link)
             self._cmd, self._cmd_at, self._seq_ack = cmd, now, cmd.seq
@@ -133,6 +173,12 @@ class RobotProcess:
             self.latencies.append(now - cmd.t)
             self.received.append((now, cmd.t, cmd.v, cmd.omega, cmd.stop))
         self._publish_status()
+
+    def _reject(self, cause: str, message: str) -> None:
+        count = self.rejected.get(cause, 0) + 1
+        self.rejected[cause] = count
+        if count == 1:
+            print(message, file=sys.stderr, flush=True)
 
     def _publish_status(self) -> None:
         pub = self._status_pub

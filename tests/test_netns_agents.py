@@ -1,0 +1,241 @@
+"""Agents on separate hosts (issue 14, point 4): every host a Linux network namespace.
+
+The supervisor (``labctl run``, the Zenoh router) is the hub namespace ``sup`` at 10.213.0.1,
+the robot processes share the namespace ``robots`` (the robots' own network), and each agent
+(``labctl agent``) runs on its own host namespace, joined to the hub by its own veth pair
+(labctl.tools.netns; nothing outside the namespaces is touched). Faults between hosts: a link
+cut (``ip link set … down`` on the hub's end of a host's veth) that heals, a host frozen
+(SIGSTOP of its processes) and thawed, added delay and stalls ("loss" over TCP) and a cut
+through the fault proxy (labctl.tools.faultproxy). Asserted: the robot whose controller is cut
+off stops (its own watchdog) and its follower stops (``agents.leader_timeout_s``); after the
+partition heals the formation resumes through the normal resume rule with no burst of stale
+commands at the robot; the agents' own sessions record what they did while the supervisor
+could not see them. Time bounds are wide (a busy machine); the figures are printed.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from labctl.agents.agent import LEADER_AGENT_LOST
+from labctl.session.reader import read_session
+from labctl.tools.netns import NetnsLab, unavailable_reason
+from tests.conftest import stop_processes
+from tests.test_e2e_agents import ENV, _profile, _sessions
+
+_WHY = unavailable_reason()
+pytestmark = pytest.mark.skipif(_WHY is not None, reason=f"network namespaces not available: {_WHY}")
+
+PORT = 7460
+PROXY_PORT = 7461
+HOSTS = {"R3": "h3", "R2": "h2", "R1": "h1"}
+"""The host of each robot's agent."""
+WATCHDOG_S = 0.25
+WINDOW_S = 0.005
+BURST_MAX = 8
+"""Commands the robot may apply in one 5 ms window after a fault heals: fresh ones come in clumps
+of up to ~5 on a loaded machine (the agent's late ticks, Zenoh's batching); the stale burst
+without labctl.drivers.zenoh_bus.robot.StaleCommands was 48 in one window after a 2 s cut."""
+
+
+class Lines:
+    """A child's stderr lines as they come, each with its arrival [s, monotonic] (a reader thread;
+    the session on disk lags by seconds: the recorder writes in chunks)."""
+
+    def __init__(self, stream) -> None:
+        self.lines: list[tuple[float, str]] = []
+        self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            self.lines.append((time.monotonic(), line))
+
+    def resumed(self, robot: str, after: float) -> bool:
+        """Whether the agent printed ``robot``'s resume event after ``after`` [s, monotonic]."""
+        return any(t > after and "[resume]" in line and f"{robot}: all clear" in line for t, line in list(self.lines))
+
+    def text(self) -> str:
+        return "".join(line for _, line in self.lines)
+
+
+def _wait(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out after {timeout_s} s waiting for {what}"
+        time.sleep(0.1)
+
+
+class Run:
+    """The processes of one decentralised run across namespaces."""
+
+    def __init__(self, lab: NetnsLab, tmp_path: Path, duration_s: float, proxied: str | None = None) -> None:
+        self.lab, self.tmp = lab, tmp_path
+        hub = lab.address("sup")
+        path, data = _profile(tmp_path, PORT, duration_s, host=hub)
+        data["insecure"] = True  # listeners on the namespaces' own 10.213.0.0/24, reachable from nowhere else
+        path.write_text(yaml.safe_dump(data))
+        self.path, self.data = path, data
+        self.proxied_path = None
+        if proxied is not None:
+            self.proxied_path, _ = _profile(tmp_path, PORT, duration_s, host=hub, connect_to=f"{hub}:{PROXY_PORT}",
+                                            name="proxied.yaml")
+        self.proxied = proxied
+        self.procs: list = []
+        self.agents: dict = {}
+        self.stderr: dict[str, Lines] = {}
+        self.proxy = None
+
+    def start(self) -> None:
+        lab, hub = self.lab, self.lab.address("sup")
+        if self.proxied is not None:
+            self.proxy = lab.popen("sup", [sys.executable, "-m", "labctl.tools.faultproxy", "--listen", f"{hub}:{PROXY_PORT}",
+                                           "--connect", f"{hub}:{PORT}"],
+                                   stdin=-1, stdout=-1, text=True, env=ENV)
+            assert "ready" in self.proxy.stdout.readline()
+        self.supervisor = lab.popen(
+            "sup", [sys.executable, "-m", "labctl", "run", str(self.path), "--out", str(self.tmp / "sup"), "--no-keyboard"],
+            stdout=-1, stderr=-1, text=True, env=ENV)
+        self.procs.append(self.supervisor)
+        lab.wait_listening("robots", hub, PORT)
+        for r in self.data["robots"]:
+            pose = ",".join(str(v) for v in r["initial_pose"])
+            self.procs.append(lab.popen("robots", [
+                sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--mode", "client",
+                "--connect", f"tcp/{hub}:{PORT}", "--no-scouting", "--pose", pose,
+                "--watchdog", str(WATCHDOG_S), "--stats-out", str(self.tmp / f"robot-{r['name']}.json"),
+            ], stdout=-3, stderr=-3, env=ENV))
+        for robot, host in HOSTS.items():
+            path = self.proxied_path if host == self.proxied else self.path
+            self.agents[robot] = lab.popen(host, [
+                sys.executable, "-m", "labctl", "agent", str(path), "--robot", robot,
+                "--out", str(self.tmp / f"agent-{robot}"), "--duration", "60",
+            ], stdout=-3, stderr=-1, text=True, env=ENV)
+            self.procs.append(self.agents[robot])
+            self.stderr[robot] = Lines(self.agents[robot].stderr)
+
+    def proxy_command(self, line: str) -> dict:
+        self.proxy.stdin.write(line + "\n")
+        self.proxy.stdin.flush()
+        return json.loads(self.proxy.stdout.readline())
+
+    def finish(self) -> None:
+        """Wait for the supervisor's end of the run, then stop the robots (they write their stats)."""
+        self.out, self.err = self.supervisor.communicate(timeout=60)
+        for robot, p in self.agents.items():
+            p.wait(timeout=30)
+            assert p.returncode == 0, f"agent {robot}: exit {p.returncode}: {self.stderr[robot].text()[-2000:]}"
+        stop_processes(self.procs + ([self.proxy] if self.proxy else []))
+
+    def robot_commands(self, robot: str) -> list[list]:
+        return json.loads((self.tmp / f"robot-{robot}.json").read_text())["received"]
+
+    def session(self, robot: str):
+        return read_session(_sessions(self.tmp / f"agent-{robot}")[0])
+
+
+@pytest.fixture
+def lab():
+    with NetnsLab(["sup", "robots", *HOSTS.values()]) as made:
+        yield made
+
+
+def _burst(commands: list[list], after: float) -> tuple[float, int, int]:
+    """After ``after`` [s, monotonic]: how long until the robot applied a command again [s], the
+    most commands it applied in one 5 ms window of the 100 ms from then, and how many of those
+    had been sent more than the watchdog before they arrived (stale)."""
+    later = [c for c in commands if c[0] >= after]
+    if not later:
+        return float("inf"), 0, 0
+    t0 = later[0][0]
+    head = [c for c in later if c[0] < t0 + 0.1]
+    per_window: dict[int, int] = {}
+    for c in head:
+        w = int((c[0] - t0) / WINDOW_S)
+        per_window[w] = per_window.get(w, 0) + 1
+    return t0 - after, max(per_window.values()), sum(1 for c in head if c[0] - c[1] > WATCHDOG_S)
+
+
+def _stopped_by_watchdog(commands: list[list], fault: tuple[float, float], until: float) -> float:
+    """When the robot's watchdog stopped it [s after the fault began]: its last command before
+    ``until`` plus the watchdog. ``fault``: before and after the command that made it [s,
+    monotonic] (forking ``ip`` takes tens of ms here); no command may arrive after that."""
+    before = [c[0] for c in commands if c[0] < until]
+    assert before and all(t < fault[1] + 0.02 for t in before), "the robot kept getting commands during the fault"
+    return max(before) + WATCHDOG_S - fault[0]
+
+
+def _timed(action) -> tuple[float, float]:
+    """Monotonic time [s] before and after ``action()``."""
+    t0 = time.monotonic()
+    action()
+    return t0, time.monotonic()
+
+
+def _stop_latency(session, robot: str, fault_at: float, reasons: tuple[str, ...]) -> float:
+    """From ``fault_at`` to the first tick of ``session`` that stopped ``robot`` for one of ``reasons`` [s]."""
+    lost = [t for t in session.ticks if t["now"] >= fault_at and (t.get("extra_stops") or {}).get(robot) in reasons]
+    assert lost, f"{robot} never stopped for {reasons}"
+    return lost[0]["now"] - fault_at
+
+
+def _resumed(session, robot: str, after: float):
+    """The first tick after ``after`` that moved ``robot`` again, and the resume event before it."""
+    moving = [t for t in session.ticks if t["now"] > after and t["applied"][robot] != [0.0, 0.0]]
+    assert moving, f"{robot} never moved again after the fault"
+    resumes = [e for e in session.events if e["kind"] == "resume" and e["robot"] == robot and e["tick"] <= moving[0]["tick"]]
+    assert resumes, f"{robot} moved again without the resume rule"
+    return moving[0]
+
+
+def test_a_cut_link_and_a_frozen_host_stop_their_robots_and_the_formation_resumes_when_they_heal(lab, tmp_path):
+    run = Run(lab, tmp_path, duration_s=14.0)
+    try:
+        run.start()
+        _wait(lambda: run.stderr["R1"].resumed("R1", 0.0), 60, "R1's agent to drive R1")
+        time.sleep(1.5)
+        cut = _timed(lambda: lab.link("h2", up=False))  # R2's agent cut off: R2 (its controller) and R1 (its leader) stop
+        time.sleep(1.5)
+        healed_at = time.monotonic()
+        lab.link("h2", up=True)
+        _wait(lambda: run.stderr["R1"].resumed("R1", healed_at), 30, "R1 to move again")
+        time.sleep(0.5)
+        frozen = _timed(lambda: lab.freeze("h1", True))  # R1's agent frozen: R1's robot stops on its own watchdog
+        time.sleep(1.0)
+        thawed_at = time.monotonic()
+        lab.freeze("h1", False)
+        run.finish()
+    finally:
+        stop_processes(run.procs)
+    assert run.supervisor.returncode == 0, run.err[-3000:]
+    r1, r2 = run.session("R1"), run.session("R2")
+    timeout = run.data["agents"]["leader_timeout_s"]
+    # cut: the follower stops within the leader timeout, the cut-off robot on its watchdog
+    follower = _stop_latency(r1, "R1", cut[0], (LEADER_AGENT_LOST,))
+    robot = _stopped_by_watchdog(run.robot_commands("R2"), cut, healed_at)
+    # heal: the robot gets commands again, none stale and no burst; both resume through the rule
+    gap, burst, stale = _burst(run.robot_commands("R2"), healed_at)
+    r2_back = _resumed(r2, "R2", healed_at)["now"] - healed_at
+    r1_back = _resumed(r1, "R1", healed_at)["now"] - healed_at
+    print(f"cut: R1 stopped {follower * 1e3:.0f} ms after (leader timeout {timeout * 1e3:.0f} ms), R2's robot "
+          f"{robot * 1e3:.0f} ms (watchdog {WATCHDOG_S * 1e3:.0f} ms); healed: R2's robot commanded again after "
+          f"{gap * 1e3:.0f} ms, max {burst} per 5 ms, {stale} stale; R2 moved {r2_back:.2f} s, R1 {r1_back:.2f} s after")
+    assert follower < timeout + 1.0 and robot < WATCHDOG_S + 0.1
+    assert burst <= BURST_MAX and stale == 0
+    # freeze: R1's robot stops on its watchdog; after the thaw no stale command and no burst
+    frozen = _stopped_by_watchdog(run.robot_commands("R1"), frozen, thawed_at)
+    gap, burst, stale = _burst(run.robot_commands("R1"), thawed_at)
+    r1_thaw = _resumed(r1, "R1", thawed_at)["now"] - thawed_at
+    print(f"freeze: R1's robot stopped {frozen * 1e3:.0f} ms after; thawed: commanded again after {gap * 1e3:.0f} ms, "
+          f"max {burst} per 5 ms, {stale} stale; R1 moved {r1_thaw:.2f} s after")
+    assert frozen < WATCHDOG_S + 0.1
+    assert burst <= BURST_MAX and stale == 0
+    rejected = json.loads((tmp_path / "robot-R2.json").read_text())["rejected"]
+    print(f"R2's robot rejected {rejected}")
