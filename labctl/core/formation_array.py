@@ -79,8 +79,12 @@ def wrap_array(a: np.ndarray) -> np.ndarray:
     """kinematics.wrap_angle over an array: (a + π) mod 2π − π [rad], bit for bit.
 
     Python's float ``%`` is C ``fmod`` (exact), plus 2π where the remainder is negative and +0.0
-    for a zero remainder; written out, it costs a third of ``np.mod``."""
-    m = np.fmod(a + math.pi, TWO_PI)
+    for a zero remainder; written out (and skipped when every value is in range) it costs a
+    fraction of ``np.mod``."""
+    m = a + math.pi
+    if (m >= 0.0).all() and (m < TWO_PI).all():
+        return m - math.pi  # already in [0, 2π): fmod leaves it as it is
+    m = np.fmod(m, TWO_PI)
     m[m < 0.0] += TWO_PI
     m[m == 0.0] = 0.0
     return m - math.pi

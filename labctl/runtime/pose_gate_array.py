@@ -211,6 +211,8 @@ class ArrayPoseGate:
 
     def _check_known(self, frame, now, idx, x, y, th, position, odc, stale, h, events) -> None:
         n, c, r, has_cap = self._stamps(frame, idx)
+        if idx is self._all and np.ndim(c) == 0 and self._accept_all(now, x, y, th, n, c, r, has_cap, odc):
+            return
         exists = self.exists[idx]
         counter, capture, receive = self.counter[idx], self.capture[idx], self.receive[idx]
         o_min = self.o_min[idx]
@@ -273,6 +275,45 @@ class ArrayPoseGate:
         t = a[take]
         self.x[t], self.y[t], self.theta[t] = x[ok][take], y[ok][take], th[ok][take]
         self.mapped[t] = np.broadcast_to(c, ok.shape)[ok][take] + o_eff[ok][take]
+
+    def _accept_all(self, now: float, x, y, th, n: int, c: float, r: float, has_cap: bool, odc: bool) -> bool:
+        """The common frame — every body tracked, in view, nothing to reject or resume — accepted
+        in a few array operations; False (nothing changed) when any sample needs the full checks.
+
+        The same tests as the full path, on every body at once; frame-wide stamps n, c, r."""
+        if len(self.order) != self.n or self.recovering.any():
+            return False
+        stale, capture, receive = self.stale, self.capture, self.receive
+        if (n <= self.counter).any() or (has_cap and (c <= capture).any()):
+            return False
+        if ((c - capture) - (r - receive) > stale).any():
+            return False
+        o = r - c
+        o_eff = np.zeros(self.n) if odc else np.minimum(self.o_min, o)
+        if (o - o_eff > stale).any() or (now - self.mapped > stale + 1e-12).any():
+            return False
+        dt = c - capture
+        dt = np.where(dt < self.h, self.h, dt)
+        prev = self.prev
+        if (np.hypot(x - prev[0], y - prev[1]) > self.v_max * dt).any():
+            return False
+        if (np.abs(wrap_array(th - prev[2])) > self.w_max * dt).any():
+            return False
+        self.counter[:] = n
+        capture[:] = c
+        receive[:] = r
+        prev[0], prev[1], prev[2] = x, y, th
+        if not odc:
+            span = self.window / _BUCKETS
+            nb = self.n_buckets
+            if (nb > 0).all() and (r - self.bucket_start < span).all():
+                if (o < self.buckets[self._all, nb - 1]).any():
+                    self._note_offsets(self._all, np.full(self.n, o), np.full(self.n, r))
+            else:
+                self._note_offsets(self._all, np.full(self.n, o), np.full(self.n, r))
+        self.x[:], self.y[:], self.theta[:] = x, y, th
+        self.mapped[:] = c + o_eff
+        return True
 
     def _note_offsets(self, a: np.ndarray, o: np.ndarray, r: np.ndarray) -> None:
         """BodyTrack.note_offset for every accepted sample: the windowed minimum of o = r − c [s]."""

@@ -22,7 +22,7 @@ from labctl.core.formation import FormationGraph
 from labctl.core.formation_array import OUT_OF_VIEW as S_OUT_OF_VIEW, SINGULAR as S_SINGULAR, FormationArrays
 from labctl.runtime.pose_gate_array import ArrayPoseGate
 from labctl.runtime.ports import PoseFrame
-from labctl.runtime.proximity import close_pairs
+from labctl.runtime.proximity import NeighbourList
 from labctl.runtime.safety import (
     ESTOP,
     GEOFENCE,
@@ -176,6 +176,8 @@ class ArraySafetySupervisor:
             limits.resume_samples, limits.offset_window_s,
         )
         self._all_up = np.ones(n, dtype=bool)
+        self._neighbours = NeighbourList(limits.min_distance_m)
+        self._uncontrolled = None if self.controlled.all() else ~self.controlled
         self._names_set = frozenset(self.robots)
 
     def drain_events(self) -> list[SafetyEvent]:
@@ -238,12 +240,12 @@ class ArraySafetySupervisor:
         cond[computed & (status == S_SINGULAR)] |= bit[SINGULAR]
         if lim.stop_on_out_of_view:
             cond[computed & (status == S_OUT_OF_VIEW)] |= bit[OUT_OF_VIEW]
-        located = np.flatnonzero(fresh)
-        a, b = close_pairs(x[located], y[located], lim.min_distance_m)
+        a, b = self._neighbours.pairs(x, y, fresh)
         if len(a):
-            cond[located[a]] |= bit[MIN_DISTANCE]
-            cond[located[b]] |= bit[MIN_DISTANCE]
-        cond[~self.controlled] = 0
+            cond[a] |= bit[MIN_DISTANCE]
+            cond[b] |= bit[MIN_DISTANCE]
+        if self._uncontrolled is not None:
+            cond[self._uncontrolled] = 0
         return cond
 
     def decide(
@@ -266,6 +268,8 @@ class ArraySafetySupervisor:
                 if i is not None and self.controlled[i]:
                     cond[i] |= self.bits.of(reason)
         latched = st.latched
+        if not (cond.any() or latched.any() or st.stopped_mask.any()):
+            return self._limit(self.controlled, out.cmd0, out.cmd1)  # nothing to stop, hold or resume
         halted = self._halt_tree.below((cond != 0) | (latched != 0), strict=False)
         leader = self.leader
         leader_halted = (leader >= 0) & halted[np.maximum(leader, 0)] & self.controlled
@@ -310,24 +314,35 @@ class ArraySafetySupervisor:
             w_r, w_l = (v + half) / r, (v - half) / r
             peak = (np.abs(v) + np.abs(half)) / r
             over = peak > self.w_max
-            scale = self.w_max / peak
-            w_r = np.where(over, w_r * scale, w_r)
-            w_l = np.where(over, w_l * scale, w_l)
+            any_over = bool(over.any())
+            if any_over:
+                scale = self.w_max / peak
+                w_r = np.where(over, w_r * scale, w_r)
+                w_l = np.where(over, w_l * scale, w_l)
             prev_r, prev_l = st.last_r, st.last_l
             dr, dl = w_r - prev_r, w_l - prev_l
             big = np.maximum(np.abs(dr), np.abs(dl))
             step = self._max_wheel_step
             fast = big > step
-            scale = step / big
-            w_r = np.where(fast, prev_r + dr * scale, w_r)
-            w_l = np.where(fast, prev_l + dl * scale, w_l)
-            changed = over | fast
-            v_out = np.where(changed, 0.5 * r * (w_r + w_l), v)
-            w_out = np.where(changed, r * (w_r - w_l) / self.wheel_base, omega)
+            if fast.any():
+                scale = step / big
+                w_r = np.where(fast, prev_r + dr * scale, w_r)
+                w_l = np.where(fast, prev_l + dl * scale, w_l)
+                changed = over | fast
+            elif any_over:
+                changed = over
+            else:
+                changed = None
+            if changed is not None:
+                v = np.where(changed, 0.5 * r * (w_r + w_l), v)
+                omega = np.where(changed, r * (w_r - w_l) / self.wheel_base, omega)
+        if moving.all():
+            st.last_r, st.last_l = w_r, w_l
+            return v, omega
         ctl = self.controlled
         st.last_r = np.where(moving, w_r, np.where(ctl, 0.0, prev_r))
         st.last_l = np.where(moving, w_l, np.where(ctl, 0.0, prev_l))
-        return np.where(moving, v_out, 0.0), np.where(moving, w_out, 0.0)
+        return np.where(moving, v, 0.0), np.where(moving, omega, 0.0)
 
     def stopped_robots(self) -> dict[str, frozenset[str]]:
         return self.state.stopped
