@@ -20,6 +20,7 @@ pytest.importorskip("optuna")
 from labctl.tuning import search
 from labctl.tuning.objective import certify
 from labctl.tuning.search import TuneSettings, tune
+from labctl.tuning.space import Bounds
 
 
 def short_profile(**gains) -> dict:
@@ -62,12 +63,13 @@ def test_refused_candidates_are_never_simulated(monkeypatch):
 
 def test_same_seed_same_search_whatever_the_workers():
     base = parse_profile(short_profile(**SLUGGISH), "sluggish")
-    one = tune(base, small(trials=4, seeds=(1, 2)))
-    again = tune(base, small(trials=4, seeds=(1, 2)))
-    pooled = tune(base, small(trials=4, seeds=(1, 2), jobs=2))
+    m12 = Bounds(extended_states=(1, 2))  # 2 trials per m: the base gains, then one sampled
+    one = tune(base, small(trials=4, seeds=(1, 2), bounds=m12))
+    again = tune(base, small(trials=4, seeds=(1, 2), bounds=m12))
+    pooled = tune(base, small(trials=4, seeds=(1, 2), bounds=m12, jobs=2))
     assert [t.params for t in one.trials] == [t.params for t in again.trials] == [t.params for t in pooled.trials]
     assert one.best.score == again.best.score == pooled.best.score
-    other = tune(base, small(trials=4, seeds=(1, 2), sampler_seed=4))
+    other = tune(base, small(trials=4, seeds=(1, 2), bounds=m12, sampler_seed=4))
     assert [t.params for t in other.trials] != [t.params for t in one.trials]
 
 
