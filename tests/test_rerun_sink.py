@@ -76,12 +76,22 @@ def _read(path: Path) -> dict[str, dict[int, object]]:
 
 
 def _series(data: dict, profile, robot, quantity: str) -> dict[int, float]:
-    """One series of ``_read``'s data: {tick: value} of (robot, quantity)'s instance."""
+    """One series of ``_read``'s data: {tick: value} of (robot, quantity)'s instance of
+    ``series``, its NaN samples (gaps) left out."""
     from labctl.telemetry.rerun import RunLayout
-    from labctl.telemetry.rerun.series import scalar_entities, series_index
+    from labctl.telemetry.rerun.series import series_groups, series_index
 
-    path, i = series_index(scalar_entities(RunLayout.from_profile(profile)))[robot, quantity]
-    return {k: v[i] for k, v in data[f"/{path}"].items()}
+    _, i = series_index(series_groups(RunLayout.from_profile(profile)))[robot, quantity]
+    return {k: v[i] for k, v in data["/series"].items() if not np.isnan(v[i])}
+
+
+def series_index_of(profile, group: str) -> tuple[int, int]:
+    """(first instance, first band instance) of a series group of the profile's layout."""
+    from labctl.telemetry.rerun import RunLayout
+    from labctl.telemetry.rerun.series import series_groups
+
+    g = next(g for g in series_groups(RunLayout.from_profile(profile)) if g.name == group)
+    return g.first, g.first + g.quantities.index("+band")
 
 
 def _verify(path: Path) -> subprocess.CompletedProcess:
@@ -139,9 +149,11 @@ def test_rrd_holds_errors_and_estimates_at_the_right_ticks(live_run):
     j = log.index(follower)
     assert _series(data, profile, follower, "d")[100] == log.measurement[100, j, 0]
     assert _series(data, profile, follower, "alpha_ref")[100] == log.reference[100, j, 1]
-    assert set(data["/timing"]) == set(range(n_ticks))
+    assert set(_series(data, profile, None, "lateness_ms")) == set(range(n_ticks))
     band = profile.metrics.distance_band_m
-    assert data["/errors/distance"][100][-2:] == [band, -band]  # the ± band beside the followers' errors
+    assert _series(data, profile, None, "+band")[100] == profile.metrics.position_band_m
+    _, plus = series_index_of(profile, "errors/distance")
+    assert data["/series"][100][plus] == band and data["/series"][100][plus + 1] == -band
 
 
 def test_safety_events_are_text_log_entries_at_their_tick(live_run):
@@ -170,11 +182,17 @@ def test_replay_of_the_runlog_gives_the_same_series_as_live(live_run, tmp_path):
     assert elapsed < 5.0
     assert _verify(path).returncode == 0
     live, replay = _read(live_path), _read(path)
-    compared = [p for p in live if not p.startswith("/timing")]
-    assert len(compared) >= 10 + 1
-    for p in compared:
-        assert replay[p] == live[p], p
-    assert not any(p.startswith("/timing") for p in replay)  # a RunLog has no tick timing
+    from labctl.telemetry.rerun import RunLayout
+    from labctl.telemetry.rerun.series import series_groups
+
+    timing = next(g for g in series_groups(RunLayout.from_profile(profile)) if g.name == "timing")
+    untimed = slice(0, timing.first)  # a RunLog has no tick timing: NaN in the replay
+    assert set(replay["/series"]) == set(live["/series"])
+    for k, values in live["/series"].items():
+        assert np.array_equal(replay["/series"][k][untimed], values[untimed], equal_nan=True), k
+        assert np.isnan(replay["/series"][k][timing.first:]).all(), k
+    for p in ("/events", "/arena/robots", "/arena/trails"):
+        assert (p in replay) == (p in live), p
 
 
 def test_absent_viewer_never_blocks_the_caller(tmp_path):
@@ -336,25 +354,29 @@ def _ranges(view) -> dict[str, tuple[int, int]]:
     return {r["timeline"]: (r["range"]["start"], r["range"]["end"]) for r in ranges.as_arrow_array().to_pylist()}
 
 
-def test_a_12_robot_layout_keeps_the_entity_count_and_gives_each_robot_its_tab():
+def test_a_12_robot_layout_keeps_one_series_entity_and_gives_each_robot_its_tab():
     from labctl.telemetry.rerun import make_blueprint
-    from labctl.telemetry.rerun.series import scalar_entities, series_index
+    from labctl.telemetry.rerun.series import SERIES, series_groups, series_index, series_values
 
-    small, big = scalar_entities(_chain(3)), scalar_entities(_chain(12))
-    assert [e.path for e in small] == [e.path for e in big]  # one chunk per quantity per flush at any count
+    small, big = series_groups(_chain(3)), series_groups(_chain(12))
+    assert [g.name for g in small] == [g.name for g in big]  # the same views at any count
+    total = sum(len(g.labels) for g in big)
     index = series_index(big)
-    assert index["R12", "e_d"] == ("errors/distance", 10) and index["R1", "z_x"] == ("estimates/channel_1", 0)
+    distance = next(g for g in big if g.name == "errors/distance")
+    assert index["R12", "e_d"] == ("errors/distance", distance.first + 10)
+    assert index["R1", "z_x"][0] == "estimates/channel_1"
     rows = np.arange(2 * _chain(12).width, dtype=float).reshape(2, -1)
-    for e in big:
-        assert e.values(rows).shape == (2, len(e.labels))
+    assert series_values(big, rows).shape == (2, total)
     tabs = make_blueprint(_chain(12)).root_container.contents[1].contents
     assert [t.name for t in tabs] == ["All robots", *(f"R{i}" for i in range(1, 13))]
-    r7 = {v.contents[0]: v for v in tabs[7].contents}
-    view = r7["+ /errors/distance"]
-    mask = [n == "R7" for n in (f"R{i}" for i in range(2, 13))] + [True, True]  # R7's line and the bands
-    assert next(e for e in big if e.path == "errors/distance").visible_for("R7") == mask
+    assert all(v.contents == [f"+ /{SERIES}"] for v in tabs[0].contents[:-1])
+    r7 = {v.name: v for v in tabs[7].contents}
+    view = r7[f"R7: {distance.title}"]
+    mask = distance.visible(total, "R7")  # R7's line and the bands, nothing else
+    shown = [i for i, on in enumerate(mask) if on]
+    assert shown == [distance.first + 5, distance.first + 11, distance.first + 12]
     (visualizer,) = view.visualizer_overrides.values()
-    assert "visible_series" in repr(visualizer) and repr(mask).replace(" ", "") in repr(visualizer).replace(" ", "").replace("\n", "")
+    assert repr(mask).replace(" ", "") in repr(visualizer).replace(" ", "").replace("\n", "")
 
 
 def test_arena_is_zoomed_to_the_run():

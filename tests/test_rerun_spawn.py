@@ -103,7 +103,7 @@ def test_run_spawns_the_viewer_and_streams_to_it(standin, tmp_path):
     assert "error" not in result.stderr.lower().replace("errors", ""), result.stderr
     assert wall < 60, f"the run took {wall:.1f} s"
     got = _viewer_data(rrd, launches[0]["pid"])
-    assert {"/arena/robots", "/errors/position", "/estimates/channel_1", "/run"} <= got
+    assert {"/arena/robots", "/series", "/run"} <= got
 
 
 def test_replay_spawns_the_viewer_and_returns(standin, tmp_path):

@@ -143,7 +143,7 @@ def test_events_sit_at_their_ticks_control_time(recordings, which):
 def test_every_series_has_tick_control_time_and_wall_time(recordings, which):
     profile, session, paths = recordings
     lines = _timelines(paths[which])
-    for entity in ("/errors/position", "/estimates/channel_1", "/arena/robots", "/formation/distance", "/events"):
+    for entity in ("/series", "/arena/robots", "/arena/trails", "/events"):
         rows = sorted(lines[entity], key=lambda r: r["tick"])
         assert rows, entity
         for row in rows:
@@ -152,5 +152,5 @@ def test_every_series_has_tick_control_time_and_wall_time(recordings, which):
         walls = [r["wall_s"] for r in rows]
         assert walls == sorted(walls), entity
         assert abs(walls[0] - time.time()) < 3600, "wall_time is Unix time"
-    ticks = [r["tick"] for r in lines["/errors/position"]]
+    ticks = [r["tick"] for r in lines["/series"]]
     assert max(ticks) >= session.ticks[-1]["tick"] - 1

@@ -24,35 +24,34 @@ The writer outlives ``close()`` by a bounded time so a saved ``.rrd`` is complet
 the daemon exits right after (and when the daemon is SIGKILLed, the writer sees EOF and still
 finishes the file). :meth:`RerunTelemetry.wait_closed` waits for it.
 
-Entity paths: few, and as many for 12 robots as for 3, so a flush is ~13 chunks (a chunk per
-entity); robots are instances, in formation order (``R`` a robot; the leader's series are χ,
-followers' d, α; legends name each instance)::
+Entity paths: three carry the rows, whatever the robot count, so a flush is ~3 chunks (a chunk
+per entity; a live viewer takes in a few chunks per frame); robots are instances, in formation
+order (``R`` a robot; the leader's series are χ, followers' d, α; legends name each instance)::
 
     arena/geofence, arena/reference              static: arena rectangle, leader's χ*(t) [m]
     arena/robots                                 Points2D: axle midpoints (x, y), then front points
                                                  χ = (x + l cos θ, y + l sin θ), then the leader's
                                                  χ*(k·h) [m; world frame]; Arrows2D: follower χ → leader χ
     arena/trails                                 recent χ as a line strip per robot
-    tracking/<leader>                            χx, χx*, χy, χy* [m]
-    errors/position                              leader χ − χ* (x, y) [m], ± position band
-    errors/distance, errors/angle                followers' d − d* [m] / α − α* [rad], ± band
-    formation/distance, formation/angle          followers' d, d* [m] / α, α* [rad]
-    estimates/channel_1, estimates/channel_2     ẑ per channel: leader x / y, followers d / α
-    commands/v, commands/omega                   applied v [m/s], ω [rad/s] per robot
-    timing                                       tick lateness [ms], compute [ms], telemetry drops
+    series                                       every scalar series, one instance each, in groups
+                                                 (:mod:`.series`; a view each): leader χ − χ* [m] ± band,
+                                                 followers' d − d* [m] / α − α* [rad] ± bands, d, d* [m],
+                                                 α, α* [rad], ẑ channel 1 / 2, v [m/s], ω [rad/s],
+                                                 leader χ, χ* [m], tick lateness / compute [ms], drops;
+                                                 NaN where not finite (a gap)
     faults                                       fault totals (``TelemetrySample.faults``, ~2 Hz),
                                                  one instance per key (e.g. link.R1.dropped_backpressure)
     events                                       safety events (TextLog) at their tick
     formation_graph                              static: who follows whom (GraphNodes/GraphEdges)
     run                                          static: profile, controller, robots (TextDocument)
 
-(:mod:`.series` maps (robot, quantity) to (entity, instance).)
+(:func:`.series.series_index` maps (robot, quantity) to its instance.)
 
 Time lines: ``tick`` (sequence k), ``control_time`` (duration k·h [s]) and ``wall_time``
 (timestamp: live, the daemon clock mapped to Unix time; replay, the session's start plus its
 daemon clock). Events and fault totals sit at their tick's k·h on every time line.
 
-Modules: target (where to), layout (rows, packing), series (scalar entities), blueprint,
+Modules: target (where to), layout (rows, packing), series (the scalar series), blueprint,
 writer (rows → stream, RunLog replay), wire (messages on the socket), child (the writer
 process), process (RerunTelemetry), viewer (spawning the native viewer).
 """

@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from labctl.telemetry.rerun.layout import RunLayout
-from labctl.telemetry.rerun.series import SeriesEntity, scalar_entities
+from labctl.telemetry.rerun.series import SERIES, SeriesGroup, series_groups
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
@@ -39,25 +39,27 @@ def make_blueprint(layout: RunLayout, window_s: float = WINDOW_S) -> "rrb.Bluepr
     import rerun.blueprint as rrb
 
     ranges = time_ranges(layout, window_s)
-    entities = scalar_entities(layout)
+    groups = series_groups(layout)
+    total = sum(len(g.labels) for g in groups)
 
-    def ts(title: str, paths: list[str], overrides: dict | None = None) -> "rrb.TimeSeriesView":
-        return rrb.TimeSeriesView(name=title, origin="/", contents=[f"+ /{p}" for p in paths] or ["- /**"],
+    def ts(title: str, path: str, overrides: dict | None = None) -> "rrb.TimeSeriesView":
+        return rrb.TimeSeriesView(name=title, origin="/", contents=[f"+ /{path}"],
                                   plot_legend=rrb.PlotLegend(corner="RightBottom"), time_ranges=ranges,
                                   overrides=overrides)
 
+    def group_view(g: SeriesGroup, robot: str | None = None) -> "rrb.TimeSeriesView":
+        """The group's instances of ``series`` (only ``robot``'s lines and the bands if given)."""
+        mask = rr.SeriesLines.from_fields(visible_series=g.visible(total, robot))
+        return ts(g.title if robot is None else f"{robot}: {g.title}", SERIES, {f"/{SERIES}": mask})
+
     def robot_tab(name: str) -> "rrb.Grid":
-        """The robot's series only: the quantity views with the other robots' lines hidden."""
-        mine: list[SeriesEntity] = [e for e in entities if name in e.robots]
-        views = [ts(f"{name}: {e.title}", [e.path],
-                    {f"/{e.path}": rr.SeriesLines.from_fields(visible_series=e.visible_for(name))}) for e in mine]
+        views = [group_view(g, name) for g in groups if name in g.robots]
         return rrb.Grid(*views, grid_columns=3, name=name)
 
     x_range, y_range = layout.arena_bounds()
     arena = rrb.Spatial2DView(name="Arena (top view) [m]", origin="/arena",
                               visual_bounds=rrb.VisualBounds2D(x_range=list(x_range), y_range=list(y_range)))
-    overview = rrb.Grid(*(ts(e.title, [e.path]) for e in entities), ts("faults", ["faults"]),
-                        grid_columns=3, name="All robots")
+    overview = rrb.Grid(*(group_view(g) for g in groups), ts("faults", "faults"), grid_columns=3, name="All robots")
     right = rrb.Tabs(overview, *(robot_tab(n) for n in layout.names), active_tab=0, name="Time series")
     lower = rrb.Tabs(
         rrb.TextLogView(name="Safety events", origin="/events"),

@@ -65,8 +65,8 @@ class RerunTelemetry:
     disconnect_timeout_s`` (hard cap ``watchdog_s``); :meth:`wait_closed` waits for that.
 
     ``flush_s`` [s]: live sinks get a block this often, one chunk per entity per block; the
-    entities do not grow with the robot count (13 for 3 or 12 robots, :class:`.writer.RerunWriter`),
-    so 0.25 s is ≈52 chunks/s and a viewer sees the run ≤ ~0.3 s late: a viewer's cost grows
+    entities do not grow with the robot count (3 for 3 or 12 robots, :class:`.writer.RerunWriter`),
+    so 0.25 s is ≈12 chunks/s and a viewer sees the run ≤ ~0.3 s late: a viewer's cost grows
     with chunks, not rows (benchmarks/bench_viewer_lag.py, bench_rerun_chunks.py).
     ``file_block_s`` [s]: ticks per ``.rrd`` block (default :func:`file_block_for`).
 

@@ -1,9 +1,11 @@
-"""The scalar series of a run grouped into a few multi-instance entities (pure).
+"""The scalar series of a run: every series is an instance of one entity, :data:`SERIES` (pure).
 
-One entity per quantity across robots — ``errors/distance`` holds every follower's d − d* and
-the ± band as instances 0…k−1 — so a flush is one chunk per quantity whatever the robot count
-(a chunk per series per flush made a live viewer fall behind). A view plots a whole entity;
-a robot's own tab hides the other robots' instances (``visible_series``).
+A live web viewer takes in a few chunks per drawn frame, whatever their size (under software
+rendering: ~5 chunks/s at 1 frame/s), and a flush is one chunk per entity: so all scalars go
+out as one chunk per flush, whatever the robot count. The series come in groups — a view
+each: ``errors/distance`` is every follower's d − d* and the ± band — and a view shows its
+group's instances only (``visible_series``); a robot's own tab shows only its lines. A
+sample that is not finite is a NaN: a gap in its line.
 """
 
 from __future__ import annotations
@@ -35,13 +37,19 @@ BAND_COLOR: Rgb = (150, 150, 150)
 TIMING_COLORS: tuple[Rgb, ...] = ((31, 119, 180), (255, 127, 14), (214, 39, 40))
 
 
-@dataclass(frozen=True)
-class SeriesEntity:
-    """One entity of Scalars, instance i = series i: ``column[i]`` of a row times ``scale[i]``,
-    or the constant ``scale[i]`` where ``column[i]`` is −1 (a band)."""
+SERIES = "series"
+"""The entity that holds every scalar series of a run, one instance each."""
 
-    path: str
+
+@dataclass(frozen=True)
+class SeriesGroup:
+    """The series of one view, instances ``first`` … ``first + k − 1`` of :data:`SERIES`:
+    series i is ``column[i]`` of a row times ``scale[i]``, or the constant ``scale[i]``
+    where ``column[i]`` is −1 (a band)."""
+
+    name: str
     title: str
+    first: int
     quantities: tuple[str, ...]
     robots: tuple[Optional[str], ...]
     labels: tuple[str, ...]
@@ -50,19 +58,13 @@ class SeriesEntity:
     colors: tuple[Rgb, ...]
     widths: tuple[float, ...]
 
-    def values(self, rows: np.ndarray) -> np.ndarray:
-        """n × k values of ``rows`` (n × layout.width)."""
-        cols = np.asarray(self.columns)
-        scale = np.asarray(self.scale, dtype=float)
-        out = np.empty((len(rows), len(cols)))
-        data = cols >= 0
-        out[:, data] = rows[:, cols[data]] * scale[data]
-        out[:, ~data] = scale[~data]
-        return out
-
-    def visible_for(self, robot: str) -> list[bool]:
-        """Which instances a robot's own tab shows: its series and the bands."""
-        return [r is None or r == robot for r in self.robots]
+    def visible(self, total: int, robot: Optional[str] = None) -> list[bool]:
+        """The ``visible_series`` mask over all ``total`` instances of :data:`SERIES` that shows
+        this group (only ``robot``'s lines and the bands when a robot is given)."""
+        mask = [False] * total
+        for i, r in enumerate(self.robots):
+            mask[self.first + i] = robot is None or r is None or r == robot
+        return mask
 
 
 def _shade(c: Rgb) -> Rgb:
@@ -71,6 +73,8 @@ def _shade(c: Rgb) -> Rgb:
 
 
 class _Builder:
+    """Collects a group's series: (quantity, robot, label, column, scale, colour, width)."""
+
     def __init__(self, path: str, title: str) -> None:
         self.path, self.title = path, title
         self.items: list[tuple[str, Optional[str], str, int, float, Rgb, float]] = []
@@ -85,15 +89,15 @@ class _Builder:
         for sign, mark in ((1.0, "+"), (-1.0, "−")):
             self.items.append((f"{mark}band", None, f"{mark}{label}", -1, sign * value, BAND_COLOR, 0.75))
 
-    def build(self) -> Optional[SeriesEntity]:
-        if not any(robot is not None for _, robot, *_ in self.items) and not self.path.startswith("timing"):
+    def build(self, first: int) -> Optional[SeriesGroup]:
+        if not any(robot is not None for _, robot, *_ in self.items) and self.path != "timing":
             return None
         q, r, lab, col, sc, colr, w = (tuple(x) for x in zip(*self.items))
-        return SeriesEntity(self.path, self.title, q, r, lab, col, sc, colr, w)  # type: ignore[arg-type]
+        return SeriesGroup(self.path, self.title, first, q, r, lab, col, sc, colr, w)  # type: ignore[arg-type]
 
 
-def scalar_entities(layout: RunLayout) -> tuple[SeriesEntity, ...]:
-    """The run's scalar entities in view order (bands from :attr:`RunLayout.bands`)."""
+def series_groups(layout: RunLayout) -> tuple[SeriesGroup, ...]:
+    """The run's series in view order (bands from :attr:`RunLayout.bands`)."""
     root = layout.root
     followers = [n for n in layout.names if layout.leader_of[n] is not None]
     pos_band, dist_band, angle_band = layout.bands
@@ -134,15 +138,32 @@ def scalar_entities(layout: RunLayout) -> tuple[SeriesEntity, ...]:
                                        ("compute_ms", "tick compute [ms]", C_COMP, 1e3),
                                        ("telemetry_drops", "telemetry drops", C_DROPS, 1.0)), TIMING_COLORS):
         timing.items.append((q, None, label, col, sc, c, 1.0))
-    built = (b.build() for b in (position, distance, angle, d_vs, a_vs, ch1, ch2, v, w, tracking, timing))
-    return tuple(e for e in built if e is not None)
+    groups: list[SeriesGroup] = []
+    first = 0
+    for b in (position, distance, angle, d_vs, a_vs, ch1, ch2, v, w, tracking, timing):
+        g = b.build(first)
+        if g is not None:
+            groups.append(g)
+            first += len(g.labels)
+    return tuple(groups)
 
 
-def series_index(entities: tuple[SeriesEntity, ...]) -> dict[tuple[Optional[str], str], tuple[str, int]]:
-    """(robot, quantity) → (entity path, instance), e.g. ``("R2", "e_d") → ("errors/distance", 0)``;
-    robot None for timing and the bands."""
+def series_values(groups: tuple[SeriesGroup, ...], rows: np.ndarray) -> np.ndarray:
+    """n × (all instances) values of ``rows`` (n × layout.width); NaN where not finite."""
+    cols = np.array([c for g in groups for c in g.columns], dtype=int)
+    scale = np.array([c for g in groups for c in g.scale], dtype=float)
+    out = np.empty((len(rows), len(cols)))
+    data = cols >= 0
+    out[:, data] = rows[:, cols[data]] * scale[data]
+    out[:, ~data] = scale[~data]
+    return out
+
+
+def series_index(groups: tuple[SeriesGroup, ...]) -> dict[tuple[Optional[str], str], tuple[str, int]]:
+    """(robot, quantity) → (group name, instance of :data:`SERIES`), e.g. ``("R2", "e_d") →
+    ("errors/distance", 4)``; robot None for timing and the bands (first group holding it)."""
     out: dict[tuple[Optional[str], str], tuple[str, int]] = {}
-    for e in entities:
-        for i, (robot, q) in enumerate(zip(e.robots, e.quantities)):
-            out.setdefault((robot, q), (e.path, i))
+    for g in groups:
+        for i, (robot, q) in enumerate(zip(g.robots, g.quantities)):
+            out.setdefault((robot, q), (g.name, g.first + i))
     return out

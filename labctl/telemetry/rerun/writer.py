@@ -24,7 +24,7 @@ from labctl.telemetry.rerun.layout import (
     event_tuple,
     rows_from_runlog,
 )
-from labctl.telemetry.rerun.series import scalar_entities
+from labctl.telemetry.rerun.series import SERIES, series_groups, series_values
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -41,13 +41,12 @@ FAULTS = "faults"
 class RerunWriter:
     """Writes rows and events to an explicit ``rr.RecordingStream`` with a handful of calls.
 
-    A block of rows becomes one chunk per entity, and the entities are few and do not grow
-    with the robot count: the scalar series are grouped per quantity (:mod:`.series`, one
-    Arrow record batch per block, split per entity in Rust), the arena is two entities:
-    ``arena/robots`` (Points2D: every robot's axle midpoint and front point χ, the leader's
-    χ*; Arrows2D: follower χ → leader χ) and ``arena/trails`` (a line strip per robot).
-    Non-finite samples are left out (a row of an entity is written when all its instances are
-    finite). Trails are logged every ``trail_every`` ticks (by tick index, so live and replay
+    A block of rows becomes one chunk per entity, and three entities carry the rows whatever
+    the robot count (a live viewer takes in a few chunks per frame, :mod:`.series`):
+    ``series`` (every scalar series an instance, one Arrow record batch per block; NaN where
+    not finite), ``arena/robots`` (Points2D: every robot's axle midpoint and front point χ,
+    the leader's χ*; Arrows2D: follower χ → leader χ) and ``arena/trails`` (a line strip per
+    robot). Trails are logged every ``trail_every`` ticks (by tick index, so live and replay
     agree) with the last ``trail_points`` sampled front points (``trail_every · trail_points ·
     h`` seconds of path: 10 s at 5 ms).
     """
@@ -58,7 +57,7 @@ class RerunWriter:
 
         self.stream = stream
         self.layout = layout
-        self.entities = scalar_entities(layout)
+        self.groups = series_groups(layout)
         self.trail_every = max(int(trail_every), 1)
         self._pa = pa
         self._fields: dict[str, Any] = {}
@@ -100,9 +99,9 @@ class RerunWriter:
             s.log("arena/robots", rr.Arrows2D.from_fields(colors=[(90, 90, 90)] * len(self._followers),
                                                           radii=[0.003] * len(self._followers)), static=True)
         s.log("arena/trails", rr.LineStrips2D.from_fields(colors=colors, radii=[0.003] * n), static=True)
-        for e in self.entities:
-            s.log(e.path, rr.SeriesLines(colors=list(e.colors), names=list(e.labels), widths=list(e.widths)),
-                  static=True)
+        g = self.groups
+        s.log(SERIES, rr.SeriesLines(colors=[c for e in g for c in e.colors], names=[x for e in g for x in e.labels],
+                                     widths=[x for e in g for x in e.widths]), static=True)
         edges = [(n, lay.leader_of[n]) for n in lay.names if lay.leader_of[n] is not None]
         s.log("formation_graph", rr.GraphNodes(node_ids=list(lay.names), labels=list(lay.names),
                                                colors=colors), static=True)
@@ -131,7 +130,7 @@ class RerunWriter:
             wall_ns = np.rint(wall * 1e9).astype(np.int64) if np.isfinite(wall).all() else None
             if wall_ns is not None:
                 wall_of = dict(zip(ticks.tolist(), wall.tolist()))
-            self._send_scalars(ticks, times_ns, [(e.path, e.values(rows)) for e in self.entities], wall_ns)
+            self._send_scalars(ticks, times_ns, [(SERIES, series_values(self.groups, rows))], wall_ns)
             self._send_arena(rows, ticks, times_ns, wall_ns)
             self.rows_written += len(rows)
         if events:
@@ -205,29 +204,26 @@ class RerunWriter:
 
     def _send_scalars(self, ticks: np.ndarray, times_ns: np.ndarray, cols: list[tuple[str, np.ndarray]],
                       wall_ns: Optional[np.ndarray] = None) -> None:
-        """``cols``: (entity, n × k values). One record batch per distinct mask of rows whose k
-        values are all finite (usually one batch): Rust splits it into one chunk per entity."""
+        """``cols``: (entity, n × k values) of the same rows, in one record batch (Rust splits it
+        into one chunk per entity); rows where every value of every entity is NaN are left out."""
         pa = self._pa
-        groups: dict[bytes, tuple[Optional[np.ndarray], list[tuple[str, np.ndarray]]]] = {}
-        for path, values in cols:
-            ok = np.isfinite(values).all(axis=1)
-            if ok.all():
-                groups.setdefault(b"", (None, []))[1].append((path, values))
-            elif ok.any():
-                groups.setdefault(ok.tobytes(), (ok, []))[1].append((path, values[ok]))
-        for mask, items in groups.values():
-            pick = slice(None) if mask is None else mask
-            arrays = [pa.array(ticks[pick]), pa.array(times_ns[pick].view("timedelta64[ns]"))]
-            index = list(self._index_fields)
-            if wall_ns is not None:
-                arrays.append(pa.array(wall_ns[pick].view("datetime64[ns]")))
-                index.append(self._wall_field)
-            for _, v in items:
-                n, k = v.shape
-                offsets = pa.array(np.arange(0, n * k + 1, k, dtype=np.int32))
-                arrays.append(pa.ListArray.from_arrays(offsets, pa.array(v.ravel())))
-            schema = pa.schema(index + [self._field(p) for p, _ in items])
-            self.stream.send_record_batch(pa.RecordBatch.from_arrays(arrays, schema=schema))
+        keep = np.zeros(len(ticks), dtype=bool)
+        for _, values in cols:
+            keep |= ~np.isnan(values).all(axis=1)
+        if not keep.any():
+            return
+        arrays = [pa.array(ticks[keep]), pa.array(times_ns[keep].view("timedelta64[ns]"))]
+        index = list(self._index_fields)
+        if wall_ns is not None:
+            arrays.append(pa.array(wall_ns[keep].view("datetime64[ns]")))
+            index.append(self._wall_field)
+        for _, values in cols:
+            v = values[keep]
+            n, k = v.shape
+            offsets = pa.array(np.arange(0, n * k + 1, k, dtype=np.int32))
+            arrays.append(pa.ListArray.from_arrays(offsets, pa.array(v.ravel())))
+        schema = pa.schema(index + [self._field(p) for p, _ in cols])
+        self.stream.send_record_batch(pa.RecordBatch.from_arrays(arrays, schema=schema))
 
     def _filled_poses(self, rows: np.ndarray) -> np.ndarray:
         """Poses n × robots × 3, forward-filled over ticks without a fresh pose (NaN before a
