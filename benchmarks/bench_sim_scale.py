@@ -65,9 +65,12 @@ def loop_wall(tree: Path, profile_path: Path) -> float:
 def e2e_wall(tree: Path, profile_ref: str, sessions: Path) -> float:
     """Wall time [s] of the whole ``labctl sim`` command (session log on) of ``tree``."""
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "labctl", "sim", profile_ref, "--out", str(sessions), "-q", "--json"],
-                   capture_output=True, text=True, cwd=tree, env=_tree_env(tree), check=True, timeout=3600)
-    return time.perf_counter() - t0
+    proc = subprocess.run([sys.executable, "-m", "labctl", "sim", profile_ref, "--out", str(sessions), "-q", "--json"],
+                          capture_output=True, text=True, cwd=tree, env=_tree_env(tree), check=False, timeout=3600)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{tree}: labctl sim {profile_ref} exited {proc.returncode}: {proc.stderr[-2000:]}")
+    return wall
 
 
 def _median_p99(xs: list[float]) -> tuple[float, float]:
