@@ -8,6 +8,10 @@ log τ through it and its neighbours. Bootstrap: the run's time segments (defaul
 with replacement, the same draw for every robot, and every stored candidate's cost is
 re-weighted: each replicate re-chooses delay and τ (and so the CI of τ includes the delay's
 uncertainty) without re-running the model. The slip statistics are re-weighted at the estimate.
+
+Delay and lag trade against each other (one tick of delay for about h of τ) where the commands
+have little power near the Nyquist frequency, as in a smooth closed-loop run: their sum
+``loop_lag_s`` = delay·h + τ is then pinned down while each alone is not, and the CIs say so.
 """
 
 from __future__ import annotations
@@ -186,7 +190,7 @@ def identify(
     b_slip = [slip_stats(series, w[seg], periods, n_robots) for w in weights]
     return _summarise(
         (float(t_hat), int(d_hat), float(s_at), noise), (b_tau, b_delay, b_scale, b_noise),
-        point_slip, b_slip, slip_prior, time_segment.size, segment_ticks * h, replicates,
+        point_slip, b_slip, slip_prior, time_segment.size, segment_ticks * h, replicates, h,
     )
 
 
@@ -195,7 +199,7 @@ def _ci(samples: np.ndarray) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
-def _summarise(point, boot, slip: SlipStats, b_slip: list[SlipStats], prior, segments, segment_s, replicates) -> Identification:
+def _summarise(point, boot, slip: SlipStats, b_slip: list[SlipStats], prior, segments, segment_s, replicates, h) -> Identification:
     tau, delay, scale, noise = point
     b_tau, b_delay, b_scale, b_noise = boot
     est: dict[str, Estimate] = {}
@@ -206,6 +210,7 @@ def _summarise(point, boot, slip: SlipStats, b_slip: list[SlipStats], prior, seg
 
     add("motor_time_constant_s", tau, b_tau, "s")
     add("command_delay_ticks", delay, b_delay, "ticks")
+    add("loop_lag_s", delay * h + tau, b_delay * h + b_tau, "s")  # delay·h + τ: what a short run pins down best
     add("wheel_speed_scale", scale, b_scale, "-")
     add("position_noise_m", noise[0], b_noise[:, 0], "m")
     add("heading_noise_rad", noise[1], b_noise[:, 1], "rad")
