@@ -153,4 +153,6 @@ def test_every_series_has_tick_control_time_and_wall_time(recordings, which):
         assert walls == sorted(walls), entity
         assert abs(walls[0] - time.time()) < 3600, "wall_time is Unix time"
     ticks = [r["tick"] for r in lines["/series"]]
-    assert max(ticks) >= session.ticks[-1]["tick"] - 1
+    every = 1 if which != "live" else max(round(1 / (profile.tick_s * 50.0)), 1)  # the live rate: 50 Hz
+    assert max(ticks) >= session.ticks[-1]["tick"] - every
+    assert all(k % every == 0 for k in ticks)

@@ -42,15 +42,17 @@ def make_blueprint(layout: RunLayout, window_s: float = WINDOW_S) -> "rrb.Bluepr
     groups = series_groups(layout)
     total = sum(len(g.labels) for g in groups)
 
-    def ts(title: str, path: str, overrides: dict | None = None) -> "rrb.TimeSeriesView":
+    def ts(title: str, path: str, overrides: dict | None = None, legend: bool = True) -> "rrb.TimeSeriesView":
         return rrb.TimeSeriesView(name=title, origin="/", contents=[f"+ /{path}"],
-                                  plot_legend=rrb.PlotLegend(corner="RightBottom"), time_ranges=ranges,
-                                  overrides=overrides)
+                                  plot_legend=rrb.PlotLegend(corner="RightBottom", visible=legend),
+                                  time_ranges=ranges, overrides=overrides)
 
     def group_view(g: SeriesGroup, robot: str | None = None) -> "rrb.TimeSeriesView":
-        """The group's instances of ``series`` (only ``robot``'s lines and the bands if given)."""
+        """The group's instances of ``series`` (only ``robot``'s lines and the bands if given);
+        no legend (it would list every instance): the lines take the robots' arena colours,
+        references a lighter tone, bands grey."""
         mask = rr.SeriesLines.from_fields(visible_series=g.visible(total, robot))
-        return ts(g.title if robot is None else f"{robot}: {g.title}", SERIES, {f"/{SERIES}": mask})
+        return ts(g.title if robot is None else f"{robot}: {g.title}", SERIES, {f"/{SERIES}": mask}, legend=False)
 
     def robot_tab(name: str) -> "rrb.Grid":
         views = [group_view(g, name) for g in groups if name in g.robots]

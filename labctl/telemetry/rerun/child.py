@@ -73,7 +73,8 @@ milliseconds; a viewer that does not answer is given up on); a spawned viewer ge
 class _Writer:
     """The writer process's state: its socket, one stream per kind of sink, their RerunWriters.
 
-    Live sinks (a viewer, a gRPC server) get a block every ``flush_s``, so a viewer stays close
+    Live sinks (a viewer, a gRPC server) get a block of every ``live_every``-th tick every
+    ``flush_s``, so a viewer stays close
     behind the run; the ``.rrd`` file gets its own stream of the same recording, written in
     blocks of ``file_block_s`` of ticks (and at the end), so a saved recording holds a few large
     chunks per entity instead of one per flush.
@@ -90,7 +91,7 @@ class _Writer:
         self.live: Optional[tuple[Any, RerunWriter]] = None
         self.file: Optional[tuple[Any, RerunWriter]] = None
         if target.mode != "save":
-            self.live = self._stream(rr, config)
+            self.live = self._stream(rr, config, config.live_every)
         if target.path is not None:
             self.file = self._stream(rr, config)
         self.file_block_ticks = max(int(round(config.file_block_s / config.layout.tick_s)), 1)
@@ -100,11 +101,11 @@ class _Writer:
         self._file_ticks = 0
 
     @staticmethod
-    def _stream(rr: Any, config: wire.WriterConfig) -> tuple[Any, RerunWriter]:
+    def _stream(rr: Any, config: wire.WriterConfig, every: int = 1) -> tuple[Any, RerunWriter]:
         stream = rr.RecordingStream(config.application_id, recording_id=config.recording_id)
         if config.recording_name:
             stream.send_recording_name(config.recording_name)
-        return stream, RerunWriter(stream, config.layout)
+        return stream, RerunWriter(stream, config.layout, every=every)
 
     @property
     def streams(self) -> list[Any]:

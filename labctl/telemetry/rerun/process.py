@@ -69,6 +69,8 @@ class RerunTelemetry:
     so 0.25 s is ≈12 chunks/s and a viewer sees the run ≤ ~0.3 s late: a viewer's cost grows
     with chunks, not rows (benchmarks/bench_viewer_lag.py, bench_rerun_chunks.py).
     ``file_block_s`` [s]: ticks per ``.rrd`` block (default :func:`file_block_for`).
+    ``live_rate_hz`` [Hz]: ticks a second the live sinks get (every k-th tick by index, k =
+    round(1 / (h · rate)); the ``.rrd`` gets every tick): a viewer's work grows with rows.
 
     Fault counters (:meth:`fault_counts`): ``dropped_hub``, ``dropped_send`` (samples),
     ``writer_stalls``, ``writer_deaths``, ``writer_garbage``, ``writer_start_failed``,
@@ -88,6 +90,7 @@ class RerunTelemetry:
         queue_length: Optional[int] = None,
         flush_s: float = 0.25,
         file_block_s: Optional[float] = None,
+        live_rate_hz: float = 50.0,
         max_pending_bytes: int = 8 * 1024 * 1024,
         socket_buffer_bytes: int = 4 * 1024 * 1024,
         close_wait_s: float = 0.01,
@@ -109,6 +112,7 @@ class RerunTelemetry:
             recording_name=recording_name or profile.name,
             flush_s=flush_s,
             file_block_s=file_block_s if file_block_s is not None else file_block_for(profile.duration_s),
+            live_every=max(int(round(1.0 / (profile.tick_s * live_rate_hz))), 1),
             flush_timeout_s=flush_timeout_s,
             disconnect_timeout_s=disconnect_timeout_s,
             watchdog_s=watchdog_s,

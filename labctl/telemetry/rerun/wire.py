@@ -50,6 +50,7 @@ class WriterConfig:
     recording_name: Optional[str]
     flush_s: float
     file_block_s: float
+    live_every: int
     flush_timeout_s: float
     disconnect_timeout_s: float
     watchdog_s: float

@@ -19,6 +19,7 @@ from labctl.telemetry.rerun.layout import (
     R_TH,
     R_X,
     R_Y,
+    PALETTE_NAMES,
     FaultSample,
     RunLayout,
     event_tuple,
@@ -48,17 +49,19 @@ class RerunWriter:
     the leader's χ*; Arrows2D: follower χ → leader χ) and ``arena/trails`` (a line strip per
     robot). Trails are logged every ``trail_every`` ticks (by tick index, so live and replay
     agree) with the last ``trail_points`` sampled front points (``trail_every · trail_points ·
-    h`` seconds of path: 10 s at 5 ms).
+    h`` seconds of path: 10 s at 5 ms). ``every``: only ticks k with k mod every = 0 are
+    written (a live viewer's rate; events and fault totals are always written).
     """
 
     def __init__(self, stream: "rr.RecordingStream", layout: RunLayout, trail_every: int = 20,
-                 trail_points: int = 100) -> None:
+                 trail_points: int = 100, every: int = 1) -> None:
         import pyarrow as pa
 
         self.stream = stream
         self.layout = layout
         self.groups = series_groups(layout)
-        self.trail_every = max(int(trail_every), 1)
+        self.every = max(int(every), 1)
+        self.trail_every = self.every * max(int(round(trail_every / self.every)), 1)
         self._pa = pa
         self._fields: dict[str, Any] = {}
         self._index_fields = [
@@ -107,10 +110,11 @@ class RerunWriter:
                                                colors=colors), static=True)
         s.log("formation_graph", rr.GraphEdges(edges=edges, graph_type="directed"), static=True)
         followers = ", ".join(f"{n} → {lay.leader_of[n]}" for n in lay.names if lay.leader_of[n])
+        key = ", ".join(f"{n} {PALETTE_NAMES[i % len(PALETTE_NAMES)]}" for i, n in enumerate(lay.names))
         s.log("run", rr.TextDocument(
             f"# {lay.profile_name}\n\ncontroller: **{lay.controller}**, tick {lay.tick_s * 1e3:g} ms, "
-            f"front point l = {lay.front_point_l:g} m\n\nleader: {lay.root}; follows: {followers or '—'}\n",
-            media_type="text/markdown"), static=True)
+            f"front point l = {lay.front_point_l:g} m\n\nleader: {lay.root}; follows: {followers or '—'}\n\n"
+            f"line colours: {key} (references lighter, bands grey)\n", media_type="text/markdown"), static=True)
 
     # per batch ---------------------------------------------------------------------------
     def write(self, rows: np.ndarray, events: Iterable[tuple] = (), faults: Sequence[FaultSample] = ()) -> None:
@@ -122,14 +126,17 @@ class RerunWriter:
         if rows.ndim != 2 or rows.shape[1] != self.layout.width:
             raise ValueError(f"rows must be n x {self.layout.width}, got {rows.shape}")
         events = list(events)
-        wall_of: dict[int, float] = {}
+        wall = rows[:, C_WALL]
+        wall_of: dict[int, float] = {}  # every tick's, for events and fault totals
+        if len(rows) and np.isfinite(wall).all():
+            wall_of = dict(zip(rows[:, C_TICK].astype(np.int64).tolist(), wall.tolist()))
+        if self.every > 1:
+            rows = rows[rows[:, C_TICK].astype(np.int64) % self.every == 0]
         if len(rows):
             ticks = rows[:, C_TICK].astype(np.int64)
             times_ns = np.rint(rows[:, C_TIME] * 1e9).astype(np.int64)
             wall = rows[:, C_WALL]
             wall_ns = np.rint(wall * 1e9).astype(np.int64) if np.isfinite(wall).all() else None
-            if wall_ns is not None:
-                wall_of = dict(zip(ticks.tolist(), wall.tolist()))
             self._send_scalars(ticks, times_ns, [(SERIES, series_values(self.groups, rows))], wall_ns)
             self._send_arena(rows, ticks, times_ns, wall_ns)
             self.rows_written += len(rows)
