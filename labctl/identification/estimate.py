@@ -210,8 +210,8 @@ def _summarise(point, boot, slip: SlipStats, b_slip: list[SlipStats], prior, seg
 
     add("motor_time_constant_s", tau, b_tau, "s")
     add("command_delay_ticks", delay, b_delay, "ticks")
-    add("loop_lag_s", delay * h + tau, b_delay * h + b_tau, "s")  # delay·h + τ: what a short run pins down best
     add("wheel_speed_scale", scale, b_scale, "-")
+    add("loop_lag_s", delay * h + tau, b_delay * h + b_tau, "s")  # delay·h + τ: what a short run pins down best
     add("position_noise_m", noise[0], b_noise[:, 0], "m")
     add("heading_noise_rad", noise[1], b_noise[:, 1], "rad")
     add("slip.longitudinal", slip.longitudinal, [b.longitudinal for b in b_slip], "-")
