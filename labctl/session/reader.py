@@ -198,16 +198,19 @@ def _num(v: object) -> bool:
     return type(v) is float or type(v) is int
 
 
+_NUMBER_OR_NULL = frozenset({float, int, type(None)}).__contains__
+_NUMBER = frozenset({float, int}).__contains__
+
+
 def _vec(v: object, n: int) -> bool:
     """A recorded vector of ``n`` numbers or nulls (a non-finite value when recorded)."""
-    return type(v) is list and len(v) == n and all(x is None or type(x) is float or type(x) is int for x in v)
+    return type(v) is list and len(v) == n and all(map(_NUMBER_OR_NULL, map(type, v)))
 
 
 def _pairs_of_numbers(v: object) -> bool:
-    return type(v) is dict and all(type(p) is list and len(p) == 2 and _num(p[0]) and _num(p[1]) for p in v.values())
+    return type(v) is dict and all(type(p) is list and len(p) == 2 and all(map(_NUMBER, map(type, p)))
+                                   for p in v.values())
 
-
-_ROBOT_VECTORS = ("u", "e", "z_hat", "meas", "ref")
 
 
 def _malformed(topic: str, rec: object) -> str:
@@ -228,7 +231,8 @@ def _malformed(topic: str, rec: object) -> str:
         if type(robots) is not dict:
             return "robots is malformed"
         for name, r in robots.items():
-            if type(r) is not dict or not all(_vec(r.get(k), 2) for k in _ROBOT_VECTORS):
+            if type(r) is not dict or not (_vec(r.get("u"), 2) and _vec(r.get("e"), 2) and _vec(r.get("z_hat"), 2)
+                                           and _vec(r.get("meas"), 2) and _vec(r.get("ref"), 2)):
                 return f"robot {name!r} is malformed"
             if type(r.get("status")) is not str or type(r.get("sat")) is not bool:
                 return f"robot {name!r} status/sat are malformed"
