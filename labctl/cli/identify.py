@@ -80,6 +80,13 @@ def identify(
     except LabctlError as exc:
         raise fail_with(exc) from None
     human(as_json).print(_table(result, robots))
+    delay = result.estimates["command_delay_ticks"]
+    if delay.high > delay.low:
+        lag = result.estimates["loop_lag_s"]
+        err_console.print(
+            f"note: delay and lag trade against each other in this session (delay CI [{delay.low:.0f}, {delay.high:.0f}] ticks); "
+            f"their sum loop_lag_s = {lag.value * 1000:.1f} ms [{lag.low * 1000:.1f}, {lag.high * 1000:.1f}] is what it determines. "
+            "A longer session, or one with sharper commands, separates them.", highlight=False)
     err_console.print(f"plant section → {plant_file}" + (f"; profile → {profile_file}" if profile_file else ""), highlight=False)
     if as_json:
         emit_json({
