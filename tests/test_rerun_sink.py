@@ -5,6 +5,7 @@ viewer or a dead writer never blocks the run. No viewer is spawned (no display h
 from __future__ import annotations
 
 import asyncio
+import os
 import socket
 import subprocess
 import sys
@@ -388,3 +389,29 @@ def test_arena_is_zoomed_to_the_run():
     assert (x1 - x0) * (y1 - y0) < 0.5 * (gx1 - gx0) * (gy1 - gy0)  # well inside the geofence
     pts = np.vstack([layout.reference_path, np.array(layout.initial_xy)])
     assert (pts[:, 0] >= x0).all() and (pts[:, 0] <= x1).all() and (pts[:, 1] >= y0).all() and (pts[:, 1] <= y1).all()
+
+
+def test_every_thread_of_the_writer_is_niced(tmp_path):
+    """The SDK's own threads (encoder, file, gRPC) run at the writer's niceness too: Linux nice
+    is per thread, so it is set before any of them exists."""
+    from labctl.telemetry.rerun.child import WRITER_NICE
+
+    profile = _profile(duration_s=1.0)
+    sink = RerunTelemetry(profile, RerunTarget(mode="save", path=tmp_path / "n.rrd"))
+    sink.start()
+    try:
+        pid = sink._proc.pid
+        base = os.getpriority(os.PRIO_PROCESS, 0)
+        deadline = time.monotonic() + 20
+        nices: list[int] = []
+        while time.monotonic() < deadline:  # until the SDK has started its threads
+            tasks = Path(f"/proc/{pid}/task")
+            nices = [int((t / "stat").read_text().rsplit(")", 1)[1].split()[16]) for t in tasks.iterdir()]
+            if len(nices) > 2:
+                break
+            time.sleep(0.1)
+        assert len(nices) > 2, "the writer started no SDK threads"
+        assert all(n >= min(base + WRITER_NICE, 19) for n in nices), nices
+    finally:
+        sink.close()
+        assert sink.wait_closed(30)

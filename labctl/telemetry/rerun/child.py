@@ -27,11 +27,13 @@ from labctl.telemetry.rerun.target import RerunTarget
 from labctl.telemetry.rerun.viewer import SPAWN_WAIT_S, ViewerError, spawn_viewer
 from labctl.telemetry.rerun.writer import RerunWriter
 
-ENTRY = "import sys; from labctl.telemetry.rerun.child import writer_process_main; writer_process_main(sys.argv[1:])"
-"""The ``python -c`` code that runs the writer process."""
 WRITER_NICE = 10
-"""Niceness the writer adds to itself, all its threads included (rerun's encoder, file and gRPC
-threads): telemetry yields the CPU to the control loop."""
+"""Niceness the writer adds to itself, all its threads included (numpy's BLAS thread, rerun's
+encoder, file and gRPC threads): telemetry yields the CPU to the control loop."""
+ENTRY = (f"import os, sys\ntry:\n    os.nice({WRITER_NICE})\nexcept OSError:\n    pass\n"
+         "from labctl.telemetry.rerun.child import writer_process_main; writer_process_main(sys.argv[1:])")
+"""The ``python -c`` code that runs the writer process: nice first, before any import starts a
+thread (Linux nice is per thread; threads inherit it when they are made)."""
 
 
 def make_sinks(target: RerunTarget) -> tuple[list, Optional[str], Optional[str]]:
@@ -245,10 +247,6 @@ class _Writer:
 def writer_process_main(argv: Optional[Sequence[str]] = None) -> None:
     """Entry of the writer process: ``argv[0]`` is the fd of its end of the socket pair."""
     args = list(sys.argv[1:] if argv is None else argv)
-    try:  # before any SDK thread exists: Linux nice is per thread, and threads inherit it
-        os.nice(WRITER_NICE)
-    except OSError:  # best effort
-        pass
     sock = socket.socket(fileno=int(args[0]))
     sock.setblocking(True)
     frames = wire.FrameReader()
