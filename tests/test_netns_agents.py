@@ -19,6 +19,7 @@ import json
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -39,10 +40,9 @@ HOSTS = {"R3": "h3", "R2": "h2", "R1": "h1"}
 """The host of each robot's agent."""
 WATCHDOG_S = 0.25
 WINDOW_S = 0.005
-BURST_MAX = 8
-"""Commands the robot may apply in one 5 ms window after a fault heals: fresh ones come in clumps
-of up to ~5 on a loaded machine (the agent's late ticks, Zenoh's batching); the stale burst
-without labctl.drivers.zenoh_bus.robot.StaleCommands was 48 in one window after a 2 s cut."""
+DELAY_S = 0.005
+"""Added one-way delay through the proxy [s]: a lab's Wi-Fi; well below stale_pose_s (50 ms: at
+20 ms the proxy's own scheduling on a loaded machine already pushes poses past it)."""
 
 
 class Lines:
@@ -64,13 +64,6 @@ class Lines:
 
     def text(self) -> str:
         return "".join(line for _, line in self.lines)
-
-
-def _wait(predicate, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, f"timed out after {timeout_s} s waiting for {what}"
-        time.sleep(0.1)
 
 
 class Run:
@@ -97,7 +90,7 @@ class Run:
         lab, hub = self.lab, self.lab.address("sup")
         if self.proxied is not None:
             self.proxy = lab.popen("sup", [sys.executable, "-m", "labctl.tools.faultproxy", "--listen", f"{hub}:{PROXY_PORT}",
-                                           "--connect", f"{hub}:{PORT}"],
+                                           "--connect", f"{hub}:{PORT}", "--realtime", "10"],
                                    stdin=-1, stdout=-1, text=True, env=ENV)
             assert "ready" in self.proxy.stdout.readline()
         self.supervisor = lab.popen(
@@ -120,6 +113,15 @@ class Run:
             ], stdout=-3, stderr=-1, text=True, env=ENV)
             self.procs.append(self.agents[robot])
             self.stderr[robot] = Lines(self.agents[robot].stderr)
+
+    def wait_resumed(self, robot: str, after: float, timeout_s: float) -> None:
+        """Wait until ``robot``'s agent printed its resume event after ``after`` [s, monotonic]."""
+        deadline = time.monotonic() + timeout_s
+        while not self.stderr[robot].resumed(robot, after):
+            if time.monotonic() > deadline:
+                tails = {r: lines.text()[-800:] for r, lines in self.stderr.items()}
+                raise AssertionError(f"{robot} did not resume within {timeout_s} s; agents' stderr: {tails}")
+            time.sleep(0.1)
 
     def proxy_command(self, line: str) -> dict:
         self.proxy.stdin.write(line + "\n")
@@ -147,29 +149,31 @@ def lab():
         yield made
 
 
-def _burst(commands: list[list], after: float) -> tuple[float, int, int]:
+def _burst(commands: list[list], after: float) -> tuple[float, int, int, int]:
     """After ``after`` [s, monotonic]: how long until the robot applied a command again [s], the
-    most commands it applied in one 5 ms window of the 100 ms from then, and how many of those
-    had been sent more than the watchdog before they arrived (stale)."""
+    most commands it applied in one 5 ms window of the 100 ms from then, how many of those had
+    been sent more than the watchdog before they arrived (stale), and how many were not stops.
+    (The robot applies the newest at each 5 ms step; a burst is what a sender's buffers held.)"""
     later = [c for c in commands if c[0] >= after]
     if not later:
-        return float("inf"), 0, 0
+        return float("inf"), 0, 0, 0
     t0 = later[0][0]
     head = [c for c in later if c[0] < t0 + 0.1]
     per_window: dict[int, int] = {}
     for c in head:
         w = int((c[0] - t0) / WINDOW_S)
         per_window[w] = per_window.get(w, 0) + 1
-    return t0 - after, max(per_window.values()), sum(1 for c in head if c[0] - c[1] > WATCHDOG_S)
+    stale = sum(1 for c in head if c[0] - c[1] > WATCHDOG_S)
+    return t0 - after, max(per_window.values()), stale, sum(1 for c in head if not c[4])
 
 
 def _stopped_by_watchdog(commands: list[list], fault: tuple[float, float], until: float) -> float:
-    """When the robot's watchdog stopped it [s after the fault began]: its last command before
-    ``until`` plus the watchdog. ``fault``: before and after the command that made it [s,
-    monotonic] (forking ``ip`` takes tens of ms here); no command may arrive after that."""
+    """When the robot's watchdog stopped it [s after the fault was surely in place]: its last
+    command before ``until`` plus the watchdog. ``fault``: before and after the command that
+    made it [s, monotonic] (forking ``ip`` takes 10-100 ms here); no command may arrive after."""
     before = [c[0] for c in commands if c[0] < until]
     assert before and all(t < fault[1] + 0.02 for t in before), "the robot kept getting commands during the fault"
-    return max(before) + WATCHDOG_S - fault[0]
+    return max(before) + WATCHDOG_S - fault[1]
 
 
 def _timed(action) -> tuple[float, float]:
@@ -180,10 +184,17 @@ def _timed(action) -> tuple[float, float]:
 
 
 def _stop_latency(session, robot: str, fault_at: float, reasons: tuple[str, ...]) -> float:
-    """From ``fault_at`` to the first tick of ``session`` that stopped ``robot`` for one of ``reasons`` [s]."""
+    """From ``fault_at`` to the first tick of ``session`` that stopped ``robot`` for one of ``reasons`` [s]
+    (from the end of the command that made the fault: it was surely in place then)."""
     lost = [t for t in session.ticks if t["now"] >= fault_at and (t.get("extra_stops") or {}).get(robot) in reasons]
     assert lost, f"{robot} never stopped for {reasons}"
     return lost[0]["now"] - fault_at
+
+
+def _stops_between(session, robot: str, t0: float, t1: float) -> Counter:
+    """The reasons of ``robot``'s stop events in its agent's session between ``t0`` and ``t1`` [s, monotonic]."""
+    return Counter(e["reason"] for e in session.events
+                   if e["kind"] == "stop" and e["robot"] == robot and t0 <= e["time_s"] < t1)
 
 
 def _resumed(session, robot: str, after: float):
@@ -199,13 +210,13 @@ def test_a_cut_link_and_a_frozen_host_stop_their_robots_and_the_formation_resume
     run = Run(lab, tmp_path, duration_s=14.0)
     try:
         run.start()
-        _wait(lambda: run.stderr["R1"].resumed("R1", 0.0), 60, "R1's agent to drive R1")
+        run.wait_resumed("R1", 0.0, 60)
         time.sleep(1.5)
         cut = _timed(lambda: lab.link("h2", up=False))  # R2's agent cut off: R2 (its controller) and R1 (its leader) stop
         time.sleep(1.5)
         healed_at = time.monotonic()
         lab.link("h2", up=True)
-        _wait(lambda: run.stderr["R1"].resumed("R1", healed_at), 30, "R1 to move again")
+        run.wait_resumed("R1", healed_at, 30)
         time.sleep(0.5)
         frozen = _timed(lambda: lab.freeze("h1", True))  # R1's agent frozen: R1's robot stops on its own watchdog
         time.sleep(1.0)
@@ -218,24 +229,67 @@ def test_a_cut_link_and_a_frozen_host_stop_their_robots_and_the_formation_resume
     r1, r2 = run.session("R1"), run.session("R2")
     timeout = run.data["agents"]["leader_timeout_s"]
     # cut: the follower stops within the leader timeout, the cut-off robot on its watchdog
-    follower = _stop_latency(r1, "R1", cut[0], (LEADER_AGENT_LOST,))
+    follower = _stop_latency(r1, "R1", cut[1], (LEADER_AGENT_LOST,))
     robot = _stopped_by_watchdog(run.robot_commands("R2"), cut, healed_at)
     # heal: the robot gets commands again, none stale and no burst; both resume through the rule
-    gap, burst, stale = _burst(run.robot_commands("R2"), healed_at)
+    gap, burst, stale, moving = _burst(run.robot_commands("R2"), healed_at)
     r2_back = _resumed(r2, "R2", healed_at)["now"] - healed_at
     r1_back = _resumed(r1, "R1", healed_at)["now"] - healed_at
-    print(f"cut: R1 stopped {follower * 1e3:.0f} ms after (leader timeout {timeout * 1e3:.0f} ms), R2's robot "
+    print(f"cut ({(cut[1] - cut[0]) * 1e3:.0f} ms for ip): R1 stopped {follower * 1e3:.0f} ms after (leader timeout {timeout * 1e3:.0f} ms), R2's robot "
           f"{robot * 1e3:.0f} ms (watchdog {WATCHDOG_S * 1e3:.0f} ms); healed: R2's robot commanded again after "
-          f"{gap * 1e3:.0f} ms, max {burst} per 5 ms, {stale} stale; R2 moved {r2_back:.2f} s, R1 {r1_back:.2f} s after")
+          f"{gap * 1e3:.0f} ms, max {burst} per 5 ms, {stale} stale, {moving} not stops; R2 moved {r2_back:.2f} s, R1 {r1_back:.2f} s after")
     assert follower < timeout + 1.0 and robot < WATCHDOG_S + 0.1
-    assert burst <= BURST_MAX and stale == 0
+    assert stale == 0 and moving == 0  # nothing stale applied; motion only after the resume rule (resume_hold_s)
     # freeze: R1's robot stops on its watchdog; after the thaw no stale command and no burst
     frozen = _stopped_by_watchdog(run.robot_commands("R1"), frozen, thawed_at)
-    gap, burst, stale = _burst(run.robot_commands("R1"), thawed_at)
+    gap, burst, stale, moving = _burst(run.robot_commands("R1"), thawed_at)
     r1_thaw = _resumed(r1, "R1", thawed_at)["now"] - thawed_at
     print(f"freeze: R1's robot stopped {frozen * 1e3:.0f} ms after; thawed: commanded again after {gap * 1e3:.0f} ms, "
-          f"max {burst} per 5 ms, {stale} stale; R1 moved {r1_thaw:.2f} s after")
+          f"max {burst} per 5 ms, {stale} stale, {moving} not stops; R1 moved {r1_thaw:.2f} s after")
     assert frozen < WATCHDOG_S + 0.1
-    assert burst <= BURST_MAX and stale == 0
+    assert stale == 0 and moving == 0  # nothing stale applied; motion only after the resume rule (resume_hold_s)
     rejected = json.loads((tmp_path / "robot-R2.json").read_text())["rejected"]
     print(f"R2's robot rejected {rejected}")
+
+
+def test_delay_loss_and_a_healing_partition_through_the_fault_proxy(lab, tmp_path):
+    """The leader's agent (R3, host h3) reaches the supervisor's router only through the proxy."""
+    run = Run(lab, tmp_path, duration_s=14.0, proxied="h3")
+    try:
+        run.start()
+        run.proxy_command(f"delay {DELAY_S}")
+        run.wait_resumed("R2", 0.0, 60)
+        time.sleep(1.0)
+        lossy_at = time.monotonic()
+        run.proxy_command("loss 0.01 0.2")  # a lost segment stalls R3's stream 0.2 s (TCP's minimum RTO)
+        time.sleep(1.5)
+        stalls = run.proxy_command("loss 0")["stalls"]
+        time.sleep(1.0)
+        cut = _timed(lambda: run.proxy_command("cut"))
+        time.sleep(1.5)
+        healed_at = time.monotonic()
+        held = run.proxy_command("heal")["held_bytes"]
+        run.wait_resumed("R2", healed_at, 30)
+        run.finish()
+    finally:
+        stop_processes(run.procs)
+    assert run.supervisor.returncode == 0, run.err[-3000:]
+    r2, r3 = run.session("R2"), run.session("R3")
+    timeout = run.data["agents"]["leader_timeout_s"]
+    # delay alone: the formation moves; the stalls (longer than stale_pose_s and the leader timeout) stop it
+    delayed = [t for t in r2.ticks if t["now"] < lossy_at and t["applied"]["R2"] != [0.0, 0.0]]
+    lossy = {robot: _stops_between(s, robot, lossy_at, cut[0]) for robot, s in (("R3", r3), ("R2", r2))}
+    # the partition: R3's robot stops on its watchdog, R2 within the leader timeout
+    follower = _stop_latency(r2, "R2", cut[1], (LEADER_AGENT_LOST,))
+    robot = _stopped_by_watchdog(run.robot_commands("R3"), cut, healed_at)
+    gap, burst, stale, moving = _burst(run.robot_commands("R3"), healed_at)
+    r3_back = _resumed(r3, "R3", healed_at)["now"] - healed_at
+    r2_back = _resumed(r2, "R2", healed_at)["now"] - healed_at
+    print(f"delay {DELAY_S * 1e3:.0f} ms: R2 moved {len(delayed)} ticks; loss: {stalls} stalls of 0.2 s in 1.5 s, "
+          f"stops {lossy}; cut: R2 stopped "
+          f"{follower * 1e3:.0f} ms after, R3's robot {robot * 1e3:.0f} ms; healed ({held} bytes held): R3's robot "
+          f"commanded again after {gap * 1e3:.0f} ms, max {burst} per 5 ms, {stale} stale, {moving} not stops; R3 moved {r3_back:.2f} s, "
+          f"R2 {r2_back:.2f} s after")
+    assert delayed and stalls > 0 and any(lossy.values())
+    assert follower < timeout + 1.0 and robot < WATCHDOG_S + 0.1
+    assert stale == 0 and moving == 0  # nothing stale applied; motion only after the resume rule (resume_hold_s)

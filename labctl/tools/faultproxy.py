@@ -16,7 +16,8 @@ at run time by one command per line on stdin: ``delay S``, ``loss P [STALL_S]``,
   the real peer's full window); ``heal`` forwards what was held and resumes;
 * reset: every open connection is closed now (the peers see a reset and reconnect).
 
-Pure asyncio, bounded memory (``--buffer`` per direction and connection). Counters are totals.
+Pure asyncio, bounded memory (``--buffer`` plus two 16 KiB chunks per direction and connection).
+Counters are totals.
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import orjson
+
+from labctl.runtime.clock import try_realtime_priority
 
 CHUNK_BYTES = 16 * 1024
 TCP_MIN_RTO_S = 0.2
@@ -236,7 +239,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stall", type=float, default=TCP_MIN_RTO_S, help="length of one stall [s]")
     p.add_argument("--buffer", type=int, default=1024 * 1024, help="bytes held per direction before reading stops")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--realtime", type=int, default=0, metavar="PRIORITY",
+                   help="run under SCHED_FIFO at this priority (the network it stands in for is the kernel's, "
+                        "which real-time ticks do not starve; 0: normal scheduling)")
     args = p.parse_args(argv)
+    if args.realtime and not try_realtime_priority(args.realtime):
+        p.error(f"--realtime {args.realtime}: SCHED_FIFO refused (needs root or CAP_SYS_NICE)")
     try:
         asyncio.run(_serve(args))
     except KeyboardInterrupt:
