@@ -143,6 +143,8 @@ def bench_supervisor(n: int, seconds: float) -> dict:
 
 REPO = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
+PREFLIGHT_S = 60.0
+"""Pre-flight timeout [s] of the fleet runs, supervisor and agents (the profiles' default is 20 s)."""
 PROBED = 3
 """Robots whose telemetry the latency probe subscribes to (first, middle, last of the chain)."""
 
@@ -164,6 +166,8 @@ def fleet_profile(n: int, port: int, folder: Path) -> tuple[Path, dict]:
     data["agents"]["bus"]["connect"] = endpoint
     data["agents"]["robots"] = [r["name"] for r in robots]
     data["metrics"]["windows_s"] = [[0.0, 5.0]]
+    # 60 processes starting on 2 shared cores take longer than the default 20 s pre-flight
+    data["drivers"]["preflight_timeout_s"] = data["agents"]["drivers"]["preflight_timeout_s"] = PREFLIGHT_S
     path = folder / f"fleet-{n}.yaml"
     path.write_text(yaml.safe_dump(data))
     return path, data
@@ -260,6 +264,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
                 py + ["labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--mode", "client", "--connect", endpoint,
                       "--no-scouting", "--pose", ",".join(str(v) for v in r["initial_pose"])],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        time.sleep(2.0)  # the robots' sessions up before the agents connect
         agents = []
         for i, group in enumerate(groups):
             robots = [a for r in group for a in ("--robot", r)]

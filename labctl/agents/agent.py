@@ -281,7 +281,10 @@ class AgentNode:
                 hlc = session.new_timestamp().get_time_as_ntp64().as_nanos()
                 publisher.put(encode_telemetry(robot, hlc, s))
 
-    async def close(self) -> None:
+    def close(self) -> None:
+        """TelemetryConsumer close: nothing here (the bus session is released by :meth:`release`)."""
+
+    async def release(self) -> None:
         """Undeclare (bounded: a stuck session is left to its pool) and release the session."""
         self._closed = True
         declared, self._declared = list(self._declared), []
@@ -292,13 +295,18 @@ class AgentNode:
 
 class StartWait:
     """The agent's pre-flight condition "the supervisor gave the start time": asks the
-    supervisor's control queryable every ``CONTROL_QUERY_PERIOD_S`` until it has one."""
+    supervisor's control queryable every ``CONTROL_QUERY_PERIOD_S`` until it has one. A stop
+    from the supervisor that arrives meanwhile (the experiment ended before this agent was
+    ready) is passed to ``request_stop`` at once, instead of waiting out the pre-flight."""
 
-    def __init__(self, node: AgentNode) -> None:
+    def __init__(self, node: AgentNode, request_stop: Callable[[str], None]) -> None:
         self.node = node
+        self.request_stop = request_stop
         self._next_query = 0.0
 
     def __call__(self) -> str | None:
+        if self.node.stop_requested:
+            self.request_stop(f"supervisor: {self.node.stop_requested}")
         if self.node.start_unix is not None:
             return None
         now = time.monotonic()
@@ -363,7 +371,8 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
         run_profile, clock, source, links, controlled=robots, leader_chain="direct", extra_stops=node.extra_stops,
         telemetry=[recorder, node], context=context, status=status, on_event=on_event,
         tick_hooks=[lambda k: daemon.request_stop(f"supervisor: {node.stop_requested}") if node.stop_requested else None],
-        preflight_checks=[StartWait(node)] if wait else None, open_extra=node.announce,
+        preflight_checks=[StartWait(node, lambda reason: daemon.request_stop(reason))] if wait else None,
+        open_extra=node.announce,
         start_at=(lambda: _tick_zero(node, profile.tick_s)) if wait else None,
     )
     node.has_state = lambda robot: robot in daemon.tick.state
@@ -371,7 +380,7 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
         await node.open(profile.drivers.preflight_timeout_s)
         outcome = await daemon.run()
     finally:
-        await node.close()
+        await node.release()
     recorder.finalize(exit_code=outcome.exit_code, reason=outcome.reason, bus_drops=node.drops.counts,
                       ticks_stats=None if outcome.stats is None else asdict(outcome.stats))
     return outcome, folder
