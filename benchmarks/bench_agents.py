@@ -273,7 +273,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
                       "--duration", str(seconds + 60), *agent_args],
                 stdout=subprocess.DEVNULL, stderr=(work / f"stderr-agent-{i}.txt").open("w"), env=env))
         procs += agents
-        probe = LatencyProbe(endpoint, [names[0], names[n // 2], names[-1]][:PROBED]) if not os.environ.get("NOPROBE") else None
+        probe = LatencyProbe(endpoint, [names[0], names[n // 2], names[-1]][:PROBED])
         started = time.monotonic()
         deadline = started + seconds + 120
         while sup.poll() is None and time.monotonic() < deadline:
