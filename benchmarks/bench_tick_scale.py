@@ -11,8 +11,9 @@ case where every robot moves) go through
 supervisor (pose checks + decisions) and the whole tick. Rounds interleave every (N, kind,
 path) so machine noise hits them alike; each cell runs for ``--budget`` seconds or ``--ticks``
 ticks per round, whichever ends first (the scalar tick at 3000 robots takes a third of a
-second). Reported: median and p99 per tick over all rounds, the ratio scalar/array, µs per
-robot, and the crossover N (the smallest N where the array tick's median is below the scalar
+second). Reported: median and p99 per tick over all rounds (wall time, and the whole tick's
+thread CPU time, which a busy machine's preemptions do not inflate), the ratio scalar/array
+of the whole tick's CPU median, µs (CPU) per robot, and the crossover N (the smallest N where the array tick's median is below the scalar
 one). The collector is paused inside ticks, as the daemon does. Safety limits are the profile
 defaults except the geofence, ±1000 m (a 3000-robot chain is 900 m long).
 """
@@ -34,7 +35,7 @@ from tests.tick_formations import formation_profile, frame_of, lattice_poses  # 
 
 SAFETY = {"geofence": {"x": [-1000.0, 1000.0], "y": [-1000.0, 1000.0]}}
 SPACING = 0.3
-PARTS = ("controller", "supervisor", "tick")
+PARTS = ("controller", "supervisor", "tick", "tick_cpu")
 
 
 class Cell:
@@ -83,17 +84,21 @@ class Cell:
         timed(tick.supervisor, "decide", "supervisor")
 
     def run(self, budget_s: float) -> None:
-        clock, acc, times = time.perf_counter, self._acc, self.times
+        clock, cpu, acc, times = time.perf_counter, time.thread_time, self._acc, self.times
         end = clock() + budget_s
         for frame in self.frames:
             k = self.k
             self.k += 1
             acc["controller"] = acc["supervisor"] = 0.0
+            frame = frame._replace(frame_number=k, receive_time=k * self.tick.h, capture_time=k * self.tick.h)
             with collector_paused():
+                c0 = cpu()
                 t0 = clock()
-                out = self.tick.run(k, frame._replace(frame_number=k, receive_time=k * self.tick.h, capture_time=k * self.tick.h), self.link_up)
+                out = self.tick.run(k, frame, self.link_up)
                 t1 = clock()
+                c1 = cpu()
             times["tick"].append(t1 - t0)
+            times["tick_cpu"].append(c1 - c0)
             times["controller"].append(acc["controller"])
             times["supervisor"].append(acc["supervisor"])
             self.stopped = len(out.stopped)
@@ -111,7 +116,7 @@ class Cell:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[3, 10, 30, 100, 300, 1000, 3000])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[3, 10, 30, 50, 100, 300, 1000, 3000])
     ap.add_argument("--kinds", nargs="+", default=["chain", "tree"])
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--ticks", type=int, default=200, help="ticks per cell per round (at most)")
@@ -130,7 +135,10 @@ def main() -> None:
     for cell in cells:
         rows.append({"n": cell.n, "kind": cell.kind, "path": cell.path, **cell.summary()})
     print(f"median / p99 per tick [µs]; {args.rounds} interleaved rounds; ARRAY_MIN_ROBOTS = {ARRAY_MIN_ROBOTS}")
-    head = f"{'N':>5} {'kind':5} | {'controller scalar':>17} {'array':>15} | {'supervisor scalar':>17} {'array':>15} | {'whole tick scalar':>17} {'array':>15} | {'x':>5} {'µs/robot':>8} {'stopped':>7}"
+    head = (
+        f"{'N':>5} {'kind':5} | {'controller scalar':>17} {'array':>15} | {'supervisor scalar':>17} {'array':>15} | "
+        f"{'whole tick scalar':>17} {'array':>15} | {'tick CPU scalar':>17} {'array':>15} | {'x':>5} {'µs/robot':>8} {'stopped':>7}"
+    )
     print(head)
     print("-" * len(head))
     by = {(r["n"], r["kind"], r["path"]): r for r in rows}
@@ -143,15 +151,16 @@ def main() -> None:
             def cell(row, part):
                 return f"{row[part + '_median_us']:8.1f}/{row[part + '_p99_us']:<8.1f}"
 
-            ratio = s["tick_median_us"] / a["tick_median_us"]
+            ratio = s["tick_cpu_median_us"] / a["tick_cpu_median_us"]
             if crossover[kind] is None and ratio > 1.0:
                 crossover[kind] = n
             print(
                 f"{n:5d} {kind:5} | {cell(s, 'controller'):>17} {cell(a, 'controller'):>15} | "
                 f"{cell(s, 'supervisor'):>17} {cell(a, 'supervisor'):>15} | {cell(s, 'tick'):>17} {cell(a, 'tick'):>15} | "
-                f"{ratio:5.1f} {a['tick_median_us'] / n:8.2f} {int(a['stopped_at_end']):7d}"
+                f"{cell(s, 'tick_cpu'):>17} {cell(a, 'tick_cpu'):>15} | "
+                f"{ratio:5.1f} {a['tick_cpu_median_us'] / n:8.2f} {int(a['stopped_at_end']):7d}"
             )
-    print(f"crossover (smallest N where the array tick is faster): {crossover}")
+    print(f"crossover (smallest N where the array tick's CPU median is below the scalar one): {crossover}")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "crossover": crossover}, indent=1))
 

@@ -34,8 +34,9 @@ from labctl.runtime.safety import SafetyEvent, SafetyLimits, SafetySupervisor
 from labctl.runtime.safety_array import ArraySafetySupervisor
 from labctl.runtime.tick_views import Applied, ControllerState, FreshPoses, Results
 
-ARRAY_MIN_ROBOTS = 8
-"""From this many robots on, ``path="auto"`` runs the array tick (measured crossover: see
+ARRAY_MIN_ROBOTS = 40
+"""From this many robots on, ``path="auto"`` runs the array tick (measured crossover 30-40 robots, the same
+under load: see
 benchmarks/bench_tick_scale.py); below it the scalar tick is faster."""
 PATHS = ("auto", "scalar", "array")
 

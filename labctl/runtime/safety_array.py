@@ -175,10 +175,8 @@ class ArraySafetySupervisor:
             names, h, limits.stale_pose_s, limits.max_body_speed_mps, limits.max_body_turn_rate_rad_s,
             limits.resume_samples, limits.offset_window_s,
         )
-        self._all_up = np.ones(n, dtype=bool)
         self._neighbours = NeighbourList(limits.min_distance_m)
         self._uncontrolled = None if self.controlled.all() else ~self.controlled
-        self._names_set = frozenset(self.robots)
 
     def drain_events(self) -> list[SafetyEvent]:
         out, self.events = self.events, []
@@ -211,12 +209,10 @@ class ArraySafetySupervisor:
         return self.state.estop_reason is not None
 
     def _link_mask(self, link_up: Mapping[str, bool] | np.ndarray) -> np.ndarray:
+        """link_up.get(name, False) per robot, as a mask (an array passes through)."""
         if isinstance(link_up, np.ndarray):
             return link_up
-        if len(link_up) >= len(self._names_set) and all(link_up.values()) and link_up.keys() >= self._names_set:
-            return self._all_up
-        get = link_up.get
-        return np.fromiter((bool(get(nm, False)) for nm in self.names), dtype=bool, count=self.n)
+        return np.fromiter(map(link_up.get, self.names), dtype=bool, count=self.n)
 
     def _conditions(self, fresh: np.ndarray, x: np.ndarray, y: np.ndarray, out: FormationArrays, link: np.ndarray) -> np.ndarray:
         """Reason bits per robot (0: none) for the robots this supervisor controls."""
