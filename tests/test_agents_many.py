@@ -161,3 +161,89 @@ def test_ten_agents_start_and_close_cleanly(tmp_path):
     for r in data["robots"]:
         (folder,) = _sessions(tmp_path / f"agent-{r['name']}")
         assert read_session(folder).meta["ticks_stats"]["ticks"] > 0
+
+
+# -- the pieces, without processes -------------------------------------------------------------
+
+def test_a_multi_robot_node_watches_only_leaders_in_other_processes():
+    from labctl.agents.agent import JOINING, NOT_STARTED, AgentNode
+    from labctl.runtime.registry import DriverContext
+    from tests.conftest import load
+
+    profile = load("zenoh-agents-exp1-adrc")
+    node = AgentNode(profile, ["R2", "R1"], DriverContext(profile, None))
+    assert node.external_leader == {"R2": "R3"} and set(node.leaders) == {"R3"}  # R1's leader R2 is here
+    assert node.extra_stops(0) == {"R2": NOT_STARTED, "R1": NOT_STARTED}
+    node.started = True
+    assert node.extra_stops(1) == {"R2": LEADER_AGENT_LOST}  # R1 stops with R2 in the shared tick
+    watch = node.leaders["R3"]
+    watch.alive, watch.seen_at = True, time.monotonic()
+    assert node.extra_stops(2) is None
+    watch.seen_at = time.monotonic() - 10 * profile.agents.leader_timeout_s  # silent: lost
+    assert node.extra_stops(3) == {"R2": LEADER_AGENT_LOST}
+    watch.seen_at = time.monotonic()
+    node.has_state = lambda robot: robot == "R2"
+    node.mark_joining()
+    assert node.extra_stops(4) == {"R1": JOINING}
+    node.has_state = lambda robot: True
+    assert node.extra_stops(5) is None and not node.joining
+
+
+def test_each_robots_telemetry_carries_only_its_own_stops():
+    import orjson
+
+    from labctl.agents.bus import encode_telemetry
+    from labctl.runtime.control_tick import TickOutput
+    from labctl.telemetry import TelemetrySample
+
+    out = TickOutput(7, 0.035, {}, {}, {"R2": (0.0, 0.0), "R1": (0.1, 0.2)}, [], 0.035, {"R2": frozenset({"stale_pose"})})
+    sample = TelemetrySample(7, 0.035, 1.0, 0.0, 0.0, None, {}, (), out, {"R2": LEADER_AGENT_LOST})
+    r2 = orjson.loads(encode_telemetry("R2", 1, sample))
+    r1 = orjson.loads(encode_telemetry("R1", 1, sample))
+    assert r2["stopped"] == sorted([LEADER_AGENT_LOST, "stale_pose"]) and r1["stopped"] == []
+    assert r1["applied"] == [0.1, 0.2]
+
+
+def _fake_proc(root, pid: int, argv: list[str], cpus: str):
+    d = root / str(pid)
+    d.mkdir()
+    (d / "cmdline").write_bytes("\0".join(argv).encode() + b"\0")
+    (d / "status").write_text(f"Name:\tpython\nCpus_allowed_list:\t{cpus}\n")
+
+
+def test_keep_awake_spreads_ticks_and_shares_spinners(tmp_path):
+    from labctl.runtime.keepawake import choose_cpu, pinned_ticks, spinner_cpus
+
+    py = "/venv/bin/python"
+    _fake_proc(tmp_path, 10, [py, "-m", "labctl", "run", "p.yaml"], "1")
+    _fake_proc(tmp_path, 11, [py, "-m", "labctl", "agent", "p.yaml", "--robot", "R1"], "1")
+    _fake_proc(tmp_path, 12, ["/venv/bin/labctl", "agent", "p.yaml", "--robot", "R2"], "0")
+    _fake_proc(tmp_path, 13, [py, "-m", "labctl", "agent", "p.yaml", "--robot", "R3"], "0-1")  # not pinned
+    _fake_proc(tmp_path, 14, [py, "-m", "labctl.runtime.keepawake", "1", "10"], "1")
+    _fake_proc(tmp_path, 15, [py, "worker.py", "run"], "0")  # not labctl
+    assert pinned_ticks(tmp_path, me=99) == {1: 2, 0: 1}
+    assert pinned_ticks(tmp_path, me=11) == {1: 1, 0: 1}
+    assert spinner_cpus(tmp_path) == {1}
+    assert choose_cpu({0, 1}, {1: 2, 0: 1}) == 0
+    assert choose_cpu({0, 1}, {}) == 1  # ties: the highest CPU, as a single process always had
+    assert choose_cpu({0, 1}, {1: 1, 0: 1}) == 1
+
+
+def test_the_sleep_timer_never_spins_and_still_wakes_after_the_deadline():
+    import asyncio
+
+    from labctl.runtime.clock import SPIN_LEAD_S, TimerMode, realtime_clock
+
+    async def wake_lateness(clock) -> list[float]:
+        out = []
+        for _ in range(5):
+            deadline = clock.now() + 0.002
+            await clock.sleep_until(deadline)
+            out.append(clock.now() - deadline)
+        return out
+
+    with realtime_clock(TimerMode.sleep) as clock:
+        assert clock._lead_s == 0.0 and clock._fallback_lead_s == 0.0
+        assert all(late >= 0.0 for late in asyncio.run(wake_lateness(clock)))
+    with realtime_clock("spin") as clock:
+        assert clock._lead_s == SPIN_LEAD_S

@@ -64,6 +64,7 @@ CONTROL_QUERY_PERIOD_S = 0.5
 """How often [s] an agent without a start time asks the supervisor's control queryable."""
 OPEN_RETRY_S = 0.25
 """Pause [s] between attempts to reach the bus at start."""
+BUS_NOT_UP = "bus not reachable yet at start (retried)"
 
 
 def bus_options(profile: Profile, supervisor: bool = False):
@@ -160,9 +161,9 @@ class AgentNode:
             except DriverError as exc:
                 if time.monotonic() + OPEN_RETRY_S > deadline:
                     raise
-                if "bus not reachable yet at start (retried)" not in self.drops.counts:
+                if BUS_NOT_UP not in self.drops.counts:
                     log.warning("agent: %s; retrying for up to %.0f s", exc, timeout_s)
-                self.drops.drop("bus not reachable yet at start (retried)")
+                self.drops.drop(BUS_NOT_UP)
                 await asyncio.sleep(OPEN_RETRY_S)
         s = self._session
         for robot in self.robots:
