@@ -20,13 +20,13 @@ TUNE_KEYS = ("ok", "profile", "out", "trials", "seeds", "sampler_seed", "counter
 
 
 @app.command(epilog=examples(
-    "labctl tune paper-exp1-adrc --trials 150 --seeds 3 --out profiles/paper-exp1-adrc-tuned.yaml",
+    "labctl tune paper-exp1-adrc --trials 48 --seeds 2 --limit min_phase_margin_deg=46 --out exp1-tuned.yaml",
     "labctl tune paper-exp2-adrc --robots leader --trials 40 --json",
     json_keys=f"{', '.join(TUNE_KEYS)}.",
 ))
 def tune(
     profile: Annotated[str, typer.Argument(help="Profile file or profile name whose gains to tune.", metavar="PROFILE")],
-    trials: Annotated[int, typer.Option(min=1, max=100000, help="Candidates to try (each certified, then simulated).")] = 60,
+    trials: Annotated[int, typer.Option(min=1, max=100000, help="Candidates to try per tuned role (each certified, then simulated).")] = 60,
     seeds: Annotated[int, typer.Option(min=1, max=100, help="Noise seeds per candidate: the profile's seed, +1, …")] = 4,
     jobs: Annotated[int, typer.Option(min=0, max=256, help="Worker processes simulating the seeds (0: the CPUs, at most --seeds).")] = 0,
     out: Annotated[Path | None, typer.Option(help="Where to write the tuned profile (default: <name>-tuned.yaml here).")] = None,
@@ -40,9 +40,10 @@ def tune(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress lines.")] = False,
     as_json: JsonFlag = False,
 ) -> None:
-    """Search the ADRC gains (ζ, ω, W̄ per channel, extended states; leader and follower) on the simulator
-    over several seeds: minimise the tracking errors with a penalty on control effort, every candidate
-    certified stable first. Writes the tuned profile and a before/after table on unseen seeds."""
+    """Search the ADRC gains (ζ, ω, W̄ per role or per channel, extended states m; the leader's, then the
+    followers') on the simulator over several seeds: minimise the tracking errors with a penalty on control
+    effort, every candidate certified stable first. Writes the tuned profile and a before/after table on
+    unseen seeds."""
     from labctl.extras import require
     from labctl.tuning import OPTUNA
 
