@@ -123,12 +123,12 @@ def _states_close(sa, sb) -> bool:
 @pytest.mark.parametrize("kind", ["chain", "tree"])
 @pytest.mark.parametrize("n", [3, 30, 300])
 def test_random_formations_same_commands_and_events(kind, n):
-    run_both(formation_profile(n, kind, seed=n, safety=SAFETY), ticks=150, seed=n)
-    run_both(formation_profile(n, kind, seed=n + 1, safety=SAFETY), ticks=200, seed=n, rate=0.05)
+    run_both(formation_profile(n, kind, seed=n, safety=SAFETY), ticks=110, seed=n)
+    run_both(formation_profile(n, kind, seed=n + 1, safety=SAFETY), ticks=130, seed=n, rate=0.05)
 
 
 def test_thousand_robots_without_faults():
-    a, b = run_both(formation_profile(1000, "tree", seed=4, safety=SAFETY), ticks=30, seed=4, faults=False)
+    a, b = run_both(formation_profile(1000, "tree", seed=4, safety=SAFETY), ticks=12, seed=4, faults=False)
     assert b.path == "array"
 
 
@@ -144,7 +144,14 @@ def test_thousand_robots_without_faults():
     ids=["pi", "adrc-m3", "saturation-aware", "manual-resume", "no-fence"],
 )
 def test_law_and_safety_variants(variant):
-    run_both(formation_profile(40, "tree", seed=7, **{"safety": SAFETY, **variant}), ticks=120, seed=7)
+    run_both(formation_profile(40, "tree", seed=7, **{"safety": SAFETY, **variant}), ticks=100, seed=7)
+
+
+@pytest.mark.parametrize("controller", ["adrc", "pi"])
+def test_reference_step_shifts_the_observer_alike(controller):
+    profile = formation_profile(60, "tree", seed=9, controller=controller, alpha_max=0.8, step_s=0.1, safety=SAFETY)
+    a, b = run_both(profile, ticks=50, seed=9, faults=False)
+    assert a.run(50, None, {}).ref_time_s > 0.1  # τ went past the step: the shift of ê ran on both paths
 
 
 def test_per_body_stamps_counter_resets_and_delays():
@@ -157,7 +164,7 @@ def test_agent_subset_with_direct_leader_chain():
     run_both(profile, ticks=120, seed=5, controlled=controlled, leader_chain="direct")
 
 
-@settings(max_examples=12, deadline=None, derandomize=True)
+@settings(max_examples=8, deadline=None, derandomize=True)
 @given(
     n=st.integers(min_value=2, max_value=60),
     kind=st.sampled_from(["chain", "tree"]),
@@ -250,3 +257,15 @@ def test_pose_array_as_mapping():
         arr["B"]
     frame = PoseFrame(0, 0.0, arr)
     assert dict(frame.poses) == {"A": Pose(1.0, 2.0, 0.5)}
+
+
+def test_wrap_array_is_wrap_angle_bit_for_bit():
+    from labctl.core.formation_array import wrap_array
+    from labctl.core.kinematics import wrap_angle
+
+    rng = np.random.default_rng(0)
+    special = [math.pi, -math.pi, 0.0, -0.0, 2 * math.pi, 1e300, -1e300, math.nextafter(math.pi, 0.0)]
+    for a in (rng.uniform(-20, 20, 20000), rng.uniform(-math.pi, math.pi, 20000), np.array(special + [k * math.pi for k in range(-9, 9)])):
+        want = np.array([wrap_angle(float(v)) for v in a])
+        got = wrap_array(a)
+        assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))

@@ -15,10 +15,17 @@ from tests.conftest import PROFILES
 
 
 def formation_profile(
-    n: int, kind: str = "chain", seed: int = 0, controller: str = "adrc", d: float = 0.25, alpha_max: float = 1.4, **overrides
+    n: int,
+    kind: str = "chain",
+    seed: int = 0,
+    controller: str = "adrc",
+    d: float = 0.25,
+    alpha_max: float = 1.4,
+    step_s: float = 0.5,
+    **overrides,
 ) -> Profile:
     """paper-exp1's settings with N robots: a chain (each follows the previous) or a random tree;
-    followers keep d [m] at α uniform in ±alpha_max [rad], then 1.2 d at −α from τ = 0.5 s."""
+    followers keep d [m] at α uniform in ±alpha_max [rad], then 1.2 d at −α from τ = step_s [s]."""
     data = yaml.safe_load((PROFILES / "paper-exp1-adrc.yaml").read_text())
     rng = np.random.default_rng(seed)
     robots = [dict(data["robots"][0], name="R0", initial_pose=[0.0, 0.0, 0.0])]
@@ -29,7 +36,7 @@ def formation_profile(
             {
                 "name": f"R{i}",
                 "follows": f"R{parent}",
-                "formation": [{"from_s": 0.0, "d": d, "alpha": alpha}, {"from_s": 0.5, "d": 1.2 * d, "alpha": -alpha}],
+                "formation": [{"from_s": 0.0, "d": d, "alpha": alpha}, {"from_s": step_s, "d": 1.2 * d, "alpha": -alpha}],
                 "initial_pose": [0.3 * i, 0.0, 0.0],
             }
         )

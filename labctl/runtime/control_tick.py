@@ -35,9 +35,8 @@ from labctl.runtime.safety_array import ArraySafetySupervisor
 from labctl.runtime.tick_views import Applied, ControllerState, FreshPoses, Results
 
 ARRAY_MIN_ROBOTS = 40
-"""From this many robots on, ``path="auto"`` runs the array tick (measured crossover 30-40 robots, the same
-under load: see
-benchmarks/bench_tick_scale.py); below it the scalar tick is faster."""
+"""From this many robots on, ``path="auto"`` runs the array tick; below it the scalar tick is faster
+(measured crossover: 30-40 robots, chains and trees alike; benchmarks/bench_tick_scale.py)."""
 PATHS = ("auto", "scalar", "array")
 
 

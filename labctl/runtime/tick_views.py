@@ -1,8 +1,11 @@
 """Read-only mappings over one array tick's results: what ``TickOutput`` holds on the array path.
 
 Each view is a snapshot (its arrays are not written after the tick) and makes its Python
-objects (``Pose``, ``RobotResult``, command tuples) only when a consumer asks for a robot, so
-a tick of a thousand robots does not build a thousand objects nobody reads.
+objects (``Pose``, ``RobotResult``, command tuples) only when a consumer asks for a robot (once:
+they are kept), so a tick of a thousand robots does not build a thousand objects nobody reads.
+Consumers that handle every robot read the arrays instead: ``names`` (graph order), ``mask``
+(which robots the view holds) and the view's arrays (``FreshPoses.x/y/theta``,
+``Results.arrays``: :class:`~labctl.core.formation_array.FormationArrays`, ``Applied.v/w``).
 """
 
 from __future__ import annotations
@@ -21,15 +24,34 @@ class _MaskedView(Mapping):
 
     def __init__(self, names: Sequence[str], index: Mapping[str, int], mask: np.ndarray) -> None:
         self._names, self._index, self._mask = names, index, mask
+        self._made: dict[str, object] = {}
+
+    @property
+    def names(self) -> Sequence[str]:
+        return self._names
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self._mask
 
     def _value(self, i: int):
         raise NotImplementedError
 
     def __getitem__(self, name: str):
+        made = self._made.get(name)
+        if made is not None:
+            return made
         i = self._index.get(name)
         if i is None or not self._mask[i]:
             raise KeyError(name)
-        return self._value(i)
+        made = self._made[name] = self._value(i)
+        return made
+
+    def get(self, name: str, default=None):  # type: ignore[override]
+        try:
+            return self[name]
+        except KeyError:
+            return default
 
     def __contains__(self, name: object) -> bool:
         i = self._index.get(name)  # type: ignore[call-overload]
@@ -46,11 +68,12 @@ class _MaskedView(Mapping):
         return int(np.count_nonzero(self._mask))
 
     def items(self):  # type: ignore[override]
-        names, value = self._names, self._value
-        return [(names[i], value(i)) for i in self._indices()]
+        names = self._names
+        return [(names[i], self[names[i]]) for i in self._indices()]
 
     def values(self):  # type: ignore[override]
-        return [self._value(i) for i in self._indices()]
+        names = self._names
+        return [self[names[i]] for i in self._indices()]
 
 
 class FreshPoses(_MaskedView):
