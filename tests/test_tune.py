@@ -96,11 +96,13 @@ def test_cli_writes_a_profile_that_loads_and_passes_check(tmp_path):
     assert check.returncode == 0, check.stderr
 
 
-def test_cli_refuses_unknown_robot_and_pi(tmp_path):
+def test_cli_refuses_unknown_robot_pi_and_a_looser_limit():
     proc = labctl("tune", "paper-exp1-adrc", "--robots", "R9", "--trials", "1")
     assert proc.returncode == 2 and "--robots 'R9'" in proc.stderr and "Traceback" not in proc.stderr
     proc = labctl("tune", "paper-exp1-pi", "--trials", "1")
     assert proc.returncode == 2 and "searches ADRC gains" in proc.stderr
+    proc = labctl("tune", "paper-exp1-adrc", "--limit", "min_phase_margin_deg=10", "--trials", "1")
+    assert proc.returncode == 2 and "looser than the profile's certificate.min_phase_margin_deg = 30" in proc.stderr
 
 
 HIDE_OPTUNA = """

@@ -136,5 +136,10 @@ def certificate_limits(base, items: list[str]) -> tuple[tuple[str, float], ...]:
             sep = ""
         if not sep:
             raise LabctlError(f"--limit {item[:80]!r}: expected KEY=NUMBER, e.g. min_phase_margin_deg=45")
-    parse_profile(with_limits(base.model_dump(mode="json"), tuple(limits)), "--limit")
+    tightened = parse_profile(with_limits(base.model_dump(mode="json"), tuple(limits)), "--limit").certificate
+    for key, _ in limits:
+        own, wanted = getattr(base.certificate, key), getattr(tightened, key)
+        if (wanted > own) if key.startswith("max_") else (wanted < own):
+            raise LabctlError(f"--limit {key}={wanted:g} is looser than the profile's certificate.{key} = {own:g}; "
+                              "a limit here may only tighten it (the tuned profile keeps the profile's own)")
     return tuple(limits)
