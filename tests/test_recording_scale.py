@@ -59,13 +59,12 @@ def test_tick_rows_rebuild_the_records_json_byte_for_byte(samples):
     _, got, _ = samples
     rows, layout, segments = array("d"), None, []
     for s in got:
-        assert packing.fits(s)
-        new = packing.layout_of(s, layout)
-        if new is not layout and rows:
-            segments.append(("t", tuple(layout), rows.tobytes()))
-            rows = array("d")
-        layout = new
-        packing.pack_tick(rows, s, layout)
+        if layout is None or not packing.pack_tick(rows, s, layout):
+            if rows:
+                segments.append(("t", tuple(layout), rows.tobytes()))
+                rows = array("d")
+            layout = packing.layout_of(s, layout)
+            assert packing.pack_tick(rows, s, layout)
     segments.append(("t", tuple(layout), rows.tobytes()))
     expected: list = []
     for s in got:
@@ -77,8 +76,12 @@ def test_tick_rows_rebuild_the_records_json_byte_for_byte(samples):
 def test_a_tick_with_events_or_requests_goes_as_plain_records(samples):
     _, got, _ = samples
     s = got[3]
-    assert not packing.fits(s._replace(requests=(("estop", "test"),)))
-    assert not packing.fits(s._replace(extra_stops={"R1": "leader lost"}))
+    layout = packing.layout_of(s, None)
+    for odd in (s._replace(requests=(("estop", "test"),)), s._replace(extra_stops={"R1": "leader lost"})):
+        with pytest.raises(packing.Irregular):
+            packing.pack_tick(array("d"), odd, layout)
+    other = s._replace(link_up=dict(reversed(list(s.link_up.items()))))
+    assert not packing.pack_tick(array("d"), other, layout)  # keys in another order: a new layout
 
 
 # -- the recorder never blocks the tick ------------------------------------------------------------
@@ -94,15 +97,20 @@ def test_a_stalled_writer_costs_the_tick_nothing_and_its_drops_are_counted(tmp_p
     time.sleep(0.3)  # let the writer start and take the first block
     os.kill(recorder._proc.pid, signal.SIGSTOP)
     try:
-        slowest = 0.0
+        walls = []
+        cpu0 = time.process_time()
         for batch in batches[1:]:
             t0 = time.perf_counter()
             recorder.consume(batch, 0)
-            slowest = max(slowest, time.perf_counter() - t0)
+            walls.append(time.perf_counter() - t0)
+        cpu = time.process_time() - cpu0
     finally:
         os.kill(recorder._proc.pid, signal.SIGCONT)
     assert recorder.writer_drops > 0  # the pipe filled while the writer stood still
-    assert slowest < 0.05, slowest  # a behaviour bound (a block packs in well under 1 ms)
+    # behaviour bounds, wide for a busy machine: a block of 4 ticks packs in well under 1 ms, and
+    # consume never waits (its wall time is the CPU it used, not a wait for the stopped writer)
+    assert float(np.median(walls)) < 0.005, float(np.median(walls))
+    assert sum(walls) < 10 * cpu + 1.0, (sum(walls), cpu)
     recorder.finalize(exit_code=0, reason="test")
     session = read_session(tmp_path / "s")
     assert len(session.ticks) == len(got) - recorder.writer_drops == recorder.ticks

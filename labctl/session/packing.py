@@ -7,7 +7,7 @@ the records had been built on the tick. A row's layout is fixed by a :class:`Lay
 key order of the frame's poses, of link_up, of the controllers' results and of the applied
 commands); a tick whose keys differ starts a new layout, and a tick with anything a row
 cannot hold (sender stamps, e-stop requests, extra stops, safety events, an unknown status)
-is packed as plain records instead (:func:`fits`).
+is packed as plain records instead (:class:`Irregular`).
 
 Row of a tick: tick, t [s], now [s], lateness [s], compute [s], has_frame, frame_number,
 receive_time [s], capture_time [s] (NaN: unknown), then x, y, θ per frame key, link_up (0/1)
@@ -48,54 +48,57 @@ class Layout(NamedTuple):
 
 
 def layout_of(s: Any, previous: Layout | None) -> Layout:
-    """The layout a sample's row needs (the previous one when its keys are the same)."""
+    """The layout a sample's row needs (the previous frame keys when it has no frame)."""
     frame = previous.frame if previous is not None else ()
     if s.frame is not None:
         frame = tuple(s.frame.poses)
     out = s.out
-    new = Layout(frame, tuple(s.link_up), tuple(out.results), tuple(out.applied))
-    return previous if new == previous else new
+    return Layout(frame, tuple(s.link_up), tuple(out.results), tuple(out.applied))
 
 
-def fits(s: Any) -> bool:
-    """Whether a sample packs as a row: nothing a row cannot hold."""
-    f = s.frame
-    if f is not None and (f.stamps or f.capture_on_daemon_clock):
-        return False
-    if s.requests or s.extra_stops or s.out.events:
-        return False
-    return all(r.output.status in STATUS_CODE for r in s.out.results.values())
+class Irregular(ValueError):
+    """A sample holds what a row cannot (stamps, requests, extra stops, events, an unknown status)."""
 
 
-def pack_tick(row: array, s: Any, layout: Layout) -> None:
-    """Append a sample's row (its keys are ``layout``'s: see :func:`layout_of`)."""
-    nan = math.nan
+def pack_tick(row: array, s: Any, layout: Layout) -> bool:
+    """Append a sample's row; False (nothing appended) when its keys are not ``layout``'s.
+
+    Raises :class:`Irregular` (nothing appended) for a sample a row cannot hold."""
     out = s.out
     f = s.frame
+    if s.requests or s.extra_stops or out.events:
+        raise Irregular("requests, extra stops or events")
     if f is None:
+        nan = math.nan
         vals = [s.tick, s.time_s, s.now, s.lateness_s, s.compute_s, 0.0, nan, nan, nan]
         vals += [nan] * (PER_POSE * len(layout.frame))
     else:
+        if f.stamps or f.capture_on_daemon_clock:
+            raise Irregular("sender stamps")
+        poses = f.poses
+        if tuple(poses) != layout.frame:
+            return False
         ct = f.capture_time
         vals = [s.tick, s.time_s, s.now, s.lateness_s, s.compute_s, 1.0, f.frame_number, f.receive_time,
-                nan if ct is None else ct]
-        poses = f.poses
-        for b in layout.frame:
-            p = poses[b]
+                math.nan if ct is None else ct]
+        for p in poses.values():
             vals += (p[0], p[1], p[2])
-    link_up = s.link_up
-    vals += [link_up[n] for n in layout.link]
-    results = out.results
-    for n in layout.results:
-        res = results[n]
+    link_up, results, applied = s.link_up, out.results, out.applied
+    if tuple(link_up) != layout.link or tuple(results) != layout.results or tuple(applied) != layout.applied:
+        return False
+    vals += link_up.values()
+    code = STATUS_CODE
+    for res in results.values():
         o = res.output
         u, e, z, m, r = o.u, o.e, o.z_hat, res.measurement, o.reference
-        vals += (u[0], u[1], e[0], e[1], z[0], z[1], m[0], m[1], r[0], r[1], STATUS_CODE[o.status], res.saturated)
-    applied = out.applied
-    for n in layout.applied:
-        a = applied[n]
+        status = code.get(o.status)
+        if status is None:
+            raise Irregular(f"status {o.status!r}")
+        vals += (u[0], u[1], e[0], e[1], z[0], z[1], m[0], m[1], r[0], r[1], status, res.saturated)
+    for a in applied.values():
         vals += (a[0], a[1])
     row.extend(vals)
+    return True
 
 
 def pack_truth(row: array, tick: int, t: float, keys: tuple[str, ...], poses: Any, disturbances: Any) -> None:

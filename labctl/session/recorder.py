@@ -319,17 +319,18 @@ class SessionRecorder:
         if self.first_tick is None:
             self.first_tick = s.tick
         self.last_tick = s.tick
-        if packing.fits(s):
-            layout = packing.layout_of(s, self._layout)
-            if layout is not self._layout or self._open != "t":
-                self._cut()
-                self._layout, self._open = layout, "t"
-            start = len(self._rows)
-            try:
-                packing.pack_tick(self._rows, s, layout)
+        start = len(self._rows)
+        try:
+            if self._open == "t" and self._layout is not None and packing.pack_tick(self._rows, s, self._layout):
                 return
-            except (TypeError, KeyError, IndexError):  # a value a row cannot hold: plain records
-                del self._rows[start:]
+            layout = packing.layout_of(s, self._layout)
+            self._cut()
+            self._layout, self._open = layout, "t"
+            start = 0
+            if packing.pack_tick(self._rows, s, layout):
+                return
+        except (packing.Irregular, TypeError, KeyError, IndexError, AttributeError):  # plain records instead
+            del self._rows[start:]
         self._cut()
         self._open = "r"
         _pack_sample(self._records, s)

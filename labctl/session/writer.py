@@ -82,6 +82,7 @@ class LogWriter:
         self._view = foxglove.FormationView(view["names"], view["leader_of"], view["body_of"], view["front_point_l"])
         self._view_every = int(view["every"])
         self._views = 0
+        self._next_view = 0
         self.ticks = 0
         self.frames = 0
         self.first_tick: int | None = None
@@ -104,9 +105,11 @@ class LogWriter:
                                  sequence=tick & 0xFFFFFFFF, data=orjson.dumps(payload))
 
     def _put_view(self, tick: int, t: float, payload: Mapping[str, Any]) -> None:
-        """The formation in Foxglove's schemas, every ``every`` ticks."""
-        if tick % self._view_every:
+        """The formation in Foxglove's schemas, once every ``every`` ticks (at the first tick
+        recorded in each period, so missed ticks never leave a period without a view)."""
+        if tick < self._next_view:
             return
+        self._next_view = (tick // self._view_every + 1) * self._view_every
         ns = self.origin_ns + int(round(t * 1e9))
         refs = {name: r["ref"] for name, r in payload["robots"].items()}
         for topic, message in self._view.messages(ns, refs).items():
