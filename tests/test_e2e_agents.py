@@ -20,11 +20,10 @@ from tests.conftest import PROFILES, free_port, stop_processes
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
 
 
-def _profile(tmp_path, port, duration_s=16.0, host="127.0.0.1", connect_to=None, name="agents.yaml"):
-    """Experiment 1 with agents, the supervisor listening on ``host:port`` and everyone else
-    connecting to ``connect_to`` ("host:port", default the same)."""
+def _profile(tmp_path, port, duration_s=16.0, host="127.0.0.1"):
+    """Experiment 1 with agents, the supervisor listening on ``host:port``, everyone else connecting to it."""
     data = yaml.safe_load((PROFILES / "zenoh-agents-exp1-adrc.yaml").read_text())
-    listen, connect = [f"tcp/{host}:{port}"], [f"tcp/{connect_to or f'{host}:{port}'}"]
+    listen, connect = [f"tcp/{host}:{port}"], [f"tcp/{host}:{port}"]
     for key in ("pose_source", "default_link"):
         data["drivers"][key]["listen"] = listen
         data["agents"]["drivers"][key]["connect"] = connect
@@ -32,7 +31,7 @@ def _profile(tmp_path, port, duration_s=16.0, host="127.0.0.1", connect_to=None,
     data["agents"]["bus"]["connect"] = connect
     data["duration_s"] = duration_s
     data["metrics"]["windows_s"] = [[4.0, 9.0]]
-    path = tmp_path / name
+    path = tmp_path / "agents.yaml"
     path.write_text(yaml.safe_dump(data))
     return path, data
 

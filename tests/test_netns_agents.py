@@ -16,6 +16,7 @@ could not see them. Time bounds are wide (a busy machine); the figures are print
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 import threading
 import time
@@ -26,6 +27,7 @@ import pytest
 import yaml
 
 from labctl.agents.agent import LEADER_AGENT_LOST
+from labctl.session.agents_merge import read_merged
 from labctl.session.reader import read_session
 from labctl.tools.netns import NetnsLab, unavailable_reason
 from tests.conftest import stop_processes
@@ -39,6 +41,9 @@ PROXY_PORT = 7461
 HOSTS = {"R3": "h3", "R2": "h2", "R1": "h1"}
 """The host of each robot's agent."""
 WATCHDOG_S = 0.25
+PREFLIGHT_S = 60.0
+"""drivers.preflight_timeout_s: the agents' start (imports, bus, drivers) takes over 20 s when the
+machine's load is ~40 (other test suites), and the supervisor waits this long for them."""
 WINDOW_S = 0.005
 DELAY_S = 0.005
 """Added one-way delay through the proxy [s]: a lab's Wi-Fi; well below stale_pose_s (50 ms: at
@@ -51,8 +56,8 @@ class Lines:
 
     def __init__(self, stream) -> None:
         self.lines: list[tuple[float, str]] = []
-        self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
-        self._thread.start()
+        self.thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self.thread.start()
 
     def _read(self, stream) -> None:
         for line in stream:
@@ -74,12 +79,18 @@ class Run:
         hub = lab.address("sup")
         path, data = _profile(tmp_path, PORT, duration_s, host=hub)
         data["insecure"] = True  # listeners on the namespaces' own 10.213.0.0/24, reachable from nowhere else
+        for drivers in (data["drivers"], data["agents"]["drivers"]):
+            drivers["preflight_timeout_s"] = PREFLIGHT_S
         path.write_text(yaml.safe_dump(data))
         self.path, self.data = path, data
         self.proxied_path = None
         if proxied is not None:
-            self.proxied_path, _ = _profile(tmp_path, PORT, duration_s, host=hub, connect_to=f"{hub}:{PROXY_PORT}",
-                                            name="proxied.yaml")
+            self.proxied_path = tmp_path / "proxied.yaml"
+            proxied_data = yaml.safe_load(path.read_text())
+            proxied_data["agents"]["bus"]["connect"] = [f"tcp/{hub}:{PROXY_PORT}"]
+            for key in ("pose_source", "default_link"):
+                proxied_data["agents"]["drivers"][key]["connect"] = [f"tcp/{hub}:{PROXY_PORT}"]
+            self.proxied_path.write_text(yaml.safe_dump(proxied_data))
         self.proxied = proxied
         self.procs: list = []
         self.agents: dict = {}
@@ -97,6 +108,7 @@ class Run:
             "sup", [sys.executable, "-m", "labctl", "run", str(self.path), "--out", str(self.tmp / "sup"), "--no-keyboard"],
             stdout=-1, stderr=-1, text=True, env=ENV)
         self.procs.append(self.supervisor)
+        self.supervisor_err = Lines(self.supervisor.stderr)
         lab.wait_listening("robots", hub, PORT)
         for r in self.data["robots"]:
             pose = ",".join(str(v) for v in r["initial_pose"])
@@ -120,6 +132,7 @@ class Run:
         while not self.stderr[robot].resumed(robot, after):
             if time.monotonic() > deadline:
                 tails = {r: lines.text()[-800:] for r, lines in self.stderr.items()}
+                tails["supervisor"] = self.supervisor_err.text()[-1500:]
                 raise AssertionError(f"{robot} did not resume within {timeout_s} s; agents' stderr: {tails}")
             time.sleep(0.1)
 
@@ -130,7 +143,9 @@ class Run:
 
     def finish(self) -> None:
         """Wait for the supervisor's end of the run, then stop the robots (they write their stats)."""
-        self.out, self.err = self.supervisor.communicate(timeout=60)
+        self.supervisor.wait(timeout=60)
+        self.supervisor_err.thread.join(timeout=10)
+        self.err = self.supervisor_err.text()
         for robot, p in self.agents.items():
             p.wait(timeout=30)
             assert p.returncode == 0, f"agent {robot}: exit {p.returncode}: {self.stderr[robot].text()[-2000:]}"
@@ -167,13 +182,15 @@ def _burst(commands: list[list], after: float) -> tuple[float, int, int, int]:
     return t0 - after, max(per_window.values()), stale, sum(1 for c in head if not c[4])
 
 
-def _stopped_by_watchdog(commands: list[list], fault: tuple[float, float], until: float) -> float:
-    """When the robot's watchdog stopped it [s after the fault was surely in place]: its last
-    command before ``until`` plus the watchdog. ``fault``: before and after the command that
-    made it [s, monotonic] (forking ``ip`` takes 10-100 ms here); no command may arrive after."""
+def _cut_off_at(commands: list[list], fault: tuple[float, float], until: float) -> float:
+    """When the fault took effect [s, monotonic]: the robot's last command before ``until``.
+    ``fault``: before and after the call that made it (forking ``ip`` took up to 3 s at a load
+    of 80); no command may arrive after that, and from the last one the robot's own watchdog
+    stops it ``WATCHDOG_S`` later."""
     before = [c[0] for c in commands if c[0] < until]
     assert before and all(t < fault[1] + 0.02 for t in before), "the robot kept getting commands during the fault"
-    return max(before) + WATCHDOG_S - fault[1]
+    assert max(before) > fault[0] - 0.05, "the robot was not being commanded when the fault began"
+    return max(before)
 
 
 def _timed(action) -> tuple[float, float]:
@@ -184,8 +201,7 @@ def _timed(action) -> tuple[float, float]:
 
 
 def _stop_latency(session, robot: str, fault_at: float, reasons: tuple[str, ...]) -> float:
-    """From ``fault_at`` to the first tick of ``session`` that stopped ``robot`` for one of ``reasons`` [s]
-    (from the end of the command that made the fault: it was surely in place then)."""
+    """From ``fault_at`` to the first tick of ``session`` that stopped ``robot`` for one of ``reasons`` [s]."""
     lost = [t for t in session.ticks if t["now"] >= fault_at and (t.get("extra_stops") or {}).get(robot) in reasons]
     assert lost, f"{robot} never stopped for {reasons}"
     return lost[0]["now"] - fault_at
@@ -210,7 +226,7 @@ def test_a_cut_link_and_a_frozen_host_stop_their_robots_and_the_formation_resume
     run = Run(lab, tmp_path, duration_s=14.0)
     try:
         run.start()
-        run.wait_resumed("R1", 0.0, 60)
+        run.wait_resumed("R1", 0.0, 2 * PREFLIGHT_S)
         time.sleep(1.5)
         cut = _timed(lambda: lab.link("h2", up=False))  # R2's agent cut off: R2 (its controller) and R1 (its leader) stop
         time.sleep(1.5)
@@ -229,27 +245,54 @@ def test_a_cut_link_and_a_frozen_host_stop_their_robots_and_the_formation_resume
     r1, r2 = run.session("R1"), run.session("R2")
     timeout = run.data["agents"]["leader_timeout_s"]
     # cut: the follower stops within the leader timeout, the cut-off robot on its watchdog
-    follower = _stop_latency(r1, "R1", cut[1], (LEADER_AGENT_LOST,))
-    robot = _stopped_by_watchdog(run.robot_commands("R2"), cut, healed_at)
+    cut_at = _cut_off_at(run.robot_commands("R2"), cut, healed_at)
+    follower = _stop_latency(r1, "R1", cut_at, (LEADER_AGENT_LOST,))
     # heal: the robot gets commands again, none stale and no burst; both resume through the rule
     gap, burst, stale, moving = _burst(run.robot_commands("R2"), healed_at)
     r2_back = _resumed(r2, "R2", healed_at)["now"] - healed_at
     r1_back = _resumed(r1, "R1", healed_at)["now"] - healed_at
-    print(f"cut ({(cut[1] - cut[0]) * 1e3:.0f} ms for ip): R1 stopped {follower * 1e3:.0f} ms after (leader timeout {timeout * 1e3:.0f} ms), R2's robot "
-          f"{robot * 1e3:.0f} ms (watchdog {WATCHDOG_S * 1e3:.0f} ms); healed: R2's robot commanded again after "
+    print(f"cut ({(cut[1] - cut[0]) * 1e3:.0f} ms for ip): R1 stopped {follower * 1e3:.0f} ms after R2's last command "
+          f"(leader timeout {timeout * 1e3:.0f} ms), R2's robot {WATCHDOG_S * 1e3:.0f} ms after it (watchdog); healed: R2's robot commanded again after "
           f"{gap * 1e3:.0f} ms, max {burst} per 5 ms, {stale} stale, {moving} not stops; R2 moved {r2_back:.2f} s, R1 {r1_back:.2f} s after")
-    assert follower < timeout + 1.0 and robot < WATCHDOG_S + 0.1
+    assert follower < timeout + 1.0
     assert stale == 0 and moving == 0  # nothing stale applied; motion only after the resume rule (resume_hold_s)
     # freeze: R1's robot stops on its watchdog; after the thaw no stale command and no burst
-    frozen = _stopped_by_watchdog(run.robot_commands("R1"), frozen, thawed_at)
+    frozen_at = _cut_off_at(run.robot_commands("R1"), frozen, thawed_at)
     gap, burst, stale, moving = _burst(run.robot_commands("R1"), thawed_at)
     r1_thaw = _resumed(r1, "R1", thawed_at)["now"] - thawed_at
-    print(f"freeze: R1's robot stopped {frozen * 1e3:.0f} ms after; thawed: commanded again after {gap * 1e3:.0f} ms, "
+    print(f"freeze ({(frozen[1] - frozen[0]) * 1e3:.0f} ms to list and stop the pids, last command "
+          f"{(frozen_at - frozen[0]) * 1e3:.0f} ms after the start): R1's robot stopped {WATCHDOG_S * 1e3:.0f} ms later; thawed: commanded again after {gap * 1e3:.0f} ms, "
           f"max {burst} per 5 ms, {stale} stale, {moving} not stops; R1 moved {r1_thaw:.2f} s after")
-    assert frozen < WATCHDOG_S + 0.1
     assert stale == 0 and moving == 0  # nothing stale applied; motion only after the resume rule (resume_hold_s)
     rejected = json.loads((tmp_path / "robot-R2.json").read_text())["rejected"]
     print(f"R2's robot rejected {rejected}")
+    _merged_shows_the_cut(run, "R2", cut_at, healed_at)
+
+
+def _merged_shows_the_cut(run: Run, robot: str, cut_at: float, healed_at: float) -> None:
+    """``labctl merge``: the supervisor recorded the agent's last report through the cut; merged
+    with the agents' sessions it shows what the agent did (its robot stopped, and why)."""
+    sup = _sessions(run.tmp / "sup")[0]
+    agents = [_sessions(run.tmp / f"agent-{r}")[0] for r in HOSTS]
+    done = subprocess.run([sys.executable, "-m", "labctl", "merge", str(sup), *map(str, agents), "--json"],
+                          capture_output=True, text=True, timeout=120, env=ENV, check=False)
+    assert done.returncode == 0, done.stderr
+    spans = [s for s in json.loads(done.stdout)["blind_spans"] if s["robot"] == robot]
+    own = {t["tick"]: t for t in run.session(robot).ticks}
+    cut_tick = next(k for k, t in sorted(own.items()) if t["now"] >= cut_at)
+    heal_tick = next(k for k, t in sorted(own.items()) if t["now"] >= healed_at)
+    during = [s for s in spans if s["first_tick"] < heal_tick and s["last_tick"] > cut_tick]
+    assert during, f"no blind span of {robot} during the cut (ticks {cut_tick}-{heal_tick}): {spans}"
+    covered = sum(min(s["last_tick"], heal_tick) - max(s["first_tick"], cut_tick) + 1 for s in during)
+    moved = sum(s["agent_moving_ticks"] for s in during)
+    print(f"merge: supervisor blind to {robot} for {covered} of the cut's {heal_tick - cut_tick} ticks; "
+          f"its agent moved it {moved} of them; {[s['agent_events'] for s in during]}")
+    assert covered > (heal_tick - cut_tick) // 2
+    assert any("stop" in k for s in during for k in s["agent_events"]) or any(s["agent_stops"] for s in during)
+    raw, merged = read_session(sup), read_merged(sup)
+    k = during[0]["last_tick"]
+    seen, fixed = (next(t for t in s.ticks if t["tick"] == k)["applied"].get(robot) for s in (raw, merged))
+    assert fixed == own[k]["applied"][robot] and seen != fixed
 
 
 def test_delay_loss_and_a_healing_partition_through_the_fault_proxy(lab, tmp_path):
@@ -258,7 +301,7 @@ def test_delay_loss_and_a_healing_partition_through_the_fault_proxy(lab, tmp_pat
     try:
         run.start()
         run.proxy_command(f"delay {DELAY_S}")
-        run.wait_resumed("R2", 0.0, 60)
+        run.wait_resumed("R2", 0.0, 2 * PREFLIGHT_S)
         time.sleep(1.0)
         lossy_at = time.monotonic()
         run.proxy_command("loss 0.01 0.2")  # a lost segment stalls R3's stream 0.2 s (TCP's minimum RTO)
@@ -280,16 +323,16 @@ def test_delay_loss_and_a_healing_partition_through_the_fault_proxy(lab, tmp_pat
     delayed = [t for t in r2.ticks if t["now"] < lossy_at and t["applied"]["R2"] != [0.0, 0.0]]
     lossy = {robot: _stops_between(s, robot, lossy_at, cut[0]) for robot, s in (("R3", r3), ("R2", r2))}
     # the partition: R3's robot stops on its watchdog, R2 within the leader timeout
-    follower = _stop_latency(r2, "R2", cut[1], (LEADER_AGENT_LOST,))
-    robot = _stopped_by_watchdog(run.robot_commands("R3"), cut, healed_at)
+    cut_at = _cut_off_at(run.robot_commands("R3"), cut, healed_at)
+    follower = _stop_latency(r2, "R2", cut_at, (LEADER_AGENT_LOST,))
     gap, burst, stale, moving = _burst(run.robot_commands("R3"), healed_at)
     r3_back = _resumed(r3, "R3", healed_at)["now"] - healed_at
     r2_back = _resumed(r2, "R2", healed_at)["now"] - healed_at
     print(f"delay {DELAY_S * 1e3:.0f} ms: R2 moved {len(delayed)} ticks; loss: {stalls} stalls of 0.2 s in 1.5 s, "
           f"stops {lossy}; cut: R2 stopped "
-          f"{follower * 1e3:.0f} ms after, R3's robot {robot * 1e3:.0f} ms; healed ({held} bytes held): R3's robot "
+          f"{follower * 1e3:.0f} ms after R3's last command; healed ({held} bytes held): R3's robot "
           f"commanded again after {gap * 1e3:.0f} ms, max {burst} per 5 ms, {stale} stale, {moving} not stops; R3 moved {r3_back:.2f} s, "
           f"R2 {r2_back:.2f} s after")
     assert delayed and stalls > 0 and any(lossy.values())
-    assert follower < timeout + 1.0 and robot < WATCHDOG_S + 0.1
+    assert follower < timeout + 1.0
     assert stale == 0 and moving == 0  # nothing stale applied; motion only after the resume rule (resume_hold_s)

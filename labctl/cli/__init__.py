@@ -19,6 +19,7 @@ from labctl.cli import certs  # noqa: F401 - registers labctl certs
 from labctl.cli import identify  # noqa: F401 - registers labctl identify
 from labctl.cli import tune  # noqa: F401 - registers labctl tune
 from labctl.cli import profile_generate  # noqa: F401 - registers labctl profile generate
+from labctl.cli import merge  # noqa: F401 - registers labctl merge
 from labctl.cli.common import EXIT_BAD_INPUT, app, err_console, known_profiles, resolve_profile
 from labctl.errors import LabctlError
 
