@@ -10,13 +10,22 @@ recorder off and one with it on, the order alternating between rounds, so machin
 both alike. Printed: per variant the median over rounds of the slice's p99 and max lateness,
 missed ticks and recorder drops; then the median of the per-round ratio p99(on) / p99(off)
 (the issue's target: ≤ 1.2).
+
+``--sim-rounds N`` also runs `labctl sim paper-exp1-adrc --json` (the 30 s experiment) N times
+with the session log on and off, interleaved, each a child process, and prints the median
+real-time factor of the simulation (its ``realtime_factor``: the loop, the log handed over
+included) and the median end-to-end wall time of the command (the issue's targets: ≥ 100×
+with the log on; ≤ 0.5 s end to end).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
+import subprocess
+import time
 import platform
 import sys
 import tempfile
@@ -55,14 +64,47 @@ async def bench(args: argparse.Namespace, workdir: Path) -> dict[str, list[dict[
     return per_round
 
 
+def sim_rounds(rounds: int, workdir: Path) -> None:
+    """`labctl sim` of the 30 s experiment with the log on and off, interleaved child processes."""
+    rtf: dict[str, list[float]] = {"on": [], "off": []}
+    wall: dict[str, list[float]] = {"on": [], "off": []}
+    cpu: dict[str, list[float]] = {"on": [], "off": []}
+    for r in range(rounds):
+        for v in (("on", "off") if r % 2 == 0 else ("off", "on")):
+            out = workdir / f"sim-{v}-{r}"
+            t0 = time.perf_counter()
+            proc = subprocess.Popen([sys.executable, "-m", "labctl", "sim", "paper-exp1-adrc", "--out", str(out), "-q",
+                                     "--json", "--record" if v == "on" else "--no-record"],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            stdout, stderr = proc.stdout.read(), proc.stderr.read()  # type: ignore[union-attr]
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            wall[v].append(time.perf_counter() - t0)
+            cpu[v].append(usage.ru_utime + usage.ru_stime)
+            if proc.returncode != 0:
+                print(f"  sim {v}: exit {proc.returncode}: {stderr.strip()[-200:]}", file=sys.stderr)
+                continue
+            rtf[v].append(float(json.loads(stdout)["sessions"][0]["realtime_factor"]))
+    print(f"labctl sim paper-exp1-adrc (30 s), {rounds} interleaved rounds (medians):")
+    for v in ("off", "on"):
+        print(f"  session log {v:<4} simulation {np.median(rtf[v]):6.0f}x real time   "
+              f"end to end {np.median(wall[v]):6.2f} s   CPU {np.median(cpu[v]):6.2f} s (the writer process included)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rounds", type=int, default=6)
     parser.add_argument("--slice", type=float, default=10.0, help="slice length [s]")
     parser.add_argument("--no-fifo", dest="fifo", action="store_false", help="do not try SCHED_FIFO")
     parser.add_argument("--keep-cpu-awake", choices=[m.value for m in KeepAwakeMode], default="auto")
+    parser.add_argument("--sim-rounds", type=int, default=0, help="also time `labctl sim` with the log on/off")
     args = parser.parse_args()
     args.target, args.port, args.warmup = "save", 0, 0.0  # what run_slice reads (no Rerun here)
+    if args.sim_rounds:
+        with tempfile.TemporaryDirectory(prefix="bench-recorder-sim-") as tmp:
+            sim_rounds(args.sim_rounds, Path(tmp))
+    if args.rounds <= 0:
+        return
     fifo_ok = try_realtime_priority()
     if fifo_ok:
         restore_normal_priority()
