@@ -11,7 +11,9 @@ agree bit for bit except where numpy's ``arctan2``/``hypot`` round differently f
 ``math.atan2``/``math.hypot`` (one ulp of η; the tests bound commands to 1e-12).
 
 No per-robot Python object is made on the hot path: state is preallocated arrays; each
-tick's outputs are fresh arrays (a snapshot the caller may keep).
+tick's outputs are fresh arrays (a snapshot the caller may keep). Robots without a
+measurement compute NaN/inf in their rows, never used: callers run the array tick under
+``np.errstate(all="ignore")`` (``ControlTick`` does).
 """
 
 from __future__ import annotations
@@ -75,6 +77,16 @@ def _law_signature(law: FollowerADRC | FollowerPI) -> tuple:
     return (law.h, law.kp, law.ki, law.l, law.singular_margin, law.view_margin_rad)
 
 
+def any_of(mask: np.ndarray) -> bool:
+    """mask.any() for a boolean array, without ndarray.any's Python-level wrapper (~10x quicker)."""
+    return np.count_nonzero(mask) != 0
+
+
+def all_of(mask: np.ndarray) -> bool:
+    """mask.all() for a boolean array, the quick way (see ``any_of``)."""
+    return np.count_nonzero(mask) == mask.size
+
+
 def wrap_array(a: np.ndarray) -> np.ndarray:
     """kinematics.wrap_angle over an array: (a + π) mod 2π − π [rad], bit for bit.
 
@@ -82,7 +94,7 @@ def wrap_array(a: np.ndarray) -> np.ndarray:
     for a zero remainder; written out (and skipped when every value is in range) it costs a
     fraction of ``np.mod``."""
     m = a + math.pi
-    if (m >= 0.0).all() and (m < TWO_PI).all():
+    if all_of((m >= 0.0) & (m < TWO_PI)):
         return m - math.pi  # already in [0, 2π): fmod leaves it as it is
     m = np.fmod(m, TWO_PI)
     m[m < 0.0] += TWO_PI
@@ -206,43 +218,42 @@ class ArrayFormationController:
         """Every computable robot's output at reference time τ [s] (poses [m, rad] in graph order)."""
         out = FormationArrays()
         l, lead = self.l, self.lead
-        with np.errstate(all="ignore"):
-            cos_t, sin_t = np.cos(theta), np.sin(theta)
-            fx = x + l * cos_t
-            fy = y + l * sin_t
-            computed = fresh & fresh[lead] & self.only
-            computed[0] = False
-            dx = fx[lead] - fx
-            dy = fy[lead] - fy
-            d = np.hypot(dx, dy)
-            alpha = _wrap(theta - np.arctan2(dy, dx))
-            ref_d, ref_a = self.schedules.at(tau)
-            ref_d, ref_a = ref_d.copy(), ref_a.copy()  # the table's arrays are shared across ticks
-            e0 = d - ref_d
-            e1 = _wrap(alpha - ref_a)
-            new = computed & ~self.initialised
-            if new.any():
-                self._initialise(new, e0, e1, ref_d, ref_a)
-            k0, k1 = self.k
-            if self.adrc:
-                z0, z1 = self.x[0][1].copy(), self.x[1][1].copy()
-            else:
-                z0, z1 = self.ki[0] * self.integral[0], self.ki[1] * self.integral[1]
-            c, s = np.cos(alpha), np.sin(alpha)
-            l_d = l / d
-            b11, b12, b21, b22 = c, -l * s, -s / d, -(1.0 + l_d * c)
-            det = -(l_d + c)
-            singular = np.abs(det) < self.singular_margin
-            r0 = k0 * e0 + z0
-            r1 = k1 * e1 + z1
-            u0 = (b22 * r0 - b12 * r1) / det
-            u1 = (b11 * r1 - b21 * r0) / det
-            u0[singular] = 0.0
-            u1[singular] = 0.0
-            status = np.where(np.abs(_wrap(alpha)) <= self.view_limit, OK, OUT_OF_VIEW).astype(np.int8)
-            status[singular] = SINGULAR
-            out.m11, out.m12, out.m21, out.m22 = -b11, -b12, -b21, -b22
-            out.cmd0, out.cmd1, out.sat = self._saturate(u0, u1)
+        cos_t, sin_t = np.cos(theta), np.sin(theta)
+        fx = x + l * cos_t
+        fy = y + l * sin_t
+        computed = fresh & fresh[lead] & self.only
+        computed[0] = False
+        dx = fx[lead] - fx
+        dy = fy[lead] - fy
+        d = np.hypot(dx, dy)
+        alpha = _wrap(theta - np.arctan2(dy, dx))
+        ref_d, ref_a = self.schedules.at(tau)
+        ref_d, ref_a = ref_d.copy(), ref_a.copy()  # the table's arrays are shared across ticks
+        e0 = d - ref_d
+        e1 = _wrap(alpha - ref_a)
+        new = computed & ~self.initialised
+        if any_of(new):
+            self._initialise(new, e0, e1, ref_d, ref_a)
+        k0, k1 = self.k
+        if self.adrc:
+            z0, z1 = self.x[0][1].copy(), self.x[1][1].copy()
+        else:
+            z0, z1 = self.ki[0] * self.integral[0], self.ki[1] * self.integral[1]
+        c, s = np.cos(alpha), np.sin(alpha)
+        l_d = l / d
+        b11, b12, b21, b22 = c, -l * s, -s / d, -(1.0 + l_d * c)
+        det = -(l_d + c)
+        singular = np.abs(det) < self.singular_margin
+        r0 = k0 * e0 + z0
+        r1 = k1 * e1 + z1
+        u0 = (b22 * r0 - b12 * r1) / det
+        u1 = (b11 * r1 - b21 * r0) / det
+        u0[singular] = 0.0
+        u1[singular] = 0.0
+        status = np.where(np.abs(_wrap(alpha)) <= self.view_limit, OK, OUT_OF_VIEW).astype(np.int8)
+        status[singular] = SINGULAR
+        out.m11, out.m12, out.m21, out.m22 = -b11, -b12, -b21, -b22
+        out.cmd0, out.cmd1, out.sat = self._saturate(u0, u1)
         out.computed, out.u0, out.u1, out.e0, out.e1, out.z0, out.z1 = computed, u0, u1, e0, e1, z0, z1
         out.status, out.ref0, out.ref1, out.meas0, out.meas1 = status, ref_d, ref_a, d, alpha
         out.leader = None
@@ -311,8 +322,7 @@ class ArrayFormationController:
         done = out.computed.copy()
         done[0] = False
         if self.adrc:
-            with np.errstate(all="ignore"):  # rows of robots not computed hold NaN/inf and are not written
-                self._advance(out, v, w, done)
+            self._advance(out, v, w, done)
         else:
             # conditional integration: frozen where the applied command differs from the raw one
             moving = done & (v == out.u0) & (w == out.u1)

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 from typing import Mapping, NamedTuple
 
+import numpy as np
+
 from labctl.build import build_formation_controller
 from labctl.core.formation import RobotResult
 from labctl.core.formation_array import ArrayFormationController, array_unsupported
@@ -162,12 +164,13 @@ class ControlTick:
         """The same tick over arrays; the output's mappings are views (see :mod:`.tick_views`)."""
         sup: ArraySafetySupervisor = self.supervisor  # type: ignore[assignment]
         ctrl = self.array_controller
-        fresh = sup.ingest(frame, k, now)
-        gate = sup.poses
-        x, y, theta = gate.x.copy(), gate.y.copy(), gate.theta.copy()
-        out = ctrl.compute(tau, x, y, theta, fresh)
-        v, w = sup.decide(k, now, fresh, x, y, out, link_up, extra_stops)
-        ctrl.update(out, v, w)
+        with np.errstate(all="ignore"):  # rows of robots without a measurement hold NaN/inf, unused
+            fresh = sup.ingest(frame, k, now)
+            gate = sup.poses
+            x, y, theta = gate.x.copy(), gate.y.copy(), gate.theta.copy()
+            out = ctrl.compute(tau, x, y, theta, fresh)
+            v, w = sup.decide(k, now, fresh, x, y, out, link_up, extra_stops)
+            ctrl.update(out, v, w)
         any_stopped = sup.state.any_stopped()
         self._all_moved = not any_stopped
         names, index = self._views

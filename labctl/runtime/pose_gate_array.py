@@ -15,7 +15,7 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
-from labctl.core.formation_array import wrap_array
+from labctl.core.formation_array import all_of, any_of, wrap_array
 from labctl.core.kinematics import Pose
 from labctl.runtime.pose_checks import (
     CAPTURE_AHEAD,
@@ -183,13 +183,12 @@ class ArrayPoseGate:
                 self.key_order.append((-1, -1))
                 events.append((p, 0, -1))
         finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(th)
-        if not finite.all():
+        if not all_of(finite):
             bad = ~finite
             self._count(idx[bad], _CAUSE[NON_FINITE], position[bad], events)
             idx, x, y, th, position = idx[finite], x[finite], y[finite], th[finite], position[finite]
         if len(idx):
-            with np.errstate(invalid="ignore"):
-                self._check_known(frame, now, idx, x, y, th, position, odc, stale, h, events)
+            self._check_known(frame, now, idx, x, y, th, position, odc, stale, h, events)
         if events:
             events.sort()
             names = self.names
@@ -211,7 +210,7 @@ class ArrayPoseGate:
 
     def _check_known(self, frame, now, idx, x, y, th, position, odc, stale, h, events) -> None:
         n, c, r, has_cap = self._stamps(frame, idx)
-        if idx is self._all and np.ndim(c) == 0 and self._accept_all(now, x, y, th, n, c, r, has_cap, odc):
+        if np.ndim(c) == 0 and self._accept_all(now, idx, x, y, th, n, c, r, has_cap, odc):
             return
         exists = self.exists[idx]
         counter, capture, receive = self.counter[idx], self.capture[idx], self.receive[idx]
@@ -223,7 +222,7 @@ class ArrayPoseGate:
         back = exists & (n <= counter)
         reset = back & has_cap & (c > capture) & (r - c - offset_min <= stale)
         cause[back & ~reset] = _CAUSE[COUNTER_NOT_ADVANCING]
-        if reset.any():
+        if any_of(reset):
             self._count(idx[reset], _CAUSE[COUNTER_RESET], position[reset], events, order=0)
             recovering = recovering | reset
             streak[reset] = 0
@@ -240,7 +239,7 @@ class ArrayPoseGate:
         recovering = recovering | went_stale
         streak[went_stale] = 0
         use_prev = alive & exists & ~(recovering & (streak == 0))
-        if use_prev.any():
+        if any_of(use_prev):
             prev = self.prev[:, idx]
             dt = c - capture
             dt = np.where(dt < h, h, dt)
@@ -248,7 +247,7 @@ class ArrayPoseGate:
             jump = (use_prev & ((np.hypot(x - prev[0], y - prev[1]) > self.v_max * dt) | (np.abs(turn) > self.w_max * dt)))
             cause[jump] = _CAUSE[POSE_JUMP]
         rejected = cause >= 0
-        if rejected.any():
+        if any_of(rejected):
             streak[rejected] = 0
             for code in np.unique(cause[rejected]):
                 sel = cause == code
@@ -256,7 +255,7 @@ class ArrayPoseGate:
         ok = ~rejected
         a = idx[ok]
         began = ~exists[ok]
-        if began.any():
+        if any_of(began):
             self.order = np.concatenate((self.order, a[began]))
         self.exists[a] = True
         self.counter[a], self.capture[a], self.receive[a] = _pick(n, ok), _pick(c, ok), _pick(r, ok)
@@ -276,43 +275,46 @@ class ArrayPoseGate:
         self.x[t], self.y[t], self.theta[t] = x[ok][take], y[ok][take], th[ok][take]
         self.mapped[t] = np.broadcast_to(c, ok.shape)[ok][take] + o_eff[ok][take]
 
-    def _accept_all(self, now: float, x, y, th, n: int, c: float, r: float, has_cap: bool, odc: bool) -> bool:
-        """The common frame — every body tracked, in view, nothing to reject or resume — accepted
+    def _accept_all(self, now: float, idx, x, y, th, n: int, c: float, r: float, has_cap: bool, odc: bool) -> bool:
+        """The common frame — every body of it tracked, none resuming, nothing to reject — accepted
         in a few array operations; False (nothing changed) when any sample needs the full checks.
 
-        The same tests as the full path, on every body at once; frame-wide stamps n, c, r."""
-        if len(self.order) != self.n or self.recovering.any():
+        The same tests as the full path, on all the frame's bodies at once (frame-wide stamps
+        n, c, r); ``idx`` is every body (then slices, no gathers) or the bodies present."""
+        sel = slice(None) if idx is self._all else idx
+        if len(self.order) != self.n and not all_of(self.exists[sel]):
             return False
-        stale, capture, receive = self.stale, self.capture, self.receive
-        if (n <= self.counter).any() or (has_cap and (c <= capture).any()):
+        if any_of(self.recovering[sel]):
             return False
-        if ((c - capture) - (r - receive) > stale).any():
+        stale = self.stale
+        capture, receive = self.capture[sel], self.receive[sel]
+        if any_of(n <= self.counter[sel]) or (has_cap and any_of(c <= capture)):
+            return False
+        if any_of((c - capture) - (r - receive) > stale):
             return False
         o = r - c
-        o_eff = np.zeros(self.n) if odc else np.minimum(self.o_min, o)
-        if (o - o_eff > stale).any() or (now - self.mapped > stale + 1e-12).any():
+        o_eff = np.zeros(len(idx)) if odc else np.minimum(self.o_min[sel], o)
+        if any_of(o - o_eff > stale) or any_of(now - self.mapped[sel] > stale + 1e-12):
             return False
         dt = c - capture
         dt = np.where(dt < self.h, self.h, dt)
-        prev = self.prev
-        if (np.hypot(x - prev[0], y - prev[1]) > self.v_max * dt).any():
+        prev = self.prev[:, sel]
+        if any_of(np.hypot(x - prev[0], y - prev[1]) > self.v_max * dt):
             return False
-        if (np.abs(wrap_array(th - prev[2])) > self.w_max * dt).any():
+        if any_of(np.abs(wrap_array(th - prev[2])) > self.w_max * dt):
             return False
-        self.counter[:] = n
-        capture[:] = c
-        receive[:] = r
-        prev[0], prev[1], prev[2] = x, y, th
+        self.counter[sel] = n
+        self.capture[sel] = c
+        self.receive[sel] = r
+        self.prev[0, sel], self.prev[1, sel], self.prev[2, sel] = x, y, th
         if not odc:
             span = self.window / _BUCKETS
-            nb = self.n_buckets
-            if (nb > 0).all() and (r - self.bucket_start < span).all():
-                if (o < self.buckets[self._all, nb - 1]).any():
-                    self._note_offsets(self._all, np.full(self.n, o), np.full(self.n, r))
-            else:
-                self._note_offsets(self._all, np.full(self.n, o), np.full(self.n, r))
-        self.x[:], self.y[:], self.theta[:] = x, y, th
-        self.mapped[:] = c + o_eff
+            nb = self.n_buckets[sel]
+            if not (all_of(nb > 0) and all_of(r - self.bucket_start[sel] < span) and not any_of(o < self.buckets[idx, nb - 1])):
+                m = len(idx)
+                self._note_offsets(idx, np.full(m, o), np.full(m, r))
+        self.x[sel], self.y[sel], self.theta[sel] = x, y, th
+        self.mapped[sel] = c + o_eff
         return True
 
     def _note_offsets(self, a: np.ndarray, o: np.ndarray, r: np.ndarray) -> None:
@@ -320,7 +322,7 @@ class ArrayPoseGate:
         span = self.window / _BUCKETS
         nb = self.n_buckets[a]
         same = (nb > 0) & (r - self.bucket_start[a] < span)
-        if same.any():
+        if any_of(same):
             s, os_, rs = a[same], o[same], r[same]
             last = nb[same] - 1
             lower = os_ < self.buckets[s, last]
@@ -330,7 +332,7 @@ class ArrayPoseGate:
             self.o_min[s[better]] = os_[better]
             self.o_min_at[s[better]] = rs[better]
         new = ~same
-        if not new.any():
+        if not any_of(new):
             return
         s, os_, rs, count = a[new], o[new], r[new], nb[new]
         self.bucket_start[s] = rs
@@ -342,7 +344,7 @@ class ArrayPoseGate:
         self.o_min[g[better]] = og[better]
         self.o_min_at[g[better]] = rg[better]
         full = ~grow
-        if full.any():
+        if any_of(full):
             f, of, rf = s[full], os_[full], rs[full]
             self.buckets[f, :-1] = self.buckets[f, 1:]
             self.buckets[f, -1] = of

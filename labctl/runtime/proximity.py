@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from labctl.core.formation_array import all_of
+
 _MAX_CELL = 2**30
 """Cell indices are clipped to ±2³⁰: far-away bodies share edge cells (still tested exactly)."""
 _SHIFTS = ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0))
@@ -42,7 +44,7 @@ class ProximityGrid:
         stride = float(2 * _MAX_CELL + 4)  # keys below 2^62: exact in int64, as floats they would not be
         first: list[np.ndarray] = []
         second: list[np.ndarray] = []
-        sentinel = None if valid is None or valid.all() else np.flatnonzero(~valid)
+        sentinel = None if valid is None or all_of(valid) else np.flatnonzero(~valid)
         cells_u = (np.floor(u).astype(np.int64), np.floor(u + 0.5).astype(np.int64))
         cells_v = (np.floor(v).astype(np.int64), np.floor(v + 0.5).astype(np.int64))
         for g, (sx, sy) in enumerate(_SHIFTS):

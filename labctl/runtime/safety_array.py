@@ -19,7 +19,7 @@ import numpy as np
 
 from labctl.core.control import WheelGeometry
 from labctl.core.formation import FormationGraph
-from labctl.core.formation_array import OUT_OF_VIEW as S_OUT_OF_VIEW, SINGULAR as S_SINGULAR, FormationArrays
+from labctl.core.formation_array import OUT_OF_VIEW as S_OUT_OF_VIEW, SINGULAR as S_SINGULAR, FormationArrays, all_of, any_of
 from labctl.runtime.pose_gate_array import ArrayPoseGate
 from labctl.runtime.ports import PoseFrame
 from labctl.runtime.proximity import NeighbourList
@@ -127,7 +127,7 @@ class ArraySafetyState:
         return {names[i]: set_of(int(mask[i])) for i in np.flatnonzero(mask)}
 
     def any_stopped(self) -> bool:
-        return bool(self.stopped_mask.any())
+        return any_of(self.stopped_mask)
 
 
 class ArraySafetySupervisor:
@@ -176,7 +176,7 @@ class ArraySafetySupervisor:
             limits.resume_samples, limits.offset_window_s,
         )
         self._neighbours = NeighbourList(limits.min_distance_m)
-        self._uncontrolled = None if self.controlled.all() else ~self.controlled
+        self._uncontrolled = None if all_of(self.controlled) else ~self.controlled
 
     def drain_events(self) -> list[SafetyEvent]:
         out, self.events = self.events, []
@@ -264,7 +264,7 @@ class ArraySafetySupervisor:
                 if i is not None and self.controlled[i]:
                     cond[i] |= self.bits.of(reason)
         latched = st.latched
-        if not (cond.any() or latched.any() or st.stopped_mask.any()):
+        if not (any_of(cond) or any_of(latched) or any_of(st.stopped_mask)):
             return self._limit(self.controlled, out.cmd0, out.cmd1)  # nothing to stop, hold or resume
         halted = self._halt_tree.below((cond != 0) | (latched != 0), strict=False)
         leader = self.leader
@@ -279,7 +279,7 @@ class ArraySafetySupervisor:
         new_bits = np.where(changed, active & ~was, 0)
         holding = ~stopping & (was != 0)
         resumed = np.zeros(self.n, dtype=bool)
-        if holding.any():
+        if any_of(holding):
             since = st.clear_since
             start = holding & np.isnan(since)
             since[start] = now
@@ -305,34 +305,33 @@ class ArraySafetySupervisor:
         """Wheel-speed limit (keeping direction) and wheel-acceleration limit [rad/s²], as ``_limit``."""
         st = self.state
         r = self.radius
-        with np.errstate(all="ignore"):
-            half = self.half_base * omega
-            w_r, w_l = (v + half) / r, (v - half) / r
-            peak = (np.abs(v) + np.abs(half)) / r
-            over = peak > self.w_max
-            any_over = bool(over.any())
-            if any_over:
-                scale = self.w_max / peak
-                w_r = np.where(over, w_r * scale, w_r)
-                w_l = np.where(over, w_l * scale, w_l)
-            prev_r, prev_l = st.last_r, st.last_l
-            dr, dl = w_r - prev_r, w_l - prev_l
-            big = np.maximum(np.abs(dr), np.abs(dl))
-            step = self._max_wheel_step
-            fast = big > step
-            if fast.any():
-                scale = step / big
-                w_r = np.where(fast, prev_r + dr * scale, w_r)
-                w_l = np.where(fast, prev_l + dl * scale, w_l)
-                changed = over | fast
-            elif any_over:
-                changed = over
-            else:
-                changed = None
-            if changed is not None:
-                v = np.where(changed, 0.5 * r * (w_r + w_l), v)
-                omega = np.where(changed, r * (w_r - w_l) / self.wheel_base, omega)
-        if moving.all():
+        half = self.half_base * omega
+        w_r, w_l = (v + half) / r, (v - half) / r
+        peak = (np.abs(v) + np.abs(half)) / r
+        over = peak > self.w_max
+        any_over = bool(any_of(over))
+        if any_over:
+            scale = self.w_max / peak
+            w_r = np.where(over, w_r * scale, w_r)
+            w_l = np.where(over, w_l * scale, w_l)
+        prev_r, prev_l = st.last_r, st.last_l
+        dr, dl = w_r - prev_r, w_l - prev_l
+        big = np.maximum(np.abs(dr), np.abs(dl))
+        step = self._max_wheel_step
+        fast = big > step
+        if any_of(fast):
+            scale = step / big
+            w_r = np.where(fast, prev_r + dr * scale, w_r)
+            w_l = np.where(fast, prev_l + dl * scale, w_l)
+            changed = over | fast
+        elif any_over:
+            changed = over
+        else:
+            changed = None
+        if changed is not None:
+            v = np.where(changed, 0.5 * r * (w_r + w_l), v)
+            omega = np.where(changed, r * (w_r - w_l) / self.wheel_base, omega)
+        if all_of(moving):
             st.last_r, st.last_l = w_r, w_l
             return v, omega
         ctl = self.controlled
