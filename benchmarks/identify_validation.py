@@ -7,7 +7,7 @@ poses only, never the simulator's truth); then the session's profile with the id
 is simulated again (same seed, and another seed) and its tracking errors are compared.
 
 Pass criteria (issue 13): every identified parameter within 10 % of the true value (the delay
-exactly; slip fractions within 10 % or 0.005), and the re-simulated RMS errors (leader position,
+exactly; slip fractions within 10 % or 0.005; delay·h + τ shown too), and the re-simulated RMS errors (leader position,
 follower distance and angle, every metric window) within 20 % of the session's.
 
     .venv/bin/python benchmarks/identify_validation.py            # the full table (~3 min on a free core)
@@ -112,6 +112,7 @@ def run_case(case, duration: float, seed: int, root: Path, replicates: int) -> d
              "slip.longitudinal": slip["longitudinal"], "slip.lateral": slip["lateral"]}
     if slip["longitudinal"] or slip["lateral"]:
         truth.update({"slip.variation": slip["variation"], "slip.period_s": slip["period_s"]})
+    truth["loop_lag_s"] = delay * profile.tick_s + tau
     params = {}
     for name, true in truth.items():
         e = result.estimates[name]
@@ -140,14 +141,14 @@ def fmt(name: str, p: dict) -> str:
         return f"{p['value']:.0f} [{p['low']:.0f}, {p['high']:.0f}]"
     if name.startswith("slip.") and name != "slip.period_s":
         return f"{p['value']:.3f} [{p['low']:.3f}, {p['high']:.3f}]"
-    digits = 4 if name == "motor_time_constant_s" else 3
+    digits = 4 if name in ("motor_time_constant_s", "loop_lag_s") else 3
     return f"{p['value']:.{digits}f} [{p['low']:.{digits}f}, {p['high']:.{digits}f}]"
 
 
 def print_table(rows: list[dict]) -> None:
-    cols = ["motor_time_constant_s", "command_delay_ticks", "wheel_speed_scale", "slip.longitudinal", "slip.lateral",
-            "slip.variation", "slip.period_s"]
-    heads = ["τ [s]", "delay", "scale", "slip long", "slip lat", "variation", "period [s]"]
+    cols = ["motor_time_constant_s", "command_delay_ticks", "loop_lag_s", "wheel_speed_scale", "slip.longitudinal",
+            "slip.lateral", "slip.variation", "slip.period_s"]
+    heads = ["τ [s]", "delay", "delay·h+τ [s]", "scale", "slip long", "slip lat", "variation", "period [s]"]
     print("| true (τ, delay, scale, slip long/lat/var/period) | " + " | ".join(heads) + " | re-sim Δ same seed | other seed | ok |")
     print("|" + "---|" * (len(cols) + 4))
     for r in rows:

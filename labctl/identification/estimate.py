@@ -183,11 +183,11 @@ def identify(
     duration = fitter.m * h
     periods = candidate_periods(duration, block_ticks * h)
     n_robots = data.command.shape[1]
-    point_slip = slip_stats(series, np.ones(seg.size), periods, n_robots)
+    point_slip = slip_stats(series, np.ones(seg.size), periods, n_robots, block_ticks * h)
     rng = np.random.default_rng(seed)
     weights = _segment_weights(time_segment, fitter.n_segments, replicates, rng)
     b_delay, b_tau, b_scale, b_noise = _choose(groups, mats, weights)
-    b_slip = [slip_stats(series, w[seg], periods, n_robots) for w in weights]
+    b_slip = [slip_stats(series, w[seg], periods, n_robots, block_ticks * h) for w in weights]
     return _summarise(
         (float(t_hat), int(d_hat), float(s_at), noise), (b_tau, b_delay, b_scale, b_noise),
         point_slip, b_slip, slip_prior, time_segment.size, segment_ticks * h, replicates, h,

@@ -69,8 +69,11 @@ def _sinusoid_fits(series: SlipSeries, w: np.ndarray, periods: np.ndarray, n_rob
     return explained, means, amps
 
 
-def slip_stats(series: SlipSeries, weights: np.ndarray, periods: np.ndarray, n_robots: int) -> SlipStats:
-    """The slip fields and φ statistics for block weights ``weights`` (bootstrap counts or ones)."""
+def slip_stats(series: SlipSeries, weights: np.ndarray, periods: np.ndarray, n_robots: int, block_s: float) -> SlipStats:
+    """The slip fields and φ statistics for block weights ``weights`` (bootstrap counts or ones).
+
+    A block's coefficient is the slip averaged over the block (``block_s`` [s]), which shrinks a
+    sinusoid of period P by sinc(block_s / P); the variation is corrected for it."""
     w = series.weight * weights
     total = w.sum()
     mean_k = (w[:, None] * series.k).sum(axis=0) / total
@@ -85,7 +88,7 @@ def slip_stats(series: SlipSeries, weights: np.ndarray, periods: np.ndarray, n_r
             step = math.log(periods[best + 1] / periods[best])
             period = float(periods[best] * math.exp(step * 0.5 * (y0 - y2) / curvature))
     scale = np.abs(means)
-    variation = float((amps * scale).sum() / max((scale * scale).sum(), 1e-300))
+    variation = float((amps * scale).sum() / max((scale * scale).sum(), 1e-300) / np.sinc(block_s / period))
     phi = np.stack([-series.k[:, 0], series.k[:, 1]], axis=1) * series.speed[:, None]
     phi_mean = (w[:, None] * phi).sum(axis=0) / total
     phi_std = np.sqrt((w[:, None] * (phi - phi_mean) ** 2).sum(axis=0) / total)
