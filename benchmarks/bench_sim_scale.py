@@ -5,8 +5,9 @@
 
 1. Real-time factor of ``labctl sim`` for generated chains of N robots (``labctl profile generate
    chain``): loop only (``simulate()`` in a warm process, no session log) and end to end (the
-   ``labctl sim FILE`` command, session log on, as a user runs it). Median and p99 over
-   ``--rounds`` interleaved rounds. With ``--baseline REV`` the same profiles also run on a git
+   ``labctl sim FILE`` command, session log on, as a user runs it), against CPU time (process
+   plus children: what holds on a shared machine) and wall time; medians over ``--rounds``
+   interleaved rounds. With ``--baseline REV`` the same profiles also run on a git
    worktree of REV (same venv), side by side in each round: the before/after table (``--after
    REV``: a worktree of REV instead of the working tree, which holds others' unfinished edits).
 2. ``--breakdown N``: one N-robot chain run with per-stage timers (plant, tick, run log,
@@ -25,6 +26,7 @@ import cProfile
 import json
 import os
 import pstats
+import resource
 import statistics
 import subprocess
 import sys
@@ -42,9 +44,9 @@ from labctl.profile import load_profile
 from labctl.sim.experiment import simulate
 profile = load_profile(sys.argv[1])
 simulate(profile.model_copy(update={"duration_s": min(profile.duration_s, 1.0)}))  # warm-up
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 simulate(profile)
-print(json.dumps({"wall": time.perf_counter() - t0}))
+print(json.dumps({"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0}))
 """
 
 
@@ -55,27 +57,29 @@ def _tree_env(tree: Path) -> dict:
     return env
 
 
-def loop_wall(tree: Path, profile_path: Path) -> float:
-    """Wall time [s] of simulate() alone in a fresh process of ``tree``."""
+def loop_wall(tree: Path, profile_path: Path) -> tuple[float, float]:
+    """(wall, CPU) time [s] of simulate() alone in a fresh process of ``tree``."""
     out = subprocess.run([sys.executable, "-c", LOOP_SCRIPT, str(profile_path)], capture_output=True, text=True,
                          cwd=tree, env=_tree_env(tree), check=True, timeout=3600)
-    return json.loads(out.stdout.strip().splitlines()[-1])["wall"]
+    doc = json.loads(out.stdout.strip().splitlines()[-1])
+    return doc["wall"], doc["cpu"]
 
 
-def e2e_wall(tree: Path, profile_ref: str, sessions: Path) -> float:
-    """Wall time [s] of the whole ``labctl sim`` command (session log on) of ``tree``."""
-    t0 = time.perf_counter()
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def e2e_wall(tree: Path, profile_ref: str, sessions: Path) -> tuple[float, float]:
+    """(wall, CPU) time [s] of the whole ``labctl sim`` command (session log on, its writer process
+    included) of ``tree``."""
+    t0, c0 = time.perf_counter(), _children_cpu()
     proc = subprocess.run([sys.executable, "-m", "labctl", "sim", profile_ref, "--out", str(sessions), "-q", "--json"],
                           capture_output=True, text=True, cwd=tree, env=_tree_env(tree), check=False, timeout=3600)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{tree}: labctl sim {profile_ref} exited {proc.returncode}: {proc.stderr[-2000:]}")
-    return wall
-
-
-def _median_p99(xs: list[float]) -> tuple[float, float]:
-    xs = sorted(xs)
-    return statistics.median(xs), xs[min(len(xs) - 1, int(round(0.99 * (len(xs) - 1))))]
+    return wall, _children_cpu() - c0
 
 
 def bench_scale(robots: list[int], rounds: int, duration: float, baseline: str | None, after: str | None,
@@ -101,10 +105,11 @@ def bench_scale(robots: list[int], rounds: int, duration: float, baseline: str |
     exp1: dict = {t: [] for t in trees}
     try:
         for r in range(rounds):
-            for tree_name, tree in trees.items():
-                for n in robots:
+            for n in robots:  # trees side by side for each size: the load drifts less between them
+                for tree_name, tree in trees.items():
                     loop[tree_name, n].append(loop_wall(tree, profiles[n]))
                     e2e[tree_name, n].append(e2e_wall(tree, str(profiles[n]), work / "sessions"))
+            for tree_name, tree in trees.items():
                 exp1[tree_name].append(e2e_wall(tree, "paper-exp1-adrc", work / "sessions"))
             print(f"round {r + 1}/{rounds} done", file=sys.stderr)
     finally:
@@ -112,19 +117,22 @@ def bench_scale(robots: list[int], rounds: int, duration: float, baseline: str |
             if tree != ROOT:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False,
                                capture_output=True)
-    print(f"== labctl sim of an N-robot chain ({duration:.0f} s simulated), real-time factor = simulated / wall, "
-          f"median (p99) of {rounds} rounds ==")
+    print(f"== labctl sim of an N-robot chain ({duration:.0f} s simulated): real-time factor = simulated / CPU time "
+          f"[simulated / wall time], median of {rounds} interleaved rounds ==")
+    print("   (CPU time is the figure that holds on a loaded machine; wall time shows the load)")
     print(f"{'robots':>6s} | " + " | ".join(f"{t + ' loop':>24s} | {t + ' end to end':>24s}" for t in trees))
+
+    def cell(series: list[tuple[float, float]], sim_s: float) -> str:
+        wall = statistics.median(w for w, _ in series)
+        cpu = statistics.median(c for _, c in series)
+        return f"{sim_s / cpu:6.1f}x [{sim_s / wall:5.1f}x wall]"
+
     for n in robots:
-        cells = []
-        for t in trees:
-            for series in (loop[t, n], e2e[t, n]):
-                med, p99 = _median_p99(series)
-                cells.append(f"{duration / med:7.1f}x ({med:6.2f} s, {p99:6.2f})")
-        print(f"{n:6d} | " + " | ".join(f"{c:>24s}" for c in cells))
+        print(f"{n:6d} | " + " | ".join(f"{cell(series[t, n], duration):>24s}" for t in trees for series in (loop, e2e)))
     for t in trees:
-        med, p99 = _median_p99(exp1[t])
-        print(f"paper-exp1-adrc end to end, {t}: median {med:.3f} s, p99 {p99:.3f} s ({30.0 / med:.0f}x real time)")
+        wall = statistics.median(w for w, _ in exp1[t])
+        cpu = statistics.median(c for _, c in exp1[t])
+        print(f"paper-exp1-adrc end to end, {t}: CPU {cpu:.3f} s ({30.0 / cpu:.0f}x), wall {wall:.3f} s ({30.0 / wall:.0f}x)")
 
 
 CATEGORIES = (  # (label, path fragments) in the order they are tried
