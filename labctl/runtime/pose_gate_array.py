@@ -10,7 +10,7 @@ plain mapping is converted once (its bodies in ``names`` order is the quick case
 from __future__ import annotations
 
 import math
-from itertools import chain
+from itertools import chain, repeat
 from typing import Iterator, Mapping, Sequence
 
 import numpy as np
@@ -133,9 +133,10 @@ class ArrayPoseGate:
         flat = np.fromiter(chain.from_iterable(poses.values()), dtype=np.float64, count=3 * m).reshape(m, 3)
         if keys == self.names:
             return self._all, flat[:, 0], flat[:, 1], flat[:, 2], self._all, []
-        get = self.index.get
-        idx = np.array([get(k, -1) for k in keys], dtype=np.intp)
+        idx = np.fromiter(map(self.index.get, keys, repeat(-1, m)), dtype=np.intp, count=m)
         known = idx >= 0
+        if all_of(known) and m <= self.n:  # bodies missing, none unknown: positions are 0 … m−1
+            return idx, flat[:, 0], flat[:, 1], flat[:, 2], self._all[:m], []
         unknown = list(np.flatnonzero(~known))
         pos = np.flatnonzero(known)
         return idx[known], flat[known, 0], flat[known, 1], flat[known, 2], pos, unknown
