@@ -128,7 +128,7 @@ def test_random_formations_same_commands_and_events(kind, n):
 
 
 def test_thousand_robots_without_faults():
-    a, b = run_both(formation_profile(1000, "tree", seed=4, safety=SAFETY), ticks=12, seed=4, faults=False)
+    _, b = run_both(formation_profile(1000, "tree", seed=4, safety=SAFETY), ticks=12, seed=4, faults=False)
     assert b.path == "array"
 
 
@@ -150,7 +150,7 @@ def test_law_and_safety_variants(variant):
 @pytest.mark.parametrize("controller", ["adrc", "pi"])
 def test_reference_step_shifts_the_observer_alike(controller):
     profile = formation_profile(60, "tree", seed=9, controller=controller, alpha_max=0.8, step_s=0.1, safety=SAFETY)
-    a, b = run_both(profile, ticks=50, seed=9, faults=False)
+    a, _ = run_both(profile, ticks=50, seed=9, faults=False)
     assert a.run(50, None, {}).ref_time_s > 0.1  # τ went past the step: the shift of ê ran on both paths
 
 

@@ -144,8 +144,8 @@ class FormationArrays:
     """
 
     __slots__ = (
-        "computed", "u0", "u1", "e0", "e1", "z0", "z1", "status", "m11", "m12", "m21", "m22",
-        "ref0", "ref1", "cmd0", "cmd1", "sat", "meas0", "meas1", "leader",
+        "cmd0", "cmd1", "computed", "e0", "e1", "leader", "m11", "m12", "m21", "m22",
+        "meas0", "meas1", "ref0", "ref1", "sat", "status", "u0", "u1", "z0", "z1",
     )
 
     def result(self, i: int) -> RobotResult:

@@ -10,14 +10,16 @@ plain mapping is converted once (its bodies in ``names`` order is the quick case
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator, Mapping, Sequence
 from itertools import chain, repeat
-from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
 from labctl.core.formation_array import all_of, any_of, wrap_array
 from labctl.core.kinematics import Pose
+from labctl.runtime.ports import PoseFrame
 from labctl.runtime.pose_checks import (
+    _BUCKETS,
     CAPTURE_AHEAD,
     CAPTURE_NOT_ADVANCING,
     CAUSES,
@@ -28,9 +30,7 @@ from labctl.runtime.pose_checks import (
     POSE_JUMP,
     TOO_OLD,
     UNKNOWN_BODY,
-    _BUCKETS,
 )
-from labctl.runtime.ports import PoseFrame
 
 _CAUSE = {c: i for i, c in enumerate(CAUSES)}
 

@@ -13,15 +13,17 @@ runs down a chain of any depth in a few array operations.
 from __future__ import annotations
 
 import math
-from typing import Iterable, Mapping
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 
 from labctl.core.control import WheelGeometry
 from labctl.core.formation import FormationGraph
-from labctl.core.formation_array import OUT_OF_VIEW as S_OUT_OF_VIEW, SINGULAR as S_SINGULAR, FormationArrays, all_of, any_of
-from labctl.runtime.pose_gate_array import ArrayPoseGate
+from labctl.core.formation_array import OUT_OF_VIEW as S_OUT_OF_VIEW
+from labctl.core.formation_array import SINGULAR as S_SINGULAR
+from labctl.core.formation_array import FormationArrays, all_of, any_of
 from labctl.runtime.ports import PoseFrame
+from labctl.runtime.pose_gate_array import ArrayPoseGate
 from labctl.runtime.proximity import NeighbourList
 from labctl.runtime.safety import (
     ESTOP,

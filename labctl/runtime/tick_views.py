@@ -10,7 +10,7 @@ Consumers that handle every robot read the arrays instead: ``names`` (graph orde
 
 from __future__ import annotations
 
-from typing import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 
 import numpy as np
 
