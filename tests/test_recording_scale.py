@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from array import array
 
@@ -96,21 +97,22 @@ def test_a_stalled_writer_costs_the_tick_nothing_and_its_drops_are_counted(tmp_p
     recorder.consume(batches[0], 0)
     time.sleep(0.3)  # let the writer start and take the first block
     os.kill(recorder._proc.pid, signal.SIGSTOP)
+    release = threading.Timer(120.0, os.kill, (recorder._proc.pid, signal.SIGCONT))  # were consume to wait
+    release.start()
     try:
         walls = []
-        cpu0 = time.process_time()
         for batch in batches[1:]:
             t0 = time.perf_counter()
             recorder.consume(batch, 0)
             walls.append(time.perf_counter() - t0)
-        cpu = time.process_time() - cpu0
     finally:
+        release.cancel()
         os.kill(recorder._proc.pid, signal.SIGCONT)
     assert recorder.writer_drops > 0  # the pipe filled while the writer stood still
     # behaviour bounds, wide for a busy machine: a block of 4 ticks packs in well under 1 ms, and
-    # consume never waits (its wall time is the CPU it used, not a wait for the stopped writer)
+    # no call waited for the stopped writer (that wait would last until the 120 s release)
     assert float(np.median(walls)) < 0.005, float(np.median(walls))
-    assert sum(walls) < 10 * cpu + 1.0, (sum(walls), cpu)
+    assert max(walls) < 60.0 and sum(walls) < 100.0, (max(walls), sum(walls))
     recorder.finalize(exit_code=0, reason="test")
     session = read_session(tmp_path / "s")
     assert len(session.ticks) == len(got) - recorder.writer_drops == recorder.ticks
@@ -128,6 +130,17 @@ def test_a_lossless_recorder_waits_for_its_writer_and_drops_nothing(tmp_path, sa
     recorder.finalize(exit_code=0, reason="test")
     session = read_session(tmp_path / "s")
     assert len(session.ticks) == len(got) and recorder.writer_drops == 0
+
+
+def test_an_agent_session_is_written_on_its_own_loop_the_same_way(tmp_path, samples):
+    profile, got, _ = samples
+    recorder = SessionRecorder(tmp_path / "a", profile, "agent")
+    assert recorder._proc is None and not recorder.lossless
+    for i in range(0, len(got), 4):
+        recorder.consume(got[i:i + 4], 0)
+    recorder.finalize(exit_code=0, reason="test")
+    session = read_session(tmp_path / "a")
+    assert len(session.ticks) == len(got) == recorder.ticks and session.meta["log_layout"].startswith("chunked")
 
 
 # -- a SIGKILLed run keeps its log up to the last block ---------------------------------------------

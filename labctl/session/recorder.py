@@ -77,6 +77,8 @@ from labctl.session.writer import (
     TOPIC_TICK,
     TOPIC_TRUTH,
     WRITE_ERRORS as _WRITE_ERRORS,
+    LogWriter,
+    records_of,
     write_json_atomically as _write_json_atomically,
 )
 from labctl.telemetry import TelemetrySample
@@ -91,6 +93,9 @@ LAYOUT_CHUNKED = "chunked (zstd), indexed"
 LAYOUT_STREAMED = "unchunked (streamed)"
 REALTIME_KINDS = ("run", "agent")
 """Session kinds whose recorder never waits for its writer (it drops and counts instead)."""
+IN_PROCESS_KINDS = ("agent",)
+"""Session kinds written on the caller's loop by default (no writer process: agents run many
+to a host, and each writer process would cost ~30 MB and its start-up)."""
 CHUNK_AFTER_EXIT_CODES = (0, 1)
 """Runs that ended by themselves (completed, diverged) get the chunked rewrite at
 :meth:`SessionRecorder.finalize` (11–27 s per hour of log); an interrupted, faulted or
@@ -237,13 +242,14 @@ class SessionRecorder:
     Blocks the pipe cannot take yet wait in memory, at most ``queue_length`` ticks (default
     60 s at 200 Hz); beyond that a real-time recorder (``lossless=False``) drops the new block
     and counts its ticks (``writer_drops``), a lossless one (the default; simulation, replay)
-    waits for the writer instead.
+    waits for the writer instead. ``in_process`` (the default for agents, which run many to a
+    host) writes each block on the caller's loop instead of in a writer process.
     """
 
     name = "recorder"
 
     def __init__(self, folder: Path, profile: Profile, kind: str, extra: Mapping[str, Any] | None = None,
-                 queue_length: int = 12000, lossless: bool | None = None) -> None:
+                 queue_length: int = 12000, lossless: bool | None = None, in_process: bool | None = None) -> None:
         self.folder = Path(folder)
         self.profile = profile
         self.queue_length = queue_length
@@ -293,10 +299,12 @@ class SessionRecorder:
                 **dict(extra or {}),
             }
             _write_json_atomically(self.folder / "session.json", self.meta)
-            self._proc = _start_writer(self.folder, {"origin_ns": self.origin_ns, "view": view})
+            inline = kind in IN_PROCESS_KINDS if in_process is None else in_process
+            self._inline = LogWriter(self.folder, self.origin_ns, view) if inline else None
+            self._proc = None if inline else _start_writer(self.folder, {"origin_ns": self.origin_ns, "view": view})
         except OSError as exc:
             raise SessionError(f"cannot write session folder {self.folder}: {exc.strerror or exc}") from None
-        self._pipe = self._proc.stdin.fileno()  # type: ignore[union-attr]
+        self._pipe = -1 if self._proc is None else self._proc.stdin.fileno()  # type: ignore[union-attr]
 
     def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
         """Pack a batch (frames, ticks, events) into one block for the writer; never blocks a
@@ -379,6 +387,12 @@ class SessionRecorder:
         segments, self._segments = self._segments, []
         if not segments:
             return
+        if self._inline is not None:
+            self._inline.write_block(records_of(segments))
+            if self._inline.write_error and not self.write_error:  # said on stderr by the writer
+                self.write_error = self._inline.write_error
+                self.meta["recorder_error"] = self.write_error
+            return
         if self._backlog_ticks + n_ticks > self.queue_length and self._backlog:
             if not self.lossless:
                 self.writer_drops += n_ticks  # the writer is behind by a whole queue: drop, never wait
@@ -446,6 +460,10 @@ class SessionRecorder:
         self._closed = True
         if not self.write_error:
             self._hand_over(0)
+        if self._inline is not None:
+            self._inline.close()
+            self._adopt(json.dumps(self._inline.counts()).encode())
+            return
         self._pump(block=True)
         try:
             self._proc.stdin.close()  # type: ignore[union-attr]
@@ -465,7 +483,8 @@ class SessionRecorder:
         try:
             counts = json.loads(out.decode().strip().splitlines()[-1])
         except (ValueError, IndexError, UnicodeDecodeError):
-            self._failed(RuntimeError(f"the writer process ended without its counts (exit {self._proc.returncode})"),
+            code = None if self._proc is None else self._proc.returncode
+            self._failed(RuntimeError(f"the writer process ended without its counts (exit {code})"),
                          self.ticks)
             return
         handed = self.ticks
