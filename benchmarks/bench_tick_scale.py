@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_tick_scale.py                       # N = 3 … 3000, chains and trees
     .venv/bin/python benchmarks/bench_tick_scale.py --sizes 3 10 30 --rounds 5 --json out.json
+    .venv/bin/python benchmarks/bench_tick_scale.py --sizes 1000 3000 --pose-arrays   # a vectorised source
 
 For each formation (a chain, and a random tree, of N robots built from paper-exp1's settings
 by tests/tick_formations.py) and each path, the same pre-made pose frames (every body present,
@@ -31,6 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from labctl.gcpause import collector_paused  # noqa: E402
 from labctl.runtime.control_tick import ARRAY_MIN_ROBOTS, ControlTick  # noqa: E402
+from labctl.runtime.pose_gate_array import PoseArray  # noqa: E402
 from tests.tick_formations import formation_profile, frame_of, lattice_poses  # noqa: E402
 
 SAFETY = {"geofence": {"x": [-1000.0, 1000.0], "y": [-1000.0, 1000.0]}}
@@ -41,7 +43,7 @@ PARTS = ("controller", "supervisor", "tick", "tick_cpu")
 class Cell:
     """One (N, kind, path): a tick, its frames, and the per-tick times [s] of each part."""
 
-    def __init__(self, n: int, kind: str, path: str, frames_per_round: int) -> None:
+    def __init__(self, n: int, kind: str, path: str, frames_per_round: int, pose_arrays: bool = False) -> None:
         profile = formation_profile(n, kind, seed=n, d=SPACING, alpha_max=0.0, safety=SAFETY)
         self.tick = ControlTick(profile, path=path)
         assert self.tick.path == path
@@ -49,10 +51,11 @@ class Cell:
         names = list(self.tick.graph.order)
         rng = np.random.default_rng(n)
         base = lattice_poses(profile, SPACING)
-        self.frames = [
-            frame_of(names, base + rng.normal(0.0, 0.0005, base.shape), k, k * profile.tick_s)
-            for k in range(frames_per_round)
-        ]
+        self.frames = []
+        for k in range(frames_per_round):
+            xyt = base + rng.normal(0.0, 0.0005, base.shape)
+            frame = frame_of(names, xyt, k, k * profile.tick_s)
+            self.frames.append(frame._replace(poses=PoseArray(names, xyt)) if pose_arrays else frame)
         self.link_up = {name: True for name in names}
         self.k = 0
         self.times: dict[str, list[float]] = {p: [] for p in PARTS}
@@ -122,8 +125,14 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=200, help="ticks per cell per round (at most)")
     ap.add_argument("--budget", type=float, default=0.3, help="seconds per cell per round (at most)")
     ap.add_argument("--json", type=Path, help="also write the rows here")
+    ap.add_argument(
+        "--pose-arrays", action="store_true",
+        help="frames carry a PoseArray (a vectorised source) instead of a dict of Pose (what a mocap driver gives)",
+    )
     args = ap.parse_args()
-    cells = [Cell(n, kind, path, args.ticks) for n in args.sizes for kind in args.kinds for path in ("scalar", "array")]
+    cells = [
+        Cell(n, kind, path, args.ticks, args.pose_arrays) for n in args.sizes for kind in args.kinds for path in ("scalar", "array")
+    ]
     for cell in cells:  # warm-up: first measurements initialise every observer, caches, code paths
         cell.run(0.05)
         cell.times = {p: [] for p in PARTS}
@@ -134,7 +143,8 @@ def main() -> None:
     rows = []
     for cell in cells:
         rows.append({"n": cell.n, "kind": cell.kind, "path": cell.path, **cell.summary()})
-    print(f"median / p99 per tick [µs]; {args.rounds} interleaved rounds; ARRAY_MIN_ROBOTS = {ARRAY_MIN_ROBOTS}")
+    source = "PoseArray" if args.pose_arrays else "dict of Pose"
+    print(f"median / p99 per tick [µs]; {args.rounds} interleaved rounds; frames: {source}; ARRAY_MIN_ROBOTS = {ARRAY_MIN_ROBOTS}")
     head = (
         f"{'N':>5} {'kind':5} | {'controller scalar':>17} {'array':>15} | {'supervisor scalar':>17} {'array':>15} | "
         f"{'whole tick scalar':>17} {'array':>15} | {'tick CPU scalar':>17} {'array':>15} | {'x':>5} {'µs/robot':>8} {'stopped':>7}"
