@@ -54,8 +54,18 @@ HOSTS = ("h1", "h2", "h3")
 def _probe_main(endpoint: str, robots: str, seconds: float, out: str) -> None:
     """Child in the supervisor's namespace: collect telemetry latencies for ``seconds`` or until
     SIGTERM, then write them to ``out``."""
+    import zenoh
+
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    probe = LatencyProbe(endpoint, robots.split(","))
+    deadline = time.monotonic() + 60.0
+    while True:  # the router is slow to accept while 60 processes connect at once
+        try:
+            probe = LatencyProbe(endpoint, robots.split(","))
+            break
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
     try:
         time.sleep(seconds)
     finally:
