@@ -14,7 +14,7 @@
    recorder) and a cProfile of the tick split by module (controller, supervisor, plant, ...).
 3. ``--crossover``: the plant alone, scalar against array, by size (where ARRAY_MIN_ROBOTS comes from).
 4. ``--phases``: ``labctl sim paper-exp1-adrc`` end to end by phase (imports, profile, loop with
-   and without the recorder, metrics, runlog.npz, session finalise).
+   and without the recorder, metrics, runlog.npz, session finalise), CPU time.
 
 The machine is shared: read medians, compare only columns measured in the same run.
 """
@@ -167,7 +167,7 @@ def breakdown(n: int, duration: float, record: bool, work: Path) -> None:
     lab = SimulatedLab(profile, recorder)
     world, tick = lab.world, lab.tick
     stages = dict.fromkeys(("plant", "tick (controller + supervisor)", "run log", "recorder"), 0.0)
-    clock = time.perf_counter
+    clock = time.process_time  # CPU time: the shares hold on a loaded machine
     ticks = profile.n_ticks()
     import gc
 
@@ -202,7 +202,7 @@ def breakdown(n: int, duration: float, record: bool, work: Path) -> None:
         stages["recorder"] += clock() - t0
     total = sum(stages.values())
     print(f"== where a tick goes: {n}-robot chain, {ticks} ticks, recorder {'on (finalise included)' if record else 'off'} "
-          f"(stage timers; total {total / ticks * 1e6:.0f} us/tick, {duration / total:.1f}x real time) ==")
+          f"(stage CPU timers; total {total / ticks * 1e6:.0f} us/tick, {duration / total:.1f}x real time) ==")
     for label, t in stages.items():
         print(f"  {label:32s} {t / ticks * 1e6:8.1f} us/tick  {100 * t / total:5.1f} %")
     lab2 = SimulatedLab(profile)
@@ -257,29 +257,29 @@ def crossover(sizes: list[int], rounds: int, ticks: int = 300) -> None:
 
 PHASES_SCRIPT = """
 import json, time
-t0 = time.perf_counter()
+t0 = time.process_time()
 import labctl.cli
-t1 = time.perf_counter()
+t1 = time.process_time()
 from pathlib import Path
 from labctl.cli.common import resolve_profile
 from labctl.metrics import metrics_to_json, profile_metrics
 from labctl.session.recorder import SessionRecorder, new_session_dir
 from labctl.sim.experiment import simulate
-t2 = time.perf_counter()
+t2 = time.process_time()
 p = resolve_profile("paper-exp1-adrc")
-t3 = time.perf_counter()
+t3 = time.process_time()
 simulate(p)
-t4 = time.perf_counter()
+t4 = time.process_time()
 folder = new_session_dir(Path(__import__("sys").argv[1]), p.name)
 rec = SessionRecorder(folder, p, "sim")
 log = simulate(p, None, rec)
-t5 = time.perf_counter()
+t5 = time.process_time()
 metrics_to_json(profile_metrics(log, p))
-t6 = time.perf_counter()
+t6 = time.process_time()
 log.save_npz(folder / "runlog.npz")
-t7 = time.perf_counter()
+t7 = time.process_time()
 rec.finalize(exit_code=0, reason="simulation completed", metrics={})
-t8 = time.perf_counter()
+t8 = time.process_time()
 print(json.dumps({"import labctl.cli": t1 - t0, "import sim, metrics, recorder": t2 - t1, "load profile": t3 - t2,
                   "loop, no session log": t4 - t3, "loop with the session log": t5 - t4, "metrics": t6 - t5,
                   "runlog.npz": t7 - t6, "session finalise": t8 - t7}))
@@ -295,7 +295,8 @@ def phases(rounds: int, work: Path) -> None:
         out = subprocess.run([sys.executable, "-c", PHASES_SCRIPT, str(work / "sessions")], capture_output=True,
                              text=True, check=True, env=_tree_env(ROOT), timeout=600)
         runs.append({"python start": start, **json.loads(out.stdout.strip().splitlines()[-1])})
-    print(f"== labctl sim paper-exp1-adrc by phase (median of {rounds} runs, separate processes) ==")
+    print(f"== labctl sim paper-exp1-adrc by phase, CPU time of the process (the session writer process not "
+          f"included; python start: wall), median of {rounds} runs ==")
     for key in runs[0]:
         print(f"  {key:32s} {statistics.median(r[key] for r in runs) * 1e3:7.1f} ms")
 
