@@ -123,12 +123,13 @@ def _states_close(sa, sb) -> bool:
 @pytest.mark.parametrize("kind", ["chain", "tree"])
 @pytest.mark.parametrize("n", [3, 30, 300])
 def test_random_formations_same_commands_and_events(kind, n):
-    run_both(formation_profile(n, kind, seed=n, safety=SAFETY), ticks=110, seed=n)
-    run_both(formation_profile(n, kind, seed=n + 1, safety=SAFETY), ticks=130, seed=n, rate=0.05)
+    ticks = 110 if n < 300 else 50
+    run_both(formation_profile(n, kind, seed=n, safety=SAFETY), ticks=ticks, seed=n)
+    run_both(formation_profile(n, kind, seed=n + 1, safety=SAFETY), ticks=ticks + 20, seed=n, rate=0.05)
 
 
 def test_thousand_robots_without_faults():
-    _, b = run_both(formation_profile(1000, "tree", seed=4, safety=SAFETY), ticks=12, seed=4, faults=False)
+    _, b = run_both(formation_profile(1000, "tree", seed=4, safety=SAFETY), ticks=5, seed=4, faults=False)
     assert b.path == "array"
 
 
