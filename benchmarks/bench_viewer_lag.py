@@ -14,8 +14,10 @@ the time cursor on ``control_time`` and the latest control time the viewer holds
 run, the session log's ticks (their daemon-clock ``now`` is CLOCK_MONOTONIC, the clock the
 probes read) give the run's own control time at each probe. Lag = run − viewer [s].
 
-Printed: per probe, run time, viewer cursor, viewer's latest data, lag; the chunk count of
-the live stream is not observable in the browser (see bench_telemetry / ``rerun rrd stats``).
+Printed: per probe, run time, viewer cursor, viewer's latest data, lag (the run's time is
+taken at the middle of reading the state, ± half the read), frames the page drew per second
+over the next 2 s (requestAnimationFrame; a software-rendered page draws few), the machine's
+load average; the chunk rate of the live stream is bench_rerun_chunks.py's.
 """
 
 from __future__ import annotations
@@ -152,6 +154,14 @@ def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> None
     raise RuntimeError(f"nothing listens on port {port} after {timeout_s:g} s")
 
 
+def _loadavg() -> float:
+    """The machine's 1-minute load average (the viewer shares the CPU with everything else)."""
+    try:
+        return float(Path("/proc/loadavg").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
 def _run_time_at(session_dir: Path, probes_mono: list[float]) -> list[Optional[float]]:
     """The run's control time k·h at each probe (monotonic s): the last tick begun by then."""
     from labctl.session.reader import read_session
@@ -194,16 +204,22 @@ def measure(tree: Path, label: str, args: argparse.Namespace, work: Path,
                            width=args.width, height=args.height)
         for at in args.probes:
             time.sleep(max(0.0, opened + at - time.monotonic()))
-            mono = time.monotonic()
+            t0 = time.monotonic()
             try:
                 raw = browser.evaluate("window._handle ? Array.from(window._handle.viewer_state()) : null")
+                t1 = time.monotonic()
                 times = viewer_times(bytes(raw)) if raw else {"cursor": None, "latest": None}
+                times["read_s"] = t1 - t0  # the state is taken somewhere in here: lag ± read_s / 2
                 times["fps"] = browser.evaluate(FPS_JS)
             except CdpError as exc:
                 times = {"cursor": None, "latest": None, "error": str(exc)}
-            probes.append({"after_open_s": at, "mono": mono, **times})
+            mono = (t0 + times["read_s"] / 2) if "read_s" in times else t0
+            probes.append({"after_open_s": at, "mono": mono, "load": _loadavg(), **times})
             if screenshot is not None and at == args.screenshot_at:
-                browser.screenshot(screenshot)
+                try:
+                    browser.screenshot(screenshot)
+                except CdpError as exc:  # a page too busy to answer: the figures still count
+                    print(f"screenshot not taken: {exc}", file=sys.stderr)
         run.wait(duration + 60)
     finally:
         if browser is not None:
@@ -268,12 +284,12 @@ def main() -> None:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], capture_output=True)
         shutil.rmtree(work, ignore_errors=True)
     print(f"{'tree':<8} {'after open [s]':>14} {'run [s]':>8} {'viewer [s]':>10} {'latest [s]':>10} {'lag [s]':>8}"
-          f" {'fps':>5}")
+          f" {'± [s]':>6} {'fps':>5} {'load':>5}")
     for r in results:
         for p in r["probes"]:
             f = lambda v: "—" if v is None else f"{v:.2f}"
             print(f"{r['label']:<8} {p['after_open_s']:>14g} {f(p['run_s']):>8} {f(p['cursor']):>10} "
-                  f"{f(p['latest']):>10} {f(p['lag_s']):>8} {f(p.get('fps')):>5}")
+                  f"{f(p['latest']):>10} {f(p['lag_s']):>8} {f(p.get('read_s') and p['read_s'] / 2):>6} {f(p.get('fps')):>5} {f(p.get('load')):>5}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
 

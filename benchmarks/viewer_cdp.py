@@ -146,8 +146,12 @@ class Chromium:
             raise CdpError(f"evaluate {expression[:60]!r}: {r['exceptionDetails'].get('text')}")
         return r.get("result", {}).get("value")
 
-    def screenshot(self, path: Path) -> None:
-        data = self.call("Page.captureScreenshot", format="png")["data"]
+    def screenshot(self, path: Path, timeout_s: float = 120.0) -> None:
+        self.ws.sock.settimeout(timeout_s)  # a busy software-rendered page takes its time
+        try:
+            data = self.call("Page.captureScreenshot", format="png")["data"]
+        finally:
+            self.ws.sock.settimeout(30.0)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(base64.b64decode(data))
 
