@@ -162,7 +162,7 @@ class AgentNode:
                 if time.monotonic() + OPEN_RETRY_S > deadline:
                     raise
                 if BUS_NOT_UP not in self.drops.counts:
-                    log.warning("agent: %s; retrying for up to %.0f s", exc, timeout_s)
+                    log.info("agent: %s; retrying for up to %.0f s", exc, timeout_s)
                 self.drops.drop(BUS_NOT_UP)
                 await asyncio.sleep(OPEN_RETRY_S)
         s = self._session
