@@ -333,10 +333,12 @@ def agent_folder_name(profile_name: str, robots: list[str]) -> str:
 
 
 async def run_agent(profile: Profile, robots: list[str] | str, clock, session_root: Path, status=None, on_event=None,
-                    session_meta=None) -> tuple[RunOutcome, Path]:
+                    session_meta=None, on_bus_open: Callable[[], None] | None = None) -> tuple[RunOutcome, Path]:
     """Run one agent process for ``robots`` (one tick for all of them) until the profile's
     duration ends, the supervisor stops it, or a signal; ``session_meta``: extra session.json
-    keys (e.g. the CLI's security review).
+    keys (e.g. the CLI's security review); ``on_bus_open()``: called once the bus session is
+    open, before the drivers (the CLI raises the tick thread to SCHED_FIFO and pins it there:
+    Zenoh's network threads, started by the first open, keep the normal policy and every CPU).
 
     Start: the bus session opens first (retried while the supervisor's router is not up yet,
     for ``drivers.preflight_timeout_s``), then the drivers; only then does each robot declare
@@ -379,6 +381,8 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
     node.has_state = lambda robot: robot in daemon.tick.state
     try:
         await node.open(profile.drivers.preflight_timeout_s)
+        if on_bus_open is not None:
+            on_bus_open()
         outcome = await daemon.run()
     finally:
         await node.release()

@@ -339,10 +339,8 @@ def agent(
         exposure = security_gate(p, "agent")
     except LabctlError as exc:
         raise fail_with(exc) from None
-    fifo = try_realtime_priority() if realtime_priority else False
     named = " ".join(f"--robot {r}" for r in robots)
-    err_console.print(f"[bold]labctl agent[/] {p.name} {named}: tick {p.tick_s * 1e3:g} ms, timer {timer.value}"
-                      f"{' (SCHED_FIFO)' if fifo else ''}")
+    err_console.print(f"[bold]labctl agent[/] {p.name} {named}: tick {p.tick_s * 1e3:g} ms, timer {timer.value}")
     warn_insecure(exposure)
 
     from labctl.runtime.operator import format_event
@@ -351,18 +349,28 @@ def agent(
         err_console.print("  " + format_event(e, p.tick_s), highlight=False, markup=False)
 
     clock = realtime_clock(timer)
-    awake = start_if_wanted(keep_cpu_awake, spread=True)
-    if awake is not None:
-        shared = "" if awake.procs else " (sharing the spinner already there)"
-        err_console.print(f"tick pinned to CPU {awake.cpus[0]}, kept awake by a SCHED_IDLE spinner{shared} "
-                          f"(--keep-cpu-awake {keep_cpu_awake.value}; see --help)")
+    awake: list = []
+
+    def tick_thread() -> None:
+        """Once the bus is open: SCHED_FIFO and the CPU for the tick thread only (Zenoh's
+        threads, already started, keep the normal policy and may run on any CPU)."""
+        fifo = try_realtime_priority() if realtime_priority else False
+        keeper = start_if_wanted(keep_cpu_awake, spread=True)
+        where = ""
+        if keeper is not None:
+            awake.append(keeper)
+            shared = "" if keeper.procs else ", sharing the spinner already there"
+            where = f", pinned to CPU {keeper.cpus[0]} kept awake by a SCHED_IDLE spinner{shared} (--keep-cpu-awake {keep_cpu_awake.value})"
+        err_console.print(f"tick thread: {'SCHED_FIFO' if fifo else 'normal priority'}{where}")
+
     try:
-        outcome, folder = asyncio.run(run_agent(p, robots, clock, out, on_event=event, session_meta={"security": exposure.record(), "certificate": certificate}))
+        outcome, folder = asyncio.run(run_agent(p, robots, clock, out, on_event=event, on_bus_open=tick_thread,
+                                                session_meta={"security": exposure.record(), "certificate": certificate}))
     except LabctlError as exc:
         raise fail_with(exc) from None
     finally:
-        if awake is not None:
-            awake.stop()
+        for keeper in awake:
+            keeper.stop()
         clock.close()
     err_console.print(f"agent {', '.join(robots)} ended: {outcome.reason} (exit {outcome.exit_code}); session {folder}")
     raise typer.Exit(outcome.exit_code)
