@@ -29,9 +29,15 @@ standing for NaN/±inf):
   ``VIEW_PERIOD_S`` of control time, so Foxglove's 3D panel shows it.
 
 Floats are written by orjson (shortest round-trip repr; NaN and ±inf become null, read back
-as NaN). Crash safety: while recording, messages are written unchunked and the file is flushed
-after every batch the telemetry hub hands over (every ~20 ms), so a SIGKILL loses at most the
-last batch. ``close`` (on the daemon's loop) only ends the streamed file; ``finalize`` (after
+as NaN). Off the tick: the recorder only packs each tick into a row of doubles and hands the
+batch the telemetry hub gives it (every ~20 ms in `labctl run`) to its writer process
+(:mod:`labctl.session.writer`, its own session, so a Ctrl-C reaches only the run), which
+encodes and writes it; agents write on their own loop (``in_process``). Crash safety: messages
+are written unchunked and the file is flushed after every block, so a SIGKILL of the run loses
+only the samples not yet handed over (≤ one batch, ~20 ms): the writer sees its input close,
+writes what it was given and ends the file; were the writer killed too, at most what was in the
+pipe (≤ 1 MiB, ~1300 ticks of 3 robots; normally nothing, the writer keeps up) is lost.
+``close`` (on the daemon's loop) ends the writer's input and waits for it; ``finalize`` (after
 the run, off the loop) of a run that ended by itself rewrites it into a chunked (zstd, 64 KiB
 chunks), indexed copy with a summary section, fsynced, and atomically put in place of the
 streamed one (which stays if finalising fails, or when the run was interrupted; session.json
