@@ -150,7 +150,13 @@ class AgentNode:
 
     async def open(self, timeout_s: float = 0.0) -> None:
         """Open the bus session, retrying for up to ``timeout_s`` [s] while its endpoint cannot
-        be reached (the supervisor's router may come up after its agents), and declare the keys."""
+        be reached (the supervisor's router may come up after its agents), and declare the keys
+        (:meth:`declare`)."""
+        await self.open_session(timeout_s)
+        self.declare()
+
+    async def open_session(self, timeout_s: float = 0.0) -> None:
+        """Only the session of :meth:`open` (this starts Zenoh's network threads)."""
         from labctl.drivers.zenoh_bus.session import pool_of
 
         deadline = time.monotonic() + timeout_s
@@ -165,6 +171,10 @@ class AgentNode:
                     log.info("agent: %s; retrying for up to %.0f s", exc, timeout_s)
                 self.drops.drop(BUS_NOT_UP)
                 await asyncio.sleep(OPEN_RETRY_S)
+
+    def declare(self) -> None:
+        """Publishers and subscribers of :meth:`open` (Zenoh runs the callbacks on threads
+        started here: they inherit this thread's scheduling policy and CPUs)."""
         s = self._session
         for robot in self.robots:
             self._publishers[robot] = s.declare_publisher(agent_telemetry_key(self.lab, robot))
@@ -337,8 +347,10 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
     """Run one agent process for ``robots`` (one tick for all of them) until the profile's
     duration ends, the supervisor stops it, or a signal; ``session_meta``: extra session.json
     keys (e.g. the CLI's security review); ``on_bus_open()``: called once the bus session is
-    open, before the drivers (the CLI raises the tick thread to SCHED_FIFO and pins it there:
-    Zenoh's network threads, started by the first open, keep the normal policy and every CPU).
+    open, before its subscribers and the drivers (the CLI raises the tick thread to SCHED_FIFO
+    and pins it there: Zenoh's network threads, started by the first open, keep the normal
+    policy and every CPU; the Python callback threads, started later, inherit the tick's
+    policy so none holds the GIL at a lower priority than the tick).
 
     Start: the bus session opens first (retried while the supervisor's router is not up yet,
     for ``drivers.preflight_timeout_s``), then the drivers; only then does each robot declare
@@ -380,9 +392,10 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
     )
     node.has_state = lambda robot: robot in daemon.tick.state
     try:
-        await node.open(profile.drivers.preflight_timeout_s)
+        await node.open_session(profile.drivers.preflight_timeout_s)
         if on_bus_open is not None:
             on_bus_open()
+        node.declare()
         outcome = await daemon.run()
     finally:
         await node.release()
