@@ -102,11 +102,11 @@ class Run:
         if self.proxied is not None:
             self.proxy = lab.popen("sup", [sys.executable, "-m", "labctl.tools.faultproxy", "--listen", f"{hub}:{PROXY_PORT}",
                                            "--connect", f"{hub}:{PORT}", "--realtime", "10"],
-                                   stdin=-1, stdout=-1, text=True, env=ENV)
+                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=ENV)
             assert "ready" in self.proxy.stdout.readline()
         self.supervisor = lab.popen(
             "sup", [sys.executable, "-m", "labctl", "run", str(self.path), "--out", str(self.tmp / "sup"), "--no-keyboard"],
-            stdout=-1, stderr=-1, text=True, env=ENV)
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)
         self.procs.append(self.supervisor)
         self.supervisor_err = Lines(self.supervisor.stderr)
         lab.wait_listening("robots", hub, PORT)
@@ -116,13 +116,13 @@ class Run:
                 sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--mode", "client",
                 "--connect", f"tcp/{hub}:{PORT}", "--no-scouting", "--pose", pose,
                 "--watchdog", str(WATCHDOG_S), "--stats-out", str(self.tmp / f"robot-{r['name']}.json"),
-            ], stdout=-3, stderr=-3, env=ENV))
+            ], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV))
         for robot, host in HOSTS.items():
             path = self.proxied_path if host == self.proxied else self.path
             self.agents[robot] = lab.popen(host, [
                 sys.executable, "-m", "labctl", "agent", str(path), "--robot", robot,
                 "--out", str(self.tmp / f"agent-{robot}"), "--duration", "60",
-            ], stdout=-3, stderr=-1, text=True, env=ENV)
+            ], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)
             self.procs.append(self.agents[robot])
             self.stderr[robot] = Lines(self.agents[robot].stderr)
 
