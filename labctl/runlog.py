@@ -128,6 +128,25 @@ class RunLog:
         )
 
 
+def _mapping(names: list[str], values):
+    """Per-robot mapping of ``values`` (a mapping as it is; rows of an array in ``names`` order)."""
+    if isinstance(values, np.ndarray):
+        return dict(zip(names, values.tolist()))
+    return values
+
+
+def _pose_rows(names: list[str], poses) -> np.ndarray:
+    """(n, 3) poses [m, m, rad] in ``names`` order (NaN for a robot absent) from an array, a
+    :class:`~labctl.runtime.pose_gate_array.PoseArray` over ``names`` or a mapping."""
+    if isinstance(poses, np.ndarray):
+        return poses
+    xyt, present = getattr(poses, "xyt", None), getattr(poses, "present", None)
+    if isinstance(xyt, np.ndarray) and list(poses.names) == names:
+        return np.where(present[:, None], xyt, math.nan) if np.count_nonzero(present) < len(names) else xyt
+    nan3 = (math.nan, math.nan, math.nan)
+    return np.array([tuple(poses.get(name, nan3))[:3] for name in names], dtype=float).reshape(len(names), 3)
+
+
 class RunLogBuilder:
     """Collects ticks cheaply on the tick path, arrays at the end.
 
@@ -155,9 +174,56 @@ class RunLogBuilder:
         self.spilled = 0
         self._spill_at = max(self.WIDTH * len(names), (spill_bytes or self.SPILL_BYTES) // 8)
         self._files: tuple[BinaryIO, ...] = ()
+        self._array_names: object = None
+        """The names sequence of the last array tick found to be in ``names`` order."""
 
     def record(self, out, measured, truth=None, disturbances=None) -> None:
-        """Append one tick (a ControlTick TickOutput) with the measured and, if known, true poses."""
+        """Append one tick (a ControlTick TickOutput) with the measured and, if known, true poses.
+
+        ``truth`` / ``disturbances``: mappings per robot, or (n, 3) / (n, 2) arrays in ``names``
+        order. An array tick's output (its views over ``names``) is copied array by array, with
+        no object per robot; the rows are the same, bit for bit."""
+        if self._is_array_tick(out):
+            self._record_arrays(out, measured, truth, disturbances)
+        else:
+            self._record_scalar(out, measured, _mapping(self.names, truth), _mapping(self.names, disturbances))
+        if len(self.rows) >= self._spill_at:
+            self._spill()
+
+    def _is_array_tick(self, out) -> bool:
+        names = getattr(out.results, "names", None)
+        if names is None or getattr(out.results, "arrays", None) is None:
+            return False
+        if names is not self._array_names:
+            if list(names) != self.names:
+                return False
+            self._array_names = names
+        return True
+
+    def _record_arrays(self, out, measured, truth, disturbances) -> None:
+        """One tick of the array path: ``out.results.arrays`` and ``out.applied.v/w`` whole."""
+        n = len(self.names)
+        a = out.results.arrays
+        table = np.full((n, self.WIDTH), math.nan)
+        table[:, 0:3] = _pose_rows(self.names, measured)
+        if truth is not None:
+            table[:, 3:6] = _pose_rows(self.names, truth)
+        applied = out.applied
+        table[:, 6] = np.where(applied.mask, applied.v, math.nan)
+        table[:, 7] = np.where(applied.mask, applied.w, math.nan)
+        done = a.computed
+        for col, values in zip(range(8, 18), (a.u0, a.u1, a.meas0, a.meas1, a.ref0, a.ref1, a.e0, a.e1, a.z0, a.z1)):
+            table[done, col] = values[done]
+        if disturbances is not None:
+            d = np.asarray(disturbances, dtype=float) if isinstance(disturbances, np.ndarray) else \
+                np.array([disturbances[name] for name in self.names], dtype=float)
+            table[done, 18:20] = d[done]
+        table[:, 20] = np.where(done, a.status, STATUS_CODES["no_data"])
+        table[:, 21] = done & a.sat
+        self.t.append(out.time_s)
+        self.rows.frombytes(table.tobytes())
+
+    def _record_scalar(self, out, measured, truth, disturbances) -> None:
         self.t.append(out.time_s)
         nan = math.nan
         nan3 = (nan, nan, nan)
@@ -178,8 +244,6 @@ class RunLogBuilder:
             d = disturbances[name] if disturbances is not None else (nan, nan)
             append((pm[0], pm[1], pm[2], pt[0], pt[1], pt[2], cmd[0], cmd[1], u[0], u[1], m[0], m[1],
                     r[0], r[1], e[0], e[1], z[0], z[1], d[0], d[1], STATUS_CODES[o.status], res.saturated))
-        if len(self.rows) >= self._spill_at:
-            self._spill()
 
     def _spill(self) -> None:
         """Append the rows in memory to the temporary files and start afresh."""

@@ -36,24 +36,30 @@ class SimulatedLab:
         self.batch = batch
         self._pending: list[TelemetrySample] = []
         self.tick = ControlTick(profile)
-        self.world = SimWorld(profile)
+        self.world = SimWorld(profile, pose_arrays=self.tick.path == "array")
         self.h = profile.tick_s
         self.names = list(self.tick.graph.order)
         self.link_up = {name: True for name in self.names}
         self.log = RunLogBuilder(self.names, dict(self.tick.graph.leader_of), profile.controller, profile.tick_s)
         self.events: list[SafetyEvent] = []
+        self._rows_in_order = list(self.world.plant.names) == self.names
+        """The plant's arrays are in the run log's order (they go in whole)."""
 
     def step(self, k: int) -> Mapping[str, Vector2]:
         """Run tick k; returns the applied commands (v [m/s], ω [rad/s]) per robot."""
         frame = self.world.frame(k)
         out = self.tick.run(k, frame, self.link_up)
-        self.world.apply(out.applied)
-        disturbances = self.world.disturbances()
-        self.log.record(out, frame.poses, self.world.last_truth, disturbances)
+        world = self.world
+        world.apply(out.applied)
+        rows = world.disturbance_rows() if self._rows_in_order else None
+        truth = world.truth_rows if rows is not None else None
+        if truth is None:
+            rows, truth = world.disturbances(), world.last_truth
+        self.log.record(out, frame.poses, truth, rows)
         self.events.extend(out.events)
         if self.recorder is not None:
             self._pending.append(TelemetrySample(k, out.time_s, out.time_s, 0.0, math.nan, frame, self.link_up, (), out))
-            self.recorder.write_truth(k, out.time_s, self.world.last_truth, disturbances)
+            self.recorder.write_truth(k, out.time_s, world.last_truth, world.disturbances())
             if len(self._pending) >= self.batch:
                 self.flush()
         return out.applied
