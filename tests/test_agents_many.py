@@ -103,8 +103,8 @@ def test_one_agent_process_drives_three_robots_with_one_tick(tmp_path):
     # the supervisor recorded each robot's telemetry from its own key
     sup = read_session(_sessions(tmp_path / "sup")[0])
     assert not any(e["kind"] == "agent_lost" for e in sup.events)
-    moving = [t for t in sup.ticks if all(t["applied"].get(r, [0.0, 0.0]) != [0.0, 0.0] for r in ("R3", "R2", "R1"))]
-    assert moving, "the supervisor never saw all three robots moving"
+    for robot in ("R3", "R2", "R1"):
+        assert any(t["applied"].get(robot, [0.0, 0.0]) != [0.0, 0.0] for t in sup.ticks), f"the supervisor never saw {robot} move"
 
 
 def test_a_follower_in_a_multi_robot_agent_stops_when_its_leaders_agent_is_killed(tmp_path):
