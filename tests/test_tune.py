@@ -105,6 +105,18 @@ def test_cli_refuses_unknown_robot_pi_and_a_looser_limit():
     assert proc.returncode == 2 and "looser than the profile's certificate.min_phase_margin_deg = 30" in proc.stderr
 
 
+@pytest.mark.parametrize("args, expected", [
+    (("--limit", "foo=1"), "not a certificate limit (expected one of max_spectral_radius"),
+    (("--limit", "min_phase_margin_deg=nan"), "expected KEY=NUMBER"),
+    (("--out", "/nonexistent-labctl-dir/tuned.yaml"), "is not a writable folder (checked before the search)"),
+])
+def test_cli_bad_inputs_are_one_line_before_any_search(args, expected):
+    proc = labctl("tune", "paper-exp1-adrc", "--trials", "1", "--seeds", "1", *args)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and expected in lines[0], proc.stderr
+    assert "trial" not in proc.stderr  # refused before the first candidate
+
+
 HIDE_OPTUNA = """
 import sys
 class Hide:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import shlex
 import sys
@@ -69,6 +70,8 @@ def tune(
     workers = jobs or min(os.cpu_count() or 1, seeds)
     settings = TuneSettings(roles, trials, tuning_seeds, workers, seed, effort_weight, max_effort, per_channel, limits)
     target = out or Path(f"{tuned_name(base.name)}.yaml")
+    if not target.parent.is_dir() or not os.access(target.parent, os.W_OK):
+        raise fail_with(LabctlError(f"--out {target}: {target.parent} is not a writable folder (checked before the search)"))
     show = not (quiet or errors_only())
     every = max(1, trials // 20)
     last_best: list[int] = []
@@ -127,15 +130,22 @@ def certificate_limits(base, items: list[str]) -> tuple[tuple[str, float], ...]:
     from labctl.profile import parse_profile
     from labctl.tuning.search import with_limits
 
+    known = tuple(type(base.certificate).model_fields)
     limits = []
     for item in items:
         key, sep, value = item.partition("=")
         try:
-            limits.append((key.strip(), float(value)))
+            number = float(value)
         except ValueError:
+            number = math.nan
+        if math.isfinite(number):
+            limits.append((key.strip(), number))
+        else:
             sep = ""
         if not sep:
             raise LabctlError(f"--limit {item[:80]!r}: expected KEY=NUMBER, e.g. min_phase_margin_deg=45")
+        if key.strip() not in known:
+            raise LabctlError(f"--limit {key.strip()[:80]!r}: not a certificate limit (expected one of {', '.join(known)})")
     tightened = parse_profile(with_limits(base.model_dump(mode="json"), tuple(limits)), "--limit").certificate
     for key, _ in limits:
         own, wanted = getattr(base.certificate, key), getattr(tightened, key)
