@@ -16,6 +16,7 @@ import numpy as np
 
 from labctl.cli.common import resolve_profile
 from labctl.core.control import FollowerADRC
+from labctl.metrics import compute_metrics, window_key
 from labctl.profile import parse_profile
 from labctl.sim.experiment import SimulatedLab
 
@@ -45,18 +46,25 @@ def run(name: str, seed: int, literal: bool):
         ]
     for k in range(profile.n_ticks()):
         lab.step(k)
-    return lab.result()
+    return lab.result(), profile
 
 
-def figures(log) -> dict[str, float]:
-    window = (log.t >= 15.0) & (log.t < 20.0)
+WINDOW = (15.0, 20.0)
+"""After the α* step at 15 s [s]."""
+
+
+def figures(log, profile) -> dict[str, float]:
+    spec = profile.metrics
+    rms = {(r.robot, sig.signal): sig.rms[window_key(WINDOW)]
+           for r in compute_metrics(log, [WINDOW], spec.position_band_m, spec.distance_band_m, spec.angle_band_rad)
+           for sig in r.signals}
+    window = (log.t >= WINDOW[0]) & (log.t < WINDOW[1])
     out = {}
     for i, name in enumerate(log.names):
         if log.leader_of[name] is None:
             continue
-        e = log.error[window, i, :]
-        out[f"{name} α RMS rad"] = float(np.sqrt(np.mean(e[:, 1] ** 2)))
-        out[f"{name} d RMS mm"] = 1e3 * float(np.sqrt(np.mean(e[:, 0] ** 2)))
+        out[f"{name} α RMS rad"] = rms[(name, "angle")]
+        out[f"{name} d RMS mm"] = 1e3 * rms[(name, "distance")]
         out[f"{name} peak |ẑ_α|"] = float(np.max(np.abs(log.z_hat[window, i, 1])))
     return out
 
@@ -68,7 +76,7 @@ def main() -> None:
     for name in ("paper-exp1-adrc", "paper-exp2-adrc"):
         rows = {}
         for label, literal in (("shifted at the step (labctl)", False), ("literal eq. (11)", True)):
-            runs = [figures(run(name, s, literal)) for s in range(args.seeds)]
+            runs = [figures(*run(name, s, literal)) for s in range(args.seeds)]
             rows[label] = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
         keys = list(next(iter(rows.values())))
         print(f"\n{name}, 15–20 s, median of {args.seeds} seeds")

@@ -15,6 +15,7 @@ import statistics
 import numpy as np
 
 from labctl.cli.common import resolve_profile
+from labctl.metrics import compute_metrics, window_key
 from labctl.profile import parse_profile
 from labctl.sim.experiment import simulate
 
@@ -37,14 +38,17 @@ def variant_profile(controller: str, saturation_aware: bool, slope_deg: float, w
 
 def measure(profile) -> dict[str, float]:
     log = simulate(profile)
-    window = log.t >= 5.0
+    window = (5.0, profile.duration_s)
+    spec = profile.metrics
+    rms = {(r.robot, sig.signal): sig.rms[window_key(window)]
+           for r in compute_metrics(log, [window], spec.position_band_m, spec.distance_band_m, spec.angle_band_rad)
+           for sig in r.signals}
     out: dict[str, float] = {}
     for i, name in enumerate(log.names):
         if log.leader_of[name] is None:
             continue
-        e = log.error[window, i, :]
-        out[f"{name} d RMS mm"] = 1e3 * float(np.sqrt(np.nanmean(e[:, 0] ** 2)))
-        out[f"{name} α RMS rad"] = float(np.sqrt(np.nanmean(e[:, 1] ** 2)))
+        out[f"{name} d RMS mm"] = 1e3 * rms[(name, "distance")]
+        out[f"{name} α RMS rad"] = rms[(name, "angle")]
         out[f"{name} saturated %"] = 100.0 * float(np.mean(np.asarray(log.saturated)[:, i]))
     out["stops"] = float(sum(1 for e in log.meta["events"] if e["reason"] in ("out_of_view", "singular")))
     return out
