@@ -92,6 +92,11 @@ def test_margins_are_where_the_loop_goes_unstable(gains):
 
     k = 10 ** (a.gain_margin_db / 20)
     assert rho(k * 0.97) < 1.0 < rho(k * 1.03)
+    if gains.controller == "adrc" and gains.extended_states >= 2:  # conditionally stable: less gain is unstable too
+        low = 10 ** (-a.gain_reduction_margin_db / 20)
+        assert rho(low * 0.97) > 1.0 > rho(low * 1.03)
+    else:
+        assert math.isinf(a.gain_reduction_margin_db)
     extra = math.floor(a.delay_margin_ticks)
     assert rho(delay=1 + extra) < 1.0 < rho(delay=2 + extra)
     assert 0.0 < a.phase_margin_deg < 90.0
