@@ -98,11 +98,9 @@ class RunLog:
         })
 
     def save_npz(self, path: Path) -> None:
-        """Write the run as .npz (compressed); a spilled run is written block by block."""
-        if not self.maps:
-            np.savez_compressed(path, header=self._header(), **{k: getattr(self, k) for k in self.ARRAYS})
-            return
-        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
+        """Write the run as .npz (stored, not deflated: the noisy doubles deflate by ~15 % at
+        ~30x the time), block by block (a spilled run never whole in memory)."""
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
             with zf.open("header.npy", "w") as f:
                 np.lib.format.write_array(f, np.asarray(self._header()))
             for key in self.ARRAYS:
@@ -110,6 +108,9 @@ class RunLog:
                 with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
                     np.lib.format.write_array_header_2_0(f, {"descr": np.lib.format.dtype_to_descr(whole.dtype),
                                                              "fortran_order": False, "shape": whole.shape})
+                    if not self.maps:
+                        f.write(np.ascontiguousarray(whole).data)
+                        continue
                     for block in self.blocks():
                         f.write(np.ascontiguousarray(getattr(block, key)).tobytes())
 

@@ -273,6 +273,10 @@ def _check_against_profile(meta: dict[str, Any], profile: Profile) -> None:
             raise SessionDamaged(f"{META_FILE}: field {key!r} names {unknown}, which the recorded profile does not have")
     if meta.get("leader_chain", "full") not in ("full", "direct"):
         raise SessionDamaged(f"{META_FILE}: field 'leader_chain' is {meta['leader_chain']!r}, expected 'full' or 'direct'")
+    from labctl.runtime.control_tick import PATHS
+
+    if meta.get("tick_path", "auto") not in PATHS:
+        raise SessionDamaged(f"{META_FILE}: field 'tick_path' is {meta['tick_path']!r}, expected one of {', '.join(PATHS)}")
 
 
 _OWN_TOPICS = frozenset({TOPIC_TICK, TOPIC_FRAME, TOPIC_TRUTH, TOPIC_EVENT})

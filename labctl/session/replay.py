@@ -47,7 +47,7 @@ class VerifyResult:
 def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], None] | None,
            on_tick: Callable[[dict, object, ControlTick], bool] | None = None, record: bool = True) -> RunLog | None:
     controlled = session.meta.get("controlled")
-    tick = ControlTick(profile, controlled, session.meta.get("leader_chain", "full"))
+    tick = ControlTick(profile, controlled, session.meta.get("leader_chain", "full"), session.meta.get("tick_path", "auto"))
     names = list(tick.graph.order)
     log = RunLogBuilder(names, dict(tick.graph.leader_of), profile.controller, profile.tick_s)
     total = len(session.ticks)

@@ -30,18 +30,23 @@ if TYPE_CHECKING:  # the recorder (and its MCAP writer) is imported by whoever r
 class SimulatedLab:
     """The profile's formation on the simulated floor. Call ``step(k)`` for k = 0, 1, 2, …"""
 
-    def __init__(self, profile: Profile, recorder: SessionRecorder | None = None, batch: int = 200) -> None:
+    def __init__(self, profile: Profile, recorder: SessionRecorder | None = None, batch: int = 200,
+                 path: str = "auto") -> None:
+        """``path``: the tick's implementation (``ControlTick``'s auto, scalar or array)."""
         self.profile = profile
         self.recorder = recorder
         self.batch = batch
         self._pending: list[TelemetrySample] = []
-        self.tick = ControlTick(profile)
+        self.tick = ControlTick(profile, path=path)
         self.world = SimWorld(profile, pose_arrays=self.tick.path == "array")
         self.h = profile.tick_s
         self.names = list(self.tick.graph.order)
         self.link_up = {name: True for name in self.names}
         self.log = RunLogBuilder(self.names, dict(self.tick.graph.leader_of), profile.controller, profile.tick_s)
         self.events: list[SafetyEvent] = []
+        meta = getattr(recorder, "meta", None)
+        if isinstance(meta, dict):  # replay runs the tick path the session was recorded on (bit for bit)
+            meta["tick_path"] = self.tick.path
         self._rows_in_order = list(self.world.plant.names) == self.names
         """The plant's arrays are in the run log's order (they go in whole)."""
 
@@ -85,12 +90,14 @@ def simulate(
     profile: Profile,
     progress: Callable[[int, int], None] | None = None,
     recorder: SessionRecorder | None = None,
+    path: str = "auto",
 ) -> RunLog:
     """Run the whole profile as fast as the CPU allows; ``progress(done, total)`` every 200 ticks.
 
-    With a recorder, the session log is written every 200 ticks as the run goes.
+    With a recorder, the session log is written every 200 ticks as the run goes (its meta names
+    the tick ``path`` used, which replay runs again).
     """
-    lab = SimulatedLab(profile, recorder)
+    lab = SimulatedLab(profile, recorder, path=path)
     n = profile.n_ticks()
     with collector_paused():  # young collections run every 200 ticks
         for k in range(n):
