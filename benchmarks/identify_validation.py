@@ -26,10 +26,10 @@ from pathlib import Path
 
 from labctl.cli.common import resolve_profile
 from labctl.identification.session import identified_profile, identify_session, plant_section
-from labctl.metrics import profile_metrics
 from labctl.profile import Profile, parse_profile
 from labctl.session.recorder import SessionRecorder, new_session_dir
 from labctl.sim.experiment import simulate
+from labctl.tuning.evaluate import summarize
 
 PAPER_SLIP = {"longitudinal": 0.05, "lateral": 0.03, "variation": 0.5, "period_s": 6.0}
 NO_SLIP = {"longitudinal": 0.0, "lateral": 0.0, "variation": 0.0, "period_s": 6.0}
@@ -73,12 +73,8 @@ def record(profile: Profile, root: Path):
 
 
 def rms_errors(log, profile: Profile) -> dict[str, float]:
-    out = {}
-    for robot in profile_metrics(log, profile):
-        for sig in robot.signals:
-            for window, value in sig.rms.items():
-                out[f"{robot.robot} {sig.signal} {window}"] = value
-    return out
+    """RMS per 'robot signal window' as labctl sim and labctl tune measure it (labctl.tuning.evaluate.summarize)."""
+    return {" ".join(key): value for key, value in summarize(log, profile).errors.items()}
 
 
 def worst_ratio(a: dict[str, float], b: dict[str, float]) -> tuple[float, str]:
