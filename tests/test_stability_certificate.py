@@ -23,12 +23,12 @@ from tests.conftest import PROFILES, profile_dict
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 H = 0.005
-PAPER_LEADER = dict(zeta=7.0, omega=40.0, wbar=1.2)
+PAPER_LEADER = {"zeta": 7.0, "omega": 40.0, "wbar": 1.2}
 SHIPPED = sorted(p.stem for p in PROFILES.glob("*.yaml"))
 
 
 def _labctl(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "labctl", *args], capture_output=True, text=True, timeout=timeout, env=ENV)
+    return subprocess.run([sys.executable, "-m", "labctl", *args], capture_output=True, text=True, timeout=timeout, env=ENV, check=False)
 
 
 def _leader(m: int, **kw) -> LoopGains:
