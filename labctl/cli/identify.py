@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.table import Table
@@ -54,8 +55,8 @@ def _write_yaml(path: Path, document: dict, header: str) -> None:
                                 json_keys=f"{', '.join(IDENTIFY_KEYS)}; each of estimates: name, value, low, high, unit, identifiable."))
 def identify(
     session: Annotated[str, typer.Argument(help="Session folder (of labctl sim or labctl run).")],
-    out: Annotated[Optional[Path], typer.Option("--out", help=f"Where to write the plant section (default: SESSION/{PLANT_FILE}).")] = None,
-    profile_out: Annotated[Optional[Path], typer.Option("--profile-out", help="Also write the session's profile with the identified plant (for labctl sim).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help=f"Where to write the plant section (default: SESSION/{PLANT_FILE}).")] = None,
+    profile_out: Annotated[Path | None, typer.Option("--profile-out", help="Also write the session's profile with the identified plant (for labctl sim).")] = None,
     replicates: Annotated[int, typer.Option(help="Bootstrap replicates for the confidence intervals.", min=20, max=5000)] = 200,
     max_delay: Annotated[int, typer.Option(help="Largest command delay searched [ticks].", min=1, max=200)] = 8,
     as_json: JsonFlag = False,
@@ -66,10 +67,13 @@ def identify(
     from labctl.identification.session import identified_profile, identify_session, plant_section
 
     try:
+        plant_file = out or Path(session) / PLANT_FILE
+        for option, target in (("--out", out), ("--profile-out", profile_out)):
+            if target is not None and not (target.parent.is_dir() and os.access(target.parent, os.W_OK)):
+                raise LabctlError(f"{option} {target}: {target.parent} is not a writable folder")
         profile, result, robots = identify_session(session, replicates=replicates, max_delay=max_delay)
         plant = plant_section(profile, result)
         plant_data = plant.model_dump(mode="json")
-        plant_file = out or Path(session) / PLANT_FILE
         header = f"# labctl identify {session}: the identified plant ({result.ci_method})\n"
         _write_yaml(plant_file, {"plant": plant_data}, header)
         profile_file = None
