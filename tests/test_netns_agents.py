@@ -166,8 +166,9 @@ def lab():
 
 def _burst(commands: list[list], after: float) -> tuple[float, int, int, int]:
     """After ``after`` [s, monotonic]: how long until the robot applied a command again [s], the
-    most commands it applied in one 5 ms window of the 100 ms from then, how many of those had
-    been sent more than the watchdog before they arrived (stale), and how many were not stops.
+    most commands it applied in one 5 ms window of the 100 ms from then, how many of those took
+    longer than the watchdog beyond the quickest command of the run to arrive (stale, the robot's
+    rule), and how many were not stops.
     (The robot applies the newest at each 5 ms step; a burst is what a sender's buffers held.)"""
     later = [c for c in commands if c[0] >= after]
     if not later:
@@ -178,7 +179,8 @@ def _burst(commands: list[list], after: float) -> tuple[float, int, int, int]:
     for c in head:
         w = int((c[0] - t0) / WINDOW_S)
         per_window[w] = per_window.get(w, 0) + 1
-    stale = sum(1 for c in head if c[0] - c[1] > WATCHDOG_S)
+    quickest = min(c[0] - c[1] for c in commands)
+    stale = sum(1 for c in head if c[0] - c[1] - quickest > WATCHDOG_S)
     return t0 - after, max(per_window.values()), stale, sum(1 for c in head if not c[4])
 
 
