@@ -11,7 +11,6 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from labctl.errors import LabctlError
 from labctl.cli.common import (
     JsonFlag,
     app,
@@ -24,6 +23,7 @@ from labctl.cli.common import (
     resolve_profile,
 )
 from labctl.cli.conventions import emit_json, examples
+from labctl.errors import LabctlError
 
 if TYPE_CHECKING:
     from labctl.stability import ProfileCertificate
@@ -41,10 +41,14 @@ def check(
 ) -> None:
     """Validate a profile; print it resolved (with defaults), its formation graph and its loop certificate.
 
-    The certificate (labctl.stability): per robot and channel, the closed-loop spectral radius and the
-    gain, phase and delay margins of controller + observer + the profile's plant model, judged against
-    the profile's ``certificate`` limits. Exit 2 when a loop fails it (``sim``, ``run`` and ``agent``
-    refuse such a profile unless ``--allow-uncertified``).
+    The certificate (labctl.stability): per robot and channel, the closed-loop
+    spectral radius and the gain, phase and delay margins of controller +
+    observer + the profile's plant model (tick, motor lag, command delay),
+    judged against the profile's certificate limits. Gain [dB]: how much more
+    loop gain the loop takes; gain ↓ [dB]: how much less (loops with m ≥ 2
+    extended states are conditionally stable), both judged against
+    min_gain_margin_db. Exit 2 when a loop fails: sim, run and agent refuse
+    such a profile unless --allow-uncertified.
     """
     from labctl.runtime.assembly import check_drivers
     from labctl.stability import UncertifiedLoopError, certify_profile
@@ -107,7 +111,9 @@ def certificate_table(cert: ProfileCertificate) -> Table:
     lim = cert.limits
     title = (f"Loop certificate (limits: ρ ≤ {lim['max_spectral_radius']:g}, gain ≥ {lim['min_gain_margin_db']:g} dB, "
              f"phase ≥ {lim['min_phase_margin_deg']:g}°, delay ≥ {lim['min_delay_margin_ticks']:g} ticks)")
-    table = Table(title=escape(title), header_style="bold")
+    caption = ("gain: how much more loop gain (W̄², wheel-speed scale) before instability; gain ↓: how much less "
+               "(loops with m ≥ 2 extended states are conditionally stable; ∞: none); delay: extra command delay tolerated")
+    table = Table(title=escape(title), caption=escape(caption), header_style="bold")
     for col, right in (("robots", False), ("channel", False), ("gains", False), ("ρ", True), ("gain [dB]", True),
                        ("gain ↓ [dB]", True), ("phase [°]", True), ("delay [ms]", True), ("delay [ticks]", True),
                        ("crossover [Hz]", True), ("verdict", False)):
