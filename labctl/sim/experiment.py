@@ -56,15 +56,18 @@ class SimulatedLab:
         out = self.tick.run(k, frame, self.link_up)
         world = self.world
         world.apply(out.applied)
-        rows = world.disturbance_rows() if self._rows_in_order else None
-        truth = world.truth_rows if rows is not None else None
+        truth = world.truth_rows if self._rows_in_order else None
         if truth is None:
-            rows, truth = world.disturbances(), world.last_truth
-        self.log.record(out, frame.poses, truth, rows)
+            truth, disturbances = world.last_truth, world.disturbances()
+        else:
+            disturbances = world.disturbance_rows()
+        self.log.record(out, frame.poses, truth, disturbances)
         self.events.extend(out.events)
         if self.recorder is not None:
             self._pending.append(TelemetrySample(k, out.time_s, out.time_s, 0.0, math.nan, frame, self.link_up, (), out))
-            self.recorder.write_truth(k, out.time_s, world.last_truth, world.disturbances())
+            if not isinstance(disturbances, dict):
+                disturbances = world.disturbances()
+            self.recorder.write_truth(k, out.time_s, world.last_truth, disturbances)
             if len(self._pending) >= self.batch:
                 self.flush()
         return out.applied
