@@ -8,7 +8,9 @@ is simulated again (same seed, and another seed) and its tracking errors are com
 
 Pass criteria (issue 13): every identified parameter within 10 % of the true value (the delay
 exactly; slip fractions within 10 % or 0.005; delay·h + τ shown too), and the re-simulated RMS errors (leader position,
-follower distance and angle, every metric window) within 20 % of the session's.
+follower distance and angle, every metric window) within 20 % of the session's. That second
+criterion is weak: the errors are dominated by the controller and the noise, so the table also
+shows the Δ of an ideal plant (no lag, delay or slip) as a control; the parameters' 10 % is the test.
 
     .venv/bin/python benchmarks/identify_validation.py            # the full table (~3 min on a free core)
     .venv/bin/python benchmarks/identify_validation.py --quick    # 4 cases, 15 s runs
@@ -121,15 +123,26 @@ def run_case(case, duration: float, seed: int, root: Path, replicates: int) -> d
     other = rms_errors(simulate(other_profile), other_profile)
     other_true = rms_errors(simulate(true_other), true_other)
     same_dev, same_key = worst_ratio(session_rms, same)
+    wrong = plant_without_lag_delay_slip(session_profile)
+    wrong_dev, _ = worst_ratio(session_rms, rms_errors(simulate(wrong), wrong))
     other_dev, other_key = worst_ratio(other_true, other)
     return {
         "case": {"profile": profile.name, "tau": tau, "delay": delay, "scale": scale, "slip": slip, "seed": seed,
                  "duration_s": duration},
         "params": params, "identify_cpu_s": cpu,
         "resim_same_seed": {"worst": same_dev, "metric": same_key},
+        "resim_ideal_plant": {"worst": wrong_dev},
         "resim_other_seed": {"worst": other_dev, "metric": other_key},
         "ok": all(p["ok"] for p in params.values()) and same_dev <= 0.2 and other_dev <= 0.2,
     }
+
+
+def plant_without_lag_delay_slip(profile: Profile) -> Profile:
+    """The session's profile on an ideal floor (τ = 0, no delay, scale 1, no slip): the control for
+    the re-simulation criterion (how far a plant that is wrong in every identified field lands)."""
+    data = profile.model_dump(mode="json")
+    data["plant"].update(motor_time_constant_s=0.0, command_delay_ticks=0, wheel_speed_scale=1.0, slip=dict(NO_SLIP))
+    return parse_profile(data, "ideal plant")
 
 
 def fmt(name: str, p: dict) -> str:
@@ -145,8 +158,8 @@ def print_table(rows: list[dict]) -> None:
     cols = ["motor_time_constant_s", "command_delay_ticks", "loop_lag_s", "wheel_speed_scale", "slip.longitudinal",
             "slip.lateral", "slip.variation", "slip.period_s"]
     heads = ["τ [s]", "delay", "delay·h+τ [s]", "scale", "slip long", "slip lat", "variation", "period [s]"]
-    print("| true (τ, delay, scale, slip long/lat/var/period) | " + " | ".join(heads) + " | re-sim Δ same seed | other seed | ok |")
-    print("|" + "---|" * (len(cols) + 4))
+    print("| true (τ, delay, scale, slip long/lat/var/period) | " + " | ".join(heads) + " | re-sim Δ same seed | other seed | ideal plant (control) | ok |")
+    print("|" + "---|" * (len(cols) + 5))
     for r in rows:
         c = r["case"]
         s = c["slip"]
@@ -157,7 +170,7 @@ def print_table(rows: list[dict]) -> None:
             p = r["params"].get(name)
             cells.append("—" if p is None else fmt(name, p) + ("" if p["ok"] else " ✗"))
         print(f"| {true} | " + " | ".join(cells)
-              + f" | {100 * r['resim_same_seed']['worst']:.1f} % | {100 * r['resim_other_seed']['worst']:.1f} % | {'yes' if r['ok'] else 'NO'} |")
+              + f" | {100 * r['resim_same_seed']['worst']:.1f} % | {100 * r['resim_other_seed']['worst']:.1f} % | {100 * r['resim_ideal_plant']['worst']:.0f} % | {'yes' if r['ok'] else 'NO'} |")
 
 
 def main() -> int:
@@ -179,7 +192,9 @@ def main() -> int:
                 print(f"case {row['case']['tau']:g}/{row['case']['delay']}/{row['case']['scale']:g} seed {seed}: "
                       f"{'ok' if row['ok'] else 'FAIL'} ({row['identify_cpu_s']:.1f} s CPU)", file=sys.stderr, flush=True)
     print(f"identification validation: paper-exp1-adrc unless named (exp1-pi, exp2-adrc with its ramp), {duration:g} s runs, seeds 1..{args.seeds}; 95 % CI: "
-          "moving-block bootstrap (2 s segments); re-sim Δ: worst |RMS ratio − 1| over leader position, follower d and α, all windows\n")
+          "moving-block bootstrap (2 s segments); re-sim Δ: worst |RMS ratio − 1| over leader position, follower d and α, all windows; "
+          "ideal plant: the same Δ for τ = 0, no delay, scale 1, no slip (how much the 20 % criterion discriminates: "
+          "τ ×2 or 2 extra ticks of delay alone move it by only 3-6 %)\n")
     print_table(rows)
     passed = sum(r["ok"] for r in rows)
     print(f"\n{passed}/{len(rows)} cases pass")
