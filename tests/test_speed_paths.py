@@ -90,3 +90,36 @@ def test_a_session_naming_an_unknown_tick_path_is_damaged(tmp_path):
     (tmp_path / "s" / "session.json").write_text(json.dumps({**meta, "tick_path": "gpu"}))
     with pytest.raises(SessionDamaged, match="tick_path"):
         read_session(tmp_path / "s")
+
+
+class _Collect:
+    """Stands in for the recorder: keeps the samples the simulation hands over."""
+
+    def __init__(self) -> None:
+        self.samples: list = []
+
+    def consume(self, samples, dropped) -> None:
+        self.samples += samples
+
+    def write_truth(self, *args) -> None:
+        pass
+
+
+def test_an_array_tick_packs_the_same_row_as_its_per_robot_objects():
+    from array import array
+
+    from labctl.session.packing import layout_of, pack_tick
+
+    sink = _Collect()
+    lab = SimulatedLab(_profile("tree", 41, duration_s=0.2), sink)  # type: ignore[arg-type]
+    for k in range(lab.profile.n_ticks()):
+        lab.step(k)
+    lab.flush()
+    assert lab.tick.path == "array" and sink.samples
+    for s in sink.samples:
+        out = s.out
+        plain = s._replace(frame=s.frame._replace(poses=dict(s.frame.poses.items())),
+                           out=out._replace(results=dict(out.results.items()), applied=dict(out.applied.items())))
+        fast_row, plain_row = array("d"), array("d")
+        assert pack_tick(fast_row, s, layout_of(s, None)) and pack_tick(plain_row, plain, layout_of(plain, None))
+        assert fast_row.tobytes() == plain_row.tobytes()

@@ -81,12 +81,20 @@ def pack_tick(row: array, s: Any, layout: Layout) -> bool:
         ct = f.capture_time
         vals = [s.tick, s.time_s, s.now, s.lateness_s, s.compute_s, 1.0, f.frame_number, f.receive_time,
                 math.nan if ct is None else ct]
-        for p in poses.values():
-            vals += (p[0], p[1], p[2])
+        xyt = getattr(poses, "xyt", None)
+        if xyt is not None:  # an array frame (PoseArray): its present rows whole
+            vals += xyt[poses.present].ravel().tolist()
+        else:
+            for p in poses.values():
+                vals += (p[0], p[1], p[2])
     link_up, results, applied = s.link_up, out.results, out.applied
     if tuple(link_up) != layout.link or tuple(results) != layout.results or tuple(applied) != layout.applied:
         return False
     vals += link_up.values()
+    if getattr(results, "arrays", None) is not None and getattr(applied, "v", None) is not None:
+        row.extend(vals)
+        row.extend(_array_tick_values(results, applied))
+        return True
     code = STATUS_CODE
     for res in results.values():
         o = res.output
@@ -99,6 +107,22 @@ def pack_tick(row: array, s: Any, layout: Layout) -> bool:
         vals += (a[0], a[1])
     row.extend(vals)
     return True
+
+
+def _array_tick_values(results: Any, applied: Any) -> list[float]:
+    """The result and applied part of a row from an array tick's views (tick_views.Results /
+    Applied: the same numbers, in the same order, as their per-robot objects)."""
+    import numpy as np
+
+    from labctl.core.formation_array import STATUS_CODES as ARRAY_STATUSES
+
+    a = results.arrays
+    done = np.flatnonzero(results.mask)
+    code = np.array([STATUS_CODE[s] for s in ARRAY_STATUSES])
+    table = np.column_stack((a.u0, a.u1, a.e0, a.e1, a.z0, a.z1, a.meas0, a.meas1, a.ref0, a.ref1,
+                             code[a.status], a.sat))[done]
+    moved = np.flatnonzero(applied.mask)
+    return table.ravel().tolist() + np.column_stack((applied.v, applied.w))[moved].ravel().tolist()
 
 
 def pack_truth(row: array, tick: int, t: float, keys: tuple[str, ...], poses: Any, disturbances: Any) -> None:
