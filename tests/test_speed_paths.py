@@ -123,3 +123,17 @@ def test_an_array_tick_packs_the_same_row_as_its_per_robot_objects():
         fast_row, plain_row = array("d"), array("d")
         assert pack_tick(fast_row, s, layout_of(s, None)) and pack_tick(plain_row, plain, layout_of(plain, None))
         assert fast_row.tobytes() == plain_row.tobytes()
+
+
+@pytest.mark.parametrize("u, wrong", [([1.0, None], False), ([1, 2.0], False), ([1.0], True), ([1.0, "x"], True),
+                                      ([True, 0.0], True), ((1.0, 2.0), True), (None, True)])
+def test_the_record_check_finds_a_malformed_vector(u, wrong):
+    from labctl.session.reader import _malformed
+    from labctl.session.recorder import TOPIC_FRAME, TOPIC_TICK
+
+    robot = {"u": u, "e": [0.0, 0.0], "z_hat": [0.0, 0.0], "meas": [0.0, 0.0], "ref": [0.0, 0.0], "status": "ok", "sat": False}
+    tick = {"tick": 1, "t": 0.0, "now": 0.0, "link_up": {}, "applied": {}, "robots": {"R1": robot}}
+    assert bool(_malformed(TOPIC_TICK, tick)) is wrong
+    frame = {"tick": 1, "frame_number": 1, "receive_time": 0.0, "capture_time": None,
+             "poses": {"R0": [0.0, 0.0, 0.0], "R1": u + [0.0] if isinstance(u, list) else u}}
+    assert bool(_malformed(TOPIC_FRAME, frame)) is wrong

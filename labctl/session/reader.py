@@ -13,7 +13,8 @@ import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from itertools import chain
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 from orjson import loads
@@ -198,13 +199,19 @@ def _num(v: object) -> bool:
     return type(v) is float or type(v) is int
 
 
-_NUMBER_OR_NULL = frozenset({float, int, type(None)}).__contains__
 _NUMBER = frozenset({float, int}).__contains__
 
 
-def _vec(v: object, n: int) -> bool:
-    """A recorded vector of ``n`` numbers or nulls (a non-finite value when recorded)."""
-    return type(v) is list and len(v) == n and all(map(_NUMBER_OR_NULL, map(type, v)))
+_NUMBER_OR_NULL_TYPES = frozenset({float, int, type(None)})
+_ROBOT_VECTORS = ("u", "e", "z_hat", "meas", "ref")
+
+
+def _vecs(vectors: Iterable[object], n: int) -> bool:
+    """Every one of ``vectors`` a recorded vector of ``n`` numbers or nulls (a non-finite value
+    when recorded), checked in one pass over all their items."""
+    vectors = list(vectors)
+    return all(type(v) is list and len(v) == n for v in vectors) and \
+        _NUMBER_OR_NULL_TYPES.issuperset(map(type, chain.from_iterable(vectors)))  # type: ignore[arg-type]
 
 
 def _pairs_of_numbers(v: object) -> bool:
@@ -231,8 +238,7 @@ def _malformed(topic: str, rec: object) -> str:
         if type(robots) is not dict:
             return "robots is malformed"
         for name, r in robots.items():
-            if type(r) is not dict or not (_vec(r.get("u"), 2) and _vec(r.get("e"), 2) and _vec(r.get("z_hat"), 2)
-                                           and _vec(r.get("meas"), 2) and _vec(r.get("ref"), 2)):
+            if type(r) is not dict or not _vecs(map(r.get, _ROBOT_VECTORS), 2):
                 return f"robot {name!r} is malformed"
             if type(r.get("status")) is not str or type(r.get("sat")) is not bool:
                 return f"robot {name!r} status/sat are malformed"
@@ -242,7 +248,7 @@ def _malformed(topic: str, rec: object) -> str:
             return "frame_number/receive_time are malformed"
         if not (rec.get("capture_time") is None or _num(rec.get("capture_time"))):
             return "capture_time is malformed"
-        if type(poses) is not dict or not all(_vec(p, 3) for p in poses.values()):
+        if type(poses) is not dict or not _vecs(poses.values(), 3):
             return "poses are malformed"
         stamps = rec.get("stamps")
         if stamps is not None and not (type(stamps) is dict and all(
@@ -252,9 +258,9 @@ def _malformed(topic: str, rec: object) -> str:
             return "stamps are malformed"
     elif topic == TOPIC_TRUTH:
         poses, dist = rec.get("poses"), rec.get("disturbances")
-        if type(poses) is not dict or not all(_vec(p, 3) for p in poses.values()):
+        if type(poses) is not dict or not _vecs(poses.values(), 3):
             return "poses are malformed"
-        if type(dist) is not dict or not all(_vec(d, 2) for d in dist.values()):
+        if type(dist) is not dict or not _vecs(dist.values(), 2):
             return "disturbances are malformed"
     elif topic == TOPIC_EVENT:
         if not (_num(rec.get("time_s")) and type(rec.get("kind")) is str and type(rec.get("reason")) is str):
