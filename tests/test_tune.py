@@ -10,7 +10,7 @@ import sys
 
 import pytest
 import yaml
-from conftest import profile_dict
+from tests.conftest import profile_dict
 
 from labctl.errors import LabctlError
 from labctl.profile import load_profile, parse_profile
