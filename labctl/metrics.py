@@ -210,3 +210,50 @@ def profile_metrics(log: RunLog, profile) -> list[RobotMetrics]:
     return compute_metrics(
         log, list(spec.windows_s), spec.position_band_m, spec.distance_band_m, spec.angle_band_rad, starts
     )
+
+
+EFFORT_KEYS = ("omega_rms", "dv_rms", "domega_rms")
+"""Control effort per robot: ω RMS [rad/s], RMS of the per-tick change of v [m/s] and of ω [rad/s]."""
+
+
+def command_effort(log: RunLog) -> dict[str, dict[str, float]]:
+    """Per robot, the applied command's effort (:data:`EFFORT_KEYS`) over the whole run, computed
+    block by block (memory independent of the run's length); a tick without a command counts as 0."""
+    n = len(log.names)
+    sums = np.zeros((n, 3))
+    count, steps = 0, 0
+    previous: np.ndarray | None = None
+    for block in log.blocks():
+        cmd = np.nan_to_num(block.command)
+        if not cmd.shape[0]:
+            continue
+        joined = cmd if previous is None else np.concatenate([previous[None], cmd])
+        step = np.diff(joined, axis=0)
+        sums[:, 0] += np.sum(cmd[:, :, 1] ** 2, axis=0)
+        sums[:, 1] += np.sum(step[:, :, 0] ** 2, axis=0)
+        sums[:, 2] += np.sum(step[:, :, 1] ** 2, axis=0)
+        count += cmd.shape[0]
+        steps += step.shape[0]
+        previous = cmd[-1].copy()
+    out = {}
+    for i, name in enumerate(log.names):
+        out[name] = {
+            "omega_rms": float(np.sqrt(sums[i, 0] / count)) if count else 0.0,
+            "dv_rms": float(np.sqrt(sums[i, 1] / steps)) if steps else 0.0,
+            "domega_rms": float(np.sqrt(sums[i, 2] / steps)) if steps else 0.0,
+        }
+    return out
+
+
+def effort_ratio(candidate: dict[str, float], base: dict[str, float]) -> dict[str, float]:
+    """One robot's effort against a base run's: ``omega`` (ω RMS ratio), ``step`` (the RMS over v and
+    ω of the per-tick change ratios) and ``effort``, the larger of the two (1.0: the base's effort)."""
+    ratio = {k: _ratio(candidate[k], base[k]) for k in EFFORT_KEYS}
+    step = math.sqrt(0.5 * (ratio["dv_rms"] ** 2 + ratio["domega_rms"] ** 2))
+    return {"omega": ratio["omega_rms"], "step": step, "effort": max(ratio["omega_rms"], step)}
+
+
+def _ratio(value: float, base: float) -> float:
+    if base > 0.0:
+        return value / base
+    return 1.0 if value <= 0.0 else math.inf

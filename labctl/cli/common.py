@@ -194,6 +194,25 @@ def metrics_table(title: str, rows: list[tuple[str, list[RobotMetrics]]]) -> Tab
     return table
 
 
+def effort_table(title: str, rows: list[tuple[str, dict[str, dict[str, float]]]]) -> Table:
+    """One row per (run, robot): the applied command's effort (labctl.metrics.command_effort) and,
+    from the second run on, its effort ratio against the first run's same robot."""
+    from labctl.metrics import effort_ratio
+
+    table = Table(title=title, header_style="bold")
+    for column in ("run", "robot"):
+        table.add_column(column)
+    for column in ("ω RMS [rad/s]", "Δv RMS per tick [mm/s]", "Δω RMS per tick [mrad/s]", "effort vs first run"):
+        table.add_column(escape(column), justify="right")
+    base = rows[0][1] if rows else {}
+    for index, (run, effort) in enumerate(rows):
+        for robot, figures in effort.items():
+            ratio = effort_ratio(figures, base[robot])["effort"] if index and robot in base else None
+            table.add_row(run, robot, fmt_value(figures["omega_rms"]), fmt_value(figures["dv_rms"], 1000.0),
+                          fmt_value(figures["domega_rms"], 1000.0), "—" if ratio is None else f"×{ratio:.2f}")
+    return table
+
+
 def run_is_bounded(log: RunLog) -> bool:
     """True when every recorded error is finite and below 10 (m or rad): the run did not diverge."""
     import numpy as np

@@ -18,6 +18,7 @@ from labctl.cli.common import (
     JsonFlag,
     app,
     certificate_gate,
+    effort_table,
     err_console,
     fail_with,
     human,
@@ -35,7 +36,7 @@ from labctl.settings import DEFAULT_SESSIONS
 
 SIM_KEYS = ("ok", "sessions", "figures")
 SIM_SESSION_KEYS = ("profile", "controller", "seed", "duration_s", "tick_s", "ticks", "wall_s", "realtime_factor",
-                    "bounded", "robots", "session")
+                    "bounded", "robots", "effort", "session")
 
 
 @app.command(epilog=examples("labctl sim paper-exp1-adrc paper-exp1-pi --figures", "labctl sim profiles/paper-exp2-adrc.yaml --duration 10 --seed 3 --json",
@@ -54,7 +55,7 @@ def sim(
     allow_uncertified: AllowUncertified = False,
 ) -> None:
     """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
-    from labctl.metrics import metrics_to_json, profile_metrics
+    from labctl.metrics import command_effort, metrics_to_json, profile_metrics
     from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
     from labctl.sim.experiment import simulate
 
@@ -68,7 +69,7 @@ def sim(
             require("--rerun", RERUN)
     except LabctlError as exc:
         raise fail_with(exc) from None
-    rows, summary, logs, ok = [], [], [], True
+    rows, efforts, summary, logs, ok = [], [], [], [], True
     for profile, certificate in zip(loaded, certificates):
         try:
             folder = new_session_dir(out, profile.name)
@@ -81,6 +82,7 @@ def sim(
             log = simulate(profile, lambda done, total: bar.update(task, completed=done), recorder)
             wall = time.perf_counter() - t0
         metrics = profile_metrics(log, profile)
+        effort = command_effort(log)
         bounded = run_is_bounded(log)
         ok &= bounded
         log.save_npz(folder / "runlog.npz")
@@ -95,6 +97,7 @@ def sim(
             "realtime_factor": profile.duration_s / wall if wall > 0 else math.inf,
             "bounded": bounded,
             "robots": metrics_to_json(metrics),
+            "effort": effort,
         }
         (folder / "summary.json").write_text(json.dumps(result, indent=2))
         if recorder is not None:
@@ -112,6 +115,7 @@ def sim(
             stream.disconnect()
         summary.append({**result, "session": str(folder)})
         rows.append((profile.name, metrics))
+        efforts.append((profile.name, effort))
         logs.append((profile.name, log))
         err_console.print(
             f"{profile.name}: {log.t.size} ticks in {wall:.3f} s ({result['realtime_factor']:.0f}× real time"
@@ -119,6 +123,7 @@ def sim(
             + ("" if bounded else " — [red]DIVERGED[/]")
         )
     human(as_json).print(metrics_table("Tracking errors (simulation)", rows))
+    human(as_json).print(effort_table("Control effort (applied commands, whole run)", efforts))
     fig_dir = None
     if figures:
         fig_dir = (out / f"comparison-{'-vs-'.join(n for n, _ in logs)}") if len(logs) > 1 else Path(summary[0]["session"]) / "figures"

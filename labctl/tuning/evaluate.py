@@ -14,12 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labctl.metrics import profile_metrics
+from labctl.metrics import EFFORT_KEYS, effort_ratio, profile_metrics
+from labctl.metrics import command_effort as metrics_effort
 from labctl.profile import Profile, parse_profile
 from labctl.runlog import RunLog
-
-EFFORT_KEYS = ("omega_rms", "dv_rms", "domega_rms")
-"""Effort figures per robot: ω RMS [rad/s], per-tick change RMS of v [m/s] and of ω [rad/s]."""
 
 
 @dataclass(frozen=True)
@@ -34,15 +32,8 @@ class Evaluation:
 
 
 def command_effort(log: RunLog) -> dict[tuple[str, str], float]:
-    """ω RMS and per-tick change RMS of v and ω for each robot's applied command over the run."""
-    out: dict[tuple[str, str], float] = {}
-    for i, name in enumerate(log.names):
-        cmd = np.nan_to_num(log.command[:, i, :])
-        step = np.diff(cmd, axis=0)
-        out[(name, "omega_rms")] = float(np.sqrt(np.mean(cmd[:, 1] ** 2))) if cmd.size else 0.0
-        out[(name, "dv_rms")] = float(np.sqrt(np.mean(step[:, 0] ** 2))) if step.size else 0.0
-        out[(name, "domega_rms")] = float(np.sqrt(np.mean(step[:, 1] ** 2))) if step.size else 0.0
-    return out
+    """:func:`labctl.metrics.command_effort` keyed ``(robot, key)``."""
+    return {(robot, k): v for robot, figures in metrics_effort(log).items() for k, v in figures.items()}
 
 
 def summarize(log: RunLog, profile: Profile) -> Evaluation:
@@ -79,24 +70,14 @@ def mean_evaluation(runs: list[Evaluation]) -> Evaluation:
 
 
 def effort_ratios(candidate: Evaluation, base: Evaluation) -> dict[str, dict[str, float]]:
-    """Per robot: ``omega`` (ω RMS ratio), ``step`` (per-tick change ratio: the RMS over v and ω of
-    each change ratio) and ``effort`` (the larger), candidate over base."""
-    out: dict[str, dict[str, float]] = {}
+    """Per robot, :func:`labctl.metrics.effort_ratio` of the candidate's effort over the base's."""
     robots = dict.fromkeys(r for r, _ in base.effort)
-    for robot in robots:
-        ratio = {k: _ratio(candidate.effort[(robot, k)], base.effort[(robot, k)]) for k in EFFORT_KEYS}
-        step = math.sqrt(0.5 * (ratio["dv_rms"] ** 2 + ratio["domega_rms"] ** 2))
-        out[robot] = {"omega": ratio["omega_rms"], "step": step, "effort": max(ratio["omega_rms"], step)}
-    return out
+    return {
+        robot: effort_ratio({k: candidate.effort[(robot, k)] for k in EFFORT_KEYS}, {k: base.effort[(robot, k)] for k in EFFORT_KEYS})
+        for robot in robots
+    }
 
 
 def worst_effort(candidate: Evaluation, base: Evaluation) -> float:
     """The largest effort ratio over the robots (1.0: the base's effort)."""
     return max(r["effort"] for r in effort_ratios(candidate, base).values())
-
-
-def _ratio(value: float, base: float) -> float:
-    if base > 0.0:
-        return value / base
-    return 1.0 if value <= 0.0 else math.inf
-
