@@ -49,7 +49,8 @@ SYNTHETIC = """
 import sys, tempfile
 from pathlib import Path
 from labctl.cli import resolve_profile
-from labctl.cli.common import run_is_bounded, with_overrides
+from labctl.cli.common import with_overrides
+from labctl.metrics import run_is_bounded
 from labctl.metrics import profile_metrics
 from labctl.sim.experiment import SimulatedLab
 profile = with_overrides(resolve_profile("paper-exp1-adrc"), float(sys.argv[1]), None, None)

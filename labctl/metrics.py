@@ -257,3 +257,15 @@ def _ratio(value: float, base: float) -> float:
     if base > 0.0:
         return value / base
     return 1.0 if value <= 0.0 else math.inf
+
+
+def run_is_bounded(log: RunLog) -> bool:
+    """True when every recorded error is finite and below 10 (m or rad): the run did not diverge."""
+    any_finite = False
+    for block in log.blocks():  # one block at a time: flat memory for runs of any length
+        e = block.error
+        finite = e[np.isfinite(e)]
+        any_finite |= bool(finite.size)
+        if not np.all(np.abs(finite) < 10.0):
+            return False
+    return any_finite

@@ -213,20 +213,6 @@ def effort_table(title: str, rows: list[tuple[str, dict[str, dict[str, float]]]]
     return table
 
 
-def run_is_bounded(log: RunLog) -> bool:
-    """True when every recorded error is finite and below 10 (m or rad): the run did not diverge."""
-    import numpy as np
-
-    any_finite = False
-    for block in log.blocks():  # one block at a time: flat memory for runs of any length
-        e = block.error
-        finite = e[np.isfinite(e)]
-        any_finite |= bool(finite.size)
-        if not np.all(np.abs(finite) < 10.0):
-            return False
-    return any_finite
-
-
 def progress_bar(label: str, quiet: bool) -> Progress:
     """A progress bar on stderr; off with ``-q`` (the command's or labctl's) and when stderr is not a terminal."""
     return Progress(

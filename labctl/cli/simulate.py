@@ -26,7 +26,6 @@ from labctl.cli.common import (
     metrics_table,
     progress_bar,
     resolve_profile,
-    run_is_bounded,
     sessions_option,
     with_overrides,
     write_figures_progress,
@@ -55,7 +54,7 @@ def sim(
     allow_uncertified: AllowUncertified = False,
 ) -> None:
     """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
-    from labctl.metrics import command_effort, metrics_to_json, profile_metrics
+    from labctl.metrics import command_effort, metrics_to_json, profile_metrics, run_is_bounded
     from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
     from labctl.sim.experiment import simulate
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labctl.metrics import EFFORT_KEYS, effort_ratio, profile_metrics
+from labctl.metrics import EFFORT_KEYS, effort_ratio, profile_metrics, run_is_bounded
 from labctl.metrics import command_effort as metrics_effort
 from labctl.profile import Profile, parse_profile
 from labctl.runlog import RunLog
@@ -38,8 +38,6 @@ def command_effort(log: RunLog) -> dict[tuple[str, str], float]:
 
 def summarize(log: RunLog, profile: Profile) -> Evaluation:
     """The run's errors per metric window and its command effort."""
-    from labctl.cli.common import run_is_bounded
-
     errors = {
         (rm.robot, sig.signal, key): value
         for rm in profile_metrics(log, profile)
