@@ -83,7 +83,6 @@ CLASSES = [
     ("tick-nan", _with(tick_s=math.nan), ["tick_s = nan", "finite"]),
     ("robot-ticks", _with(duration_s=86400.0, tick_s=0.0002), ["duration_s = 86400.0", "robot-ticks"]),
     ("3000-robot-chain", _chain(3000), ["expands to more than 30000 YAML nodes"]),
-    ("600-robot-chain", _chain(600), ["robots", "at most 500 items"]),
     ("gains-1e300", _nested(["leader_gains", "omega"], [1e300, 40.0]), ["leader_gains.omega.0 = 1e+300", "less than"]),
     ("negative-seed", _with(seed=-1), ["seed = -1", "greater than or equal to 0"]),
     ("seed-2**70", _with(seed=2**70), ["seed = 1180591620717411303424", "less than or equal to 4294967295"]),
@@ -430,3 +429,17 @@ def test_zz_hypothesis_counts_reported(capsys):
         with capsys.disabled():
             print(f"\nprofile hardening: {len(CLASSES)} classes; mutated profiles: {COUNTS['valid']} valid, "
                   f"{COUNTS['refused']} refused (exit 2)")
+
+
+def test_more_robots_than_the_limit_are_refused_naming_it():
+    """A YAML file reaches the node limit first (3000-robot chain above); a profile built in Python
+    reaches MAX_ROBOTS."""
+    import yaml
+
+    from labctl.profile import parse_profile
+    from labctl.profile_types import MAX_ROBOTS
+
+    data = yaml.safe_load(_chain(MAX_ROBOTS + 1))
+    with pytest.raises(ProfileError) as info:
+        parse_profile(data)
+    assert "robots" in str(info.value) and f"at most {MAX_ROBOTS} items" in str(info.value)

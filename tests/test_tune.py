@@ -7,13 +7,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import astuple
 
 import pytest
 import yaml
-from tests.conftest import profile_dict
 
 from labctl.errors import LabctlError
 from labctl.profile import load_profile, parse_profile
+from tests.conftest import profile_dict
 
 pytest.importorskip("optuna")
 
@@ -68,7 +69,8 @@ def test_same_seed_same_search_whatever_the_workers():
     again = tune(base, small(trials=4, seeds=(1, 2), bounds=m12))
     pooled = tune(base, small(trials=4, seeds=(1, 2), bounds=m12, jobs=2))
     assert [t.params for t in one.trials] == [t.params for t in again.trials] == [t.params for t in pooled.trials]
-    assert one.best.score == again.best.score == pooled.best.score
+    for twin in (again, pooled):  # worker processes may round a sum differently in the last ulp
+        assert astuple(twin.best.score) == pytest.approx(astuple(one.best.score), rel=1e-12, abs=1e-15)
     other = tune(base, small(trials=4, seeds=(1, 2), bounds=m12, sampler_seed=4))
     assert [t.params for t in other.trials] != [t.params for t in one.trials]
 

@@ -125,7 +125,9 @@ def test_a_restarted_agent_rejoins_the_running_experiment(tmp_path):
 
     # R1 stopped while its leader's agent was gone and resumed through the normal rule afterwards
     r1 = read_session(_sessions(tmp_path / "agent-R1")[0])
-    lost = [t for t in r1.ticks if t["now"] >= killed_at and LEADER_AGENT_LOST in (t.get("extra_stops") or {}).values()]
+    # the span while R2's agent was gone (the run's last tick may stop R1 again: R2's agent ends first)
+    lost = [t for t in r1.ticks if killed_at <= t["now"] <= restarted_at + 1.0
+            and LEADER_AGENT_LOST in (t.get("extra_stops") or {}).values()]
     assert lost, "R1 never stopped"
     resumed = [t for t in r1.ticks if t["now"] > lost[-1]["now"] and t["applied"]["R1"] != [0.0, 0.0]]
     assert resumed, "R1 never resumed"
