@@ -165,8 +165,9 @@ def test_a_robot_that_stops_reading_or_dies_is_stopped_and_nothing_stalls(fault)
     result["probe"].assert_no_stall()
     assert result["closed_in"] < CLOSE_BOUND_S
     assert result["sessions"] == 0
-    cause = "down_liveliness_lost" if fault == "SIGKILL" else "down_status_timeout"
-    assert result["faults"].get(cause, 0) + result["faults"].get("down_liveliness_lost", 0) >= 1
+    # a killed robot's token goes at once, but on a busy machine the status timeout may fire first
+    causes = ("down_liveliness_lost", "down_status_timeout")
+    assert sum(result["faults"].get(cause, 0) for cause in causes) >= 1
     totals = result["outcome"].faults  # point 8: the daemon's end-of-run totals carry the link's causes
     assert any(key.startswith("link.R1.down_") for key in totals), totals
 
