@@ -30,7 +30,9 @@ from labctl.errors import LabctlError
 PREFIX = "labctl-ns"
 """Every namespace made here is named ``<PREFIX><pid>-<host>``."""
 NET = "10.213"
-IP_TIMEOUT_S = 10.0
+IP_TIMEOUT_S = 30.0
+"""Deadline of one `ip` call [s]: changing a link waits for the kernel's rtnl lock, which a namespace
+being torn down (the previous test's) can hold for seconds (10 s was seen in CI)."""
 
 
 class NetnsUnavailable(LabctlError):
