@@ -54,3 +54,35 @@ def test_bad_messages_are_dropped_counted_and_reported_once_per_cause():
 def test_a_slightly_fast_sender_clock_is_tolerated():
     report, drops = _decode(_msg(hlc=NOW_NS + 2 * 10**8))
     assert report is not None and not drops.counts
+
+
+class _Sample:
+    def __init__(self, payload: bytes) -> None:
+        self.payload = payload
+
+
+def test_a_missed_stop_arrives_with_a_control_reply_and_a_silent_supervisor_ends_the_run():
+    """The supervisor's stop is one put a congested link may drop: the same message from the
+    control queryable (polled all run long) stops the agent; after the start, a supervisor that
+    answers nothing for ``agents.supervisor_timeout_s`` ends the run with exit 4."""
+    from labctl.agents.agent import SUPERVISOR_LOST, AgentNode
+    from labctl.runtime.daemon import EXIT_FAULT
+    from labctl.runtime.registry import DriverContext
+    from tests.conftest import load
+
+    profile = load("zenoh-agents-exp1-adrc")
+    timeout = profile.agents.supervisor_timeout_s
+    node = AgentNode(profile, ["R3"], DriverContext(profile, None))
+    t0 = 1000.0
+    assert node.end_reason(t0 + 10 * timeout) is None  # no supervisor heard yet: pre-flight waits for it
+    node._on_control(_Sample(orjson.dumps({"run": False, "reason": "supervisor: not started yet"})))
+    assert node.stop_requested is None  # a stop before the start is no stop
+    node._on_control(_Sample(orjson.dumps({"run": True, "start_unix": 1.7e9})))
+    seen = node.control_seen_at
+    assert node.started and node.end_reason(seen + 0.9 * timeout) is None
+    reason, code = node.end_reason(seen + 1.1 * timeout)
+    assert code == EXIT_FAULT and reason.startswith(SUPERVISOR_LOST)
+    node._on_control(_Sample(b"\xff not json"))  # garbage refreshes nothing
+    assert node.control_seen_at == seen and node.drops.counts["undecodable control payload"] == 1
+    node._on_control_reply(type("Reply", (), {"ok": _Sample(orjson.dumps({"run": False, "reason": "duration reached"}))})())
+    assert node.end_reason(node.control_seen_at) == ("supervisor: duration reached", 0)

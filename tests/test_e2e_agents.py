@@ -118,3 +118,60 @@ def test_agents_run_experiment_1_and_a_killed_agent_stops_its_follower(tmp_path)
                             capture_output=True, text=True, timeout=120, env=ENV)
     assert replay.returncode == 0, replay.stderr
     assert "verified from the agents' own sessions" in replay.stderr
+
+
+def test_an_agent_whose_supervisor_is_killed_stops_and_ends_its_run(tmp_path):
+    """The supervisor (router, queryable, stop) SIGKILLed mid-run: its stop never comes, so the
+    leader's agent ends on ``agents.supervisor_timeout_s`` of unanswered control queries (exit 4,
+    the reason in its session), its robot stopped, instead of running out its own 60 s."""
+    port = free_port()
+    path, data = _profile(tmp_path, port, duration_s=40.0)
+    data["agents"]["robots"] = ["R3"]  # R2 and R1 controlled by the supervisor itself
+    data["agents"]["supervisor_timeout_s"] = 2.0
+    path.write_text(yaml.safe_dump(data))
+    endpoint = f"tcp/127.0.0.1:{port}"
+    procs = []
+    try:
+        supervisor = subprocess.Popen(
+            [sys.executable, "-m", "labctl", "run", str(path), "--out", str(tmp_path / "sup"), "--no-keyboard"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV,
+        )
+        procs.append(supervisor)
+        time.sleep(1.5)
+        for r in data["robots"]:
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--mode", "client",
+                 "--connect", endpoint, "--no-scouting", "--pose", ",".join(str(v) for v in r["initial_pose"])],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV,
+            ))
+        agent = subprocess.Popen(
+            [sys.executable, "-m", "labctl", "agent", str(path), "--robot", "R3", "--out", str(tmp_path / "agent"),
+             "--duration", "60"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV,
+        )
+        procs.append(agent)
+        deadline = time.monotonic() + 90
+        killed_at = None
+        while time.monotonic() < deadline and killed_at is None and agent.poll() is None:
+            time.sleep(0.2)
+            folders = _sessions(tmp_path / "agent")
+            try:
+                s = read_session(folders[0]) if folders else None
+            except Exception:
+                continue
+            moving = [t for t in s.ticks if not t.get("extra_stops")] if s else []
+            if moving and moving[-1]["t"] - moving[0]["t"] >= 2.0:
+                supervisor.send_signal(signal.SIGKILL)
+                killed_at = time.monotonic()
+        assert killed_at is not None, f"the agent never got going (exit {agent.poll()})"
+        _, err = agent.communicate(timeout=40)
+        ended_after = time.monotonic() - killed_at
+    finally:
+        stop_processes(procs)
+    print(f"the agent ended {ended_after:.1f} s after its supervisor was killed (supervisor_timeout_s 2 s)")
+    assert agent.returncode == 4, err[-2000:]
+    assert "supervisor unreachable" in err
+    s = read_session(_sessions(tmp_path / "agent")[0])
+    assert s.meta["exit_code"] == 4 and "supervisor unreachable" in s.meta["reason"]
+    after = [t for t in s.ticks if t["now"] > killed_at + 1.0]
+    assert after and all(t["applied"]["R3"] == [0.0, 0.0] for t in after)

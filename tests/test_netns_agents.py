@@ -16,7 +16,7 @@ could not see them. Time bounds are wide (a busy machine); the figures are print
 from __future__ import annotations
 
 import json
-import os
+import signal
 import subprocess
 import sys
 import threading
@@ -142,8 +142,11 @@ class Run:
         self.proxy.stdin.flush()
         return json.loads(self.proxy.stdout.readline())
 
-    def finish(self) -> None:
-        """Wait for the supervisor's end of the run, then stop the robots (they write their stats)."""
+    def finish(self, interrupt: bool = False) -> None:
+        """Wait for the supervisor's end of the run (``interrupt``: end it now with Ctrl-C, as an
+        operator would), then stop the robots (they write their stats)."""
+        if interrupt:
+            self.supervisor.send_signal(signal.SIGINT)
         self.supervisor.wait(timeout=60)
         self.supervisor_err.thread.join(timeout=10)
         self.err = self.supervisor_err.text()
@@ -225,13 +228,11 @@ def _resumed(session, robot: str, after: float):
     return moving[0]
 
 
-@pytest.mark.skipif(
-    os.environ.get("CI") == "true",
-    reason="after healing a cut, TCP's retransmission back-off can outlast this 14 s run on the CI machine "
-    "(R2 never came back in one CI run); run it locally as root",
-)
 def test_a_cut_link_and_a_frozen_host_stop_their_robots_and_the_formation_resumes_when_they_heal(lab, tmp_path):
-    run = Run(lab, tmp_path, duration_s=14.0)
+    """The run is long (90 s) and ended by Ctrl-C once the formation is back after the thaw:
+    after a heal, TCP's retransmission back-off (longer when a slow ``ip`` call lengthened the
+    cut) decides when R2's link returns, which no fixed run length covers on a busy machine."""
+    run = Run(lab, tmp_path, duration_s=90.0)
     try:
         run.start()
         run.wait_resumed("R1", 0.0, 2 * PREFLIGHT_S)
@@ -246,10 +247,11 @@ def test_a_cut_link_and_a_frozen_host_stop_their_robots_and_the_formation_resume
         time.sleep(1.0)
         thawed_at = time.monotonic()
         lab.freeze("h1", False)
-        run.finish()
+        run.wait_resumed("R1", thawed_at, 30)
+        run.finish(interrupt=True)
     finally:
         stop_processes(run.procs)
-    assert run.supervisor.returncode == 0, run.err[-3000:]
+    assert run.supervisor.returncode == 130, run.err[-3000:]
     r1, r2 = run.session("R1"), run.session("R2")
     timeout = run.data["agents"]["leader_timeout_s"]
     # cut: the follower stops within the leader timeout, the cut-off robot on its watchdog

@@ -10,9 +10,15 @@ agent process stops when that leader's agent is gone or silent longer than
 ``agents.leader_timeout_s`` (:class:`AgentNode`). It writes its own session, which
 ``labctl replay`` verifies bit for bit like any other.
 
-Joining a running experiment (an agent restarted mid-run): the agent asks the supervisor's
-queryable on ``labctl/<lab>/control`` for the experiment's start time (every
-``CONTROL_QUERY_PERIOD_S`` until it has one), so its ticks keep the common index
+The supervisor's stop is one put that a congested link may drop (DROP congestion control: a
+peer that stops reading never stalls the supervisor), so the agent also asks the supervisor's
+queryable on ``labctl/<lab>/control`` every ``CONTROL_QUERY_PERIOD_S`` for the whole run (a
+thread of its own, off the tick): a stop it missed arrives with the next reply, and a
+supervisor that has answered nothing for ``agents.supervisor_timeout_s`` ends the run (robots
+stopped, exit 4) instead of leaving the agent to run out its own duration.
+
+Joining a running experiment (an agent restarted mid-run): the same replies carry the
+experiment's start time, so its ticks keep the common index
 ``k = (t − start)/h``. While its controller has no state for a robot (observers initialised
 from fresh poses) that robot is held stopped (``agent_joining``); its followers hold theirs
 while it reports that reason (``leader_agent_joining``; in the same process they stop with it,
@@ -27,6 +33,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -48,7 +55,7 @@ from labctl.agents.bus import (
 from labctl.errors import ProfileError
 from labctl.profile import Profile
 from labctl.runtime.assembly import build_drivers
-from labctl.runtime.daemon import Daemon, RunOutcome
+from labctl.runtime.daemon import EXIT_FAULT, Daemon, RunOutcome
 from labctl.runtime.ports import DriverError
 from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import LEADER_STOPPED
@@ -61,7 +68,8 @@ NOT_STARTED = "waiting_for_supervisor_start"
 JOINING = "agent_joining"
 LEADER_JOINING = "leader_agent_joining"
 CONTROL_QUERY_PERIOD_S = 0.5
-"""How often [s] an agent without a start time asks the supervisor's control queryable."""
+"""How often [s] an agent asks the supervisor's control queryable (start time, stop, presence)."""
+SUPERVISOR_LOST = "supervisor unreachable"
 OPEN_RETRY_S = 0.25
 """Pause [s] between attempts to reach the bus at start."""
 BUS_NOT_UP = "bus not reachable yet at start (retried)"
@@ -138,6 +146,8 @@ class AgentNode:
         self.started = not profile.agents.wait_for_start
         self.start_unix: float | None = None
         self.stop_requested: str | None = None
+        self.control_seen_at: float | None = None
+        """When the last valid control message (put or query reply) arrived [s, time.monotonic]."""
         self.joining: set[str] = set()
         """Robots held until their controller has state (the agent started after the experiment's start)."""
         self.has_state: Callable[[str], bool] = lambda robot: True
@@ -147,6 +157,8 @@ class AgentNode:
         self._declared: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._last_tick: dict[str, int] = {}
+        self._poll_stop = threading.Event()
+        self._poller: threading.Thread | None = None
 
     async def open(self, timeout_s: float = 0.0) -> None:
         """Open the bus session, retrying for up to ``timeout_s`` [s] while its endpoint cannot
@@ -193,13 +205,34 @@ class AgentNode:
         for robot in self.robots:
             self._declared.append(session.liveliness().declare_token(agent_alive_key(self.lab, robot)))
 
+    def start_control_poll(self) -> None:
+        """Ask the control queryable every ``CONTROL_QUERY_PERIOD_S`` on a thread of its own until :meth:`release`."""
+        def poll() -> None:
+            while not self._poll_stop.is_set():
+                self.query_control()
+                self._poll_stop.wait(CONTROL_QUERY_PERIOD_S)
+
+        self._poller = threading.Thread(target=poll, name="agent-control-poll", daemon=True)
+        self._poller.start()
+
+    def end_reason(self, now: float) -> tuple[str, int] | None:
+        """Why the run must end at ``now`` [s, monotonic] and its exit code, None while it goes on:
+        the supervisor stopped the experiment (0), or after the start it has been silent longer
+        than ``agents.supervisor_timeout_s`` (:data:`EXIT_FAULT`)."""
+        if self.stop_requested:
+            return f"supervisor: {self.stop_requested}", 0
+        seen, timeout = self.control_seen_at, self.profile.agents.supervisor_timeout_s
+        if self.started and seen is not None and now - seen > timeout:
+            return f"{SUPERVISOR_LOST}: no control reply for {now - seen:.1f} s (agents.supervisor_timeout_s {timeout:g} s)", EXIT_FAULT
+        return None
+
     def query_control(self) -> None:
         """Ask the supervisor's control queryable for the experiment's state (the reply comes
         on Zenoh's thread; never blocks: a full queue drops the query, the next one follows)."""
         import zenoh
 
         session = self._session
-        if session is None:
+        if session is None or self._closed:
             return
         try:
             session.get(
@@ -227,6 +260,7 @@ class AgentNode:
         except (orjson.JSONDecodeError, KeyError, TypeError):
             self.drops.drop("undecodable control payload")
             return
+        self.control_seen_at = time.monotonic()
         if run:
             self.started = True
             start = data.get("start_unix")
@@ -298,6 +332,9 @@ class AgentNode:
     async def release(self) -> None:
         """Undeclare (bounded: a stuck session is left to its pool) and release the session."""
         self._closed = True
+        self._poll_stop.set()
+        if self._poller is not None:
+            await asyncio.to_thread(self._poller.join, 2 * CONTROL_QUERY_PERIOD_S)
         declared, self._declared = list(self._declared), []
         session, self._session = self._session, None
         self._publishers = {}
@@ -305,25 +342,20 @@ class AgentNode:
 
 
 class StartWait:
-    """The agent's pre-flight condition "the supervisor gave the start time": asks the
-    supervisor's control queryable every ``CONTROL_QUERY_PERIOD_S`` until it has one. A stop
-    from the supervisor that arrives meanwhile (the experiment ended before this agent was
-    ready) is passed to ``request_stop`` at once, instead of waiting out the pre-flight."""
+    """The agent's pre-flight condition "the supervisor gave the start time" (the node's control
+    poll asks for it). A stop from the supervisor that arrives meanwhile (the experiment ended
+    before this agent was ready) is passed to ``request_stop`` at once, instead of waiting out
+    the pre-flight."""
 
     def __init__(self, node: AgentNode, request_stop: Callable[[str], None]) -> None:
         self.node = node
         self.request_stop = request_stop
-        self._next_query = 0.0
 
     def __call__(self) -> str | None:
         if self.node.stop_requested:
             self.request_stop(f"supervisor: {self.node.stop_requested}")
         if self.node.start_unix is not None:
             return None
-        now = time.monotonic()
-        if now >= self._next_query:
-            self.node.query_control()
-            self._next_query = now + CONTROL_QUERY_PERIOD_S
         return "no start time from the supervisor yet"
 
 
@@ -385,7 +417,7 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
     daemon = Daemon(
         run_profile, clock, source, links, controlled=robots, leader_chain="direct", extra_stops=node.extra_stops,
         telemetry=[recorder, node], context=context, status=status, on_event=on_event,
-        tick_hooks=[lambda k: daemon.request_stop(f"supervisor: {node.stop_requested}") if node.stop_requested else None],
+        tick_hooks=[lambda k: daemon.request_stop(*end) if (end := node.end_reason(time.monotonic())) else None],
         preflight_checks=[StartWait(node, lambda reason: daemon.request_stop(reason))] if wait else None,
         open_extra=node.announce,
         start_at=(lambda: _tick_zero(node, profile.tick_s)) if wait else None,
@@ -396,6 +428,7 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
         if on_bus_open is not None:
             on_bus_open()
         node.declare()
+        node.start_control_poll()
         outcome = await daemon.run()
     finally:
         await node.release()
