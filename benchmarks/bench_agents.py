@@ -12,10 +12,13 @@
    core), merge time per tick (median, p99), reports received vs sent.
 3. Fleet (``--fleet``): real processes on one host, as in the lab — the supervisor
    (``labctl run``, Zenoh router), one robot process per robot and the agents
-   (``labctl agent``), for ``--seconds``: layouts ``N:P`` = N robots (a chain behind one
-   circling leader) in P agent processes. Per layout: missed ticks per agent process (median,
-   max; the engine's count, else the session's tick gaps), the supervisor's missed ticks and
-   CPU (% of one core, middle half of its run), telemetry latency p99 (a probe subscribed to
+   (``labctl agent``), for ``--seconds``: layouts ``N:P[:K]`` = N robots (a chain behind one
+   circling leader) in P agent processes, their hardware stand-ins in K robot-emulator
+   processes (default N: one each; the emulator takes several ``--robot``). Per layout: the
+   1-minute load average at its start, missed ticks per agent process (median, max; the
+   engine's count, else the session's tick gaps), the supervisor's missed ticks, CPU (% of one
+   core, middle half of the supervisor's run) of the supervisor, the agents and the emulators,
+   telemetry latency p99 (a probe subscribed to
    three robots' telemetry: receive time minus the message's HLC stamp), and whether every
    process started and closed cleanly (exit 0, no traceback). ``--before REV`` runs the same
    single-robot layouts from a git worktree of REV too, interleaved round by round.
@@ -240,8 +243,18 @@ def _clean(stderr: str) -> bool:
     return "Traceback" not in stderr and "Error" not in stderr
 
 
-def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, agent_args: list[str]) -> dict:
-    """One fleet run (see the module docstring); ``tree``: a checkout to run instead of this one."""
+def _cpu_pct(samples: list[tuple[float, float]], window: tuple[float, float]) -> float:
+    """CPU [% of one core] of one process over ``window`` [s, monotonic] from its (time, CPU s) samples."""
+    mid = [x for x in samples if window[0] <= x[0] <= window[1]]
+    return 100 * (mid[-1][1] - mid[0][1]) / (mid[-1][0] - mid[0][0]) if len(mid) > 1 else float("nan")
+
+
+def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, agent_args: list[str], k: int | None = None) -> dict:
+    """One fleet run (see the module docstring); ``tree``: a checkout to run instead of this one;
+    ``k``: robot-emulator processes (default one per robot; several robots each need a tree
+    whose emulator takes several ``--robot``)."""
+    k = n if k is None else k
+    load = os.getloadavg()[0]
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     work.mkdir(parents=True)
@@ -259,11 +272,13 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
                                stdout=subprocess.DEVNULL, stderr=(work / "stderr-supervisor.txt").open("w"), env=env)
         procs.append(sup)
         _wait_listening(port, 60.0)
-        for r in data["robots"]:
-            procs.append(subprocess.Popen(
-                py + ["labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--mode", "client", "--connect", endpoint,
-                      "--no-scouting", "--pose", ",".join(str(v) for v in r["initial_pose"])],
+        emulators = []
+        for part in [data["robots"][i * n // k:(i + 1) * n // k] for i in range(k)]:
+            named = [a for r in part for a in ("--robot", r["name"], "--pose", ",".join(str(v) for v in r["initial_pose"]))]
+            emulators.append(subprocess.Popen(
+                py + ["labctl.drivers.zenoh_bus.robot", *named, "--mode", "client", "--connect", endpoint, "--no-scouting"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        procs += emulators
         time.sleep(2.0)  # the robots' sessions up before the agents connect
         agents = []
         for i, group in enumerate(groups):
@@ -278,7 +293,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
         deadline = started + seconds + 120
         while sup.poll() is None and time.monotonic() < deadline:
             now = time.monotonic()
-            for proc in [sup, *agents]:
+            for proc in [sup, *agents, *emulators]:
                 c = _cpu_s(proc.pid)
                 if c is not None:
                     cpu.setdefault(proc.pid, []).append((now, c))
@@ -302,23 +317,22 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     known = [m for m in missed if m is not None]
     lat = np.asarray(probe.latencies[len(probe.latencies) // 10:]) if probe is not None else np.asarray([])
     samples = cpu.get(sup.pid, [])
-    middle = [s for s in samples if samples[0][0] + (samples[-1][0] - samples[0][0]) / 4 <= s[0]
-              <= samples[0][0] + 3 * (samples[-1][0] - samples[0][0]) / 4] if len(samples) > 4 else []
-    sup_cpu = 100 * (middle[-1][1] - middle[0][1]) / (middle[-1][0] - middle[0][0]) if len(middle) > 1 else float("nan")
-    agent_cpu = []
-    for a in agents:
-        s = cpu.get(a.pid, [])
-        mid = [x for x in s if middle and middle[0][0] <= x[0] <= middle[-1][0]]
-        if len(mid) > 1:
-            agent_cpu.append(100 * (mid[-1][1] - mid[0][1]) / (mid[-1][0] - mid[0][0]))
+    window = (samples[0][0] + (samples[-1][0] - samples[0][0]) / 4, samples[0][0] + 3 * (samples[-1][0] - samples[0][0]) / 4) \
+        if len(samples) > 4 else (math.inf, -math.inf)
+    sup_cpu = _cpu_pct(samples, window)
+    agent_cpu = [c for a in agents if math.isfinite(c := _cpu_pct(cpu.get(a.pid, []), window))]
+    robot_cpu = [c for e in emulators if math.isfinite(c := _cpu_pct(cpu.get(e.pid, []), window))]
     stats = sup_meta.get("ticks_stats") or {}
     return {
-        "robots": n, "agents": p, "tree": "before" if tree is not None else "after", "args": " ".join(agent_args),
+        "robots": n, "agents": p, "emulators": k, "load_1min": load,
+        "tree": "before" if tree is not None else "after", "args": " ".join(agent_args),
         "missed_median": float(np.median(known)) if known else None, "missed_max": max(known) if known else None,
         "agents_without_ticks": len(missed) - len(known),
         "ticks_per_agent": int(round(seconds / data["tick_s"])),
         "sup_missed": stats.get("missed"), "sup_cpu_pct": sup_cpu,
         "agent_cpu_pct_median": float(np.median(agent_cpu)) if agent_cpu else float("nan"),
+        "agent_cpu_pct_total": float(np.sum(agent_cpu)) if agent_cpu else float("nan"),
+        "emulator_cpu_pct_total": float(np.sum(robot_cpu)) if robot_cpu else float("nan"),
         "latency_p99_ms": 1e3 * float(np.quantile(lat, 0.99)) if lat.size else float("nan"),
         "latency_median_ms": 1e3 * float(np.median(lat)) if lat.size else float("nan"),
         "sup_exit": sup.returncode, "sup_clean": _clean(sup_err), "sup_reason": sup_meta.get("reason"),
@@ -345,13 +359,13 @@ def fleet_main(args) -> None:
     results = []
     try:
         for rnd in range(args.rounds):
-            for n, p in layouts:
+            for n, p, *k in layouts:
                 runs = list(variants)
-                if before is not None and n == p:
+                if before is not None and n == p and not k:
                     runs.insert(0, (before, []))
                 for tree, extra in runs:
                     tag = f"r{rnd}-{n}-{p}-{'b' if tree else 'a'}-{len(results)}"
-                    r = run_fleet(n, p, args.seconds, work / tag, tree, extra)
+                    r = run_fleet(n, p, args.seconds, work / tag, tree, extra, k[0] if k else None)
                     r["round"] = rnd
                     results.append(r)
                     print(json.dumps(r), flush=True)
@@ -361,12 +375,14 @@ def fleet_main(args) -> None:
         if args.keep is None:
             shutil.rmtree(work, ignore_errors=True)
     print()
-    print("| tree | robots / agent processes | agent options | missed ticks per agent, median / max (of N) | supervisor missed | supervisor CPU % | agent CPU % (median) | telemetry p99 [ms] | start + close ok |")
+    print("| tree | robots / agent / emulator processes | agent options | load (1 min) | missed ticks per agent, median / max (of N) | "
+          "supervisor missed | CPU % supervisor / agents (sum; median) / emulators (sum) | telemetry p99 [ms] | start + close ok |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in results:
         ok = r["sup_exit"] == 0 and r["sup_clean"] and r["agent_exits"] == [0] and r["agents_clean"] == r["agents"]
-        print(f"| {r['tree']} | {r['robots']} / {r['agents']} | {r['args'] or 'default'} | {r['missed_median']} / {r['missed_max']} "
-              f"(of {r['ticks_per_agent']}) | {r['sup_missed']} | {r['sup_cpu_pct']:.1f} | {r['agent_cpu_pct_median']:.1f} | "
+        print(f"| {r['tree']} | {r['robots']} / {r['agents']} / {r['emulators']} | {r['args'] or 'default'} | {r['load_1min']:.1f} | "
+              f"{r['missed_median']} / {r['missed_max']} (of {r['ticks_per_agent']}) | {r['sup_missed']} | "
+              f"{r['sup_cpu_pct']:.0f} / {r['agent_cpu_pct_total']:.0f}; {r['agent_cpu_pct_median']:.0f} / {r['emulator_cpu_pct_total']:.0f} | "
               f"{r['latency_p99_ms']:.1f} | {'yes' if ok else _failure(r)} |")
 
 
@@ -379,7 +395,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--counts", default="3,10,30")
     parser.add_argument("--fleet", action="store_true", help="real processes: supervisor, robots and agents")
-    parser.add_argument("--layouts", default="3:3,10:10,30:30,30:6,30:3", help="N:P = N robots in P agent processes")
+    parser.add_argument("--layouts", default="3:3,10:10,30:30,30:6,30:3", help="N:P[:K] = N robots in P agent processes (and K robot-emulator processes, default N)")
     parser.add_argument("--variants", action="append", default=[],
                         help="more agent options to run each layout with, e.g. '--timer spin' (repeatable)")
     parser.add_argument("--rounds", type=int, default=1)

@@ -2,10 +2,15 @@
 
     python -m labctl.drivers.zenoh_bus.robot --robot R1 --lab lab \\
         --connect tcp/127.0.0.1:7447 --no-scouting --pose 0,0,0
+    python -m labctl.drivers.zenoh_bus.robot --robot R1 --pose 0,0,0 --robot R2 --pose 0.3,0,0 ...
+
+Several ``--robot``: one process emulates them all on one Zenoh session, stepped together (a
+bench's hardware stand-ins as a few processes instead of one per robot); each robot keeps its
+own keys, watchdog, stale rule, counters and summary line, exactly as if alone.
 
 It declares its liveliness token ``labctl/<lab>/robot/<robot>/alive``, takes commands from
-``.../cmd``, integrates its motion with :class:`labctl.sim.plant.Plant` (one robot, fixed step
-``--rate`` Hz), and publishes
+``.../cmd``, integrates its motion with :class:`labctl.sim.plant.Plant` (one plant for the
+process's robots, fixed step ``--rate`` Hz), and publishes
 
 * ``.../status`` — at once for every valid command (``seq_ack`` = its seq, so the host measures
   the round trip) and every ``--status-period`` seconds;
@@ -65,14 +70,16 @@ def _pose(text: str) -> Pose:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m labctl.drivers.zenoh_bus.robot", description=__doc__.split("\n")[0])
-    p.add_argument("--robot", required=True, help="the <robot> chunk of its keys")
+    p.add_argument("--robot", action="append", required=True,
+                   help="the <robot> chunk of its keys (repeatable: several robots in one process, one session)")
     p.add_argument("--lab", default="lab")
     p.add_argument("--mode", choices=["peer", "client"], default="peer")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
     p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint (repeatable)")
     p.add_argument("--no-scouting", action="store_true", help="multicast and gossip scouting off")
     add_auth_arguments(p)
-    p.add_argument("--pose", type=_pose, default=Pose(0.0, 0.0, 0.0), help="initial x,y,theta [m, m, rad]")
+    p.add_argument("--pose", type=_pose, action="append", default=[],
+                   help="initial x,y,theta [m, m, rad] (repeatable: one per --robot, in order; default 0,0,0)")
     p.add_argument("--rate", type=float, default=200.0, help="integration and pose rate [Hz]")
     p.add_argument("--status-period", type=float, default=0.05, help="status heartbeat period [s]")
     p.add_argument("--watchdog", type=float, default=WATCHDOG_S, help="stop after this long without a command [s]")
@@ -85,8 +92,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--noise-m", type=float, default=0.0, help="pose position noise [m]")
     p.add_argument("--noise-rad", type=float, default=0.0, help="pose heading noise [rad]")
     p.add_argument("--battery-v", type=float, default=12.0)
-    p.add_argument("--stats-out", default=None, help="write a JSON summary here at exit")
+    p.add_argument("--stats-out", default=None,
+                   help="write a JSON summary here at exit (several robots: a path with {robot}, one file each)")
     args = p.parse_args(argv)
+    args.robot = list(dict.fromkeys(args.robot))
+    if args.pose and len(args.pose) != len(args.robot):
+        p.error(f"--pose: {len(args.pose)} given for {len(args.robot)} robots (one per --robot, or none)")
+    args.poses = args.pose or [Pose(0.0, 0.0, 0.0)] * len(args.robot)
+    if len(args.robot) > 1 and args.user:
+        p.error("--user: one robot per process on a lab with access control (each device authenticates as its robot)")
+    if len(args.robot) > 1 and args.stats_out and "{robot}" not in args.stats_out:
+        p.error("--stats-out: with several robots the path needs {robot} (one file per robot)")
     if not args.rate > 0 or not args.status_period > 0 or not args.watchdog > 0:
         p.error("--rate, --status-period and --watchdog must be positive")
     return args
@@ -124,19 +140,15 @@ class StaleCommands:
         return False
 
 
-class RobotProcess:
-    """One emulated robot on the bus (see the module docstring)."""
+class EmulatedRobot:
+    """One emulated robot's end of the bus: its keys, newest command, watchdog, stale rule and
+    counters (see the module docstring). Its motion lives in the process's shared plant."""
 
-    def __init__(self, args: argparse.Namespace) -> None:
+    def __init__(self, name: str, args: argparse.Namespace) -> None:
         self.args = args
-        self.name = args.robot
-        self.h = 1.0 / args.rate
-        geometry = WheelGeometry(args.wheel_radius, args.wheel_base, args.wheel_speed_max)
-        config = PlantConfig(h=self.h, substeps=2, position_noise_m=args.noise_m, heading_noise_rad=args.noise_rad)
-        self.plant = Plant(config, {self.name: (args.pose, geometry)})
-        self._state = self.plant.robots[self.name]
-        self.keys = {leaf: codec.robot_key(args.lab, self.name, leaf) for leaf in ("cmd", "status", "alive")}
-        self.pose_key = codec.pose_key(args.lab, self.name)
+        self.name = name
+        self.keys = {leaf: codec.robot_key(args.lab, name, leaf) for leaf in ("cmd", "status", "alive")}
+        self.pose_key = codec.pose_key(args.lab, name)
         self._lock = threading.Lock()
         self._cmd: codec.Command | None = None  # newest valid command
         self._cmd_at = -math.inf  # its arrival [s, monotonic]
@@ -149,8 +161,30 @@ class RobotProcess:
         stale_after = args.watchdog if args.stale_after is None else args.stale_after
         self.stale = StaleCommands(stale_after) if stale_after > 0 else None
         self._keep_latencies = args.stats_out is not None
-        self._running = True
+        self._state = None  # its _RobotPlant (wheel speeds for the status)
         self._status_pub = None
+        self._pose_pub = None
+        self._declared: list = []
+        self.next_status = -math.inf
+
+    def declare(self, session: zenoh.Session, state) -> None:
+        """Token, status and pose publishers, command subscriber (express, DROP: never stalls)."""
+        drop = zenoh.CongestionControl.DROP
+        self._state = state
+        token = session.liveliness().declare_token(self.keys["alive"])
+        self._status_pub = session.declare_publisher(self.keys["status"], congestion_control=drop, express=True)
+        self._pose_pub = session.declare_publisher(self.pose_key, congestion_control=drop, express=True)
+        subscriber = session.declare_subscriber(self.keys["cmd"], self._on_cmd)
+        self._declared = [subscriber, self._pose_pub, self._status_pub, token]
+
+    def undeclare(self) -> None:
+        for entity in self._declared:
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass
+        self._declared = []
+        self._status_pub = self._pose_pub = None
 
     # -- Zenoh callback ------------------------------------------------------------------
     def _on_cmd(self, sample: zenoh.Sample) -> None:
@@ -172,7 +206,7 @@ class RobotProcess:
         if self._keep_latencies and len(self.latencies) < 1_000_000:
             self.latencies.append(now - cmd.t)
             self.received.append((now, cmd.t, cmd.v, cmd.omega, cmd.stop))
-        self._publish_status()
+        self.publish_status()
 
     def _reject(self, cause: str, message: str) -> None:
         count = self.rejected.get(cause, 0) + 1
@@ -180,19 +214,12 @@ class RobotProcess:
         if count == 1:
             print(message, file=sys.stderr, flush=True)
 
-    def _publish_status(self) -> None:
-        pub = self._status_pub
-        if pub is None:
+    def publish_status(self) -> None:
+        pub, s = self._status_pub, self._state
+        if pub is None or s is None:
             return
-        s = self._state
         status = codec.Status(
-            self._seq_ack,
-            time.monotonic(),
-            self.args.battery_v,
-            s.w_right,
-            s.w_left,
-            self.stopped,
-            self.rx,
+            self._seq_ack, time.monotonic(), self.args.battery_v, s.w_right, s.w_left, self.stopped, self.rx,
             sum(self.rejected.values()),
         )
         try:
@@ -200,42 +227,69 @@ class RobotProcess:
         except zenoh.ZError:
             pass
 
-    # -- main loop -----------------------------------------------------------------------
+    # -- the process's step --------------------------------------------------------------
+    def wheels(self, now: float) -> tuple[float, float]:
+        """The (v [m/s], ω [rad/s]) to apply at ``now`` [s]: zero when stopped or past the watchdog."""
+        with self._lock:
+            cmd, cmd_at = self._cmd, self._cmd_at
+        self.stopped = cmd is None or cmd.stop or now - cmd_at > self.args.watchdog
+        return (0.0, 0.0) if self.stopped else (cmd.v, cmd.omega)
+
+    def publish_pose(self, frame: int, pose: Pose, now: float) -> None:
+        pub = self._pose_pub
+        if pub is not None:
+            pub.put(codec.encode_pose(frame, pose.x, pose.y, pose.theta, capture_time=now))
+        if now >= self.next_status:
+            self.next_status = now + self.args.status_period
+            self.publish_status()
+
+    def summary(self, frames: int, wall: float, cpu: float) -> dict:
+        """The JSON summary of the module docstring (CPU and RSS: the whole process's)."""
+        return {
+            "robot": self.name, "rx": self.rx, "rejected": self.rejected, "steps": frames, "wall_s": wall, "cpu_s": cpu,
+            "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+        }
+
+
+class RobotProcess:
+    """One process emulating one or several robots on one Zenoh session, stepped together (see
+    the module docstring): each robot keeps its own keys, watchdog and counters."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.names = list(args.robot)
+        self.h = 1.0 / args.rate
+        geometry = WheelGeometry(args.wheel_radius, args.wheel_base, args.wheel_speed_max)
+        config = PlantConfig(h=self.h, substeps=2, position_noise_m=args.noise_m, heading_noise_rad=args.noise_rad)
+        self.plant = Plant(config, {name: (pose, geometry) for name, pose in zip(self.names, args.poses)})
+        self.robots = [EmulatedRobot(name, args) for name in self.names]
+        self._running = True
+
     def request_stop(self, *_args) -> None:
         self._running = False
+
+    def _step(self, frame: int, now: float) -> None:
+        self.plant.apply({r.name: r.wheels(now) for r in self.robots})
+        self.plant.advance()
+        poses = self.plant.measure()
+        for r in self.robots:
+            r.publish_pose(frame, poses[r.name], now)
 
     def run(self) -> int:
         args = self.args
         session = open_session(args.mode, args.listen, args.connect, not args.no_scouting, not args.no_scouting, auth_overlay(args))
-        drop = zenoh.CongestionControl.DROP
-        token = session.liveliness().declare_token(self.keys["alive"])
-        self._status_pub = session.declare_publisher(self.keys["status"], congestion_control=drop, express=True)
-        pose_pub = session.declare_publisher(self.pose_key, congestion_control=drop, express=True)
-        subscriber = session.declare_subscriber(self.keys["cmd"], self._on_cmd)
-        print(f"ready {self.name}", flush=True)
+        for r in self.robots:
+            r.declare(session, self.plant.robots[r.name])
+        for name in self.names:
+            print(f"ready {name}", flush=True)
         t0 = time.monotonic()
         cpu0 = time.process_time()
         frame = 0
         next_step = time.monotonic()
-        next_status = next_step
         try:
             while self._running:
-                now = time.monotonic()
-                with self._lock:
-                    cmd, cmd_at = self._cmd, self._cmd_at
-                if cmd is None or cmd.stop or now - cmd_at > args.watchdog:
-                    self.stopped = True
-                    self.plant.apply({self.name: (0.0, 0.0)})
-                else:
-                    self.stopped = False
-                    self.plant.apply({self.name: (cmd.v, cmd.omega)})
-                self.plant.advance()
                 frame += 1
-                pose = self.plant.measure()[self.name]
-                pose_pub.put(codec.encode_pose(frame, pose.x, pose.y, pose.theta, capture_time=now))
-                if now >= next_status:
-                    next_status = now + args.status_period
-                    self._publish_status()
+                self._step(frame, time.monotonic())
                 next_step += self.h
                 delay = next_step - time.monotonic()
                 if delay > 0:
@@ -243,32 +297,23 @@ class RobotProcess:
                 elif delay < -0.1:  # fell far behind (suspended?): resynchronise instead of racing
                     next_step = time.monotonic()
         finally:
-            self.stopped = True
-            self._publish_status()
+            for r in self.robots:
+                r.stopped = True
+                r.publish_status()
             wall = time.monotonic() - t0
             cpu = time.process_time() - cpu0
-            for entity in (subscriber, pose_pub, self._status_pub, token):
-                try:
-                    entity.undeclare()
-                except zenoh.ZError:
-                    pass
-            self._status_pub = None
+            for r in self.robots:
+                r.undeclare()
             closer = threading.Thread(target=_close_quietly, args=(session,), daemon=True)
             closer.start()
             closer.join(CLOSE_TIMEOUT_S)  # Zenoh waits 10 s for a host that stopped reading: do not
-        summary = {
-            "robot": self.name,
-            "rx": self.rx,
-            "rejected": self.rejected,
-            "steps": frame,
-            "wall_s": wall,
-            "cpu_s": cpu,
-            "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-        }
-        if args.stats_out:
-            with open(args.stats_out, "w") as f:
-                json.dump({**summary, "latencies_s": self.latencies, "received": self.received}, f)
-        print(json.dumps(summary), flush=True)
+        for r in self.robots:
+            summary = r.summary(frame, wall, cpu)
+            if args.stats_out:
+                path = args.stats_out.replace("{robot}", r.name)
+                with open(path, "w") as f:
+                    json.dump({**summary, "latencies_s": r.latencies, "received": r.received}, f)
+            print(json.dumps(summary), flush=True)
         return 0
 
 
@@ -280,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return robot.run()
     except DriverError as exc:
-        print(f"robot {args.robot}: {exc}", file=sys.stderr, flush=True)
+        print(f"robot {', '.join(args.robot)}: {exc}", file=sys.stderr, flush=True)
         return 2
 
 
