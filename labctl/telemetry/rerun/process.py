@@ -12,6 +12,7 @@ told (:attr:`status`, :meth:`trouble`).
 from __future__ import annotations
 
 import collections
+import os
 import select
 import socket
 import subprocess
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING, Mapping, Optional
 
 from labctl.telemetry import TelemetrySample
 from labctl.telemetry.rerun import wire
-from labctl.telemetry.rerun.child import ENTRY
+from labctl.telemetry.rerun.child import ENTRY, writer_cpus
 from labctl.telemetry.rerun.layout import RunLayout, event_tuple, fault_sample, pack_sample, wall_offset
 from labctl.telemetry.rerun.target import RerunTarget
 
@@ -159,7 +160,8 @@ class RerunTelemetry:
         return f"{self.status} ({', '.join(f'{k} {v}' for k, v in sorted(counts.items()))})"
 
     def start(self) -> None:
-        """Launch the writer process; returns at once (idempotent)."""
+        """Launch the writer process; returns at once (idempotent). The writer runs SCHED_OTHER,
+        niced, and off the calling (tick) thread's CPU when that thread is pinned (:data:`.child.ENTRY`)."""
         if self._proc is not None or self._closed:
             return
         parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -169,9 +171,10 @@ class RerunTelemetry:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.socket_buffer_bytes)
         except OSError:
             pass
+        cpus = writer_cpus(os.sched_getaffinity(0), os.cpu_count() or 1) if hasattr(os, "sched_getaffinity") else set()
         try:
             self._proc = subprocess.Popen(
-                [self.python, "-c", ENTRY, str(child.fileno())],
+                [self.python, "-c", ENTRY, str(child.fileno())] + ([",".join(map(str, sorted(cpus)))] if cpus else []),
                 pass_fds=[child.fileno()],
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
