@@ -1,25 +1,36 @@
-"""Tick lateness with Rerun off, streaming to a gRPC server (``serve``) and saving an ``.rrd``
-(``save``), side by side in interleaved rounds of the same run.
+"""Tick lateness p99 with Rerun off, streaming to a gRPC server (``serve``) and saving an ``.rrd``
+(``save``), side by side in interleaved rounds, with a verdict on the issue's criterion
+(issue 12: p99 with Rerun on within 10 % of off).
 
-    .venv/bin/python benchmarks/bench_rerun_lateness.py                  # 8 rounds of 5 s slices
-    .venv/bin/python benchmarks/bench_rerun_lateness.py --rounds 12 --slice 5
+    .venv/bin/python benchmarks/bench_rerun_lateness.py                        # 12 rounds × 10 s
+    .venv/bin/python benchmarks/bench_rerun_lateness.py --rounds 20 --slice 10
+    git worktree add /tmp/e-base <commit>
+    .venv/bin/python benchmarks/bench_rerun_lateness.py --baseline /tmp/e-base  # before / after
 
-Each round runs one fresh real-time daemon slice per variant (``bench_telemetry.run_slice``:
-RealTimeClock, the sim drivers of paper-exp1-adrc, h = 5 ms, SCHED_FIFO when the OS permits),
-the order rotating every round (off, serve, save; serve, save, off; …) so the machine's noise
-hits every variant alike. Per variant: the median over rounds of each slice's p99 and max
-lateness, missed ticks (total), drops, and the ratio of its median p99 to off's, plus the
-median of the per-round ratios (each on-slice against the off-slice of its own round). The
-issue's target: ratio ≤ 1.10. The machine's load average is printed with the figures.
+Each slice is a fresh process (``--one-slice``) running one real-time daemon
+(``bench_telemetry.run_slice``: RealTimeClock, the sim drivers of paper-exp1-adrc, h = 5 ms),
+set up as ``labctl run`` sets itself up: SCHED_FIFO (when permitted) taken *before* the Rerun
+writer starts, the keep-awake pin (``--keep-cpu-awake``) after it. The order of the variants
+rotates every round, so the machine's noise hits each alike. ``--baseline DIR`` adds the same
+variants run with the code of DIR (a git worktree, on PYTHONPATH), in the same rounds.
+
+Lateness is kept in ns (CLOCK_MONOTONIC) and p99s are printed to 0.01 µs. Per variant: the
+median over rounds of the slice p99 and max, missed ticks and drops (totals), and the paired
+ratio — each round's on-slice p99 over the off-slice p99 of the same round and code — as
+its median with a 95 % bootstrap interval (rounds resampled, ``--resamples``). Verdict:
+``within 10 %`` when the interval's upper end is ≤ 1.10, ``NOT within 10 %`` when its lower
+end is > 1.10, else ``undecided`` (run more rounds). Noise on a shared machine widens the
+interval; it does not bias the paired ratio.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import copy
+import json
 import math
 import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -27,12 +38,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_telemetry import Result, run_slice
-
-from labctl.runtime.clock import restore_normal_priority, try_realtime_priority
-from labctl.runtime.keepawake import KeepAwakeMode, start_if_wanted
 
 VARIANTS = ("off", "serve", "save")
+LIMIT = 1.10
+"""The issue's criterion: p99 with Rerun on ≤ 1.10 × p99 with Rerun off."""
 
 
 def _loadavg() -> str:
@@ -42,66 +51,138 @@ def _loadavg() -> str:
         return "?"
 
 
-async def bench(args: argparse.Namespace, workdir: Path) -> dict[str, list[dict]]:
-    """variant → per-round {p99_us, max_us, missed, drops}."""
-    rounds: dict[str, list[dict]] = {v: [] for v in VARIANTS}
-    for r in range(args.rounds):
-        order = VARIANTS[r % 3:] + VARIANTS[: r % 3]
-        for v in order:
-            res = Result(v)
-            slice_args = copy.copy(args)
-            slice_args.target = "save" if v == "save" else "serve"
-            await run_slice("off" if v == "off" else "rerun", slice_args, res, workdir, r)
-            lat = np.frombuffer(res.lateness, dtype=np.float64)
-            rounds[v].append({"p99_us": float(np.quantile(lat, 0.99)) * 1e6 if len(lat) else math.nan,
-                              "max_us": float(lat.max()) * 1e6 if len(lat) else math.nan,
-                              "missed": res.missed, "drops": res.hub_drops + res.send_drops,
-                              "failures": res.failures})
-        print(f"  round {r + 1}/{args.rounds} ({', '.join(order)}), load {_loadavg()}", file=sys.stderr, flush=True)
-    return rounds
+def one_slice(args: argparse.Namespace) -> dict:
+    """Run one slice of ``args.one_slice`` in this process, as ``labctl run`` would; its figures [µs]."""
+    import bench_telemetry
+    from bench_telemetry import Result, run_slice
 
+    from labctl.runtime.clock import restore_normal_priority, try_realtime_priority
+    from labctl.runtime.keepawake import start_if_wanted
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--rounds", type=int, default=8)
-    parser.add_argument("--slice", type=float, default=5.0, help="slice length [s]")
-    parser.add_argument("--port", type=int, default=9877, help="gRPC port of the serve variant")
-    parser.add_argument("--warmup", type=float, default=1.5, help="s between starting the writer and the slice")
-    parser.add_argument("--no-fifo", dest="fifo", action="store_false", help="do not try SCHED_FIFO")
-    parser.add_argument("--keep-cpu-awake", choices=[m.value for m in KeepAwakeMode], default="auto")
-    args = parser.parse_args()
     os.environ.setdefault("RERUN_ANALYTICS", "0")
-    fifo_ok = try_realtime_priority()
-    if fifo_ok:
-        restore_normal_priority()
-    awake = start_if_wanted(args.keep_cpu_awake)
-    load_before = _loadavg()
+    variant = args.one_slice
+    fifo = args.fifo and try_realtime_priority()  # before the writer starts, as labctl run does
+    awake = None
+
+    class Sink(bench_telemetry.RerunTelemetry):  # type: ignore[misc, valid-type]
+        def start(self) -> None:  # the keep-awake pin after the writer started, as labctl run does
+            nonlocal awake
+            super().start()
+            awake = start_if_wanted(args.keep_cpu_awake)
+
+    bench_telemetry.RerunTelemetry = Sink
+    if variant == "off":
+        awake = start_if_wanted(args.keep_cpu_awake)
+    res = Result(variant)
     try:
         with tempfile.TemporaryDirectory(prefix="bench-rerun-lateness-") as tmp:
-            rounds = asyncio.run(bench(args, Path(tmp)))
+            args.target = "save" if variant == "save" else "serve"
+            asyncio.run(run_slice("off" if variant == "off" else "rerun", args, res, Path(tmp), 0))
     finally:
         if awake is not None:
             awake.stop()
-    print(f"{args.rounds} rounds × {args.slice:g} s slices per variant, h = 5 ms, {os.cpu_count()} CPUs; "
-          f"SCHED_FIFO {'used' if fifo_ok and args.fifo else 'not used'}; load average {load_before} → {_loadavg()}")
-    print(f"{'variant':<8}{'median p99 µs':>15}{'median max µs':>15}{'missed':>8}{'drops':>7}"
-          f"{'p99 / off':>11}{'median of round ratios':>24}")
-    off = np.array([x["p99_us"] for x in rounds["off"]])
-    for v in VARIANTS:
-        p99 = np.array([x["p99_us"] for x in rounds[v]])
-        mx = np.array([x["max_us"] for x in rounds[v]])
-        ratio = np.median(p99) / np.median(off)
-        paired = np.median(p99 / off)
-        verdict = "" if v == "off" else (" within 10 %" if ratio <= 1.10 else " NOT within 10 %")
-        print(f"{v:<8}{np.median(p99):>15.0f}{np.median(mx):>15.0f}{sum(x['missed'] for x in rounds[v]):>8}"
-              f"{sum(x['drops'] for x in rounds[v]):>7}{ratio:>11.2f}{paired:>24.2f}{verdict}")
-        for x in rounds[v]:
-            for failure in x["failures"]:
-                print(f"  {v}: {failure}")
-    print("p99 per round [µs]: " + "; ".join(f"{v} " + " ".join(f"{x['p99_us']:.0f}" for x in rounds[v])
-                                           for v in VARIANTS))
-    print("max per round [µs]: " + "; ".join(f"{v} " + " ".join(f"{x['max_us']:.0f}" for x in rounds[v])
-                                           for v in VARIANTS))
+        if fifo:
+            restore_normal_priority()
+    lat = np.frombuffer(res.lateness, dtype=np.float64)
+    q = np.quantile(lat, (0.5, 0.99)) if len(lat) else (math.nan, math.nan)
+    return {"ticks": len(lat), "median_us": float(q[0]) * 1e6, "p99_us": float(q[1]) * 1e6,
+            "max_us": float(lat.max()) * 1e6 if len(lat) else math.nan, "missed": res.missed,
+            "drops": res.hub_drops + res.send_drops, "failures": res.failures, "fifo": bool(fifo),
+            "pinned": awake is not None}
+
+
+def run_one(args: argparse.Namespace, variant: str, code: Path | None) -> dict:
+    """One slice in a fresh process; ``code``: a checkout whose labctl it imports (None: this one)."""
+    env = dict(os.environ)
+    if code is not None:
+        env["PYTHONPATH"] = str(code) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    cmd = [sys.executable, __file__, "--one-slice", variant, "--slice", str(args.slice), "--port", str(args.port),
+           "--warmup", str(args.warmup), "--keep-cpu-awake", args.keep_cpu_awake] + ([] if args.fifo else ["--no-fifo"])
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.slice * 4 + 120)
+    try:
+        return json.loads(done.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        return {"p99_us": math.nan, "max_us": math.nan, "median_us": math.nan, "ticks": 0, "missed": 0, "drops": 0,
+                "failures": [f"slice failed (exit {done.returncode}): {tail}"], "fifo": False, "pinned": False}
+
+
+def bootstrap_median(x: np.ndarray, resamples: int, seed: int = 12) -> tuple[float, float, float]:
+    """Median of ``x`` and its 95 % percentile-bootstrap interval (NaNs left out)."""
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return math.nan, math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    meds = np.median(rng.choice(x, size=(resamples, len(x)), replace=True), axis=1)
+    lo, hi = np.quantile(meds, (0.025, 0.975))
+    return float(np.median(x)), float(lo), float(hi)
+
+
+def verdict(lo: float, hi: float) -> str:
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return "no data"
+    if hi <= LIMIT:
+        return "within 10 %"
+    if lo > LIMIT:
+        return "NOT within 10 %"
+    return "undecided (interval straddles 1.10: more rounds)"
+
+
+def main() -> None:
+    from labctl.runtime.keepawake import KeepAwakeMode
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rounds", type=int, default=12)
+    parser.add_argument("--slice", type=float, default=10.0, help="slice length [s]")
+    parser.add_argument("--port", type=int, default=9877, help="gRPC port of the serve variant")
+    parser.add_argument("--warmup", type=float, default=1.5, help="s between starting the writer and the slice")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma list of off, serve, save (off always runs)")
+    parser.add_argument("--baseline", type=Path, default=None, help="a checkout (git worktree) to measure beside this one")
+    parser.add_argument("--resamples", type=int, default=10000, help="bootstrap resamples")
+    parser.add_argument("--no-fifo", dest="fifo", action="store_false", help="do not try SCHED_FIFO")
+    parser.add_argument("--keep-cpu-awake", choices=[m.value for m in KeepAwakeMode], default="auto")
+    parser.add_argument("--one-slice", choices=VARIANTS, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one_slice:
+        print(json.dumps(one_slice(args)))
+        return
+    variants = ["off"] + [v for v in args.variants.split(",") if v in VARIANTS and v != "off"]
+    codes: list[tuple[str, Path | None]] = [("", None)] + ([("@base", args.baseline.resolve())] if args.baseline else [])
+    runs = [(v + tag, v, code) for tag, code in codes for v in variants]
+    rounds: dict[str, list[dict]] = {name: [] for name, _, _ in runs}
+    load_before = _loadavg()
+    for r in range(args.rounds):
+        order = runs[r % len(runs):] + runs[: r % len(runs)]
+        for name, v, code in order:
+            rounds[name].append(run_one(args, v, code))
+        print(f"  round {r + 1}/{args.rounds} ({', '.join(n for n, _, _ in order)}), load {_loadavg()}",
+              file=sys.stderr, flush=True)
+    first = rounds["off"][0]
+    print(f"{args.rounds} rounds × {args.slice:g} s slices per variant (fresh process each), h = 5 ms, "
+          f"{os.cpu_count()} CPUs; SCHED_FIFO {'used' if first['fifo'] else 'not used'}, "
+          f"tick pinned {'yes' if first['pinned'] else 'no'}; load average {load_before} → {_loadavg()}")
+    print(f"{'variant':<12}{'p99 µs':>9}{'max µs':>9}{'missed':>8}{'drops':>7}"
+          f"{'p99 / off, paired: median [95 % CI]':>38}  verdict")
+    for tag, _ in codes:
+        off = np.array([x["p99_us"] for x in rounds["off" + tag]])
+        for v in variants:
+            rows = rounds[v + tag]
+            p99 = np.array([x["p99_us"] for x in rows])
+            mx = np.array([x["max_us"] for x in rows])
+            line = (f"{v + tag:<12}{np.nanmedian(p99):>9.2f}{np.nanmedian(mx):>9.0f}"
+                    f"{sum(x['missed'] for x in rows):>8}{sum(x['drops'] for x in rows):>7}")
+            if v != "off":
+                med, lo, hi = bootstrap_median(p99 / off, args.resamples)
+                line += f"{f'{med:.3f} [{lo:.3f}, {hi:.3f}]':>38}  {verdict(lo, hi)}"
+            print(line)
+            for x in rows:
+                for failure in x["failures"]:
+                    print(f"  {v + tag}: {failure}")
+    for what in ("p99_us", "max_us"):
+        print(f"{what[:-3]} per round [µs]:")
+        for name in rounds:
+            print(f"  {name:<10} " + " ".join(f"{x[what]:.2f}" if what == "p99_us" else f"{x[what]:.0f}"
+                                               for x in rounds[name]))
 
 
 if __name__ == "__main__":
