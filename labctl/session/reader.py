@@ -13,13 +13,9 @@ import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from itertools import chain
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterator
 
 import numpy as np
-from orjson import loads
-from mcap.records import Channel, Message
-from mcap.stream_reader import StreamReader
 
 from labctl.core.kinematics import Pose
 from labctl.gcpause import collector_paused
@@ -28,6 +24,7 @@ from labctl.runlog import STATUS_CODES, RunLog
 from labctl.runtime.ports import BodyStamp, PoseFrame
 from labctl.session.files import LOG_FILE, META_FILE, SessionDamaged, read_log_bytes, read_meta, read_profile, require_regular
 from labctl.session.mcap_scan import ChunkedLog, scan_messages
+from labctl.session.record_checks import RecordError, decoder, problem
 from labctl.session.recorder import (
     STATUS_RECORDING,
     TOPIC_EVENT,
@@ -187,6 +184,9 @@ def _log_messages(path: Path) -> Iterator[tuple[str, bytes | memoryview]]:
     except ChunkedLog:
         if scanned:
             raise
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
     channels: dict[int, str] = {}
     for record in StreamReader(io.BytesIO(buf)).records:
         if isinstance(record, Channel):
@@ -195,79 +195,10 @@ def _log_messages(path: Path) -> Iterator[tuple[str, bytes | memoryview]]:
             yield channels.get(record.channel_id, "?"), record.data
 
 
-def _num(v: object) -> bool:
-    return type(v) is float or type(v) is int
-
-
-_NUMBER = frozenset({float, int}).__contains__
-
-
-_NUMBER_OR_NULL_TYPES = frozenset({float, int, type(None)})
-_ROBOT_VECTORS = ("u", "e", "z_hat", "meas", "ref")
-
-
-def _vecs(vectors: Iterable[object], n: int) -> bool:
-    """Every one of ``vectors`` a recorded vector of ``n`` numbers or nulls (a non-finite value
-    when recorded), checked in one pass over all their items."""
-    vectors = list(vectors)
-    return all(type(v) is list and len(v) == n for v in vectors) and \
-        _NUMBER_OR_NULL_TYPES.issuperset(map(type, chain.from_iterable(vectors)))  # type: ignore[arg-type]
-
-
-def _pairs_of_numbers(v: object) -> bool:
-    return type(v) is dict and all(type(p) is list and len(p) == 2 and all(map(_NUMBER, map(type, p)))
-                                   for p in v.values())
-
-
-
 def _malformed(topic: str, rec: object) -> str:
-    """What is wrong with a decoded record, as the tools use it ('' if nothing)."""
-    if type(rec) is not dict or type(rec.get("tick")) is not int:
-        return "not a record with an integer tick"
-    if topic == TOPIC_TICK:
-        if not (_num(rec.get("t")) and _num(rec.get("now"))):
-            return "t/now are not numbers"
-        if type(rec.get("link_up")) is not dict or not _pairs_of_numbers(rec.get("applied")):
-            return "link_up/applied are malformed"
-        requests, stops = rec.get("requests", []), rec.get("extra_stops")
-        if type(requests) is not list or not all(type(r) is list and len(r) == 2 for r in requests):
-            return "requests are malformed"
-        if stops is not None and type(stops) is not dict:
-            return "extra_stops is malformed"
-        robots = rec.get("robots")
-        if type(robots) is not dict:
-            return "robots is malformed"
-        for name, r in robots.items():
-            if type(r) is not dict or not _vecs(map(r.get, _ROBOT_VECTORS), 2):
-                return f"robot {name!r} is malformed"
-            if type(r.get("status")) is not str or type(r.get("sat")) is not bool:
-                return f"robot {name!r} status/sat are malformed"
-    elif topic == TOPIC_FRAME:
-        poses = rec.get("poses")
-        if type(rec.get("frame_number")) is not int or not _num(rec.get("receive_time")):
-            return "frame_number/receive_time are malformed"
-        if not (rec.get("capture_time") is None or _num(rec.get("capture_time"))):
-            return "capture_time is malformed"
-        if type(poses) is not dict or not _vecs(poses.values(), 3):
-            return "poses are malformed"
-        stamps = rec.get("stamps")
-        if stamps is not None and not (type(stamps) is dict and all(
-            type(v) is list and len(v) == 3 and type(v[0]) is int and (v[1] is None or _num(v[1])) and _num(v[2])
-            for v in stamps.values()
-        )):
-            return "stamps are malformed"
-    elif topic == TOPIC_TRUTH:
-        poses, dist = rec.get("poses"), rec.get("disturbances")
-        if type(poses) is not dict or not _vecs(poses.values(), 3):
-            return "poses are malformed"
-        if type(dist) is not dict or not _vecs(dist.values(), 2):
-            return "disturbances are malformed"
-    elif topic == TOPIC_EVENT:
-        if not (_num(rec.get("time_s")) and type(rec.get("kind")) is str and type(rec.get("reason")) is str):
-            return "time_s/kind/reason are malformed"
-        if not (rec.get("robot") is None or type(rec.get("robot")) is str):
-            return "robot is malformed"
-    return ""
+    """What is wrong with a decoded record, as the tools use it ('' if nothing): the rules of
+    :mod:`labctl.session.record_checks`, which the reader applies while decoding."""
+    return problem(topic, rec)
 
 
 def _check_against_profile(meta: dict[str, Any], profile: Profile) -> None:
@@ -328,10 +259,10 @@ def read_session(path: str | Path) -> Session:
             for topic, data in _log_messages(log_path):
                 if topic not in _OWN_TOPICS:
                     continue  # the Foxglove view of the formation: derived, not read back
-                record = loads(data)
-                wrong = _malformed(topic, record)
-                if wrong:
-                    raise _Malformed(f"{topic} record after tick {ticks[-1]['tick'] if ticks else '-'}: {wrong}")
+                try:
+                    record = decoder(topic).decode(data)
+                except RecordError as exc:
+                    raise _Malformed(f"{topic} record after tick {ticks[-1]['tick'] if ticks else '-'}: malformed: {exc}") from None
                 if topic == TOPIC_TICK:
                     ticks.append(record)
                 elif topic == TOPIC_FRAME:

@@ -1,0 +1,97 @@
+"""Decoding and checking the session log's own records in one pass, from the writer's models.
+
+The reader decodes every ``/labctl/*`` message with a :mod:`msgspec` decoder typed by the
+message model of :mod:`labctl.session.schemas` (the same TypedDicts the recorder builds its
+messages with and registers as JSON Schemas), so a record of the wrong shape is found while it
+is parsed, in C, instead of by a second walk over the decoded dicts in Python (that walk cost
+about as much as the JSON decoding itself). The result is the same plain dicts and lists
+orjson gives, with the same numbers bit for bit.
+
+What the reader accepts is the model, translated as follows:
+
+* a tuple of one type (a vector ``[v, ω]``, a pose ``[x, y, θ]``) reads as a list of exactly
+  that many items; a tuple of mixed types (a body stamp) reads as a tuple, checked per item;
+* a JSON integer reads as a float where the model says float (the recorder writes floats);
+* fields the reader has always read as optional stay optional (:data:`TOLERATED`): a tick's
+  ``requests``, ``extra_stops``, ``lateness`` and ``compute``, and a frame's ``stamps`` (all
+  may also be ``null``);
+* keys the model does not have are dropped (labctl writes none; the schema forbids them).
+"""
+
+from __future__ import annotations
+
+import types
+from functools import cache
+from typing import Annotated, Any, NotRequired, TypedDict, Union, get_args, get_origin, get_type_hints
+
+import msgspec
+
+from labctl.session import schemas
+
+TOPIC_MODELS: dict[str, type] = {
+    "/labctl/tick": schemas.Tick,
+    "/labctl/frame": schemas.PoseFrame,
+    "/labctl/truth": schemas.SimTruth,
+    "/labctl/event": schemas.SafetyEvent,
+}
+"""The message model of each of labctl's own topics (the recorder's TOPIC_* names)."""
+
+TOLERATED: dict[str, tuple[str, ...]] = {"Tick": ("requests", "extra_stops", "lateness", "compute"), "PoseFrame": ("stamps",)}
+"""Required keys of a model that the reader reads as optional (and ``null``), per model name."""
+
+
+def _reader_type(tp: Any) -> Any:
+    """The msgspec type that reads what the schema type ``tp`` describes (see the module docstring)."""
+    if isinstance(tp, type) and issubclass(tp, dict) and hasattr(tp, "__required_keys__"):
+        return _reader_model(tp)
+    origin, args = get_origin(tp), get_args(tp)
+    if origin is Annotated:
+        return _reader_type(args[0])
+    if origin in (Union, types.UnionType):
+        return Union[tuple(_reader_type(a) for a in args)]
+    if origin is tuple:
+        items = [_reader_type(a) for a in args]
+        if all(i == items[0] for i in items):
+            return Annotated[list[items[0]], msgspec.Meta(min_length=len(items), max_length=len(items))]  # type: ignore[valid-type]
+        return tuple[tuple(items)]
+    if origin is list:
+        return list[_reader_type(args[0])]  # type: ignore[misc]
+    if origin is dict:
+        return dict[str, _reader_type(args[1])]  # type: ignore[misc]
+    return tp
+
+
+@cache
+def _reader_model(model: type) -> type:
+    hints = get_type_hints(model, include_extras=True)
+    tolerated = TOLERATED.get(model.__name__, ())
+    fields = {}
+    for key, tp in hints.items():
+        optional = get_origin(tp) is NotRequired
+        inner = _reader_type(get_args(tp)[0] if optional else tp)
+        if key in tolerated:
+            fields[key] = NotRequired[Union[inner, None]]
+        elif optional:
+            fields[key] = NotRequired[inner]
+        else:
+            fields[key] = inner
+    return TypedDict(f"Read{model.__name__}", fields)  # type: ignore[operator]
+
+
+@cache
+def decoder(topic: str) -> msgspec.json.Decoder:
+    """The checking JSON decoder of one of labctl's own topics."""
+    return msgspec.json.Decoder(_reader_model(TOPIC_MODELS[topic]))
+
+
+RecordError = msgspec.DecodeError
+"""Raised by a decoder for a record that is not JSON or not of its model (ValidationError is one)."""
+
+
+def problem(topic: str, record: object) -> str:
+    """What is wrong with an already decoded record of ``topic``, by the same rules ('' if nothing)."""
+    try:
+        msgspec.convert(record, _reader_model(TOPIC_MODELS[topic]))
+    except msgspec.ValidationError as exc:
+        return f"malformed: {exc}"
+    return ""
