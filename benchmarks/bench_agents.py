@@ -17,9 +17,10 @@
    processes (default N: one each; the emulator takes several ``--robot``). Per layout: the
    1-minute load average at its start, missed ticks per agent process (median, max; the
    engine's count, else the session's tick gaps), the supervisor's missed ticks, CPU (% of one
-   core, middle half of the supervisor's run) of the supervisor, the agents and the emulators,
+   core, middle half of the supervisor's ticking) of the supervisor, the agents and the emulators,
    telemetry latency p99 (a probe subscribed to
-   three robots' telemetry: receive time minus the message's HLC stamp), and whether every
+   three robots' telemetry, on their own keys or in their agent's batch: receive time minus the
+   message's HLC stamp), and whether every
    process started and closed cleanly (exit 0, no traceback). ``--before REV`` runs the same
    single-robot layouts from a git worktree of REV too, interleaved round by round.
 
@@ -207,8 +208,10 @@ class LatencyProbe:
                            ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False)):
             c.insert_json5(key, json.dumps(value))
         self.latencies: list[float] = []
+        self.robots = set(robots)
         self.session = zenoh.open(c)
         self.subs = [self.session.declare_subscriber(f"labctl/lab/agent/{r}/telemetry", self._on) for r in robots]
+        self.subs.append(self.session.declare_subscriber("labctl/lab/agent/*/batch", self._on_batch))
 
     def _on(self, sample) -> None:
         try:
@@ -216,6 +219,15 @@ class LatencyProbe:
         except (KeyError, ValueError):
             return
         self.latencies.append(time.time() - hlc / 1e9)
+
+    def _on_batch(self, sample) -> None:
+        try:
+            items = orjson.loads(bytes(sample.payload))["batch"]
+            hlcs = [item["hlc"] for item in items if item["robot"] in self.robots]
+        except (KeyError, TypeError, ValueError):
+            return
+        now = time.time()
+        self.latencies += [now - hlc / 1e9 for hlc in hlcs]
 
     def close(self) -> None:
         for sub in self.subs:
@@ -249,7 +261,8 @@ def _cpu_pct(samples: list[tuple[float, float]], window: tuple[float, float]) ->
     return 100 * (mid[-1][1] - mid[0][1]) / (mid[-1][0] - mid[0][0]) if len(mid) > 1 else float("nan")
 
 
-def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, agent_args: list[str], k: int | None = None) -> dict:
+def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, agent_args: list[str], k: int | None = None,
+              sup_args: tuple[str, ...] = ()) -> dict:
     """One fleet run (see the module docstring); ``tree``: a checkout to run instead of this one;
     ``k``: robot-emulator processes (default one per robot; several robots each need a tree
     whose emulator takes several ``--robot``)."""
@@ -268,7 +281,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     probe = None
     try:
         sup = subprocess.Popen(py + ["labctl", "run", str(path), "--out", str(work / "sup"), "--no-keyboard",
-                                     "--duration", str(seconds)],
+                                     "--duration", str(seconds), *sup_args],
                                stdout=subprocess.DEVNULL, stderr=(work / "stderr-supervisor.txt").open("w"), env=env)
         procs.append(sup)
         _wait_listening(port, 60.0)
@@ -317,15 +330,16 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     known = [m for m in missed if m is not None]
     lat = np.asarray(probe.latencies[len(probe.latencies) // 10:]) if probe is not None else np.asarray([])
     samples = cpu.get(sup.pid, [])
-    window = (samples[0][0] + (samples[-1][0] - samples[0][0]) / 4, samples[0][0] + 3 * (samples[-1][0] - samples[0][0]) / 4) \
-        if len(samples) > 4 else (math.inf, -math.inf)
+    # the supervisor ticks for the last ``seconds`` of its life (pre-flight before): the middle half of those
+    window = (samples[-1][0] - 0.75 * seconds, samples[-1][0] - 0.25 * seconds) if samples else (math.inf, -math.inf)
     sup_cpu = _cpu_pct(samples, window)
     agent_cpu = [c for a in agents if math.isfinite(c := _cpu_pct(cpu.get(a.pid, []), window))]
     robot_cpu = [c for e in emulators if math.isfinite(c := _cpu_pct(cpu.get(e.pid, []), window))]
     stats = sup_meta.get("ticks_stats") or {}
     return {
         "robots": n, "agents": p, "emulators": k, "load_1min": load,
-        "tree": "before" if tree is not None else "after", "args": " ".join(agent_args),
+        "tree": "before" if tree is not None else "after",
+        "args": " ".join(agent_args) + (" sup: " + " ".join(sup_args) if sup_args else ""),
         "missed_median": float(np.median(known)) if known else None, "missed_max": max(known) if known else None,
         "agents_without_ticks": len(missed) - len(known),
         "ticks_per_agent": int(round(seconds / data["tick_s"])),
@@ -353,7 +367,7 @@ def _worktree(rev: str, work: Path) -> Path:
 
 def fleet_main(args) -> None:
     layouts = [tuple(int(v) for v in item.split(":")) for item in args.layouts.split(",")]
-    variants = [(None, [])] + [(None, v.split()) for v in args.variants]
+    variants = [(None, [])] + [(None, v.split()) for v in args.variants]  # (tree, agent args [sup: supervisor args])
     work = Path(tempfile.mkdtemp(prefix="bench-fleet-", dir=args.keep))
     before = _worktree(args.before, work) if args.before else None
     results = []
@@ -363,9 +377,10 @@ def fleet_main(args) -> None:
                 runs = list(variants)
                 if before is not None and n == p and not k:
                     runs.insert(0, (before, []))
-                for tree, extra in runs:
+                for tree, words in runs:
                     tag = f"r{rnd}-{n}-{p}-{'b' if tree else 'a'}-{len(results)}"
-                    r = run_fleet(n, p, args.seconds, work / tag, tree, extra, k[0] if k else None)
+                    cut = words.index("sup:") if "sup:" in words else len(words)
+                    r = run_fleet(n, p, args.seconds, work / tag, tree, words[:cut], k[0] if k else None, tuple(words[cut + 1:]))
                     r["round"] = rnd
                     results.append(r)
                     print(json.dumps(r), flush=True)
@@ -397,7 +412,8 @@ def main() -> None:
     parser.add_argument("--fleet", action="store_true", help="real processes: supervisor, robots and agents")
     parser.add_argument("--layouts", default="3:3,10:10,30:30,30:6,30:3", help="N:P[:K] = N robots in P agent processes (and K robot-emulator processes, default N)")
     parser.add_argument("--variants", action="append", default=[],
-                        help="more agent options to run each layout with, e.g. '--timer spin' (repeatable)")
+                        help="more agent options to run each layout with, e.g. '--timer spin', and supervisor (labctl run) options "
+                             "after 'sup:', e.g. '--keep-cpu-awake off sup: --timer sleep' (repeatable)")
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--keep", help="keep the runs' sessions and stderr in a new folder under this one")
     parser.add_argument("--before", help="git revision to run the N:N layouts from too (a temporary git worktree)")

@@ -4,8 +4,9 @@ The agent runs the same tick engine, ControlTick and safety supervisor as the da
 own robots only (``controlled = robots``, leader chain 'direct': each needs its own pose and its
 leader's), one tick for all of them. Poses come from the profile's pose source (Zenoh in a
 distributed lab), commands go to each robot's own link (any driver). On the bus
-(labctl.agents.bus) each robot declares its liveliness token and publishes its telemetry every
-tick; the process follows the supervisor's start/stop; a robot whose leader runs in another
+(labctl.agents.bus) each robot declares its liveliness token and its telemetry goes out every
+tick (on its own key when another agent process follows it, else in the process's one batch
+message); the process follows the supervisor's start/stop; a robot whose leader runs in another
 agent process stops when that leader's agent is gone or silent longer than
 ``agents.leader_timeout_s`` (:class:`AgentNode`). It writes its own session, which
 ``labctl replay`` verifies bit for bit like any other.
@@ -45,9 +46,11 @@ from labctl.agents.bus import (
     AgentReport,
     DropCounter,
     agent_alive_key,
+    agent_batch_key,
     agent_telemetry_key,
     control_key,
     decode_telemetry,
+    encode_batch,
     encode_telemetry,
     release_node_session,
     robot_of_key,
@@ -141,6 +144,13 @@ class AgentNode:
         }
         """Robot → its leader, for robots whose leader's controller runs in another agent process."""
         self.leaders = {leader: LeaderWatch() for leader in self.external_leader.values()}
+        watched = {leader_of[r] for r in profile.agents.robots if r not in self.robots}
+        batched = [r for r in self.robots if r not in watched]
+        self.batched = batched if len(batched) > 1 else []
+        """Robots whose telemetry goes in one message per tick (``agent/<first>/batch``): no other agent process follows them."""
+        self.solo = [r for r in self.robots if r not in self.batched]
+        """Robots whose telemetry goes on their own key (followed from another agent process, or alone)."""
+        self._batch_publisher = None
         self.options = bus_options(profile)
         self.drops = DropCounter()
         self.started = not profile.agents.wait_for_start
@@ -188,9 +198,12 @@ class AgentNode:
         """Publishers and subscribers of :meth:`open` (Zenoh runs the callbacks on threads
         started here: they inherit this thread's scheduling policy and CPUs)."""
         s = self._session
-        for robot in self.robots:
+        for robot in self.solo:
             self._publishers[robot] = s.declare_publisher(agent_telemetry_key(self.lab, robot))
             self._declared.append(self._publishers[robot])
+        if self.batched:
+            self._batch_publisher = s.declare_publisher(agent_batch_key(self.lab, self.batched[0]))
+            self._declared.append(self._batch_publisher)
         self._declared.append(s.declare_subscriber(control_key(self.lab), self._on_control))
         for leader in self.leaders:
             self._declared.append(s.liveliness().declare_subscriber(
@@ -316,15 +329,19 @@ class AgentNode:
                 stops[robot] = reason
         return stops or None
 
-    # TelemetryConsumer: publish each tick off the tick path, one message per robot on its own key
+    # TelemetryConsumer: publish each tick off the tick path: a robot another agent process follows
+    # on its own key, the others in one batch (one put per tick instead of one per robot)
     def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
         session = self._session
         if session is None:
             return
+        batch = self._batch_publisher
         for s in samples:
+            hlc = session.new_timestamp().get_time_as_ntp64().as_nanos()
             for robot, publisher in self._publishers.items():
-                hlc = session.new_timestamp().get_time_as_ntp64().as_nanos()
                 publisher.put(encode_telemetry(robot, hlc, s))
+            if batch is not None:
+                batch.put(encode_batch(self.batched, hlc, s))
 
     def close(self) -> None:
         """TelemetryConsumer close: nothing here (the bus session is released by :meth:`release`)."""
@@ -338,6 +355,7 @@ class AgentNode:
         declared, self._declared = list(self._declared), []
         session, self._session = self._session, None
         self._publishers = {}
+        self._batch_publisher = None
         await release_node_session(self.context, self.options, session, declared, self.drops, "agent")
 
 

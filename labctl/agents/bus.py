@@ -4,6 +4,7 @@
 |---|---|---|
 | ``labctl/<lab>/agent/<robot>/alive`` | each agent | liveliness token |
 | ``labctl/<lab>/agent/<robot>/telemetry`` | each agent, every tick | JSON: robot, tick, t, hlc (Zenoh HLC, ns), lateness, compute, applied [v, ω], u, e, z_hat, meas, ref, status, sat, stopped (reasons: bus stops and the supervisor's, resume hold included), pose [x, y, θ] |
+| ``labctl/<lab>/agent/<robot>/batch`` | an agent process of several robots, every tick | JSON: {"batch": [telemetry, …]}: the telemetry messages of its robots that no other agent process follows, ``<robot>`` the first (one put and one receive per tick instead of one per robot) |
 | ``labctl/<lab>/control`` | the supervisor | JSON: {"run": bool, "reason": str} — start / stop of the experiment |
 
 Every message carries its sender's tick and a Zenoh HLC timestamp (``session.new_timestamp()``,
@@ -29,6 +30,11 @@ def agent_alive_key(lab: str, robot: str) -> str:
 
 def agent_telemetry_key(lab: str, robot: str) -> str:
     return f"labctl/{lab}/agent/{robot}/telemetry"
+
+
+def agent_batch_key(lab: str, robot: str) -> str:
+    """Key of an agent process's telemetry batch, named by its first robot."""
+    return f"labctl/{lab}/agent/{robot}/batch"
 
 
 def control_key(lab: str) -> str:
@@ -96,7 +102,13 @@ def decode_telemetry(
     except orjson.JSONDecodeError:
         drops.drop("undecodable telemetry payload")
         return None
-    if not isinstance(data, dict) or data.get("robot") != key_robot or not isinstance(data.get("tick"), int):
+    return _checked_report(data, key_robot, last_tick, local_hlc, future_tolerance_s, drops)
+
+
+def _checked_report(data: Any, robot: str, last_tick: Mapping[str, int], local_hlc: int, future_tolerance_s: float,
+                    drops: DropCounter) -> AgentReport | None:
+    """One robot's decoded telemetry dict checked (shape, HLC, tick order, finite numbers)."""
+    if not isinstance(data, dict) or data.get("robot") != robot or not isinstance(data.get("tick"), int):
         drops.drop("telemetry of the wrong shape")
         return None
     hlc = data.get("hlc")
@@ -106,7 +118,7 @@ def decode_telemetry(
     if hlc_seconds(hlc) - hlc_seconds(local_hlc) > future_tolerance_s:
         drops.drop("telemetry timestamp from the future")
         return None
-    previous = last_tick.get(key_robot)
+    previous = last_tick.get(robot)
     if previous is not None and data["tick"] <= previous:
         drops.drop("telemetry tick went backwards")
         return None
@@ -115,7 +127,49 @@ def decode_telemetry(
         if value is not None and not (isinstance(value, list) and all(isinstance(v, (int, float)) and math.isfinite(v) for v in value)):
             drops.drop(f"telemetry field {name!r} not a list of finite numbers")
             return None
-    return AgentReport(key_robot, data["tick"], hlc, local_hlc, data)
+    return AgentReport(robot, data["tick"], hlc, local_hlc, data)
+
+
+def decode_batch(
+    payload: bytes,
+    key_robot: str,
+    known: set[str],
+    last_tick: Mapping[str, int],
+    local_hlc: int,
+    future_tolerance_s: float,
+    drops: DropCounter,
+) -> list[AgentReport]:
+    """Validate one agent process's telemetry batch (``{"batch": [message, …]}``, the first
+    message the key's robot, every robot known and once, at most ``len(known)`` messages); each
+    message is checked as :func:`decode_telemetry` checks one, and a bad one is dropped and
+    counted alone. The valid reports, in order."""
+    if key_robot not in known:
+        drops.drop(f"telemetry batch from unknown robot {key_robot!r}")
+        return []
+    try:
+        data = orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        drops.drop("undecodable telemetry payload")
+        return []
+    items = data.get("batch") if isinstance(data, dict) else None
+    if not isinstance(items, list) or not items or not isinstance(items[0], dict) or items[0].get("robot") != key_robot:
+        drops.drop("telemetry batch of the wrong shape")
+        return []
+    if len(items) > len(known):
+        drops.drop("telemetry batch longer than the agents' robots")
+        return []
+    reports: list[AgentReport] = []
+    seen: set[str] = set()
+    for item in items:
+        robot = item.get("robot") if isinstance(item, dict) else None
+        if robot not in known or robot in seen:
+            drops.drop("telemetry batch item of an unknown or repeated robot")
+            continue
+        seen.add(robot)
+        report = _checked_report(item, robot, last_tick, local_hlc, future_tolerance_s, drops)
+        if report is not None:
+            reports.append(report)
+    return reports
 
 
 UNDECLARE_TIMEOUT_S = 0.1
@@ -152,9 +206,9 @@ def undeclare_all(declared: list[Any]) -> None:
     declared.clear()
 
 
-def encode_telemetry(robot: str, hlc: int, sample) -> bytes:
+def telemetry_payload(robot: str, hlc: int, sample) -> dict[str, Any]:
     """One robot's part of an agent tick (a TelemetrySample of its own daemon) as its telemetry
-    payload: only that robot's command, pose and stop reasons."""
+    message: only that robot's command, pose and stop reasons."""
     out = sample.out
     res = out.results.get(robot)
     pose = out.fresh.get(robot)
@@ -176,4 +230,14 @@ def encode_telemetry(robot: str, hlc: int, sample) -> bytes:
             u=list(o.u), e=list(o.e), z_hat=list(o.z_hat), meas=list(res.measurement), ref=list(o.reference),
             status=o.status, sat=res.saturated,
         )
-    return orjson.dumps(payload)
+    return payload
+
+
+def encode_telemetry(robot: str, hlc: int, sample) -> bytes:
+    """:func:`telemetry_payload` as the payload of ``agent/<robot>/telemetry``."""
+    return orjson.dumps(telemetry_payload(robot, hlc, sample))
+
+
+def encode_batch(robots: list[str], hlc: int, sample) -> bytes:
+    """Several robots' telemetry of one agent tick in one message (``agent/<robots[0]>/batch``)."""
+    return orjson.dumps({"batch": [telemetry_payload(robot, hlc, sample) for robot in robots]})

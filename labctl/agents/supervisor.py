@@ -12,19 +12,22 @@ agent restarted during the run learns the common start time and rejoins (KEYS.md
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
 from typing import Any
 
 import orjson
 
-from labctl.agents.agent import bus_options
+from labctl.agents.agent import CONTROL_QUERY_PERIOD_S, bus_options
 from labctl.agents.bus import (
     AgentReport,
     DropCounter,
     agent_alive_key,
+    agent_batch_key,
     agent_telemetry_key,
     control_key,
+    decode_batch,
     decode_telemetry,
     release_node_session,
     robot_of_key,
@@ -35,6 +38,10 @@ from labctl.profile import Profile
 from labctl.runtime.control_tick import TickOutput
 from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import SafetyEvent
+
+
+LINGER_S = 3 * CONTROL_QUERY_PERIOD_S
+"""Longest wait at close [s] for the agents to leave after the stop (a few of their control polls)."""
 
 
 class AgentSupervisor:
@@ -73,6 +80,8 @@ class AgentSupervisor:
             s.liveliness().declare_subscriber(agent_alive_key(self.lab, "*"), self._on_alive, history=True)
         )
         self._declared.append(s.declare_subscriber(agent_telemetry_key(self.lab, "*"), self._on_telemetry))
+        if self.profile.agents.access_control is None:  # with it, one robot per agent process: no batches
+            self._declared.append(s.declare_subscriber(agent_batch_key(self.lab, "*"), self._on_batch))
         self._declared.append(s.declare_queryable(control_key(self.lab), self._on_control_query))
 
     def _on_control_query(self, query) -> None:
@@ -117,10 +126,27 @@ class AgentSupervisor:
             self.profile.agents.future_tolerance_s, self.drops,
         )
         if report is not None:
-            with self._lock:
-                self._last_tick[robot] = report.tick
-                self.reports[robot] = report
-                self.report_times[robot] = time.monotonic()
+            self._store([report])
+
+    def _on_batch(self, sample) -> None:
+        """An agent process's telemetry batch (bus.decode_batch), stored report by report."""
+        session = self._session
+        if session is None or self._closed:
+            return
+        local = session.new_timestamp().get_time_as_ntp64().as_nanos()
+        reports = decode_batch(
+            bytes(sample.payload), robot_of_key(sample.key_expr), set(self.agents), self._last_tick, local,
+            self.profile.agents.future_tolerance_s, self.drops,
+        )
+        self._store(reports)
+
+    def _store(self, reports: list[AgentReport]) -> None:
+        now = time.monotonic()
+        with self._lock:
+            for report in reports:
+                self._last_tick[report.robot] = report.tick
+                self.reports[report.robot] = report
+                self.report_times[report.robot] = now
 
     def preflight(self) -> str | None:
         """None when every agent is alive, else what is missing."""
@@ -196,8 +222,13 @@ class AgentSupervisor:
             alive = sorted(self.alive)
         return f"agents alive: {', '.join(alive) or 'none'} of {', '.join(self.agents)}"
 
-    async def close(self) -> None:
-        """Undeclare (bounded: a stuck session is left to its pool) and release the session."""
+    async def close(self, linger_s: float = LINGER_S) -> None:
+        """Undeclare (bounded: a stuck session is left to its pool) and release the session;
+        after a stop, first wait up to ``linger_s`` [s] for every agent's token to go, so an
+        agent that lost the stop put (DROP) still hears it from the control queryable."""
+        deadline = time.monotonic() + linger_s
+        while self.started and self.alive and not self._closed and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
         self._closed = True
         declared, self._declared = list(self._declared), []
         session, self._session = self._session, None

@@ -42,6 +42,10 @@ KEEP_AWAKE_HELP = ("Pin the tick to one CPU with a SCHED_IDLE spinner there, so 
                    "(auto: only in a virtual machine).")
 
 
+TIMER_HELP = ("How the tick waits: sleep (the kernel timer alone: ~0.1 ms lateness, no CPU between ticks) | "
+              "spin (wakes 0.5 ms early and spins: µs lateness, 10 % of a core at 5 ms).")
+
+
 def keep_awake_option():
     return typer.Option(envvar=settings.KEEP_CPU_AWAKE, case_sensitive=False, help=KEEP_AWAKE_HELP)
 
@@ -59,6 +63,8 @@ def run(
     keep_cpu_awake: Annotated[KeepAwakeMode, keep_awake_option()] = KeepAwakeMode.auto,
     insecure_rerun: Annotated[bool, typer.Option("--insecure-rerun", help="Allow --rerun serve beyond loopback (Rerun's server has no authentication): warned and recorded.")] = False,
     allow_uncertified: AllowUncertified = False,
+    timer: Annotated[TimerMode, typer.Option(case_sensitive=False, help=TIMER_HELP + " A supervisor whose robots all "
+                                             "run on agents computes nothing: sleep leaves the CPU to them.")] = TimerMode.spin,
 ) -> None:
     """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
 
@@ -68,7 +74,7 @@ def run(
     SIGUSR2 clears it.
     """
     run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake, insecure_rerun,
-                allow_uncertified)
+                allow_uncertified, timer=timer)
 
 
 def security_gate(p: Profile, role: str, rerun_target=None, insecure_rerun: bool = False):
@@ -90,13 +96,13 @@ def warn_insecure(exposure) -> None:
 
 
 def run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake,
-                insecure_rerun: bool = False, allow_uncertified: bool = False) -> None:
+                insecure_rerun: bool = False, allow_uncertified: bool = False, timer: TimerMode = TimerMode.spin) -> None:
     """``labctl run`` after argument parsing. Until the daemon's loop takes them over, SIGINT and
     SIGTERM raise :class:`labctl.runtime.signals.Interrupted` (see ``labctl.__main__``)."""
     import asyncio
 
     from labctl.runtime.assembly import build_drivers, check_drivers
-    from labctl.runtime.clock import RealTimeClock, VirtualClock, try_realtime_priority
+    from labctl.runtime.clock import VirtualClock, realtime_clock, try_realtime_priority
     from labctl.runtime.daemon import Daemon
     from labctl.runtime.operator import format_event, format_status
 
@@ -115,7 +121,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
             if spawn_problem():
                 raise ViewerError(spawn_problem())
         exposure = security_gate(p, "run", target, insecure_rerun)
-        clock = VirtualClock() if virtual else RealTimeClock()
+        clock = VirtualClock() if virtual else realtime_clock(timer)
         central = [r for r in p.graph().order if r not in p.agents.robots]
         source, links, context = build_drivers(p, clock, robots=central)
     except LabctlError as exc:
@@ -294,10 +300,6 @@ def finish_run(p: Profile, outcome, recorder, rerun_sink, folder: Path, mode: st
         (run_dir / "profile.resolved.json").write_text(p.model_dump_json(indent=2))
         err_console.print(f"summary: {run_dir / 'summary.json'}")
 
-
-
-TIMER_HELP = ("How the tick waits: sleep (the kernel timer alone: ~0.1 ms lateness, no CPU between ticks) | "
-              "spin (wakes 0.5 ms early and spins: µs lateness, 10 % of a core at 5 ms).")
 
 
 @app.command(epilog=examples("labctl agent zenoh-agents-exp1-adrc --robot R2   # with: labctl run zenoh-agents-exp1-adrc",
