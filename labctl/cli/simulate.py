@@ -72,7 +72,7 @@ def sim(
     for profile, certificate in zip(loaded, certificates):
         try:
             folder = new_session_dir(out, profile.name)
-            recorder = SessionRecorder(folder, profile, "sim", {"certificate": certificate}) if record else None
+            recorder = SessionRecorder(folder, profile, "sim", {"certificate": certificate}, chunked=True) if record else None
         except (OSError, SessionError) as exc:
             raise fail_with(SessionError(f"cannot create a session under {out}: {exc}")) from None
         with progress_bar(profile.name, quiet) as bar:

@@ -41,7 +41,10 @@ pipe (≤ 1 MiB, ~1300 ticks of 3 robots; normally nothing, the writer keeps up)
 the run, off the loop) of a run that ended by itself rewrites it into a chunked (zstd, 64 KiB
 chunks), indexed copy with a summary section, fsynced, and atomically put in place of the
 streamed one (which stays if finalising fails, or when the run was interrupted; session.json
-``log_layout`` says which one is there). JSON
+``log_layout`` says which one is there). With ``chunked`` (``labctl sim``: blocks of 200 ticks)
+the writer writes that chunked layout as it goes instead — each block ends its last chunk and is
+flushed, so a SIGKILL loses no more than when streaming, the writer ends the file with its
+summary and fsyncs it on any end of its input, and ``finalize`` has nothing to rewrite. JSON
 floats round-trip exactly, so a replay can reproduce commands bit for bit.
 
 Failure safety: a write error (disk full, file gone) never reaches the tick — the recorder
@@ -97,6 +100,7 @@ VIEW_PERIOD_S = 0.1
 at a few tenths of a m/s; the view then adds ~7 µs a tick to the recorder's ~15 µs)."""
 LAYOUT_CHUNKED = "chunked (zstd), indexed"
 LAYOUT_STREAMED = "unchunked (streamed)"
+LAYOUT_CHUNKED_CUT = "chunked (zstd), cut by a write error (no index)"
 REALTIME_KINDS = ("run", "agent")
 """Session kinds whose recorder never waits for its writer (it drops and counts instead)."""
 IN_PROCESS_KINDS = ("agent",)
@@ -249,13 +253,16 @@ class SessionRecorder:
     60 s at 200 Hz); beyond that a real-time recorder (``lossless=False``) drops the new block
     and counts its ticks (``writer_drops``), a lossless one (the default; simulation, replay)
     waits for the writer instead. ``in_process`` (the default for agents, which run many to a
-    host) writes each block on the caller's loop instead of in a writer process.
+    host) writes each block on the caller's loop instead of in a writer process. ``chunked``:
+    the log is written chunked (zstd) and indexed as it goes (for large blocks, as in
+    simulation; a real-time run's 20 ms blocks would make chunks of a few ticks).
     """
 
     name = "recorder"
 
     def __init__(self, folder: Path, profile: Profile, kind: str, extra: Mapping[str, Any] | None = None,
-                 queue_length: int = 12000, lossless: bool | None = None, in_process: bool | None = None) -> None:
+                 queue_length: int = 12000, lossless: bool | None = None, in_process: bool | None = None,
+                 chunked: bool = False) -> None:
         self.folder = Path(folder)
         self.profile = profile
         self.queue_length = queue_length
@@ -301,13 +308,14 @@ class SessionRecorder:
                 "planned_duration_s": profile.duration_s,
                 "status": "recording",
                 "log_time_origin_ns": self.origin_ns,
-                "log_layout": LAYOUT_STREAMED,
+                "log_layout": LAYOUT_CHUNKED if chunked else LAYOUT_STREAMED,
                 **dict(extra or {}),
             }
             _write_json_atomically(self.folder / "session.json", self.meta)
             inline = kind in IN_PROCESS_KINDS if in_process is None else in_process
-            self._inline = LogWriter(self.folder, self.origin_ns, view) if inline else None
-            self._proc = None if inline else _start_writer(self.folder, {"origin_ns": self.origin_ns, "view": view})
+            self._inline = LogWriter(self.folder, self.origin_ns, view, chunked) if inline else None
+            self._proc = None if inline else _start_writer(self.folder, {"origin_ns": self.origin_ns, "view": view,
+                                                                         "chunked": chunked})
         except OSError as exc:
             raise SessionError(f"cannot write session folder {self.folder}: {exc.strerror or exc}") from None
         self._pipe = -1 if self._proc is None else self._proc.stdin.fileno()  # type: ignore[union-attr]
@@ -533,7 +541,10 @@ class SessionRecorder:
         ``finalize_error`` and said on stderr (the log stays readable, the session lists as
         unfinished).
         """
+        started = time.perf_counter()
         self.close()
+        if self.meta["log_layout"] == LAYOUT_CHUNKED and "finalise_s" not in self.meta:  # written chunked
+            self.meta["finalise_s"] = round(time.perf_counter() - started, 4)
         if not self.write_error and result.get("exit_code") in CHUNK_AFTER_EXIT_CODES and self.meta["log_layout"] == LAYOUT_STREAMED:
             self._finalise_chunked()
         counts = {str(k): int(v) for k, v in (faults or {}).items()}
@@ -553,6 +564,8 @@ class SessionRecorder:
         )
         if self.write_error:
             self.meta.update(recorder_error=self.write_error, recorder_lost_ticks=self.lost)
+            if self.meta["log_layout"] == LAYOUT_CHUNKED:
+                self.meta["log_layout"] = LAYOUT_CHUNKED_CUT
         try:
             _write_json_atomically(self.folder / "session.json", self.meta)
         except (OSError, TypeError, ValueError) as exc:

@@ -6,8 +6,11 @@ block of them with :mod:`marshal` and hand the block to this process through a p
 process (``python -m labctl.session.writer FOLDER``, its parameters as one JSON line on
 stdin) decodes each block, writes its messages into ``log.mcap`` (JSON, orjson), adds the
 Foxglove views and flushes the file after every block, so a SIGKILLed run loses at most the
-blocks still in the pipe. On end of input (the recorder closed, or its process died) it ends
-the MCAP file (summary, footer) and prints its counts as one JSON line on stdout.
+blocks still in the pipe. The log is streamed (unchunked), or with ``chunked`` (simulation:
+blocks of 200 ticks) written chunked (zstd) as it goes, each block ending its last chunk before
+the flush — the same crash safety, and no rewrite when the run ends. On end of input (the
+recorder closed, or its process died) it ends the MCAP file (summary, footer) and prints its
+counts as one JSON line on stdout.
 
 Pipe framing: each block is a 4-byte little-endian length, then ``marshal.dumps(list)`` of
 segments: tick rows and truth rows (:mod:`labctl.session.packing`) or plain records
@@ -74,9 +77,11 @@ class LogWriter:
 
     ``view``: the Foxglove view parameters (``names``, ``leader_of``, ``body_of``,
     ``front_point_l`` [m], ``every`` [ticks]); ``origin_ns``: Unix-epoch ns of control time 0.
+    ``chunked``: write chunked (zstd), indexed (:class:`labctl.session.finalise.ChunkWriter`),
+    every block ending its chunk; ``close`` then ends the file with its summary and fsyncs it.
     """
 
-    def __init__(self, folder: Path, origin_ns: int, view: Mapping[str, Any]) -> None:
+    def __init__(self, folder: Path, origin_ns: int, view: Mapping[str, Any], chunked: bool = False) -> None:
         self.folder = Path(folder)
         self.origin_ns = origin_ns
         self._view = foxglove.FormationView(view["names"], view["leader_of"], view["body_of"], view["front_point_l"])
@@ -90,19 +95,30 @@ class LogWriter:
         self.lost = 0
         self.write_error = ""
         self._file: BinaryIO | None = None
+        self._chunks = None
         try:
             self._file = open(self.folder / "log.mcap", "wb")
-            self._writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)
-            self._writer.start(profile="labctl", library=f"labctl {__version__}")
-            self._channels = register(self._writer)
+            if chunked:
+                from labctl.session.finalise import ChunkWriter
+
+                self._chunks = ChunkWriter(self._file, SCHEMAS)
+                self._channels = self._chunks.channels
+                self._add = self._chunks.add
+            else:
+                self._writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)
+                self._writer.start(profile="labctl", library=f"labctl {__version__}")
+                self._channels = register(self._writer)
+                self._add = self._add_streamed
             self._file.flush()
         except WRITE_ERRORS as exc:
             self._failed(exc)
 
+    def _add_streamed(self, channel: int, sequence: int, log_time: int, publish_time: int, data: bytes) -> None:
+        self._writer.add_message(channel, log_time=log_time, publish_time=publish_time, sequence=sequence, data=data)
+
     def _put(self, topic: str, tick: int, t: float, payload: Mapping[str, Any]) -> None:
         ns = self.origin_ns + int(round(t * 1e9))
-        self._writer.add_message(self._channels[topic], log_time=ns, publish_time=ns,
-                                 sequence=tick & 0xFFFFFFFF, data=orjson.dumps(payload))
+        self._add(self._channels[topic], tick & 0xFFFFFFFF, ns, ns, orjson.dumps(payload))
 
     def _put_view(self, tick: int, t: float, payload: Mapping[str, Any]) -> None:
         """The formation in Foxglove's schemas, once every ``every`` ticks (at the first tick
@@ -113,8 +129,7 @@ class LogWriter:
         ns = self.origin_ns + int(round(t * 1e9))
         refs = {name: r["ref"] for name, r in payload["robots"].items()}
         for topic, message in self._view.messages(ns, refs).items():
-            self._writer.add_message(self._channels[topic], log_time=ns, publish_time=ns,
-                                     sequence=self._views & 0xFFFFFFFF, data=orjson.dumps(message))
+            self._add(self._channels[topic], self._views & 0xFFFFFFFF, ns, ns, orjson.dumps(message))
         self._views += 1
 
     def write_block(self, records: list) -> None:
@@ -135,6 +150,8 @@ class LogWriter:
                     if self.first_tick is None:
                         self.first_tick = tick
                     self.last_tick = tick
+            if self._chunks is not None:
+                self._chunks.end_chunk()
             self._file.flush()  # type: ignore[union-attr]  # set whenever write_error is not
         except WRITE_ERRORS as exc:  # the block did not reach the disk: count it lost, not written
             self.ticks, self.frames, self.first_tick, self.last_tick = before
@@ -159,7 +176,12 @@ class LogWriter:
         """End the MCAP file (summary and footer) and close it; never raises."""
         try:
             if not self.write_error and self._file is not None:
-                self._writer.finish()
+                if self._chunks is None:
+                    self._writer.finish()
+                else:
+                    self._chunks.finish()
+                    self._file.flush()
+                    os.fsync(self._file.fileno())
         except WRITE_ERRORS as exc:
             self._failed(exc)
         finally:
@@ -215,7 +237,7 @@ def main(argv: list[str]) -> int:
             pass
     stdin = sys.stdin.buffer
     params = json.loads(stdin.readline())
-    writer = LogWriter(Path(argv[0]), int(params["origin_ns"]), params["view"])
+    writer = LogWriter(Path(argv[0]), int(params["origin_ns"]), params["view"], bool(params.get("chunked")))
     try:
         for segments in read_blocks(stdin):
             writer.write_block(records_of(segments))

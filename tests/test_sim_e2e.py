@@ -1,0 +1,104 @@
+"""``labctl sim`` end to end (issue 14.6): the session log written chunked as it goes (no rewrite
+at the end, the same crash safety as streaming) and a start that imports only what a
+simulation needs."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+from mcap.reader import make_reader
+
+from labctl.session.mcap_scan import scan_messages
+from labctl.session.reader import read_session
+from labctl.session.recorder import LAYOUT_CHUNKED, SessionRecorder
+from labctl.sim.experiment import simulate
+from tests.conftest import load, stop_processes
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _record(folder, chunked: bool, in_process: bool = False):
+    profile = load("paper-exp1-adrc", duration_s=1.5)
+    recorder = SessionRecorder(folder, profile, "sim", chunked=chunked, in_process=in_process)
+    simulate(profile, recorder=recorder)
+    recorder.finalize(exit_code=0, reason="test")
+    return recorder
+
+
+@pytest.mark.parametrize("in_process", [False, True])
+def test_a_chunked_recording_holds_the_same_messages_as_a_streamed_one_finalised(tmp_path, monkeypatch, in_process):
+    from labctl.session import recorder as rec
+
+    monkeypatch.setattr(rec.time, "time_ns", lambda: 1_700_000_000_000_000_000)  # the same log times in both
+    streamed = _record(tmp_path / "streamed", chunked=False, in_process=in_process)
+    chunked = _record(tmp_path / "chunked", chunked=True, in_process=in_process)
+    assert chunked.meta["log_layout"] == streamed.meta["log_layout"] == LAYOUT_CHUNKED
+    assert "log_bytes_streamed" not in chunked.meta and chunked.meta["finalise_s"] >= 0
+    msgs = {name: [(t, bytes(d)) for t, _, d in scan_messages((tmp_path / name / "log.mcap").read_bytes())]
+            for name in ("streamed", "chunked")}
+    assert msgs["chunked"] == msgs["streamed"] and len(msgs["chunked"]) > 900
+    with open(tmp_path / "chunked" / "log.mcap", "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == len(msgs["chunked"])
+        assert len(summary.chunk_indexes) >= 2 and all(c.compression == "zstd" for c in summary.chunk_indexes)
+        got = [(c.topic, m.data) for _, c, m in reader.iter_messages(log_time_order=False)]
+    assert got == msgs["chunked"]
+    session = read_session(tmp_path / "chunked")
+    assert not session.truncated and len(session.ticks) == chunked.ticks == 300
+
+
+def test_a_sigkilled_chunked_recording_keeps_every_block_handed_over(tmp_path):
+    """Each block ends its chunk and is flushed: killing the simulation loses only what it had
+    not handed over; the writer ends the file (summary, index) when its input closes."""
+    folder = tmp_path / "killed"
+    script = textwrap.dedent(f"""
+        import time
+        from labctl.session.recorder import SessionRecorder
+        from labctl.sim.experiment import SimulatedLab
+        from tests.conftest import load
+        profile = load("paper-exp1-adrc", duration_s=60.0)
+        recorder = SessionRecorder({str(folder)!r}, profile, "sim", chunked=True)
+        lab = SimulatedLab(profile, recorder)
+        for k in range(profile.n_ticks()):
+            lab.step(k)
+            if k == 1999:
+                lab.flush()
+                print("handed", flush=True)
+                time.sleep(60)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "handed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 30  # the writer ends the log when its input closes
+        while time.monotonic() < deadline:
+            with open(folder / "log.mcap", "rb") as f:
+                if f.seek(0, 2) > 16 and (f.seek(-8, 2), f.read(8))[1] == b"\x89MCAP0\r\n":
+                    break
+            time.sleep(0.1)
+    finally:
+        stop_processes([proc])
+    session = read_session(folder)
+    assert len(session.ticks) == 2000 and not session.truncated and session.meta["status"] == "recording"
+    with open(folder / "log.mcap", "rb") as f:
+        summary = make_reader(f, validate_crcs=True).get_summary()
+    assert summary is not None and summary.statistics.channel_message_counts
+
+
+def test_labctl_sim_writes_its_session_chunked_at_once(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "labctl", "sim", "paper-exp1-adrc", "--duration", "1", "-q", "--json",
+                           "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    folder = json.loads(proc.stdout)["sessions"][0]["session"]
+    meta = json.loads(open(os.path.join(folder, "session.json")).read())
+    assert meta["log_layout"] == LAYOUT_CHUNKED and "log_bytes_streamed" not in meta and meta["ticks"] == 200
+    assert not any(name.endswith(".chunking") for name in os.listdir(folder))
