@@ -1,18 +1,29 @@
-"""Replay speed: read a recorded session and verify every command bit for bit, repeated.
+"""Replay speed: ``labctl replay SESSION`` end to end, this tree against a baseline commit, side by side.
 
-    .venv/bin/python benchmarks/bench_replay.py [SESSION] [--repeats 15] [--duration 30] [--e2e 3]
+    .venv/bin/python benchmarks/bench_replay.py [--rounds 7] [--durations 60,10] [--baseline ff6baac]
+        [--older 8fc543f] [--repeats 5] [SESSION]
 
-Without SESSION, the paper's three-robot experiment 1 is simulated (``--duration`` seconds) into
-a temporary session first (the same log ``labctl sim`` writes). Prints median and p99 of reading
-(``read_session``), of verifying (``verify``) and of both, in wall and CPU time of the process
-(CPU is what holds on a loaded machine), and the real-time factor of both together; with
-``--e2e N``, also N runs of the whole ``labctl replay SESSION`` command (python start and
-imports included; CPU of the child process). Target: ≥ 100× end to end for sessions ≥ 60 s.
+For each tree (this one; a ``git worktree`` of ``--baseline`` and optionally of ``--older``, made
+in /tmp and removed at the end) the paper's three-robot experiment 1 is simulated for each of
+``--durations`` seconds with that tree's own ``labctl sim`` (the session it writes is what its
+``labctl replay`` reads). Then, in ``--rounds`` interleaved rounds (the trees' order alternates),
+each tree's ``labctl replay SESSION -q`` runs as a fresh process — python start, imports,
+reading, bit-for-bit verification and exit — timed in wall and CPU time (user + system of the
+child). Printed: median and p99 per tree and duration, and the real-time factor of the medians
+(session seconds / replay seconds). Target: ≥ 100× end to end for sessions ≥ 60 s.
+
+Then, for this tree only (``--repeats`` in-process runs, after one warm-up): CPU time of reading
+(``read_session``), of verifying (``verify``) and of the re-run tick inside it (``ControlTick.run``,
+timed in a separate pass: the timer adds ~1 µs a tick), and of the imports. With SESSION, only
+that session is replayed (this tree, end to end and in process).
+
+CPU time is the figure to compare on a loaded machine; wall time is what a user sees on a quiet one.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import subprocess
 import sys
@@ -22,19 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from labctl.cli import resolve_profile
-from labctl.session.reader import read_session
-from labctl.session.recorder import SessionRecorder
-from labctl.session.replay import verify
-from labctl.sim.experiment import simulate
-
-
-def record_sim_session(folder: Path, duration_s: float) -> Path:
-    profile = resolve_profile("paper-exp1-adrc").model_copy(update={"duration_s": duration_s})
-    recorder = SessionRecorder(folder, profile, "sim")
-    simulate(profile, recorder=recorder)
-    recorder.finalize(exit_code=0, reason="benchmark")
-    return folder
+ROOT = Path(__file__).resolve().parent.parent
+PROFILE = "paper-exp1-adrc"
 
 
 def _children_cpu() -> float:
@@ -42,51 +42,144 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def end_to_end(folder: Path) -> tuple[float, float]:
-    """(wall, CPU) [s] of one ``labctl replay FOLDER`` in a fresh process."""
+def _env(tree: Path) -> dict[str, str]:
+    """Run ``tree``'s labctl: its folder first on the path (before the editable install of this one)."""
+    return {**os.environ, "PYTHONPATH": str(tree), "LABCTL_LOG_LEVEL": "warning"}
+
+
+def labctl(tree: Path, *args: str, timeout: float = 600) -> tuple[float, float, subprocess.CompletedProcess]:
+    """(wall [s], CPU [s], process) of one ``labctl ARGS`` of ``tree`` in a fresh process."""
     t0, c0 = time.perf_counter(), _children_cpu()
-    proc = subprocess.run([sys.executable, "-m", "labctl", "replay", str(folder), "-q"], capture_output=True,
-                          text=True, check=False, timeout=600)
+    proc = subprocess.run([sys.executable, "-m", "labctl", *args], cwd=tree, env=_env(tree), capture_output=True,
+                          text=True, check=False, timeout=timeout)
+    wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
     if proc.returncode != 0:
-        raise SystemExit(f"labctl replay exited {proc.returncode}: {proc.stderr[-2000:]}")
-    return time.perf_counter() - t0, _children_cpu() - c0
+        raise SystemExit(f"{tree}: labctl {' '.join(args)} exited {proc.returncode}: {proc.stderr[-2000:]}")
+    return wall, cpu, proc
+
+
+def record(tree: Path, out: Path, duration_s: float) -> Path:
+    """The session ``tree``'s ``labctl sim`` writes for experiment 1 of ``duration_s`` [s]."""
+    labctl(tree, "sim", PROFILE, "--duration", f"{duration_s:g}", "--out", str(out), "-q")
+    (folder,) = [p for p in out.iterdir() if p.is_dir()]
+    return folder
+
+
+def worktree(commit: str, where: Path) -> Path:
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-f", str(where), commit],
+                   check=True, capture_output=True)
+    return where
+
+
+def remove_worktree(where: Path) -> None:
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(where)], check=False, capture_output=True)
+
+
+def stats(values: list[float]) -> tuple[float, float]:
+    return float(np.median(values)), float(np.quantile(values, 0.99))
+
+
+def end_to_end(trees: dict[str, Path], sessions: dict[tuple[str, float], Path], rounds: int) -> None:
+    runs: dict[tuple[str, float], list[tuple[float, float]]] = {key: [] for key in sessions}
+    labels = list(trees)
+    for (label, _), folder in sessions.items():  # a warm-up each: bytecode caches written, files in the page cache
+        labctl(trees[label], "replay", str(folder), "-q")
+    for r in range(rounds):
+        for label in labels if r % 2 == 0 else labels[::-1]:
+            for (name, duration), folder in sessions.items():
+                if name == label:
+                    wall, cpu, proc = labctl(trees[label], "replay", str(folder), "-q")
+                    if "bit for bit" not in proc.stderr:
+                        raise SystemExit(f"{label}: replay of {folder} did not reproduce: {proc.stderr[-2000:]}")
+                    runs[(name, duration)].append((wall, cpu))
+    print(f"labctl replay SESSION -q end to end ({rounds} interleaved rounds; wall | CPU of the process):")
+    print(f"  {'tree':28s} {'session':>8s}  {'wall median':>11s} {'p99':>7s}  {'CPU median':>10s} {'p99':>7s}  {'x real time (wall / CPU)':>24s}")
+    for (label, duration), values in sorted(runs.items(), key=lambda kv: (-kv[0][1], labels.index(kv[0][0]))):
+        (wm, wp), (cm, cp) = stats([w for w, _ in values]), stats([c for _, c in values])
+        print(f"  {label:28s} {duration:7.0f}s  {wm:10.3f}s {wp:6.3f}s  {cm:9.3f}s {cp:6.3f}s  {duration / wm:10.0f}x / {duration / cm:.0f}x")
+
+
+def in_process(folder: Path, repeats: int) -> None:
+    """CPU time of this tree's read, verify and the tick inside verify, in this process."""
+    c0 = time.process_time()
+    from labctl.runtime.control_tick import ControlTick
+    from labctl.session.reader import read_session
+    from labctl.session.replay import verify
+    imports = time.process_time() - c0
+    rows: dict[str, list[float]] = {"read_session": [], "verify": [], "  of which ControlTick.run": []}
+    plain_run = ControlTick.run
+    spent = [0.0]
+
+    def timed_run(self, *args):
+        c = time.process_time()
+        try:
+            return plain_run(self, *args)
+        finally:
+            spent[0] += time.process_time() - c
+
+    for i in range(repeats + 1):
+        c0 = time.process_time()
+        session = read_session(folder)
+        c1 = time.process_time()
+        result = verify(session)
+        c2 = time.process_time()
+        if not result.identical:
+            raise SystemExit(f"replay diverged: {result.divergence}")
+        ControlTick.run, spent[0] = timed_run, 0.0
+        try:
+            verify(session)
+        finally:
+            ControlTick.run = plain_run
+        if i:  # the first run warms caches
+            rows["read_session"].append(c1 - c0)
+            rows["verify"].append(c2 - c1)
+            rows["  of which ControlTick.run"].append(spent[0])
+        del session
+    print(f"in process, this tree, {folder.name} ({result.ticks} ticks, {result.commands} commands, "
+          f"{repeats} repeats; CPU time): imports of reader + replay + tick {imports * 1e3:.0f} ms (once)")
+    for label, values in rows.items():
+        m, p = stats(values)
+        print(f"  {label:28s} median {m * 1e3:7.1f} ms  p99 {p * 1e3:7.1f} ms")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("session", nargs="?", type=Path)
-    parser.add_argument("--repeats", type=int, default=15)
-    parser.add_argument("--duration", type=float, default=30.0, help="simulated seconds of the session made without SESSION")
-    parser.add_argument("--e2e", type=int, default=0, metavar="N", help="also N runs of the labctl replay command")
+    parser.add_argument("session", nargs="?", type=Path, help="replay this session only (this tree)")
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--durations", default="60,10", help="simulated seconds of the sessions made, comma-separated")
+    parser.add_argument("--baseline", default="ff6baac", help="commit to compare with ('' for none)")
+    parser.add_argument("--older", default="", help="a further commit to compare with, e.g. 8fc543f (the README's 144x)")
+    parser.add_argument("--repeats", type=int, default=5, help="in-process runs of this tree (0: none)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="labctl-bench-replay-") as tmp:
-        folder = args.session or record_sim_session(Path(tmp) / "exp1", args.duration)
-        size = (folder / "log.mcap").stat().st_size
-        runs = []
-        for _ in range(args.repeats + 1):
-            t0, c0 = time.perf_counter(), time.process_time()
-            session = read_session(folder)
-            t1, c1 = time.perf_counter(), time.process_time()
-            result = verify(session)
-            t2, c2 = time.perf_counter(), time.process_time()
-            if not result.identical:
-                raise SystemExit(f"replay diverged: {result.divergence}")
-            runs.append((t1 - t0, t2 - t1, c1 - c0, c2 - c1))
-        a = np.array(runs[1:])  # the first run warms caches
-        rows = {"read": (a[:, 0], a[:, 2]), "verify": (a[:, 1], a[:, 3]), "read+verify": (a[:, 0] + a[:, 1], a[:, 2] + a[:, 3])}
-        print(f"session {folder}: {session.duration_s:.1f} s, {result.ticks} ticks, {result.commands} commands, "
-              f"log {size / 1e6:.1f} MB; {args.repeats} repeats")
-        for label, (wall, cpu) in rows.items():
-            print(f"  {label:12s} wall median {np.median(wall) * 1e3:7.1f} ms  p99 {np.quantile(wall, 0.99) * 1e3:7.1f} ms"
-                  f"   CPU median {np.median(cpu) * 1e3:7.1f} ms  p99 {np.quantile(cpu, 0.99) * 1e3:7.1f} ms")
-        wall, cpu = rows["read+verify"]
-        print(f"  -> in process: {session.duration_s / np.median(cpu):.0f}x real time on CPU time, "
-              f"{session.duration_s / np.median(wall):.0f}x on wall time (medians); every command reproduced bit for bit")
-        if args.e2e:
-            e2e = np.array([end_to_end(folder) for _ in range(args.e2e)])
-            print(f"  labctl replay end to end ({args.e2e} runs): wall median {np.median(e2e[:, 0]):.3f} s, "
-                  f"CPU median {np.median(e2e[:, 1]):.3f} s -> {session.duration_s / np.median(e2e[:, 1]):.0f}x real time "
-                  f"on CPU time, {session.duration_s / np.median(e2e[:, 0]):.0f}x on wall time")
+        trees = {"this tree": ROOT}
+        made: list[Path] = []
+        try:
+            for label, commit in (("baseline", args.baseline), ("older", args.older)):
+                if commit:
+                    where = Path(f"/tmp/partB-{label}-{commit}")
+                    remove_worktree(where)
+                    made.append(worktree(commit, where))
+                    trees[f"{label} {commit}"] = where
+            sessions: dict[tuple[str, float], Path] = {}
+            if args.session:
+                trees = {"this tree": ROOT}
+                from labctl.session.reader import read_session
+
+                sessions[("this tree", read_session(args.session).duration_s)] = args.session
+            else:
+                for label, tree in trees.items():
+                    for duration in (float(d) for d in args.durations.split(",")):
+                        out = Path(tmp) / f"{label.replace(' ', '-')}-{duration:g}"
+                        sessions[(label, duration)] = record(tree, out, duration)
+            if args.rounds:
+                end_to_end(trees, sessions, args.rounds)
+            if args.repeats:
+                longest = max((k for k in sessions if k[0] == "this tree"), key=lambda k: k[1])
+                in_process(sessions[longest], args.repeats)
+        finally:
+            for where in made:
+                remove_worktree(where)
 
 
 if __name__ == "__main__":

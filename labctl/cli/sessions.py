@@ -38,7 +38,15 @@ SESSION_ITEM_KEYS = ("session", "path", "kind", "profile", "robots", "controller
 
 def open_session(ref: str):
     """A session read back; a damaged one with nothing to use is exit 1, a path that is not a
-    session (or one from a newer labctl) exit 2 — both one message, no traceback."""
+    session (or one from a newer labctl) exit 2 — both one message, no traceback.
+
+    The records read (acyclic dicts and lists, ~1 million objects for a minute at 200 Hz) are
+    moved out of the cyclic collector's sight (``gc.freeze``): otherwise the first collection
+    after the read scans them all, and the next ones again (~150 ms for a minute). Reference
+    counting still frees them; this command's process ends soon after.
+    """
+    import gc
+
     from labctl.session.reader import SessionDamaged, read_session
 
     try:
@@ -48,6 +56,7 @@ def open_session(ref: str):
         raise typer.Exit(1) from None  # the session's data is unusable: the run's record fails, not the input
     except LabctlError as exc:
         raise fail_with(exc) from None
+    gc.freeze()
     if session.truncated:
         err_console.print(f"[yellow]warning:[/] {escape(str(session.path))}: {escape(session.summary_line())}")
     return session

@@ -17,9 +17,6 @@ import stat
 from pathlib import Path
 from typing import Any
 
-from mcap.records import Channel, DataEnd, Message
-from mcap.stream_reader import StreamReader
-
 from labctl.profile import Profile, parse_profile
 from labctl.session.mcap_scan import ChunkedLog, LogExtent, scan_extent
 from labctl.session.recorder import FORMAT, FORMAT_VERSION, TOPIC_TICK, SessionError
@@ -186,6 +183,9 @@ def log_extent(folder: Path) -> LogExtent:
 
 def _chunked_extent(buf: bytes) -> LogExtent:
     """The extent of a chunked log (another writer), through the generic reader."""
+    from mcap.records import Channel, DataEnd, Message
+    from mcap.stream_reader import StreamReader
+
     topics: dict[int, str] = {}
     messages = ticks = 0
     first = last = None
