@@ -98,7 +98,8 @@ def run_one(args: argparse.Namespace, variant: str, code: Path | None) -> dict:
         env["PYTHONPATH"] = str(code) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     cmd = [sys.executable, __file__, "--one-slice", variant, "--slice", str(args.slice), "--port", str(args.port),
            "--warmup", str(args.warmup), "--keep-cpu-awake", args.keep_cpu_awake] + ([] if args.fifo else ["--no-fifo"])
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.slice * 4 + 120)
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.slice * 4 + 120,
+                          check=False)
     try:
         return json.loads(done.stdout.strip().splitlines()[-1])
     except (ValueError, IndexError):
@@ -180,9 +181,9 @@ def main() -> None:
                     print(f"  {v + tag}: {failure}")
     for what in ("p99_us", "max_us"):
         print(f"{what[:-3]} per round [µs]:")
-        for name in rounds:
+        for name, rows in rounds.items():
             print(f"  {name:<10} " + " ".join(f"{x[what]:.2f}" if what == "p99_us" else f"{x[what]:.0f}"
-                                               for x in rounds[name]))
+                                               for x in rows))
 
 
 if __name__ == "__main__":

@@ -87,6 +87,8 @@ from labctl.session.writer import (
     TOPIC_TRUTH,
     WRITE_ERRORS as _WRITE_ERRORS,
     LogWriter,
+    parse_counts,
+    read_result,
     records_of,
     write_json_atomically as _write_json_atomically,
 )
@@ -269,6 +271,7 @@ class SessionRecorder:
         self.lossless = kind not in REALTIME_KINDS if lossless is None else lossless
         self.dropped = 0
         self.writer_drops = 0
+        self.writer_garbage = 0
         self.ticks = 0
         self.frames = 0
         self.first_tick: int | None = None
@@ -286,6 +289,7 @@ class SessionRecorder:
         self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()
         self._backlog_ticks = 0
         self._sent = 0
+        self._given_up = 0  # ticks packed but never handed to the writer (it stalled at close)
         self._closed = False
         graph = profile.graph()
         view = {"names": list(graph.order), "leader_of": dict(graph.leader_of),
@@ -426,16 +430,25 @@ class SessionRecorder:
         self._backlog_ticks += n_ticks
         self._pump()
 
-    def _pump(self, block: bool = False) -> None:
-        """Write backlog blocks into the pipe until it is full (or empty with ``block``)."""
+    def _pump(self, block: bool = False, stall_s: float = math.inf) -> None:
+        """Write backlog blocks into the pipe until it is full (or empty with ``block``; a writer
+        that takes nothing for ``stall_s`` [s] then is given up on: the rest counted in ``writer_drops``)."""
+        progress = time.monotonic()
         while self._backlog:
             data, n = self._backlog[0]
             if block:
                 select.select([], [self._pipe], [], 1.0)
             try:
                 self._sent += os.write(self._pipe, memoryview(data)[self._sent:])
+                progress = time.monotonic()
             except BlockingIOError:
                 if not block:
+                    return
+                if time.monotonic() - progress > stall_s:
+                    self.writer_drops += self._backlog_ticks
+                    self._given_up = self._backlog_ticks
+                    self._backlog.clear()
+                    self._backlog_ticks = 0
                     return
                 continue
             except OSError as exc:  # the writer process is gone
@@ -463,11 +476,13 @@ class SessionRecorder:
         dropped because the writer process was a whole queue behind, ticks not written after a
         write error, write errors (0 or 1: writing stops at the first)."""
         return {"recorder.dropped": self.dropped, "recorder.writer_drops": self.writer_drops,
+                "recorder.writer_garbage": self.writer_garbage,
                 "recorder.lost": self.lost, "recorder.write_error": int(bool(self.write_error))}
 
-    def close(self, timeout_s: float = 60.0) -> None:
+    def close(self, timeout_s: float = 60.0, stall_s: float = 10.0) -> None:
         """Hand over the backlog, end the input of the writer process and wait for it to end the
-        MCAP file (idempotent; never raises — a write failure is kept in ``write_error``).
+        MCAP file (idempotent; never raises — a write failure is kept in ``write_error``). A writer
+        that takes nothing for ``stall_s`` [s] or does not end within ``timeout_s`` is given up on.
         The chunked rewrite happens in :meth:`finalize`, after the run."""
         if self._closed:
             return
@@ -478,30 +493,29 @@ class SessionRecorder:
             self._inline.close()
             self._adopt(json.dumps(self._inline.counts()).encode())
             return
-        self._pump(block=True)
+        self._pump(block=True, stall_s=stall_s)
         try:
             self._proc.stdin.close()  # type: ignore[union-attr]
         except OSError:
             pass  # the writer is gone; its counts say what it wrote
-        try:
-            self._proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
-        with self._proc.stdout:  # type: ignore[union-attr]  # one short line: never fills the pipe
-            out = self._proc.stdout.read()  # type: ignore[union-attr]
-        self._adopt(out)
+        out, sent = read_result(self._proc, timeout_s)
+        self._adopt(out, sent)
 
-    def _adopt(self, out: bytes) -> None:
-        """Take the writer's own counts (what reached the file) over the handed-over ones."""
-        try:
-            counts = json.loads(out.decode().strip().splitlines()[-1])
-        except (ValueError, IndexError, UnicodeDecodeError):
-            code = None if self._proc is None else self._proc.returncode
-            self._failed(RuntimeError(f"the writer process ended without its counts (exit {code})"),
-                         self.ticks)
+    def _adopt(self, out: bytes, sent: int | None = None) -> None:
+        """Take the writer's own counts (what reached the file) over the handed-over ones. A reply
+        that is not exactly its counts (``sent`` bytes in all) is counted in ``writer_garbage``;
+        then the handed-over counts stand if the writer ended well and was handed every tick."""
+        handed = self.ticks - self._given_up
+        counts = parse_counts(out, handed) if sent is None or sent == len(out) else None
+        if counts is None and (out.strip() or sent):
+            self.writer_garbage += 1
+        code = None if self._proc is None else self._proc.returncode
+        if counts is None and not (self.writer_garbage and code == 0 and not self._given_up):
+            said = ", garbage on its result channel" if self.writer_garbage else ""
+            self._failed(RuntimeError(f"the writer process ended without its counts (exit {code}{said})"), handed)
             return
-        handed = self.ticks
+        if counts is None:
+            return
         self.ticks, self.frames = int(counts["ticks"]), int(counts["frames"])
         self.first_tick, self.last_tick = counts["first_tick"], counts["last_tick"]
         if counts["write_error"]:

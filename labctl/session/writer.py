@@ -16,6 +16,12 @@ Pipe framing: each block is a 4-byte little-endian length, then ``marshal.dumps(
 segments: tick rows and truth rows (:mod:`labctl.session.packing`) or plain records
 ``(topic, tick, t, payload)`` (t = control time [s]; payload a plain dict).
 
+Result channel: stdout carries exactly one line, the counts, after end of input. The recorder
+trusts none of it (:func:`read_result`, :func:`parse_counts`): it keeps at most
+``RESULT_LIMIT`` bytes, gives a writer that sends more (or never ends) ``GARBAGE_GRACE_S``
+more, then kills it, and takes only counts that are whole, typed and consistent with what it
+handed over.
+
 A write error (disk full, file gone) stops the writing: what is on disk stays, the error is
 said once on stderr and recorded in session.json, the remaining ticks are counted as lost.
 """
@@ -25,8 +31,11 @@ from __future__ import annotations
 import json
 import marshal
 import os
+import select
 import struct
+import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any, BinaryIO, Mapping
 
@@ -223,6 +232,80 @@ def read_blocks(stream: BinaryIO):
         if len(body) < n:
             return
         yield marshal.loads(body)
+
+
+RESULT_LIMIT = 64 * 1024
+"""Bytes of the writer's reply the recorder keeps [bytes]; its counts are one line of ~100."""
+GARBAGE_GRACE_S = 2.0
+"""How long [s] a writer that sent more than ``RESULT_LIMIT`` gets to end before it is killed."""
+COUNT_KEYS = frozenset(("ticks", "frames", "first_tick", "last_tick", "lost", "write_error"))
+
+
+def read_result(proc: subprocess.Popen, timeout_s: float, limit: int = RESULT_LIMIT,
+                grace_s: float = GARBAGE_GRACE_S) -> tuple[bytes, int]:
+    """Read the writer's stdout until it ends (its input already closed): the first ``limit``
+    bytes and how many came in all. Waits up to ``timeout_s`` [s] for the writer to end, only
+    ``grace_s`` once it sent more than ``limit``; then kills it. Never raises; reaps the writer."""
+    fd = proc.stdout.fileno()  # type: ignore[union-attr]
+    os.set_blocking(fd, False)
+    kept = bytearray()
+    total = 0
+    deadline = time.monotonic() + timeout_s
+    try:
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                proc.kill()
+                break
+            ready, _, _ = select.select([fd], [], [], min(left, 0.2))
+            if not ready:
+                if proc.poll() is not None:  # ended, yet its stdout is held open (a child of it)
+                    break
+                continue
+            try:
+                data = os.read(fd, 1 << 16)
+            except BlockingIOError:
+                continue
+            if not data:
+                break
+            if total <= limit < total + len(data):
+                deadline = min(deadline, time.monotonic() + grace_s)
+            total += len(data)
+            kept += data[: max(limit - len(kept), 0)]
+    except OSError:
+        proc.kill()
+    finally:
+        proc.stdout.close()  # type: ignore[union-attr]
+        try:
+            proc.wait(timeout=max(grace_s, 1.0))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return bytes(kept), total
+
+
+def _count(value: Any) -> bool:
+    return type(value) is int and value >= 0
+
+
+def parse_counts(reply: bytes, handed: int) -> dict[str, Any] | None:
+    """The writer's counts from its whole ``reply`` (one JSON line of :meth:`LogWriter.counts`),
+    None unless every key is there with its type and the numbers fit the ``handed`` ticks:
+    without a write error the writer wrote them all, with one at most them."""
+    try:
+        counts = json.loads(reply.decode())
+    except (ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(counts, dict) or set(counts) != COUNT_KEYS or b"\n" in reply.strip():
+        return None
+    ticks, first, last, error = counts["ticks"], counts["first_tick"], counts["last_tick"], counts["write_error"]
+    if not (_count(ticks) and _count(counts["frames"]) and _count(counts["lost"]) and isinstance(error, str)):
+        return None
+    if (ticks != handed) if not error else (ticks > handed):
+        return None
+    if ticks == 0:
+        return counts if first is None and last is None else None
+    return counts if _count(first) and _count(last) and first <= last else None
 
 
 def main(argv: list[str]) -> int:
