@@ -88,7 +88,7 @@ def one_slice(args: argparse.Namespace) -> dict:
     return {"ticks": len(lat), "median_us": float(q[0]) * 1e6, "p99_us": float(q[1]) * 1e6,
             "max_us": float(lat.max()) * 1e6 if len(lat) else math.nan, "missed": res.missed,
             "drops": res.hub_drops + res.send_drops, "failures": res.failures, "fifo": bool(fifo),
-            "pinned": awake is not None}
+            "pinned": awake is not None, "code": str(Path(sys.modules["labctl"].__file__).resolve().parent.parent)}
 
 
 def run_one(args: argparse.Namespace, variant: str, code: Path | None) -> dict:
@@ -162,6 +162,8 @@ def main() -> None:
     print(f"{args.rounds} rounds × {args.slice:g} s slices per variant (fresh process each), h = 5 ms, "
           f"{os.cpu_count()} CPUs; SCHED_FIFO {'used' if first['fifo'] else 'not used'}, "
           f"tick pinned {'yes' if first['pinned'] else 'no'}; load average {load_before} → {_loadavg()}")
+    for tag, _ in codes:
+        print(f"code{tag or ''}: {rounds['off' + tag][0].get('code', '?')}")
     print(f"{'variant':<12}{'p99 µs':>9}{'max µs':>9}{'missed':>8}{'drops':>7}"
           f"{'p99 / off, paired: median [95 % CI]':>38}  verdict")
     for tag, _ in codes:

@@ -95,6 +95,7 @@ MEMORY_BOUND = 16 * session_writer.RESULT_LIMIT + (8 << 20)
 
 def test_a_writer_that_never_reads_and_floods_its_result_channel(tmp_path, monkeypatch, run):
     profile, samples = run
+    monkeypatch.setattr(session_writer, "GARBAGE_GRACE_S", 1.0)  # default 10 s
     _stand_in(tmp_path, monkeypatch, """\
         import os
         junk = bytes(range(256)) * 256
@@ -119,12 +120,12 @@ def test_a_writer_that_floods_its_result_channel_while_writing_keeps_every_tick(
     profile, samples = run
     _stand_in(tmp_path, monkeypatch, """\
         import os, sys, threading
+        from labctl.session import writer
         def flood():
             junk = b"not counts\\n" * 5000
             while True:
                 os.write(1, junk)
         threading.Thread(target=flood, daemon=True).start()
-        from labctl.session import writer
         sys.exit(writer.main(sys.argv[-1:]))
         """)
     recorder, walls = _record(tmp_path, profile, samples)

@@ -18,8 +18,8 @@ segments: tick rows and truth rows (:mod:`labctl.session.packing`) or plain reco
 
 Result channel: stdout carries exactly one line, the counts, after end of input. The recorder
 trusts none of it (:func:`read_result`, :func:`parse_counts`): it keeps at most
-``RESULT_LIMIT`` bytes, gives a writer that sends more (or never ends) ``GARBAGE_GRACE_S``
-more, then kills it, and takes only counts that are whole, typed and consistent with what it
+``RESULT_LIMIT`` bytes, gives a writer that sends more ``GARBAGE_GRACE_S`` more (one that never ends
+``timeout_s``), then kills it, and takes only counts that are whole, typed and consistent with what it
 handed over.
 
 A write error (disk full, file gone) stops the writing: what is on disk stays, the error is
@@ -236,29 +236,33 @@ def read_blocks(stream: BinaryIO):
 
 RESULT_LIMIT = 64 * 1024
 """Bytes of the writer's reply the recorder keeps [bytes]; its counts are one line of ~100."""
-GARBAGE_GRACE_S = 2.0
-"""How long [s] a writer that sent more than ``RESULT_LIMIT`` gets to end before it is killed."""
+GARBAGE_GRACE_S = 10.0
+"""How long [s] a writer that sent more than ``RESULT_LIMIT`` gets to end before it is killed
+(its log may be whole yet: a loaded machine can take seconds to end a writer's file)."""
 COUNT_KEYS = frozenset(("ticks", "frames", "first_tick", "last_tick", "lost", "write_error"))
 
 
 def read_result(proc: subprocess.Popen, timeout_s: float, limit: int = RESULT_LIMIT,
-                grace_s: float = GARBAGE_GRACE_S) -> tuple[bytes, int]:
+                grace_s: float | None = None) -> tuple[bytes, int]:
     """Read the writer's stdout until it ends (its input already closed): the first ``limit``
     bytes and how many came in all. Waits up to ``timeout_s`` [s] for the writer to end, only
-    ``grace_s`` once it sent more than ``limit``; then kills it. Never raises; reaps the writer."""
+    ``grace_s`` (default ``GARBAGE_GRACE_S``) once it sent more than ``limit``; then kills it.
+    Never raises; reaps the writer."""
+    grace_s = GARBAGE_GRACE_S if grace_s is None else grace_s
     fd = proc.stdout.fileno()  # type: ignore[union-attr]
     os.set_blocking(fd, False)
     kept = bytearray()
     total = 0
     deadline = time.monotonic() + timeout_s
+    poller = select.poll()  # not select(): no limit on the fd's number
+    poller.register(fd, select.POLLIN)
     try:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
                 proc.kill()
                 break
-            ready, _, _ = select.select([fd], [], [], min(left, 0.2))
-            if not ready:
+            if not poller.poll(min(left, 0.2) * 1e3):
                 if proc.poll() is not None:  # ended, yet its stdout is held open (a child of it)
                     break
                 continue
