@@ -33,6 +33,10 @@ STATUS_OK = "ok"
 STATUS_OUT_OF_VIEW = "out_of_view"
 STATUS_SINGULAR = "singular"
 
+_new = tuple.__new__
+"""``_new(ControlOutput, (u, e, …))``: a NamedTuple made without its generated Python ``__new__``
+(half the cost; every robot, every tick)."""
+
 
 
 @dataclass(frozen=True)
@@ -149,13 +153,11 @@ class _GpioLaw:
         self, state: tuple[ChannelState, ChannelState], out: ControlOutput, u_applied: Vector2
     ) -> tuple[ChannelState, ChannelState]:
         """Advance both channels with the applied command u [v m/s, ω rad/s]: x ← Ad x + Bd (b, e)."""
-        return self._held(state[0], state[1], self._advance(state[0], state[1], out, u_applied), out, u_applied)
-
-    def _held(self, x0: ChannelState, x1: ChannelState, new: tuple[ChannelState, ChannelState], out: ControlOutput, u: Vector2):
-        """With ``saturation_aware``, the new states with ẑ held at x0/x1's when u ≠ the computed command."""
-        if not self.saturation_aware or u == out.u:
-            return new
-        return ((new[0][0],) + x0[1:], (new[1][0],) + x1[1:])
+        x0, x1 = state
+        new = self._advance(x0, x1, out, u_applied)
+        if self.saturation_aware and u_applied != out.u:
+            return _held(x0, x1, new)
+        return new
 
     def _advance(self, x0: ChannelState, x1: ChannelState, out: ControlOutput, u: Vector2) -> tuple[ChannelState, ChannelState]:
         (m11, m12), (m21, m22) = out.input_matrix
@@ -173,6 +175,12 @@ class _GpioLaw:
             (p00 * y0 + p01 * y1 + q00 * b0 + q01 * e0, p10 * y0 + p11 * y1 + q10 * b0 + q11 * e0),
             (r00 * z0 + r01 * z1 + s00 * b1 + s01 * e1, r10 * z0 + r11 * z1 + s10 * b1 + s11 * e1),
         )
+
+
+def _held(x0: ChannelState, x1: ChannelState, new: tuple[ChannelState, ChannelState]) -> tuple[ChannelState, ChannelState]:
+    """``new`` with the disturbance estimates ẑ held at x0/x1's (``saturation_aware``: the applied
+    command differs from the computed one); ê advances."""
+    return ((new[0][0],) + x0[1:], (new[1][0],) + x1[1:])
 
 
 class LeaderADRC(_GpioLaw):
@@ -210,7 +218,7 @@ def _leader_command(pose: Pose, reference: Vector2, l: float, k: Vector2, correc
     r0 = -(k[0] * e[0] + correction[0])
     r1 = -(k[1] * e[1] + correction[1])
     u = (c * r0 + s * r1, (c * r1 - s * r0) / l)
-    return ControlOutput(u, e, correction, STATUS_OK, ((c, -l * s), (s, l * c)), reference)
+    return _new(ControlOutput, (u, e, correction, STATUS_OK, ((c, -l * s), (s, l * c)), reference))
 
 
 class FollowerADRC(_GpioLaw):
@@ -236,8 +244,10 @@ class FollowerADRC(_GpioLaw):
             shift_a = wrap_angle(out.reference[1] - previous[1])
             ch_d = (ch_d[0] - shift_d,) + ch_d[1:]
             ch_a = (ch_a[0] - shift_a,) + ch_a[1:]
-        ch_d, ch_a = self._held(ch_d, ch_a, self._advance(ch_d, ch_a, out, u_applied), out, u_applied)
-        return (ch_d, ch_a, out.reference)
+        new = self._advance(ch_d, ch_a, out, u_applied)
+        if self.saturation_aware and u_applied != out.u:
+            new = _held(ch_d, ch_a, new)
+        return (new[0], new[1], out.reference)
 
     def __init__(
         self,
@@ -291,7 +301,7 @@ def _follower_command(
     r0 = k[0] * e[0] + correction[0]
     r1 = k[1] * e[1] + correction[1]
     u = ((b22 * r0 - b12 * r1) / det, (b11 * r1 - b21 * r0) / det)
-    return ControlOutput(u, e, correction, status, minus_b, reference)
+    return _new(ControlOutput, (u, e, correction, status, minus_b, reference))
 
 
 def pi_gains(wbar: Vector2) -> tuple[Vector2, Vector2]:

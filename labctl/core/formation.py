@@ -20,9 +20,12 @@ from labctl.core.control import (
     leader_error,
     saturate_wheels,
 )
-from labctl.core.kinematics import PairMeasurement, Pose, Vector2, wrap_angle
+from labctl.core.kinematics import TWO_PI, PairMeasurement, Pose, Vector2
 from labctl.core.references import FormationSchedule, Trajectory
 from labctl.errors import ConfigurationError
+
+_new = tuple.__new__
+"""``_new(RobotResult, (…))``: a NamedTuple made without its generated ``__new__`` (the hot path)."""
 
 
 class FormationGraph:
@@ -126,26 +129,30 @@ class FormationController:
         poses: Mapping[str, Pose],
         pair_measurements: Mapping[str, PairMeasurement] | None = None,
         only: set[str] | None = None,
-    ) -> tuple[dict[str, object], dict[str, RobotResult]]:
+    ) -> tuple[Mapping[str, object], dict[str, RobotResult]]:
         """Commands at control time t [s] for every robot that has what its law needs.
 
         The leader needs its pose [m, rad]. A follower needs η = (d, α) to its leader: taken
         from ``pair_measurements`` when given (an onboard sensor), else from both poses
         (eq. 3). ``only`` restricts the computation to those robots (an agent computes its own).
-        Returns the state (with newly initialised robots) and each robot's result.
+        Returns the state and each robot's result; the state is a new dict when a robot was
+        initialised this tick, else the mapping passed in (which is never modified).
         """
-        state = dict(state)
+        new_state = state
         results: dict[str, RobotResult] = {}
         l = self.l
         cos, sin, atan2, hypot = math.cos, math.sin, math.atan2, math.hypot
+        pi, two_pi = math.pi, TWO_PI
         root = self.graph.root
         leader_pose = poses.get(root)
         if leader_pose is not None and (only is None or root in only):
             ref = self.trajectory.point(t)
             law = self.leader_law
-            if root not in state:
-                state[root] = law.initial_state(leader_error(leader_pose, ref, l))
-            out = law.compute(state[root], leader_pose, ref)
+            x = state.get(root)
+            if x is None:
+                new_state = dict(state)
+                x = new_state[root] = law.initial_state(leader_error(leader_pose, ref, l))
+            out = law.compute(x, leader_pose, ref)
             chi = (leader_pose.x + l * cos(leader_pose.theta), leader_pose.y + l * sin(leader_pose.theta))
             results[root] = _result(out, chi, self.geometry[root])
         given = pair_measurements or {}
@@ -158,16 +165,21 @@ class FormationController:
                 p_j = poses.get(leader)
                 if p_i is None or p_j is None:
                     continue
-                # eq. (3) from the two front points
-                dx = (p_j.x + l * cos(p_j.theta)) - (p_i.x + l * cos(p_i.theta))
-                dy = (p_j.y + l * sin(p_j.theta)) - (p_i.y + l * sin(p_i.theta))
-                eta = PairMeasurement(hypot(dx, dy), wrap_angle(p_i.theta - atan2(dy, dx)))
+                # eq. (3) from the two front points; α wrapped as kinematics.wrap_angle
+                x_i, y_i, theta_i = p_i
+                x_j, y_j, theta_j = p_j
+                dx = (x_j + l * cos(theta_j)) - (x_i + l * cos(theta_i))
+                dy = (y_j + l * sin(theta_j)) - (y_i + l * sin(theta_i))
+                eta = _new(PairMeasurement, (hypot(dx, dy), (theta_i - atan2(dy, dx) + pi) % two_pi - pi))
             eta_ref = schedule.reference(t)
-            if name not in state:
-                state[name] = law.initial_state(follower_error(eta, eta_ref), (eta_ref.d, eta_ref.alpha))
-            out = law.compute(state[name], eta, eta_ref)
+            x = state.get(name)
+            if x is None:
+                if new_state is state:
+                    new_state = dict(state)
+                x = new_state[name] = law.initial_state(follower_error(eta, eta_ref), (eta_ref.d, eta_ref.alpha))
+            out = law.compute(x, eta, eta_ref)
             results[name] = _result(out, (eta[0], eta[1]), geometry)
-        return state, results
+        return new_state, results
 
     def update(
         self, state: Mapping[str, object], results: Mapping[str, RobotResult], applied: Mapping[str, Vector2]
@@ -178,13 +190,14 @@ class FormationController:
         """
         new_state = dict(state)
         laws = self._laws
+        get = applied.get
         stop = (0.0, 0.0)
         for name, res in results.items():
-            new_state[name] = laws[name].update(state[name], res.output, applied.get(name, stop))
+            new_state[name] = laws[name].update(state[name], res.output, get(name, stop))
         return new_state
 
 
 def _result(out: ControlOutput, measurement: Vector2, geometry: WheelGeometry) -> RobotResult:
     """The robot's result with its command saturated to the wheel-speed limit."""
     command, saturated = saturate_wheels(out.u, geometry)
-    return RobotResult(out, command, saturated, measurement)
+    return _new(RobotResult, (out, command, saturated, measurement))

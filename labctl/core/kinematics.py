@@ -105,7 +105,7 @@ def leader_in_view(alpha: float, margin_rad: float = VIEW_MARGIN_RAD) -> bool:
     band of the paper's formations (|l/d + cos α| < 0.05 begins at π/2 + 0.36 rad for l = 0.1 m,
     d = 0.25 m), so a leader that drifts behind is named out of view before B_ij degenerates.
     """
-    return abs(wrap_angle(alpha)) <= 0.5 * math.pi + margin_rad
+    return abs((alpha + math.pi) % TWO_PI - math.pi) <= 0.5 * math.pi + margin_rad  # |wrap_angle(α)|, inline: every follower, every tick
 
 
 def is_near_singular(eta: PairMeasurement, l: float, margin: float) -> bool:

@@ -40,6 +40,8 @@ ARRAY_MIN_ROBOTS = 40
 """From this many robots on, ``path="auto"`` runs the array tick; below it the scalar tick is faster
 (measured crossover: 30-40 robots, chains and trees alike; benchmarks/bench_tick_scale.py)."""
 PATHS = ("auto", "scalar", "array")
+_new = tuple.__new__
+"""``_new(TickOutput, (…))``: the NamedTuple without its generated ``__new__`` (every tick)."""
 
 
 class TickOutput(NamedTuple):
@@ -158,7 +160,7 @@ class ControlTick:
         self._state = self.controller.update(self._state, results, applied)
         stopped = sup.state.stopped
         self._all_moved = not stopped
-        return TickOutput(k, t, fresh, results, applied, sup.drain_events(), tau, dict(stopped) if stopped else {})
+        return _new(TickOutput, (k, t, fresh, results, applied, sup.drain_events(), tau, dict(stopped) if stopped else {}))
 
     def _run_array(self, k, t, tau, now, frame, link_up, extra_stops) -> TickOutput:
         """The same tick over arrays; the output's mappings are views (see :mod:`.tick_views`)."""

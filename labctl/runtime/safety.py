@@ -124,6 +124,10 @@ class SafetySupervisor:
             self._chains = {r: chain[:1] for r, chain in self._chains.items()}
         self._max_wheel_step = limits.wheel_accel_max * h
         self._leader = {r: graph.leader_of[r] for r in self.robots}
+        self._wheels = {r: (g, g.wheel_radius, g.wheel_speed_max, g.half_base) for r, g in self.geometry.items()}
+        """Per robot: its geometry and (r [m], wheel speed limit [rad/s], b/2 [m]), looked up once."""
+        fence = limits.geofence
+        self._fence = fence if fence is not None else ((-math.inf, math.inf), (-math.inf, math.inf))
         self.poses = PoseGate(
             graph.order, h, limits.stale_pose_s, limits.max_body_speed_mps, limits.max_body_turn_rate_rad_s,
             limits.resume_samples, limits.offset_window_s,
@@ -176,12 +180,8 @@ class SafetySupervisor:
         """Reasons to stop, per robot that has any."""
         lim = self.limits
         reasons: dict[str, set[str]] = {}
-
-        def add(name: str, reason: str) -> None:
-            reasons.setdefault(name, set()).add(reason)
-
         fence = lim.geofence
-        (x_lo, x_hi), (y_lo, y_hi) = fence if fence is not None else ((-math.inf, math.inf), (-math.inf, math.inf))
+        (x_lo, x_hi), (y_lo, y_hi) = self._fence
         chains = self._chains
         for name in self.robots:
             pose = fresh.get(name)
@@ -193,36 +193,42 @@ class SafetySupervisor:
                 and link_up.get(name, False)
                 and x_lo <= pose.x <= x_hi
                 and y_lo <= pose.y <= y_hi
-                and _all_in(chains[name], fresh)
             ):
-                continue  # the common case: nothing to stop for
+                for leader in chains[name]:
+                    if leader not in fresh:
+                        break
+                else:
+                    continue  # the common case: nothing to stop for
+            found = reasons[name] = set()
             if pose is None:
-                add(name, STALE)
-            elif fence is not None and not (
-                fence[0][0] <= pose.x <= fence[0][1] and fence[1][0] <= pose.y <= fence[1][1]
-            ):
-                add(name, GEOFENCE)
+                found.add(STALE)
+            elif fence is not None and not (x_lo <= pose.x <= x_hi and y_lo <= pose.y <= y_hi):
+                found.add(GEOFENCE)
             for leader in chains[name]:
                 if leader not in fresh:
-                    add(name, STALE_LEADER)
+                    found.add(STALE_LEADER)
                     break
             if not link_up.get(name, False):
-                add(name, LINK_DOWN)
+                found.add(LINK_DOWN)
             if res is None:
-                add(name, NO_OUTPUT)
+                found.add(NO_OUTPUT)
             elif res.output.status == STATUS_SINGULAR:
-                add(name, SINGULAR)
+                found.add(SINGULAR)
             elif res.output.status == STATUS_OUT_OF_VIEW and lim.stop_on_out_of_view:
-                add(name, OUT_OF_VIEW)
-        located = list(fresh.items())
+                found.add(OUT_OF_VIEW)
+            if not found:
+                del reasons[name]
         d_min = lim.min_distance_m
-        for i, (a, pa) in enumerate(located):
-            for b, pb in located[i + 1 :]:
-                if abs(pa.x - pb.x) < d_min and abs(pa.y - pb.y) < d_min and math.hypot(pa.x - pb.x, pa.y - pb.y) < d_min:
-                    if a in self._chains:
-                        add(a, MIN_DISTANCE)
-                    if b in self._chains:
-                        add(b, MIN_DISTANCE)
+        if len(fresh) > 1 and d_min > 0.0:
+            located = [(a, pa.x, pa.y) for a, pa in fresh.items()]
+            for i, (a, xa, ya) in enumerate(located):
+                for b, xb, yb in located[i + 1 :]:
+                    dx, dy = xa - xb, ya - yb
+                    if abs(dx) < d_min and abs(dy) < d_min and math.hypot(dx, dy) < d_min:
+                        if a in chains:
+                            reasons.setdefault(a, set()).add(MIN_DISTANCE)
+                        if b in chains:
+                            reasons.setdefault(b, set()).add(MIN_DISTANCE)
         return reasons
 
     def decide(
@@ -249,16 +255,17 @@ class SafetySupervisor:
         manual = lim.resume == "manual"
         halted: set[str] = set()  # robots with a stop reason this tick (their followers stop)
         leader_of = self._leader
+        all_latched, stopped, limit = st.latched, st.stopped, self._limit
         for name in self.robots:
-            latched = st.latched[name]
+            latched = all_latched[name]
             now_reasons = conditions.get(name)
             if halted and leader_of[name] in halted:
                 if now_reasons is None:
                     now_reasons = conditions[name] = set()
                 now_reasons.add(LEADER_STOPPED)
             if now_reasons is None and not latched:
-                if name not in st.stopped:
-                    applied[name] = self._limit(name, results[name].command)
+                if name not in stopped:
+                    applied[name] = limit(name, results[name].command)
                     continue
                 active: frozenset[str] = frozenset()
             else:
@@ -293,10 +300,9 @@ class SafetySupervisor:
 
     def _limit(self, name: str, command: Vector2) -> Vector2:
         """Wheel-speed limit (keeping direction) and wheel-acceleration limit [rad/s²]."""
-        geom = self.geometry[name]
-        r, w_max = geom.wheel_radius, geom.wheel_speed_max
+        geom, r, w_max, half_base = self._wheels[name]
         v, omega = command
-        half = geom.half_base * omega
+        half = half_base * omega
         w_r, w_l = (v + half) / r, (v - half) / r
         changed = False
         peak = (abs(v) + abs(half)) / r
@@ -327,10 +333,3 @@ class SafetySupervisor:
     def fault_counts(self) -> dict[str, int]:
         """The ``fault_counts`` contract of :mod:`labctl.runtime.ports`: the rejection counts."""
         return dict(self.poses.counts)
-
-
-def _all_in(names: list[str], fresh: Mapping[str, Pose]) -> bool:
-    for name in names:
-        if name not in fresh:
-            return False
-    return True
