@@ -349,12 +349,15 @@ def test_real_clock_past_deadline_returns_at_once() -> None:
 def test_cancelled_real_sleep_leaves_the_timer_disarmed() -> None:
     async def main() -> list[int]:
         with RealTimeClock() as clock:
-            task = asyncio.create_task(clock.sleep_until(clock.now() + 0.05))
-            await asyncio.sleep(0.01)
+            # cancelled right after its first step armed the timer (no sleep between: on a busy
+            # machine a 10 ms sleep can outlast the deadline, and the task ends uncancelled)
+            task = asyncio.create_task(clock.sleep_until(clock.now() + 0.5))
+            await asyncio.sleep(0)
+            assert not task.done()
             task.cancel()
             with pytest.raises(asyncio.CancelledError):
                 await task
-            time.sleep(0.06)
+            time.sleep(0.6)  # past the cancelled deadline: an armed timer would now be readable
             fd = clock._timer.fd if clock._timer is not None else -1
             readable, _, _ = select.select([fd], [], [], 0)
             await clock.sleep_until(clock.now() + 0.002)

@@ -32,6 +32,9 @@ from labctl.drivers.zenoh_bus.session import open_session, pool_of
 
 WHEEL_RADIUS = 0.045
 WHEEL_BASE = 0.25
+ROBOT_START_S = 60.0
+"""How long a spawned robot process may take to come up [s]: its imports and Zenoh session
+took over 15 s with the machine at a load of ~20."""
 
 
 class MonotonicClock:
@@ -178,7 +181,7 @@ def test_commands_move_the_robot_and_poses_come_back(endpoint, spawn_robot):
         tracker = PoseTracker(source)
         try:
             proc = spawn_robot("R1", "0.5,-0.2,0")
-            await wait_for(lambda: link.health().up, 15.0, "the robot's token and status")
+            await wait_for(lambda: link.health().up, ROBOT_START_S, "the robot's token and status")
 
             await wait_for(lambda: (tracker.drain(), "R1" in tracker.poses)[1], 5.0, "the first pose")
             start = tracker.poses["R1"]
@@ -220,7 +223,7 @@ def test_watchdog_stops_the_robot_when_commands_stop(endpoint, spawn_robot):
         tracker = PoseTracker(source)
         try:
             spawn_robot("R1")
-            await wait_for(lambda: link.health().up, 15.0, "the robot")
+            await wait_for(lambda: link.health().up, ROBOT_START_S, "the robot")
             for k in range(60):  # 0.3 s of commands: it drives
                 link.send(forward(k, v=0.2, omega=0.5))
                 link.health()
@@ -254,7 +257,7 @@ def test_killed_robot_process_is_seen_through_liveliness(endpoint, spawn_robot):
         await link.open()
         try:
             proc = spawn_robot("R1")
-            await wait_for(lambda: link.health().up, 15.0, "the robot")
+            await wait_for(lambda: link.health().up, ROBOT_START_S, "the robot")
             for k in range(20):
                 link.send(forward(k, v=0.0))
                 link.health()
@@ -279,7 +282,7 @@ def test_sigterm_stops_the_robot_cleanly(endpoint, spawn_robot):
         await link.open()
         try:
             proc = spawn_robot("R1")
-            await wait_for(lambda: link.health().up, 15.0, "the robot")
+            await wait_for(lambda: link.health().up, ROBOT_START_S, "the robot")
             proc.terminate()
             await wait_for(lambda: proc.poll() is not None, 5.0, "the robot to exit")
             assert proc.returncode == 0
@@ -357,7 +360,7 @@ def test_bad_commands_and_statuses_are_dropped_and_counted(endpoint, spawn_robot
         await link.open()
         try:
             proc = spawn_robot("R1")
-            await wait_for(lambda: link.health().up, 15.0, "the robot")
+            await wait_for(lambda: link.health().up, ROBOT_START_S, "the robot")
             session = link._session
             garbage = [
                 b"\x00\x01garbage",
