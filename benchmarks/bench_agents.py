@@ -262,7 +262,7 @@ def _cpu_pct(samples: list[tuple[float, float]], window: tuple[float, float]) ->
 
 
 def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, agent_args: list[str], k: int | None = None,
-              sup_args: tuple[str, ...] = ()) -> dict:
+              sup_args: tuple[str, ...] = (), emu_args: tuple[str, ...] = ()) -> dict:
     """One fleet run (see the module docstring); ``tree``: a checkout to run instead of this one;
     ``k``: robot-emulator processes (default one per robot; several robots each need a tree
     whose emulator takes several ``--robot``)."""
@@ -289,7 +289,8 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
         for part in [data["robots"][i * n // k:(i + 1) * n // k] for i in range(k)]:
             named = [a for r in part for a in ("--robot", r["name"], "--pose", ",".join(str(v) for v in r["initial_pose"]))]
             emulators.append(subprocess.Popen(
-                py + ["labctl.drivers.zenoh_bus.robot", *named, "--mode", "client", "--connect", endpoint, "--no-scouting"],
+                py + ["labctl.drivers.zenoh_bus.robot", *named, "--mode", "client", "--connect", endpoint, "--no-scouting",
+                      *emu_args],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
         procs += emulators
         time.sleep(2.0)  # the robots' sessions up before the agents connect
@@ -339,7 +340,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     return {
         "robots": n, "agents": p, "emulators": k, "load_1min": load,
         "tree": "before" if tree is not None else "after",
-        "args": " ".join(agent_args) + (" sup: " + " ".join(sup_args) if sup_args else ""),
+        "args": " ".join([*agent_args, *(["sup:", *sup_args] if sup_args else []), *(["emu:", *emu_args] if emu_args else [])]),
         "missed_median": float(np.median(known)) if known else None, "missed_max": max(known) if known else None,
         "agents_without_ticks": len(missed) - len(known),
         "ticks_per_agent": int(round(seconds / data["tick_s"])),
@@ -365,6 +366,18 @@ def _worktree(rev: str, work: Path) -> Path:
     return path
 
 
+def _split_variant(words: list[str]) -> tuple[list[str], tuple[str, ...], tuple[str, ...]]:
+    """A variant's words as (agent, supervisor after ``sup:``, robot emulators after ``emu:``) options."""
+    parts: dict[str, list[str]] = {"": [], "sup:": [], "emu:": []}
+    part = ""
+    for word in words:
+        if word in parts:
+            part = word
+        else:
+            parts[part].append(word)
+    return parts[""], tuple(parts["sup:"]), tuple(parts["emu:"])
+
+
 def fleet_main(args) -> None:
     layouts = [tuple(int(v) for v in item.split(":")) for item in args.layouts.split(",")]
     variants = [(None, [])] + [(None, v.split()) for v in args.variants]  # (tree, agent args [sup: supervisor args])
@@ -379,8 +392,8 @@ def fleet_main(args) -> None:
                     runs.insert(0, (before, []))
                 for tree, words in runs:
                     tag = f"r{rnd}-{n}-{p}-{'b' if tree else 'a'}-{len(results)}"
-                    cut = words.index("sup:") if "sup:" in words else len(words)
-                    r = run_fleet(n, p, args.seconds, work / tag, tree, words[:cut], k[0] if k else None, tuple(words[cut + 1:]))
+                    agent_args, sup_args, emu_args = _split_variant(words)
+                    r = run_fleet(n, p, args.seconds, work / tag, tree, agent_args, k[0] if k else None, sup_args, emu_args)
                     r["round"] = rnd
                     results.append(r)
                     print(json.dumps(r), flush=True)
@@ -412,8 +425,9 @@ def main() -> None:
     parser.add_argument("--fleet", action="store_true", help="real processes: supervisor, robots and agents")
     parser.add_argument("--layouts", default="3:3,10:10,30:30,30:6,30:3", help="N:P[:K] = N robots in P agent processes (and K robot-emulator processes, default N)")
     parser.add_argument("--variants", action="append", default=[],
-                        help="more agent options to run each layout with, e.g. '--timer spin', and supervisor (labctl run) options "
-                             "after 'sup:', e.g. '--keep-cpu-awake off sup: --timer sleep' (repeatable)")
+                        help="more agent options to run each layout with, e.g. '--timer spin', supervisor (labctl run) options "
+                             "after 'sup:' and robot-emulator options after 'emu:', e.g. "
+                             "'--keep-cpu-awake off sup: --timer sleep emu: --no-express' (repeatable)")
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--keep", help="keep the runs' sessions and stderr in a new folder under this one")
     parser.add_argument("--before", help="git revision to run the N:N layouts from too (a temporary git worktree)")

@@ -92,6 +92,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--noise-m", type=float, default=0.0, help="pose position noise [m]")
     p.add_argument("--noise-rad", type=float, default=0.0, help="pose heading noise [rad]")
     p.add_argument("--battery-v", type=float, default=12.0)
+    p.add_argument("--no-express", dest="express", action="store_false",
+                   help="let Zenoh batch this process's pose and status messages (a bench's stand-ins for several "
+                        "robots: one write per step instead of one per message; up to Zenoh's batching time later)")
     p.add_argument("--stats-out", default=None,
                    help="write a JSON summary here at exit (several robots: a path with {robot}, one file each)")
     args = p.parse_args(argv)
@@ -168,12 +171,12 @@ class EmulatedRobot:
         self.next_status = -math.inf
 
     def declare(self, session: zenoh.Session, state) -> None:
-        """Token, status and pose publishers, command subscriber (express, DROP: never stalls)."""
-        drop = zenoh.CongestionControl.DROP
+        """Token, status and pose publishers (DROP: never stall; express unless --no-express), command subscriber."""
+        drop, express = zenoh.CongestionControl.DROP, self.args.express
         self._state = state
         token = session.liveliness().declare_token(self.keys["alive"])
-        self._status_pub = session.declare_publisher(self.keys["status"], congestion_control=drop, express=True)
-        self._pose_pub = session.declare_publisher(self.pose_key, congestion_control=drop, express=True)
+        self._status_pub = session.declare_publisher(self.keys["status"], congestion_control=drop, express=express)
+        self._pose_pub = session.declare_publisher(self.pose_key, congestion_control=drop, express=express)
         subscriber = session.declare_subscriber(self.keys["cmd"], self._on_cmd)
         self._declared = [subscriber, self._pose_pub, self._status_pub, token]
 
