@@ -75,6 +75,7 @@ def test_non_finite_command_goes_out_as_a_stop():
         (b'{"frame": 1, "x": 0, "y": Infinity, "theta": 0}', "non-finite pose"),
         (b'{"frame": 1.5, "x": 0, "y": 0, "theta": 0}', "bad field 'frame'"),
         (b'{"frame": 1, "x": true, "y": 0, "theta": 0}', "bad field 'x'"),
+        (b'{"frame": 9223372036854775808, "x": 0, "y": 0, "theta": 0}', "field 'frame' out of range"),  # 2**63: int64 overflows
     ],
 )
 def test_bad_pose_payloads_name_their_cause(payload, cause):

@@ -98,10 +98,16 @@ def _float(obj: dict, name: str, cause: str = "bad field") -> float:
     return float(value)
 
 
+INT_LIMIT = 2**63
+"""Counters (frame, seq, tick) must fit a signed 64-bit integer: the array tick keeps them in int64."""
+
+
 def _int(obj: dict, name: str) -> int:
     value = obj.get(name)
     if type(value) is bool or not isinstance(value, int):
         raise PayloadError(f"bad field {name!r}" if value is not None else f"missing field {name!r}", repr(value))
+    if not -INT_LIMIT <= value < INT_LIMIT:
+        raise PayloadError(f"field {name!r} out of range", f"{value:.3e}")
     return value
 
 
