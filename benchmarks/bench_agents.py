@@ -146,7 +146,8 @@ def bench_supervisor(n: int, seconds: float) -> dict:
 
 
 REPO = Path(__file__).resolve().parent.parent
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0", "PYTHONFAULTHANDLER": "1"}
+"""(faulthandler: a process that aborts, e.g. at exit, leaves its threads' stacks in its stderr file)"""
 PREFLIGHT_S = 60.0
 """Pre-flight timeout [s] of the fleet runs, supervisor and agents (the profiles' default is 20 s)."""
 PROBED = 3
