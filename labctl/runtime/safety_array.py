@@ -44,8 +44,14 @@ from labctl.runtime.safety import (
 _FIXED = (ESTOP, STALE, STALE_LEADER, LEADER_STOPPED, GEOFENCE, MIN_DISTANCE, LINK_DOWN, SINGULAR, OUT_OF_VIEW, NO_OUTPUT)
 
 
+OTHER_REASONS = "other_stop_reasons"
+"""The shared bit of extra-stop reasons beyond the 62nd distinct one (a replayed session or a
+bus may carry any number of strings; the robot is stopped all the same)."""
+
+
 class ReasonBits:
-    """Stop reasons as bits of an int64: the fixed ones first, others (extra stops) as they come."""
+    """Stop reasons as bits of an int64: the fixed ones first, others (extra stops) as they come;
+    past 62 distinct reasons the rest share the bit :data:`OTHER_REASONS`."""
 
     def __init__(self) -> None:
         self.names: list[str] = []
@@ -57,10 +63,15 @@ class ReasonBits:
     def of(self, reason: str) -> int:
         b = self.bit.get(reason)
         if b is None:
-            if len(self.names) >= 63:
-                raise ValueError("more than 63 distinct stop reasons")
+            if len(self.names) >= 62:
+                return self.of(OTHER_REASONS) if reason != OTHER_REASONS else self._last()
             b = self.bit[reason] = 1 << len(self.names)
             self.names.append(reason)
+        return b
+
+    def _last(self) -> int:
+        b = self.bit[OTHER_REASONS] = 1 << len(self.names)
+        self.names.append(OTHER_REASONS)
         return b
 
     def set_of(self, mask: int) -> frozenset[str]:
