@@ -16,6 +16,7 @@ and deletes them (their veths go with them), also after a failure; namespaces le
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import shutil
@@ -26,6 +27,8 @@ from pathlib import Path
 from typing import Self
 
 from labctl.errors import LabctlError
+
+log = logging.getLogger(__name__)
 
 PREFIX = "labctl-ns"
 """Every namespace made here is named ``<PREFIX><pid>-<host>``."""
@@ -54,14 +57,21 @@ def unavailable_reason() -> str | None:
 
 
 def _ip(*args: str) -> str:
-    done = subprocess.run(["ip", *args], check=False, capture_output=True, text=True, timeout=IP_TIMEOUT_S)
+    try:
+        done = subprocess.run(["ip", *args], check=False, capture_output=True, text=True, timeout=IP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        raise NetnsUnavailable(f"ip {' '.join(args)}: no answer within {IP_TIMEOUT_S:g} s") from None
     if done.returncode != 0:
         raise NetnsUnavailable(f"ip {' '.join(args)}: {done.stderr.strip() or f'exit {done.returncode}'}")
     return done.stdout
 
 
 def _pids_in(ns: str) -> list[int]:
-    done = subprocess.run(["ip", "netns", "pids", ns], check=False, capture_output=True, text=True, timeout=IP_TIMEOUT_S)
+    """The pids in ``ns`` ([] when ``ip`` fails or does not answer in time)."""
+    try:
+        done = subprocess.run(["ip", "netns", "pids", ns], check=False, capture_output=True, text=True, timeout=IP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        return []
     return [int(p) for p in done.stdout.split()] if done.returncode == 0 else []
 
 
@@ -73,7 +83,10 @@ def remove_namespace(ns: str) -> None:
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
-    subprocess.run(["ip", "netns", "del", ns], check=False, capture_output=True, timeout=IP_TIMEOUT_S)
+    try:
+        subprocess.run(["ip", "netns", "del", ns], check=False, capture_output=True, timeout=IP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        log.warning("netns: 'ip netns del %s' did not answer within %g s; left for remove_stale()", ns, IP_TIMEOUT_S)
 
 
 def remove_stale() -> list[str]:
@@ -179,7 +192,10 @@ class NetnsLab:
         for p in self.procs:
             if p.poll() is None:
                 p.kill()
-            p.wait()
+            try:
+                p.wait(timeout=IP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                log.warning("netns: pid %d did not exit within %g s of SIGKILL", p.pid, IP_TIMEOUT_S)
         self._made = []
 
     def __enter__(self) -> Self:
