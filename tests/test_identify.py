@@ -144,4 +144,4 @@ def test_a_delay_at_the_searched_limit_is_refused():
 def test_an_unwritable_output_is_refused_before_identifying(tmp_path):
     proc = labctl("identify", tmp_path, "--profile-out", tmp_path / "no-such-folder" / "p.yaml")
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
-    assert "--profile-out" in proc.stderr and "is not a writable folder" in proc.stderr
+    assert "--profile-out" in proc.stderr and "cannot write into" in proc.stderr

@@ -110,7 +110,8 @@ def test_cli_refuses_unknown_robot_pi_and_a_looser_limit():
 @pytest.mark.parametrize("args, expected", [
     (("--limit", "foo=1"), "not a certificate limit (expected one of max_spectral_radius"),
     (("--limit", "min_phase_margin_deg=nan"), "expected KEY=NUMBER"),
-    (("--out", "/nonexistent-labctl-dir/tuned.yaml"), "is not a writable folder (checked before the search)"),
+    (("--out", "/nonexistent-labctl-dir/tuned.yaml"), "--out /nonexistent-labctl-dir/tuned.yaml: cannot write into"),
+    (("--out", "/proc/tuned.yaml"), "cannot write into /proc"),  # root may write any folder's bits, not /proc
 ])
 def test_cli_bad_inputs_are_one_line_before_any_search(args, expected):
     proc = labctl("tune", "paper-exp1-adrc", "--trials", "1", "--seeds", "1", *args)

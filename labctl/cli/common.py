@@ -134,6 +134,18 @@ def fail_with(exc: LabctlError) -> typer.Exit:
     return typer.Exit(EXIT_BAD_INPUT)
 
 
+def check_writable(option: str, target: Path) -> None:
+    """Fail now, before long work, when ``target``'s folder does not take a new file (a temporary
+    file is made and removed there: permission bits alone miss read-only and virtual file systems)."""
+    import tempfile
+
+    try:
+        with tempfile.NamedTemporaryFile(dir=target.parent, prefix=".labctl-write-check-"):
+            pass
+    except OSError as exc:
+        raise LabctlError(f"{option} {target}: cannot write into {target.parent} ({exc.strerror or exc})") from None
+
+
 def with_overrides(profile: Profile, duration: float | None, seed: int | None, controller: str | None) -> Profile:
     from labctl.profile import parse_profile
 

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
-from labctl.cli.common import JsonFlag, app, err_console, fail_with, human
+from labctl.cli.common import JsonFlag, app, check_writable, err_console, fail_with, human
 from labctl.cli.conventions import emit_json, examples
 from labctl.errors import LabctlError
 
@@ -69,8 +68,8 @@ def identify(
     try:
         plant_file = out or Path(session) / PLANT_FILE
         for option, target in (("--out", out), ("--profile-out", profile_out)):
-            if target is not None and not (target.parent.is_dir() and os.access(target.parent, os.W_OK)):
-                raise LabctlError(f"{option} {target}: {target.parent} is not a writable folder")
+            if target is not None:
+                check_writable(option, target)
         profile, result, robots = identify_session(session, replicates=replicates, max_delay=max_delay)
         plant = plant_section(profile, result)
         plant_data = plant.model_dump(mode="json")

@@ -13,7 +13,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from labctl.cli.common import JsonFlag, app, err_console, fail_with, human, resolve_profile
+from labctl.cli.common import JsonFlag, app, check_writable, err_console, fail_with, human, resolve_profile
 from labctl.cli.conventions import emit_json, errors_only, examples
 from labctl.errors import LabctlError
 
@@ -70,8 +70,10 @@ def tune(
     workers = jobs or min(os.cpu_count() or 1, seeds)
     settings = TuneSettings(roles, trials, tuning_seeds, workers, seed, effort_weight, max_effort, per_channel, limits)
     target = out or Path(f"{tuned_name(base.name)}.yaml")
-    if not target.parent.is_dir() or not os.access(target.parent, os.W_OK):
-        raise fail_with(LabctlError(f"--out {target}: {target.parent} is not a writable folder (checked before the search)"))
+    try:
+        check_writable("--out", target)
+    except LabctlError as exc:
+        raise fail_with(exc) from None
     show = not (quiet or errors_only())
     every = max(1, trials // 20)
     last_best: list[int] = []
