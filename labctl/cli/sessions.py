@@ -36,7 +36,7 @@ SESSIONS_KEYS = ("root", "sessions")
 SESSION_ITEM_KEYS = ("session", "path", "kind", "profile", "robots", "controller", "duration_s", "ticks",
                      "faults_total", "faults", "state", "problems", "reason")
 
-def open_session(ref: str):
+def open_session(ref: str, inputs_only: bool = False):
     """A session read back; a damaged one with nothing to use is exit 1, a path that is not a
     session (or one from a newer labctl) exit 2 — both one message, no traceback.
 
@@ -50,7 +50,7 @@ def open_session(ref: str):
     from labctl.session.reader import SessionDamaged, read_session
 
     try:
-        session = read_session(ref)
+        session = read_session(ref, inputs_only)
     except SessionDamaged as exc:
         err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
         raise typer.Exit(1) from None  # the session's data is unusable: the run's record fails, not the input
@@ -91,13 +91,12 @@ def replay(
     first divergent tick and robot otherwise). With --controller/--set: a what-if comparison on
     the same recorded inputs (open loop). With --rerun: play the session back into Rerun.
     """
-    from labctl.metrics import metrics_to_json, profile_metrics
     from labctl.session.replay import verify, what_if
 
     if as_json and rerun is not None:
         raise fail_with(LabctlError("--json does not apply to a --rerun playback"))
     t_read = time.perf_counter()
-    s = open_session(session)
+    s = open_session(session, inputs_only=rerun is None and controller is None and not set_)  # a verify needs no more
     t_read = time.perf_counter() - t_read
     if rerun is not None:
         from labctl.session.playback import play_to_rerun
@@ -109,6 +108,8 @@ def replay(
         err_console.print(f"played {s.summary_line()} into Rerun ({rerun}) in {wall:.2f} s")
         return
     if controller is not None or set_:
+        from labctl.metrics import metrics_to_json, profile_metrics
+
         try:
             other = apply_sets(s.profile, set_ or [], controller)
         except LabctlError as exc:

@@ -68,6 +68,8 @@ class Session:
     truth: dict[int, dict[str, Any]] = field(default_factory=dict)
     truncated: bool = False
     problem: str = ""
+    inputs_only: bool = False
+    """Read with ``inputs_only``: the ticks lack ``robots`` and there is no truth (see read_session)."""
 
     @property
     def duration_s(self) -> float:
@@ -92,7 +94,8 @@ class Session:
         f = self.frames.get(tick)
         if f is None:
             return None
-        poses = {b: _pose(p) for b, p in f["poses"].items()}
+        make = Pose._make
+        poses = {b: make(p) if None not in p else _pose(p) for b, p in f["poses"].items()}
         stamps = f.get("stamps")
         if stamps is not None:
             stamps = {b: BodyStamp(int(n), c, r) for b, (n, c, r) in stamps.items()}
@@ -111,6 +114,8 @@ class Session:
 
     def to_runlog(self) -> RunLog:
         """The session's ticks as a RunLog (for metrics and figures)."""
+        if self.inputs_only:
+            raise ValueError(f"{self.path}: read with inputs_only, without the controllers' state a run log needs")
         names = list(self.profile.graph().order)
         leader_of = dict(self.profile.graph().leader_of)
         n, r = len(self.ticks), len(names)
@@ -164,7 +169,8 @@ class Session:
 
 
 def _pose(values: list) -> Pose:
-    """A recorded [x, y, θ] as a Pose; null (a non-finite value when recorded) reads as NaN."""
+    """A recorded [x, y, θ] as a Pose; null (a non-finite value when recorded) reads as NaN
+    (the reader's records hold floats: a recorded integer was read as a float)."""
     x, y, theta = values
     if type(x) is float and type(y) is float and type(theta) is float:
         return Pose(x, y, theta)
@@ -223,12 +229,15 @@ class _Malformed(ValueError):
     """A decoded record does not have the fields and types the tools use."""
 
 
-def read_session(path: str | Path) -> Session:
+def read_session(path: str | Path, inputs_only: bool = False) -> Session:
     """Read a session folder. SessionError (exit 2) if it is not a labctl session or was written
     by a newer labctl; SessionDamaged (exit 1) if its files are missing, unreadable or hold no
     tick — each naming the file and, for the log, how much was readable.
 
     Every message is decoded and checked, so damage anywhere in the log is found and reported.
+    With ``inputs_only`` (all a bit-for-bit replay uses), the ticks' recorded controller state
+    (``robots``) and the simulation's truth are decoded and checked but not kept: a minute at
+    200 Hz is then about half as many objects to build.
     """
     folder = Path(path)
     if folder.is_file() and folder.name in (LOG_FILE, META_FILE):
@@ -254,21 +263,26 @@ def read_session(path: str | Path) -> Session:
     truth: dict[int, dict[str, Any]] = {}
     truncated, problem = False, ""
     finalized = meta.get("status") != STATUS_RECORDING
+    decoders = {topic: decoder(topic).decode for topic in _OWN_TOPICS}
     with collector_paused():
         try:
             for topic, data in _log_messages(log_path):
-                if topic not in _OWN_TOPICS:
+                decode = decoders.get(topic)
+                if decode is None:
                     continue  # the Foxglove view of the formation: derived, not read back
                 try:
-                    record = decoder(topic).decode(data)
+                    record = decode(data)
                 except RecordError as exc:
                     raise _Malformed(f"{topic} record after tick {ticks[-1]['tick'] if ticks else '-'}: malformed: {exc}") from None
                 if topic == TOPIC_TICK:
+                    if inputs_only:
+                        del record["robots"]
                     ticks.append(record)
                 elif topic == TOPIC_FRAME:
                     frames[record["tick"]] = record
                 elif topic == TOPIC_TRUTH:
-                    truth[record["tick"]] = record
+                    if not inputs_only:
+                        truth[record["tick"]] = record
                 elif topic == TOPIC_EVENT:
                     events.append(record)
         except Exception as exc:  # any decoding failure ends the readable part; keep what came before
@@ -282,4 +296,4 @@ def read_session(path: str | Path) -> Session:
         truncated, problem = True, f"session.json says {meta['ticks']} ticks were recorded, the log holds {len(ticks)}"
     if not finalized and truncated:
         problem = f"session never finalised (killed or still running); {problem}"
-    return Session(folder, meta, profile, ticks, frames, events, truth, truncated, problem)
+    return Session(folder, meta, profile, ticks, frames, events, truth, truncated, problem, inputs_only)

@@ -26,15 +26,7 @@ from typing import Annotated, Any, NotRequired, TypedDict, Union, get_args, get_
 
 import msgspec
 
-from labctl.session import schemas
-
-TOPIC_MODELS: dict[str, type] = {
-    "/labctl/tick": schemas.Tick,
-    "/labctl/frame": schemas.PoseFrame,
-    "/labctl/truth": schemas.SimTruth,
-    "/labctl/event": schemas.SafetyEvent,
-}
-"""The message model of each of labctl's own topics (the recorder's TOPIC_* names)."""
+from labctl.session.writer import MODELS as TOPIC_MODELS  # topic -> the model its messages are built with
 
 TOLERATED: dict[str, tuple[str, ...]] = {"Tick": ("requests", "extra_stops", "lateness", "compute"), "PoseFrame": ("stamps",)}
 """Required keys of a model that the reader reads as optional (and ``null``), per model name."""

@@ -85,7 +85,7 @@ def verify(session: Session, progress: Callable[[int, int], None] | None = None)
             if r is None and p is None:
                 continue
             counted[1] += 1
-            if r is None or p is None or float(r[0]) != p[0] or float(r[1]) != p[1]:
+            if r is None or p is None or r[0] != p[0] or r[1] != p[1]:
                 found.append(Divergence(rec["tick"], name, None if r is None else (r[0], r[1]), p))
                 return False
         return True

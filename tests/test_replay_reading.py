@@ -1,0 +1,66 @@
+"""The replay's reading path (issue 14 point 6): records decoded and checked in one pass by the
+log's own models, the same values as a plain JSON decode, and ``inputs_only`` for a verify."""
+
+from __future__ import annotations
+
+import orjson
+import pytest
+
+from labctl.session.files import read_log_bytes
+from labctl.session.mcap_scan import scan_messages
+from labctl.session.reader import read_session
+from labctl.session.record_checks import TOPIC_MODELS, decoder, problem
+from labctl.session.recorder import TOPIC_TICK, TOPIC_TRUTH, SessionRecorder
+from labctl.session.replay import verify
+from labctl.sim.experiment import simulate
+from tests.conftest import load
+
+
+@pytest.fixture(scope="module")
+def session_folder(tmp_path_factory):
+    profile = load("paper-exp1-adrc", duration_s=1.0)
+    folder = tmp_path_factory.mktemp("replay-reading") / "exp1"
+    recorder = SessionRecorder(folder, profile, "sim")
+    simulate(profile, recorder=recorder)
+    recorder.finalize(exit_code=0, reason="test")
+    return folder
+
+
+def test_every_record_reads_as_the_plain_json_decode_bit_for_bit(session_folder):
+    counted = 0
+    for topic, _, data in scan_messages(read_log_bytes(session_folder)):
+        if topic in TOPIC_MODELS:
+            checked, plain = decoder(topic).decode(data), orjson.loads(data)
+            assert orjson.dumps(checked) == orjson.dumps(plain), topic  # shortest round-trip text: same doubles
+            assert problem(topic, plain) == ""
+            counted += 1
+    assert counted >= 3 * 200
+
+
+def test_inputs_only_keeps_what_a_verify_uses_and_verifies_the_same(session_folder):
+    full, lean = read_session(session_folder), read_session(session_folder, inputs_only=True)
+    assert lean.inputs_only and not lean.truth and full.truth
+    assert lean.ticks == [{k: v for k, v in rec.items() if k != "robots"} for rec in full.ticks]
+    assert lean.frames == full.frames and lean.events == full.events
+    assert verify(lean) == verify(full) and verify(lean).identical
+    with pytest.raises(ValueError, match="inputs_only"):
+        lean.to_runlog()
+
+
+@pytest.mark.parametrize("topic, record", [
+    (TOPIC_TRUTH, {"tick": 200, "poses": {"R1": [0.0, 0.0]}, "disturbances": {}}),
+    (TOPIC_TICK, {"tick": 200, "t": 0.5, "now": 0.5, "link_up": {}, "applied": {},
+                  "robots": {"R1": {"u": [0.0, 0.0], "e": [0.0, 0.0], "z_hat": [0.0, 0.0], "meas": [0.0, 0.0],
+                                    "ref": [0.0, "x"], "status": "ok", "sat": False}}}),
+])
+def test_a_malformed_record_ends_the_readable_part_even_where_a_verify_does_not_keep_it(tmp_path, topic, record):
+    profile = load("paper-exp1-adrc", duration_s=1.0)
+    folder = tmp_path / "odd"
+    recorder = SessionRecorder(folder, profile, "sim")
+    simulate(profile, recorder=recorder)
+    recorder._put(topic, 200, 1.0, record)
+    recorder.finalize(exit_code=0, reason="test")
+    for inputs_only in (False, True):
+        session = read_session(folder, inputs_only=inputs_only)
+        assert session.truncated and f"{topic} record after tick 199: malformed" in session.problem, session.problem
+        assert len(session.ticks) == 200
