@@ -7,13 +7,15 @@ The push is O(1) and never blocks: each consumer has its own ``collections.deque
 
 from __future__ import annotations
 
-import asyncio
 import collections
 import time
-from typing import Mapping, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Mapping, NamedTuple, Protocol
 
 from labctl.runtime.control_tick import TickOutput
 from labctl.runtime.ports import PoseFrame
+
+if TYPE_CHECKING:  # the drain task imports asyncio when it runs: `labctl sim` never does
+    import asyncio
 
 
 class TelemetrySample(NamedTuple):
@@ -93,6 +95,8 @@ class TelemetryHub:
 
     async def run(self, stop: asyncio.Event, period_s: float = 0.02) -> None:
         """Drain in short slices every ``period_s`` [s] until ``stop``; then drain everything."""
+        import asyncio
+
         while not stop.is_set():
             try:
                 await asyncio.wait_for(stop.wait(), period_s)
