@@ -275,6 +275,8 @@ def compare_main(args: argparse.Namespace) -> None:
     print(f"per-tick thread CPU median / p99 [µs]; {args.rounds} interleaved rounds; scalar path, uninstrumented")
     for i, (label, tree) in enumerate(zip(labels, trees)):
         commit = subprocess.run(["git", "-C", str(tree), "log", "-1", "--format=%h %s"], capture_output=True, text=True, check=False).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--", "labctl"], capture_output=True, text=True, check=False).stdout
+        commit = ("(+ uncommitted labctl changes) " if dirty.strip() else "") + commit
         print(f"  [{i}] {label}: {commit[:90]}")
     head = f"{'':28}" + "".join(f"{f'[{i}] median/p99':>22}" for i in range(len(trees))) + "".join(
         f"{f'[0]/[{i}]':>9}" for i in range(1, len(trees)))

@@ -47,8 +47,8 @@ class SimulatedLab:
         meta = getattr(recorder, "meta", None)
         if isinstance(meta, dict):  # replay runs the tick path the session was recorded on (bit for bit)
             meta["tick_path"] = self.tick.path
-        self._rows_in_order = list(self.world.plant.names) == self.names
-        """The plant's arrays are in the run log's order (they go in whole)."""
+        self._rows_in_order = self.world.array_plant and list(self.world.plant.names) == self.names
+        """An array plant whose arrays are in the run log's order (they go in whole)."""
 
     def step(self, k: int) -> Mapping[str, Vector2]:
         """Run tick k; returns the applied commands (v [m/s], ω [rad/s]) per robot."""

@@ -222,14 +222,15 @@ class Plant:
         """(true poses as ``true_poses``, noisy poses as ``measure``) in one pass."""
         truth, measured = {}, {}
         pi, two_pi = math.pi, _TWO_PI
+        new = tuple.__new__  # Pose without its generated __new__ (two per robot per tick)
         if len(self._noise) < len(self.robots):
             self._refill_noise()
         pop = self._noise.pop
         for name, r in self.robots.items():
             x, y, theta = r.x, r.y, r.theta
             nx, ny, nt = pop()
-            truth[name] = Pose(x, y, theta)
-            measured[name] = Pose(x + nx, y + ny, (theta + nt + pi) % two_pi - pi)
+            truth[name] = new(Pose, (x, y, theta))
+            measured[name] = new(Pose, (x + nx, y + ny, (theta + nt + pi) % two_pi - pi))
         return truth, measured
 
     def _refill_noise(self) -> None:

@@ -33,7 +33,7 @@ class SimWorld:
         self.pending: dict[str, Vector2] = {}
         self._measured: Mapping[str, Pose] = {}
         self._truth: Mapping[str, Pose] | np.ndarray = {}
-        array_plant = isinstance(self.plant, ArrayPlant)
+        self.array_plant = array_plant = isinstance(self.plant, ArrayPlant)
         self._rows = np.zeros((len(self.plant.names), 2)) if array_plant else None
         self.pose_arrays = pose_arrays and array_plant
         self._index = {name: i for i, name in enumerate(self.plant.names)}
