@@ -450,6 +450,8 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
         outcome = await daemon.run()
     finally:
         await node.release()
+    if node.start_unix is not None:
+        recorder.meta["start_unix"] = node.start_unix  # the supervisor's run this agent took part in
     recorder.finalize(exit_code=outcome.exit_code, reason=outcome.reason, bus_drops=node.drops.counts,
                       ticks_stats=None if outcome.stats is None else asdict(outcome.stats))
     return outcome, folder

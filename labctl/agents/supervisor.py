@@ -60,6 +60,8 @@ class AgentSupervisor:
         self.report_times: dict[str, float] = {}
         self.lost: list[tuple[float, str]] = []
         self.started = False
+        self.start_unix: float | None = None
+        """The experiment's tick 0 as published to the agents [s, Unix time]."""
         self._last_tick: dict[str, int] = {}
         self._lock = threading.Lock()
         self._session = None
@@ -178,7 +180,7 @@ class AgentSupervisor:
     def start_at(self, lead_s: float = 1.0) -> float:
         """After pre-flight (every agent alive): publish the experiment start ``lead_s`` ahead as
         Unix time; return it on this process's monotonic clock (the supervisor's tick 0)."""
-        start_unix = time.time() + lead_s
+        start_unix = self.start_unix = time.time() + lead_s
         payload = {"run": True, "start_unix": start_unix, "reason": "supervisor: all agents alive", "by": "supervisor"}
         self._control = orjson.dumps(payload)
         session = self._session

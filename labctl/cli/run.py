@@ -220,6 +220,8 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
             awake.stop()
         if hasattr(clock, "close"):
             clock.close()
+    if p.agents.robots and supervisor.start_unix is not None:
+        recorder.meta["start_unix"] = supervisor.start_unix  # the run's identity for labctl merge
     from labctl.runtime.signals import signals_deferred
 
     with signals_deferred() as late_signal:

@@ -78,6 +78,10 @@ def _agent_records(agents: list[Session], supervisor: Session) -> dict[str, dict
         if agent.profile.name != supervisor.profile.name or set(robots) - expected:
             raise MergeError(f"{agent.path}: agent of {', '.join(robots)} in profile {agent.profile.name!r}, "
                              f"not of this supervisor's run ({supervisor.profile.name!r}, agents {', '.join(sorted(expected))})")
+        started, own = supervisor.meta.get("start_unix"), agent.meta.get("start_unix")
+        if isinstance(started, (int, float)) and isinstance(own, (int, float)) and abs(started - own) > 1e-3:
+            raise MergeError(f"{agent.path}: agent of another run of {agent.profile.name!r} (its tick 0 at Unix time "
+                             f"{own:.3f}, this supervisor's at {started:.3f})")
         for robot in robots:
             if robot in out:
                 raise MergeError(f"{agent.path}: a second agent session for robot {robot}")
@@ -166,13 +170,17 @@ def write_merge(supervisor_path: str | Path, agent_paths: list[str | Path]) -> t
         rows[s.robot] += [{"tick": k, **{f: (own[k].get(f) or {}).get(s.robot) for f in MERGED_FIELDS}}
                           for k in range(s.first_tick, s.last_tick + 1) if k in own]
     out = supervisor.path / MERGE_FILE
-    out.write_text(json.dumps({
+    text = json.dumps({
         "agents": {a.meta["controlled"][0] if len(a.meta["controlled"]) == 1 else ",".join(a.meta["controlled"]): str(a.path)
                    for a in agents},
         "lag_ticks": LAG_TICKS,
         "blind_spans": [asdict(s) for s in spans],
         "agent_ticks": rows,
-    }, indent=1))
+    }, indent=1)
+    try:
+        out.write_text(text)
+    except OSError as exc:
+        raise MergeError(f"cannot write {out}: {exc.strerror or exc}") from None
     return out, spans
 
 
