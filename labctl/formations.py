@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 
 from labctl.errors import ConfigurationError
-from labctl.profile_types import MAX_ROBOTS
+from labctl.profile_types import MAX_COORDINATE_M, MAX_DURATION_S, MAX_ROBOTS
 
 Shape = Literal["chain", "tree", "grid"]
 Path = Literal["circle", "lemniscate"]
@@ -77,6 +77,8 @@ def _check(req: FormationRequest) -> None:
         raise ConfigurationError(f"--robots {req.robots}: expected 2 to {MAX_ROBOTS} robots (leader included)")
     if not (math.isfinite(req.spacing_m) and MIN_SPACING_M <= req.spacing_m <= 10.0):
         raise ConfigurationError(f"--spacing {req.spacing_m} m: expected {MIN_SPACING_M} to 10 m between neighbours")
+    if not (math.isfinite(req.duration_s) and 0.0 < req.duration_s <= MAX_DURATION_S):
+        raise ConfigurationError(f"--duration {req.duration_s} s: expected more than 0 and at most {MAX_DURATION_S:g} s")
     if not 1 <= req.branching <= 16:
         raise ConfigurationError(f"--branching {req.branching}: expected 1 to 16 children per robot")
     if not 0 <= req.columns <= MAX_ROBOTS:
@@ -193,6 +195,11 @@ def generate_profile(req: FormationRequest, wheel_radius: float = 0.045, wheel_s
         trajectory = {"kind": "lemniscate", "center": [0.0, 0.0], "size": size, "period_s": period}
         bbox = (size, size * half_height1)
     fence = [round(bbox[0] + reach + REACH_MARGIN_M, 3), round(bbox[1] + reach + REACH_MARGIN_M, 3)]
+    if max(fence) > MAX_COORDINATE_M:
+        raise ConfigurationError(
+            f"--robots {req.robots} at --spacing {req.spacing_m:g} m in a {req.shape}: the leader's path ({size:g} m) and the "
+            f"formation's reach ({reach:.1f} m) need an arena of ±{max(fence):.0f} m, more than the ±{MAX_COORDINATE_M:g} m a "
+            f"profile holds; use fewer robots, a smaller spacing or a wider shape (tree --branching, grid --columns)")
     names = [f"R{i}" for i in range(req.robots)]
     robots: list[dict] = [{"name": names[0], "trajectory": trajectory}]
     for i in range(1, req.robots):

@@ -133,6 +133,18 @@ def test_generator_shapes():
         generate_profile(FormationRequest("chain", 1))
     with pytest.raises(ConfigurationError, match="shape"):
         generate_profile(FormationRequest("ring", 5))  # type: ignore[arg-type]
+    with pytest.raises(ConfigurationError, match="--duration -5"):
+        generate_profile(FormationRequest("chain", 5, duration_s=-5.0))
+
+
+@pytest.mark.parametrize("req", [FormationRequest("chain", 2300), FormationRequest("tree", 5000, branching=1),
+                                 FormationRequest("grid", 5000, spacing_m=10.0), FormationRequest("chain", 200, spacing_m=10.0)])
+def test_a_formation_too_big_for_a_profile_names_the_options(req):
+    """Sizes the options allow but no arena of ±1000 m holds: the message names --robots and
+    --spacing and the arena needed, not the profile's internal geofence fields."""
+    with pytest.raises(ConfigurationError, match=r"^--robots \d+ at --spacing .* need an arena of ±\d+ m") as caught:
+        generate_profile(req)
+    assert "geofence" not in str(caught.value)
 
 
 def test_a_100_robot_chain_simulates_without_safety_stops():
