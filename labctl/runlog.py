@@ -138,12 +138,17 @@ def _mapping(names: list[str], values):
 
 def _pose_rows(names: list[str], poses) -> np.ndarray:
     """(n, 3) poses [m, m, rad] in ``names`` order (NaN for a robot absent) from an array, a
-    :class:`~labctl.runtime.pose_gate_array.PoseArray` over ``names`` or a mapping."""
+    :class:`~labctl.runtime.pose_gate_array.PoseArray` or the array tick's
+    :class:`~labctl.runtime.tick_views.FreshPoses` over ``names`` (no Pose object per robot), or a mapping."""
     if isinstance(poses, np.ndarray):
         return poses
     xyt, present = getattr(poses, "xyt", None), getattr(poses, "present", None)
     if isinstance(xyt, np.ndarray) and list(poses.names) == names:
         return np.where(present[:, None], xyt, math.nan) if np.count_nonzero(present) < len(names) else xyt
+    x, mask = getattr(poses, "x", None), getattr(poses, "mask", None)
+    if isinstance(x, np.ndarray) and isinstance(mask, np.ndarray) and list(poses.names) == names:  # the array tick's FreshPoses
+        rows = np.column_stack((x, poses.y, poses.theta))
+        return rows if mask.all() else np.where(mask[:, None], rows, math.nan)
     nan3 = (math.nan, math.nan, math.nan)
     return np.array([tuple(poses.get(name, nan3))[:3] for name in names], dtype=float).reshape(len(names), 3)
 
