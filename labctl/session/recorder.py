@@ -76,7 +76,6 @@ from labctl import __version__
 from labctl.errors import LabctlError
 from labctl.profile import Profile
 from labctl.session import packing
-from labctl.session.finalise import CHUNK_BYTES, rewrite_chunked
 from labctl.session.schemas import PoseFrame, RobotTick, SafetyEvent, SimTruth, Tick
 from labctl.session.writer import (
     HEADER,
@@ -169,6 +168,14 @@ def new_session_dir(root: Path, profile_name: str) -> Path:
             return path
         except FileExistsError:
             n += 1
+
+
+def rewrite_chunked(src: Path, dst: Path) -> int:
+    """:func:`labctl.session.finalise.rewrite_chunked` with the recorder's schemas (imported here:
+    a process that hands its log to a writer process never needs zstd or the mcap records)."""
+    from labctl.session.finalise import CHUNK_BYTES, rewrite_chunked as rewrite
+
+    return rewrite(src, dst, SCHEMAS, CHUNK_BYTES)
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -532,7 +539,7 @@ class SessionRecorder:
         started = time.perf_counter()
         try:
             streamed = log.stat().st_size
-            rewrite_chunked(log, tmp, SCHEMAS, CHUNK_BYTES)
+            rewrite_chunked(log, tmp)
             os.replace(tmp, log)
             _fsync_dir(self.folder)
         except (*_WRITE_ERRORS, LabctlError) as exc:

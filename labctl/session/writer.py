@@ -37,14 +37,16 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, BinaryIO, Mapping
+from typing import TYPE_CHECKING, Any, BinaryIO, Mapping
 
 import orjson
-from mcap.writer import CompressionType, Writer
 
 from labctl import __version__
 from labctl.session import foxglove
 from labctl.session.schemas import PoseFrame, SafetyEvent, SimTruth, Tick, json_schema
+
+if TYPE_CHECKING:  # imported where a streamed log is written: not in a process that hands its log over
+    from mcap.writer import Writer
 
 TOPIC_FRAME = "/labctl/frame"
 TOPIC_TICK = "/labctl/tick"
@@ -114,6 +116,8 @@ class LogWriter:
                 self._channels = self._chunks.channels
                 self._add = self._chunks.add
             else:
+                from mcap.writer import CompressionType, Writer
+
                 self._writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)
                 self._writer.start(profile="labctl", library=f"labctl {__version__}")
                 self._channels = register(self._writer)
