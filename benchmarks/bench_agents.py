@@ -263,7 +263,7 @@ def _cpu_pct(samples: list[tuple[float, float]], window: tuple[float, float]) ->
 
 
 def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, agent_args: list[str], k: int | None = None,
-              sup_args: tuple[str, ...] = (), emu_args: tuple[str, ...] = ()) -> dict:
+              sup_args: tuple[str, ...] = (), emu_args: tuple[str, ...] = (), extra_env: dict[str, str] | None = None) -> dict:
     """One fleet run (see the module docstring); ``tree``: a checkout to run instead of this one;
     ``k``: robot-emulator processes (default one per robot; several robots each need a tree
     whose emulator takes several ``--robot``)."""
@@ -273,7 +273,8 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     endpoint = f"tcp/127.0.0.1:{port}"
     work.mkdir(parents=True)
     path, data = fleet_profile(n, port, work)
-    env = dict(ENV, PYTHONPATH=str(tree)) if tree is not None else ENV
+    env = dict(ENV, PYTHONPATH=str(tree)) if tree is not None else dict(ENV)
+    env.update(extra_env or {})
     py = [sys.executable, "-m"]
     names = [r["name"] for r in data["robots"]]
     groups = [names[i * n // p:(i + 1) * n // p] for i in range(p)]
@@ -313,8 +314,11 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
                 if c is not None:
                     cpu.setdefault(proc.pid, []).append((now, c))
             time.sleep(0.5)
-        sup.wait(timeout=30)
         late = []
+        try:
+            sup.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            late.append(sup)
         for a in agents:
             try:
                 a.wait(timeout=30)
@@ -324,7 +328,8 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
         if probe is not None:
             probe.close()
         stop_processes(procs)
-    sup_err = (work / "stderr-supervisor.txt").read_text()
+    sup_err = (work / "stderr-supervisor.txt").read_text() + (" (Error: did not exit within 30 s of its run's end)"
+                                                              if sup in late else "")
     agent_errs = [(work / f"stderr-agent-{i}.txt").read_text() + (" (Error: did not exit within 30 s of the supervisor)"
                                                                  if a in late else "") for i, a in enumerate(agents)]
     sup_meta = _session_meta(work / "sup")
@@ -341,7 +346,8 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     return {
         "robots": n, "agents": p, "emulators": k, "load_1min": load,
         "tree": "before" if tree is not None else "after",
-        "args": " ".join([*agent_args, *(["sup:", *sup_args] if sup_args else []), *(["emu:", *emu_args] if emu_args else [])]),
+        "args": " ".join([*agent_args, *(["sup:", *sup_args] if sup_args else []), *(["emu:", *emu_args] if emu_args else []),
+                          *(["env:", *(f"{k}={v}" for k, v in extra_env.items())] if extra_env else [])]),
         "missed_median": float(np.median(known)) if known else None, "missed_max": max(known) if known else None,
         "agents_without_ticks": len(missed) - len(known),
         "ticks_per_agent": int(round(seconds / data["tick_s"])),
@@ -367,16 +373,17 @@ def _worktree(rev: str, work: Path) -> Path:
     return path
 
 
-def _split_variant(words: list[str]) -> tuple[list[str], tuple[str, ...], tuple[str, ...]]:
-    """A variant's words as (agent, supervisor after ``sup:``, robot emulators after ``emu:``) options."""
-    parts: dict[str, list[str]] = {"": [], "sup:": [], "emu:": []}
+def _split_variant(words: list[str]) -> tuple[list[str], tuple[str, ...], tuple[str, ...], dict[str, str]]:
+    """A variant's words as (agent, supervisor after ``sup:``, robot emulators after ``emu:``)
+    options and the environment (``env: NAME=VALUE …``) of every process of the run."""
+    parts: dict[str, list[str]] = {"": [], "sup:": [], "emu:": [], "env:": []}
     part = ""
     for word in words:
         if word in parts:
             part = word
         else:
             parts[part].append(word)
-    return parts[""], tuple(parts["sup:"]), tuple(parts["emu:"])
+    return parts[""], tuple(parts["sup:"]), tuple(parts["emu:"]), dict(w.split("=", 1) for w in parts["env:"])
 
 
 def fleet_main(args) -> None:
@@ -393,8 +400,8 @@ def fleet_main(args) -> None:
                     runs.insert(0, (before, []))
                 for tree, words in runs:
                     tag = f"r{rnd}-{n}-{p}-{'b' if tree else 'a'}-{len(results)}"
-                    agent_args, sup_args, emu_args = _split_variant(words)
-                    r = run_fleet(n, p, args.seconds, work / tag, tree, agent_args, k[0] if k else None, sup_args, emu_args)
+                    agent_args, sup_args, emu_args, env = _split_variant(words)
+                    r = run_fleet(n, p, args.seconds, work / tag, tree, agent_args, k[0] if k else None, sup_args, emu_args, env)
                     r["round"] = rnd
                     results.append(r)
                     print(json.dumps(r), flush=True)
@@ -427,8 +434,8 @@ def main() -> None:
     parser.add_argument("--layouts", default="3:3,10:10,30:30,30:6,30:3", help="N:P[:K] = N robots in P agent processes (and K robot-emulator processes, default N)")
     parser.add_argument("--variants", action="append", default=[],
                         help="more agent options to run each layout with, e.g. '--timer spin', supervisor (labctl run) options "
-                             "after 'sup:' and robot-emulator options after 'emu:', e.g. "
-                             "'--keep-cpu-awake off sup: --timer sleep emu: --no-express' (repeatable)")
+                             "after 'sup:', robot-emulator options after 'emu:' and every process's environment after "
+                             "'env:', e.g. '--keep-cpu-awake off sup: --timer sleep emu: --no-express env: NAME=VALUE' (repeatable)")
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--keep", help="keep the runs' sessions and stderr in a new folder under this one")
     parser.add_argument("--before", help="git revision to run the N:N layouts from too (a temporary git worktree)")

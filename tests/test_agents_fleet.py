@@ -122,3 +122,30 @@ def test_one_emulator_process_stands_in_for_three_robots_of_one_batched_agent(tm
     assert not sup.meta.get("bus_drops")
     for robot in ("R1", "R2", "R3"):
         assert any(t["applied"].get(robot, [0.0, 0.0]) != [0.0, 0.0] for t in sup.ticks), f"the supervisor never saw {robot} move"
+
+
+def test_the_supervisor_lingers_at_close_until_the_agents_leave_within_its_bound():
+    """After the stop, close waits for the agents' tokens to go (an agent that lost the stop put
+    hears it from the control queryable meanwhile), never past ``linger_s``."""
+    import asyncio
+    import time
+
+    from labctl.agents.supervisor import LINGER_S, AgentSupervisor
+    from labctl.runtime.daemon import SHUTDOWN_BUDGET_S
+    from labctl.runtime.registry import DriverContext
+
+    assert LINGER_S < SHUTDOWN_BUDGET_S / 2  # room for the undeclare and release after it
+    profile = load("zenoh-agents-exp1-adrc")
+
+    async def close_with(alive: set[str], leave_after_s: float | None, linger_s: float) -> float:
+        sup = AgentSupervisor(profile, DriverContext(profile, None))
+        sup.started, sup.alive = True, set(alive)
+        if leave_after_s is not None:
+            asyncio.get_running_loop().call_later(leave_after_s, sup.alive.clear)
+        t0 = time.monotonic()
+        await sup.close(linger_s=linger_s)
+        return time.monotonic() - t0
+
+    assert asyncio.run(close_with({"R1"}, 0.05, linger_s=30.0)) < 10.0  # left: no need to wait the bound
+    assert asyncio.run(close_with({"R1"}, None, linger_s=0.1)) >= 0.1  # still there: waited the bound, then closed
+    assert asyncio.run(close_with(set(), None, linger_s=30.0)) < 10.0  # nobody to wait for

@@ -40,8 +40,10 @@ from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import SafetyEvent
 
 
-LINGER_S = 3 * CONTROL_QUERY_PERIOD_S
-"""Longest wait at close [s] for the agents to leave after the stop (a few of their control polls)."""
+LINGER_S = CONTROL_QUERY_PERIOD_S + 0.2
+"""Longest wait at close [s] for the agents to leave after the stop: every agent still there has
+polled the control queryable (and heard the stop) by then. Well within the daemon's close budget
+(SHUTDOWN_BUDGET_S, 1.5 s), which would otherwise abandon the close and leave the session open."""
 
 
 class AgentSupervisor:
