@@ -13,7 +13,7 @@ child). Printed: median and p99 per tree and duration, and the real-time factor 
 (session seconds / replay seconds). Target: ≥ 100× end to end for sessions ≥ 60 s.
 
 Then, for this tree only (``--repeats`` in-process runs, after one warm-up): CPU time of reading
-(``read_session``), of verifying (``verify``) and of the re-run tick inside it (``ControlTick.run``,
+(``read_session(inputs_only=True)``, as the command reads), of verifying (``verify``) and of the re-run tick inside it (``ControlTick.run``,
 timed in a separate pass: the timer adds ~1 µs a tick), and of the imports. With SESSION, only
 that session is replayed (this tree, end to end and in process).
 
@@ -106,7 +106,7 @@ def in_process(folder: Path, repeats: int) -> None:
     from labctl.session.reader import read_session
     from labctl.session.replay import verify
     imports = time.process_time() - c0
-    rows: dict[str, list[float]] = {"read_session": [], "verify": [], "  of which ControlTick.run": []}
+    rows: dict[str, list[float]] = {"read_session(inputs_only)": [], "verify": [], "  of which ControlTick.run": []}
     plain_run = ControlTick.run
     spent = [0.0]
 
@@ -119,7 +119,7 @@ def in_process(folder: Path, repeats: int) -> None:
 
     for i in range(repeats + 1):
         c0 = time.process_time()
-        session = read_session(folder)
+        session = read_session(folder, inputs_only=True)  # as labctl replay reads for a verify
         c1 = time.process_time()
         result = verify(session)
         c2 = time.process_time()
@@ -131,7 +131,7 @@ def in_process(folder: Path, repeats: int) -> None:
         finally:
             ControlTick.run = plain_run
         if i:  # the first run warms caches
-            rows["read_session"].append(c1 - c0)
+            rows["read_session(inputs_only)"].append(c1 - c0)
             rows["verify"].append(c2 - c1)
             rows["  of which ControlTick.run"].append(spent[0])
         del session

@@ -47,6 +47,14 @@ def test_inputs_only_keeps_what_a_verify_uses_and_verifies_the_same(session_fold
         lean.to_runlog()
 
 
+def test_the_optional_fields_are_optional_and_null_only_where_the_reader_allows():
+    tick = {"tick": 1, "t": 0.0, "now": 0.0, "link_up": {}, "applied": {}, "robots": {}}
+    assert problem(TOPIC_TICK, tick) == "" and problem(TOPIC_TICK, {**tick, "extra_stops": None}) == ""
+    assert "malformed" in problem(TOPIC_TICK, {**tick, "requests": None})  # a replay iterates it
+    assert "malformed" in problem(TOPIC_TICK, {**tick, "requests": [["estop"]]})
+    assert "malformed" in problem(TOPIC_TICK, {k: v for k, v in tick.items() if k != "now"})
+
+
 @pytest.mark.parametrize("topic, record", [
     (TOPIC_TRUTH, {"tick": 200, "poses": {"R1": [0.0, 0.0]}, "disturbances": {}}),
     (TOPIC_TICK, {"tick": 200, "t": 0.5, "now": 0.5, "link_up": {}, "applied": {},

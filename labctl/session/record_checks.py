@@ -12,9 +12,9 @@ What the reader accepts is the model, translated as follows:
 * a tuple of one type (a vector ``[v, ω]``, a pose ``[x, y, θ]``) reads as a list of exactly
   that many items; a tuple of mixed types (a body stamp) reads as a tuple, checked per item;
 * a JSON integer reads as a float where the model says float (the recorder writes floats);
-* fields the reader has always read as optional stay optional (:data:`TOLERATED`): a tick's
-  ``requests``, ``extra_stops``, ``lateness`` and ``compute``, and a frame's ``stamps`` (all
-  may also be ``null``);
+* fields the reader has always read as optional stay optional (:data:`OPTIONAL`): a tick's
+  ``requests``, ``extra_stops``, ``lateness`` and ``compute``, a frame's ``stamps``; and a
+  tick's ``extra_stops`` and a frame's ``stamps`` may be ``null`` (:data:`NULLABLE`);
 * keys the model does not have are dropped (labctl writes none; the schema forbids them).
 """
 
@@ -28,8 +28,10 @@ import msgspec
 
 from labctl.session.writer import MODELS as TOPIC_MODELS  # topic -> the model its messages are built with
 
-TOLERATED: dict[str, tuple[str, ...]] = {"Tick": ("requests", "extra_stops", "lateness", "compute"), "PoseFrame": ("stamps",)}
-"""Required keys of a model that the reader reads as optional (and ``null``), per model name."""
+OPTIONAL: dict[str, tuple[str, ...]] = {"Tick": ("requests", "extra_stops", "lateness", "compute"), "PoseFrame": ("stamps",)}
+"""Keys of a model that the reader reads as optional, per model name."""
+NULLABLE: dict[str, tuple[str, ...]] = {"Tick": ("extra_stops",), "PoseFrame": ("stamps",)}
+"""Keys of a model that the reader also reads as ``null`` (none), per model name."""
 
 
 def _reader_type(tp: Any) -> Any:
@@ -56,17 +58,13 @@ def _reader_type(tp: Any) -> Any:
 @cache
 def _reader_model(model: type) -> type:
     hints = get_type_hints(model, include_extras=True)
-    tolerated = TOLERATED.get(model.__name__, ())
     fields = {}
     for key, tp in hints.items():
         optional = get_origin(tp) is NotRequired
         inner = _reader_type(get_args(tp)[0] if optional else tp)
-        if key in tolerated:
-            fields[key] = NotRequired[Union[inner, None]]
-        elif optional:
-            fields[key] = NotRequired[inner]
-        else:
-            fields[key] = inner
+        if key in NULLABLE.get(model.__name__, ()):
+            inner = Union[inner, None]
+        fields[key] = NotRequired[inner] if optional or key in OPTIONAL.get(model.__name__, ()) else inner
     return TypedDict(f"Read{model.__name__}", fields)  # type: ignore[operator]
 
 
