@@ -176,6 +176,10 @@ class PoseGate:
             known = self.known
             isfinite = math.isfinite
             n0, c0, r0 = frame.frame_number, frame.capture_time, frame.receive_time
+            has_capture0 = c0 is not None
+            if not has_capture0:
+                c0 = r0
+            n, c, r, has_capture = n0, c0, r0, has_capture0  # the frame's stamps, unless a body has its own
             h, v_max, w_max, window = self.h, self.v_max, self.w_max, self.window
             span = window / _BUCKETS
             pi, hypot = math.pi, math.hypot
@@ -187,14 +191,15 @@ class PoseGate:
                 if not (isfinite(x) and isfinite(y) and isfinite(theta)):
                     self._reject(body, NON_FINITE)
                     continue
-                stamp = stamps.get(body) if stamps is not None else None
-                if stamp is None:
-                    n, c, r = n0, c0, r0
-                else:
-                    n, c, r = stamp
-                has_capture = c is not None
-                if not has_capture:
-                    c = r
+                if stamps is not None:
+                    stamp = stamps.get(body)
+                    if stamp is None:
+                        n, c, r, has_capture = n0, c0, r0, has_capture0
+                    else:
+                        n, c, r = stamp
+                        has_capture = c is not None
+                        if not has_capture:
+                            c = r
                 tr = tracks.get(body)
                 if tr is None:
                     tr = tracks[body] = BodyTrack()

@@ -220,11 +220,19 @@ class SafetySupervisor:
                 del reasons[name]
         d_min = lim.min_distance_m
         if len(fresh) > 1 and d_min > 0.0:
-            located = [(a, pa.x, pa.y) for a, pa in fresh.items()]
-            for i, (a, xa, ya) in enumerate(located):
-                for b, xb, yb in located[i + 1 :]:
-                    dx, dy = xa - xb, ya - yb
-                    if abs(dx) < d_min and abs(dy) < d_min and math.hypot(dx, dy) < d_min:
+            # pairs with |Δx| < d, |Δy| < d and distance < d: a sweep along x over the bodies sorted
+            # by x (b after a: x_b − x_a = |Δx| exactly, and it only grows along the sweep)
+            located = sorted([(p.x, p.y, a) for a, p in fresh.items()])
+            n = len(located)
+            for i in range(n - 1):
+                xa, ya, a = located[i]
+                for j in range(i + 1, n):
+                    xb, yb, b = located[j]
+                    dx = xb - xa
+                    if dx >= d_min:
+                        break
+                    dy = ya - yb
+                    if abs(dy) < d_min and math.hypot(dx, dy) < d_min:
                         if a in chains:
                             reasons.setdefault(a, set()).add(MIN_DISTANCE)
                         if b in chains:
