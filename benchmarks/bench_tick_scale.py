@@ -261,7 +261,8 @@ def compare_main(args: argparse.Namespace) -> None:
             for w in workers[r % len(workers):] + workers[: r % len(workers)]:
                 w.stdin.write("round\n")  # type: ignore[union-attr]
                 w.stdin.flush()  # type: ignore[union-attr]
-                w.stdout.readline()  # type: ignore[union-attr]
+                if w.stdout.readline().strip() != "ok":  # type: ignore[union-attr]
+                    sys.exit(f"the worker of {w.args[-1]} stopped (see its error above)")
         results = []
         for w in workers:
             w.stdin.write("done\n")  # type: ignore[union-attr]
