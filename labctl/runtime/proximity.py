@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from labctl.core.formation_array import all_of
+from labctl.core.formation_array import all_of, any_of
 
 _MAX_CELL = 2**30
 """Cell indices are clipped to ±2³⁰: far-away bodies share edge cells (still tested exactly)."""
@@ -82,13 +82,16 @@ class ProximityGrid:
 
 
 class NeighbourList:
-    """Close pairs call after call, with the grid rebuilt only when a body moved > skin/2 [m]."""
+    """Close pairs call after call, with the grid rebuilt only when a body moved > skin/2 [m] or
+    a body is valid for the first time. The list holds only bodies that have ever been valid:
+    the placeholders of bodies never seen (all at one point) would otherwise all pair up."""
 
     def __init__(self, d: float, skin: float | None = None) -> None:
         self.d = d
         self.skin = 2.0 * d if skin is None else skin
         self.grid = ProximityGrid()
         self.rebuilds = 0
+        self._seen: np.ndarray | None = None
         self._x0: np.ndarray | None = None
         self._y0: np.ndarray | None = None
         self._a = self._b = np.zeros(0, dtype=np.intp)
@@ -99,9 +102,13 @@ class NeighbourList:
         if len(x) < 2 or not d > 0.0:
             empty = np.zeros(0, dtype=np.intp)
             return empty, empty
-        x0, y0 = self._x0, self._y0
-        if x0 is None or len(x0) != len(x) or not _within(x - x0, y - y0, 0.5 * self.skin):
-            self._a, self._b = self.grid.pairs(x, y, d + self.skin)
+        x0, y0, seen = self._x0, self._y0, self._seen
+        if seen is None or len(seen) != len(x):
+            seen = self._seen = np.zeros(len(x), dtype=bool)
+        if (x0 is None or len(x0) != len(x) or any_of(valid & ~seen)
+                or not _within(x - x0, y - y0, 0.5 * self.skin)):
+            seen |= valid
+            self._a, self._b = self.grid.pairs(x, y, d + self.skin, seen)
             self._x0, self._y0 = x.copy(), y.copy()
             self.rebuilds += 1
         a, b = self._a, self._b
