@@ -102,3 +102,36 @@ def test_labctl_sim_writes_its_session_chunked_at_once(tmp_path):
     meta = json.loads(open(os.path.join(folder, "session.json")).read())
     assert meta["log_layout"] == LAYOUT_CHUNKED and "log_bytes_streamed" not in meta and meta["ticks"] == 200
     assert not any(name.endswith(".chunking") for name in os.listdir(folder))
+
+
+def test_the_cli_builds_only_the_command_it_runs():
+    from typer.main import get_command
+
+    from labctl.cli import app, app_for
+
+    assert app_for(["--help"]) is app and app_for(["profile", "generate"]) is app and app_for(["simm"]) is app
+    assert app_for([]) is app
+    group = get_command(app_for(["sim", "paper-exp1-adrc"]))
+    assert list(group.commands) == ["sim"] and {p.name for p in group.params} >= {"quiet", "version"}
+    assert "sim" in get_command(app).commands and len(get_command(app).commands) > 5
+
+
+NOT_FOR_SIM = ("asyncio", "mcap.writer", "zstandard", "rerun", "zenoh", "scipy", "optuna", "matplotlib")
+
+
+def test_labctl_sim_imports_only_what_a_simulation_needs(tmp_path):
+    """What its start does not pay for: the event loop, the MCAP writer and zstd (the writer
+    process has them), Rerun, Zenoh, SciPy, Optuna, Matplotlib."""
+    code = textwrap.dedent(f"""
+        import sys
+        sys.argv = ["labctl", "sim", "paper-exp1-adrc", "--duration", "0.2", "-q", "--out", {str(tmp_path)!r}]
+        from labctl.cli import main
+        try:
+            main()
+        except SystemExit as exc:
+            assert exc.code in (0, None), exc.code
+        print("loaded:" + ",".join(m for m in {NOT_FOR_SIM!r} if m in sys.modules))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "loaded:"

@@ -9,6 +9,7 @@ reproduce); 2 bad input (profile, path, option) — reported as one message, no 
 
 from __future__ import annotations
 
+import copy
 import sys
 
 import typer
@@ -23,7 +24,7 @@ from labctl.cli import merge  # noqa: F401 - registers labctl merge
 from labctl.cli.common import EXIT_BAD_INPUT, app, err_console, known_profiles, resolve_profile
 from labctl.errors import LabctlError
 
-__all__ = ["app", "main", "resolve_profile"]
+__all__ = ["app", "app_for", "main", "resolve_profile"]
 
 PROFILE_ARGUMENTS = ("profile", "profiles")
 
@@ -40,10 +41,26 @@ def usage_error_line(exc: typer.BadParameter | Exception) -> str:
     return " ".join(message.split()) + where
 
 
+def app_for(argv: list[str]) -> typer.Typer:
+    """The app with only the command ``argv`` starts with (typer builds the parameters of every
+    registered command at each start: ~15 ms of ``labctl sim``'s); the whole app when ``argv``
+    starts with anything else (an option, a group such as ``profile``, help, a typo to suggest for)."""
+    from typer.main import get_command_name
+
+    name = argv[0] if argv else ""
+    chosen = [c for c in app.registered_commands if (c.name or get_command_name(c.callback.__name__)) == name]
+    if len(chosen) != 1:
+        return app
+    one = copy.copy(app)  # the same callback (labctl's own options), help and settings
+    one.registered_commands = chosen
+    one.registered_groups = []
+    return one
+
+
 def main() -> None:
     """Entry point: run the CLI; user errors exit 2 (usage errors too), one line, no traceback."""
     try:
-        code = app(prog_name="labctl", standalone_mode=False)
+        code = app_for(sys.argv[1:])(prog_name="labctl", standalone_mode=False)
     except LabctlError as exc:
         err_console.print(f"error: {exc}", highlight=False, markup=False)
         sys.exit(EXIT_BAD_INPUT)
