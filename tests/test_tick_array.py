@@ -270,3 +270,32 @@ def test_wrap_array_is_wrap_angle_bit_for_bit():
         want = np.array([wrap_angle(float(v)) for v in a])
         got = wrap_array(a)
         assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
+
+
+@pytest.mark.parametrize("controller", ["adrc", "pi"])
+def test_a_follower_on_its_leaders_front_point_is_stopped_alike(controller):
+    """Coincident front points (d = 0: no bearing α, B_ij undefined) stop the follower with status
+    'singular' on both paths, its own followers stop with it, no observer takes a NaN, and the
+    formation resumes when the poses part (the scalar law raised ZeroDivisionError; the array one
+    commanded 0 with status 'ok' and put NaN into the observer)."""
+    profile = formation_profile(4, "chain", seed=3, controller=controller).model_copy(
+        update={"safety": formation_profile(4).safety.model_copy(update={"min_distance_m": 0.0})})
+    a = ControlTick(profile, None, "full", path="scalar")
+    b = ControlTick(profile, None, "full", path="array")
+    names = list(a.graph.order)
+    xyt = formation_poses(profile, np.random.default_rng(3))
+    stops = {}
+    for k in range(400):
+        w = min(1.0, k / 60, max(0.0, (200 - k) / 60))  # R2 slides onto R1's pose (ticks 60-140), then back
+        poses = xyt.copy()
+        poses[2] = xyt[1] if w == 1.0 else xyt[2] + w * (xyt[1] - xyt[2])
+        outs = [tick.run(k, frame_of(names, poses, k, k * profile.tick_s), dict.fromkeys(names, True)) for tick in (a, b)]
+        assert_same(*outs, k)
+        if k == 100:
+            stops = dict(outs[1].stopped)
+            assert outs[1].results[names[2]].output.status == "singular"
+    assert "singular" in stops[names[2]] and "leader_stopped" in stops[names[3]] and names[1] not in stops
+    for tick in (a, b):
+        flat = np.hstack([np.ravel(np.asarray(x, dtype=float)) for s in tick.state.values() for x in s])
+        assert np.isfinite(flat).all()
+    assert not outs[1].stopped, outs[1].stopped  # apart again: resumed through the rule

@@ -32,6 +32,9 @@ from labctl.errors import ConfigurationError
 STATUS_OK = "ok"
 STATUS_OUT_OF_VIEW = "out_of_view"
 STATUS_SINGULAR = "singular"
+MIN_PAIR_DISTANCE_M = 1e-9
+"""A follower's front point closer than this [m] to its leader's has no bearing α (eq. 3): its
+command is a stop with status ``singular``, like the Proposition 1 guard (no division by ~0)."""
 
 _new = tuple.__new__
 """``_new(ControlOutput, (u, e, …))``: a NamedTuple made without its generated Python ``__new__``
@@ -289,11 +292,13 @@ def _follower_command(
     """
     d, alpha = eta
     e = (d - eta_ref.d, wrap_angle(alpha - eta_ref.alpha))
+    reference = (eta_ref.d, eta_ref.alpha)
+    if not d > MIN_PAIR_DISTANCE_M:  # coincident front points: no bearing, B_ij undefined
+        return ControlOutput((0.0, 0.0), e, correction, STATUS_SINGULAR, ((0.0, 0.0), (0.0, 0.0)), reference)
     c, s = math.cos(alpha), math.sin(alpha)
     l_d = l / d
     b11, b12, b21, b22 = c, -l * s, -s / d, -(1.0 + l_d * c)
     minus_b = ((-b11, -b12), (-b21, -b22))
-    reference = (eta_ref.d, eta_ref.alpha)
     det = -(l_d + c)
     if abs(det) < singular_margin:
         return ControlOutput((0.0, 0.0), e, correction, STATUS_SINGULAR, minus_b, reference)
@@ -301,6 +306,8 @@ def _follower_command(
     r0 = k[0] * e[0] + correction[0]
     r1 = k[1] * e[1] + correction[1]
     u = ((b22 * r0 - b12 * r1) / det, (b11 * r1 - b21 * r0) / det)
+    if not (math.isfinite(u[0]) and math.isfinite(u[1])):  # an overflow (a disturbance estimate run away): no command
+        return ControlOutput((0.0, 0.0), e, correction, STATUS_SINGULAR, minus_b, reference)
     return _new(ControlOutput, (u, e, correction, status, minus_b, reference))
 
 

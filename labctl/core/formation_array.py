@@ -24,6 +24,7 @@ import math
 import numpy as np
 
 from labctl.core.control import (
+    MIN_PAIR_DISTANCE_M,
     STATUS_OK,
     STATUS_OUT_OF_VIEW,
     STATUS_SINGULAR,
@@ -240,16 +241,20 @@ class ArrayFormationController:
         else:
             z0, z1 = self.ki[0] * self.integral[0], self.ki[1] * self.integral[1]
         c, s = np.cos(alpha), np.sin(alpha)
-        l_d = l / d
-        b11, b12, b21, b22 = c, -l * s, -s / d, -(1.0 + l_d * c)
+        coincident = ~(d > MIN_PAIR_DISTANCE_M)
+        d_div = np.where(coincident, 1.0, d) if any_of(coincident) else d  # no bearing: stopped, B_ij zero (as the scalar law)
+        l_d = l / d_div
+        b11, b12, b21, b22 = c, -l * s, -s / d_div, -(1.0 + l_d * c)
         det = -(l_d + c)
-        singular = np.abs(det) < self.singular_margin
         r0 = k0 * e0 + z0
         r1 = k1 * e1 + z1
         u0 = (b22 * r0 - b12 * r1) / det
         u1 = (b11 * r1 - b21 * r0) / det
+        singular = (np.abs(det) < self.singular_margin) | ~(np.isfinite(u0) & np.isfinite(u1)) | coincident
         u0[singular] = 0.0
         u1[singular] = 0.0
+        if any_of(coincident):
+            b11, b12, b21, b22 = (np.where(coincident, 0.0, b) for b in (b11, b12, b21, b22))
         status = np.where(np.abs(_wrap(alpha)) <= self.view_limit, OK, OUT_OF_VIEW).astype(np.int8)
         status[singular] = SINGULAR
         out.m11, out.m12, out.m21, out.m22 = -b11, -b12, -b21, -b22
