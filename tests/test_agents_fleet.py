@@ -134,7 +134,10 @@ def test_the_supervisor_lingers_at_close_until_the_agents_leave_within_its_bound
     from labctl.runtime.daemon import SHUTDOWN_BUDGET_S
     from labctl.runtime.registry import DriverContext
 
-    assert LINGER_S < SHUTDOWN_BUDGET_S / 2  # room for the undeclare and release after it
+    from labctl.agents.bus import UNDECLARE_TIMEOUT_S
+    from labctl.drivers.zenoh_bus.session import CLOSE_TIMEOUT_S
+
+    assert LINGER_S + UNDECLARE_TIMEOUT_S + CLOSE_TIMEOUT_S < SHUTDOWN_BUDGET_S  # room for the undeclare and release
     profile = load("zenoh-agents-exp1-adrc")
 
     async def close_with(alive: set[str], leave_after_s: float | None, linger_s: float) -> float:
@@ -149,3 +152,27 @@ def test_the_supervisor_lingers_at_close_until_the_agents_leave_within_its_bound
     assert asyncio.run(close_with({"R1"}, 0.05, linger_s=30.0)) < 10.0  # left: no need to wait the bound
     assert asyncio.run(close_with({"R1"}, None, linger_s=0.1)) >= 0.1  # still there: waited the bound, then closed
     assert asyncio.run(close_with(set(), None, linger_s=30.0)) < 10.0  # nobody to wait for
+
+
+def test_exit_waits_for_abandoned_zenoh_calls_and_leaves_without_a_blocked_one():
+    """A Zenoh call abandoned at close that returns during interpreter finalization aborts the
+    process (exit -6): the CLI's exit waits for such calls briefly, then leaves without them."""
+    import threading
+    import time
+
+    import pytest
+    import typer
+
+    from labctl.cli.run import exit_clear_of_abandoned_calls
+
+    quick = threading.Thread(target=time.sleep, args=(0.05,), name="zenoh quick call", daemon=True)
+    quick.start()
+    with pytest.raises(typer.Exit) as exit_:
+        exit_clear_of_abandoned_calls(3)
+    assert exit_.value.exit_code == 3 and not quick.is_alive()
+    code = ("import threading, time\nfrom labctl.cli.run import exit_clear_of_abandoned_calls\n"
+            "threading.Thread(target=time.sleep, args=(60,), name='zenoh blocked call', daemon=True).start()\n"
+            "print('leaving', flush=True)\nexit_clear_of_abandoned_calls(3)\n")
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=ENV, check=False)
+    assert done.returncode == 3 and done.stdout == "leaving\n" and time.monotonic() - t0 < 30

@@ -23,7 +23,7 @@ e.g. held in a sender's buffer through a partition): counted, not applied, not a
 Undecodable or non-finite commands are counted by cause (first of each cause reported on
 stderr) and ignored.
 SIGTERM/SIGINT: a final stopped status, token undeclared, session closed (waited for at most
-0.3 s), exit 0.
+0.3 s; a close still under way then is left behind by ``os._exit``), exit 0.
 
 On a lab with access control, run it as the robot's device (``--mode client --user robot-r1
 --password-env VAR``, an entry with ``robot: R1``): it may then publish only its own pose, status
@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import signal
 import sys
@@ -267,6 +268,8 @@ class RobotProcess:
         self.plant = Plant(config, {name: (pose, geometry) for name, pose in zip(self.names, args.poses)})
         self.robots = [EmulatedRobot(name, args) for name in self.names]
         self._running = True
+        self.closing: threading.Thread | None = None
+        """The session's close, left to finish in its thread when it took longer than CLOSE_TIMEOUT_S."""
 
     def request_stop(self, *_args) -> None:
         self._running = False
@@ -310,6 +313,7 @@ class RobotProcess:
             closer = threading.Thread(target=_close_quietly, args=(session,), daemon=True)
             closer.start()
             closer.join(CLOSE_TIMEOUT_S)  # Zenoh waits 10 s for a host that stopped reading: do not
+            self.closing = closer
         for r in self.robots:
             summary = r.summary(frame, wall, cpu)
             if args.stats_out:
@@ -326,10 +330,16 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, robot.request_stop)
     signal.signal(signal.SIGINT, robot.request_stop)
     try:
-        return robot.run()
+        code = robot.run()
     except DriverError as exc:
         print(f"robot {', '.join(args.robot)}: {exc}", file=sys.stderr, flush=True)
         return 2
+    if robot.closing is not None and robot.closing.is_alive():
+        # a close returning while the interpreter finalizes re-takes the GIL and aborts the process: leave without it
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":

@@ -39,11 +39,12 @@ from labctl.runtime.control_tick import TickOutput
 from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import SafetyEvent
 
-
-LINGER_S = CONTROL_QUERY_PERIOD_S + 0.2
-"""Longest wait at close [s] for the agents to leave after the stop: every agent still there has
-polled the control queryable (and heard the stop) by then. Well within the daemon's close budget
-(SHUTDOWN_BUDGET_S, 1.5 s), which would otherwise abandon the close and leave the session open."""
+LINGER_S = 1.0
+"""Longest wait at close [s] for the agents to leave after the stop (two of their control polls;
+the stop put is repeated every ``LINGER_PUT_S`` meanwhile). With the undeclare (0.1 s) and the
+session's close (0.3 s) it stays within the daemon's close budget (SHUTDOWN_BUDGET_S, 1.5 s),
+past which the close would be abandoned and the session left open."""
+LINGER_PUT_S = 0.1
 
 
 class AgentSupervisor:
@@ -229,10 +230,16 @@ class AgentSupervisor:
     async def close(self, linger_s: float = LINGER_S) -> None:
         """Undeclare (bounded: a stuck session is left to its pool) and release the session;
         after a stop, first wait up to ``linger_s`` [s] for every agent's token to go, so an
-        agent that lost the stop put (DROP) still hears it from the control queryable."""
+        agent that lost the stop put (DROP) still hears it, from the control queryable or the
+        put repeated meanwhile."""
         deadline = time.monotonic() + linger_s
+        next_put = time.monotonic() + LINGER_PUT_S
         while self.started and self.alive and not self._closed and time.monotonic() < deadline:
             await asyncio.sleep(0.02)
+            session = self._session
+            if session is not None and time.monotonic() >= next_put:  # each put may be dropped (DROP): repeat it
+                self._put(session, control_key(self.lab), self._control)
+                next_put += LINGER_PUT_S
         self._closed = True
         declared, self._declared = list(self._declared), []
         session, self._session = self._session, None

@@ -227,6 +227,34 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
     with signals_deferred() as late_signal:
         finish_run(p, outcome, recorder, rerun_sink, folder, mode, dry_run, live)
     code = outcome.exit_code if late_signal.exit_code is None or outcome.exit_code != 0 else late_signal.exit_code
+    exit_clear_of_abandoned_calls(code)
+
+
+ABANDONED_CALLS_WAIT_S = 1.0
+"""At exit, Zenoh calls abandoned at close get this long [s] to return before the process leaves without them."""
+
+
+def exit_clear_of_abandoned_calls(code: int) -> None:
+    """Exit with ``code`` once no Zenoh call abandoned at close (a ``bounded_call`` thread, named
+    "zenoh …", e.g. a link's final stop on a congested link) is still blocked: one that returns
+    while the interpreter finalizes re-takes the GIL and the process aborts (exit -6, "FATAL:
+    exception not rethrown", seen with 6 agents on 2 cores). Waits up to
+    ``ABANDONED_CALLS_WAIT_S``; one still blocked then: the process leaves without finalizing
+    (its session was written and closed before)."""
+    import logging
+    import os
+    import threading
+    import time
+
+    deadline = time.monotonic() + ABANDONED_CALLS_WAIT_S
+    calls = [t for t in threading.enumerate() if t.daemon and t.name.startswith("zenoh ")]
+    for thread in calls:
+        thread.join(max(0.0, deadline - time.monotonic()))
+    if any(thread.is_alive() for thread in calls):
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     raise typer.Exit(code)
 
 
@@ -377,4 +405,4 @@ def agent(
             keeper.stop()
         clock.close()
     err_console.print(f"agent {', '.join(robots)} ended: {outcome.reason} (exit {outcome.exit_code}); session {folder}")
-    raise typer.Exit(outcome.exit_code)
+    exit_clear_of_abandoned_calls(outcome.exit_code)
