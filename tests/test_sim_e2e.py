@@ -135,3 +135,29 @@ def test_labctl_sim_imports_only_what_a_simulation_needs(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=180)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1] == "loaded:"
+
+
+def test_every_message_index_entry_points_at_its_message(tmp_path):
+    """The chunked writer's message indexes (packed by hand) as the MCAP spec reads them: each
+    entry's offset is a message record in its chunk with that log time, every message listed."""
+    import struct
+
+    import zstandard
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    _record(tmp_path / "s", chunked=True)
+    chunk, listed, checked = None, 0, 0
+    with open(tmp_path / "s" / "log.mcap", "rb") as f:
+        for record in StreamReader(f, skip_magic=False, emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                chunk = zstandard.ZstdDecompressor().decompress(record.data, max_output_size=record.uncompressed_size)
+            elif isinstance(record, MessageIndex):
+                assert chunk is not None
+                for log_time, offset in record.records:
+                    opcode, _ = struct.unpack_from("<BQ", chunk, offset)
+                    channel, _, logged, _ = struct.unpack_from("<HIQQ", chunk, offset + 9)
+                    assert (opcode, channel, logged) == (0x05, record.channel_id, log_time)
+                    checked += 1
+                listed += len(record.records)
+    assert checked == listed > 900

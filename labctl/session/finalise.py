@@ -15,7 +15,9 @@ import json
 import mmap
 import os
 import struct
+import sys
 import zlib
+from array import array
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -29,7 +31,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Schema,
     Statistics,
     SummaryOffset,
@@ -45,6 +46,7 @@ ZSTD_LEVEL = 3
 
 _RECORD = struct.Struct("<BQ")
 _MESSAGE = struct.Struct("<HIQQ")
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, entries length [bytes]
 
 
 class _Out:
@@ -96,7 +98,8 @@ class ChunkWriter:
         self._counts: dict[int, int] = {}
         self._span: list = [None, None]  # first, last log time [ns]
         self._chunk = bytearray()
-        self._index: dict[int, list[tuple[int, int]]] = {}
+        self._index: dict[int, array] = {}
+        """Channel id → its message index in the open chunk: log time [ns], offset [bytes], ..."""
         self._times = [0, 0]
         self._out.raw(MAGIC)
         self._out.record(Header(profile="labctl", library=f"labctl {__version__}"))
@@ -108,7 +111,11 @@ class ChunkWriter:
         chunk, times = self._chunk, self._times
         if not chunk:
             times[0] = times[1] = log_time
-        self._index.setdefault(channel, []).append((log_time, len(chunk)))
+        entries = self._index.get(channel)
+        if entries is None:
+            entries = self._index[channel] = array("Q")
+        entries.append(log_time)
+        entries.append(len(chunk))
         chunk += _RECORD.pack(Opcode.MESSAGE, _MESSAGE.size + len(data))
         chunk += _MESSAGE.pack(channel, sequence, log_time, publish_time)
         chunk += data
@@ -132,8 +139,12 @@ class ChunkWriter:
         start, length = out.record(rec)
         offsets, index_length = {}, 0
         for cid, entries in self._index.items():
-            offsets[cid], n = out.record(MessageIndex(channel_id=cid, records=entries))
-            index_length += n
+            if sys.byteorder != "little":
+                entries.byteswap()
+            body = entries.tobytes()
+            offsets[cid] = out.offset
+            out.raw(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body)) + body)
+            index_length += _INDEX_HEAD.size + len(body)
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=times[0], message_end_time=times[1], chunk_start_offset=start,
             chunk_length=length, message_index_offsets=offsets, message_index_length=index_length,
