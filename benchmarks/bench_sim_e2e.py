@@ -47,6 +47,11 @@ from labctl.metrics import command_effort, metrics_to_json, profile_metrics, run
 from labctl.session.recorder import SessionRecorder, new_session_dir
 from labctl.sim.experiment import simulate
 c1 = clock()
+import typer.main
+from labctl import cli
+app = cli.app_for(["sim"]) if hasattr(cli, "app_for") else cli.app  # the CLI holds only the command it runs
+typer.main.get_command(app)
+c1b = clock()
 profile = resolve_profile(sys.argv[2])
 cert = certificate_gate(profile, False)
 c2 = clock()
@@ -66,7 +71,7 @@ recorder.finalize(exit_code=0, reason="simulation completed", metrics=metrics_br
 human(False).print(metrics_table("Tracking errors (simulation)", [(profile.name, metrics)]))
 human(False).print(effort_table("Control effort", [(profile.name, effort)]))
 c4 = clock()
-print(json.dumps({"imports": c1 - c0, "profile + certificate": c2 - c1, "loop with the session log": c3 - c2,
+print(json.dumps({"imports": c1 - c0, "CLI build (typer)": c1b - c1, "profile + certificate": c2 - c1b, "loop with the session log": c3 - c2,
                   "finalise (metrics, npz, log end, tables)": c4 - c3}), file=sys.stderr)
 """
 
@@ -155,14 +160,14 @@ def main() -> None:
                                    capture_output=True)
     print(f"== labctl sim {args.profile} end to end (fresh process, session log on): median / p99 of "
           f"{args.rounds} interleaved rounds [s] ==")
-    print(f"{'':16s} | " + " | ".join(f"{t:>30s}" for t in trees))
+    print(f"{'':32s} | " + " | ".join(f"{t:>24s}" for t in trees))
     for mode in modes:
         for i, label in ((0, "wall"), (1, "CPU (+ writer)")):
             cells = []
             for t in trees:
                 series = [s[i] for s in e2e[mode, t]]
                 cells.append(f"{statistics.median(series):6.3f} / {p99(series):6.3f}")
-            print(f"{mode[:9] + ' ' + label:16s} | " + " | ".join(f"{c:>30s}" for c in cells))
+            print(f"{mode + ', ' + label:32s} | " + " | ".join(f"{c:>24s}" for c in cells))
     if args.no_breakdown:
         return
     print(f"== breakdown: CPU time of the main process [ms], bytecode cache, median of {args.rounds} ==")

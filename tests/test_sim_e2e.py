@@ -161,3 +161,15 @@ def test_every_message_index_entry_points_at_its_message(tmp_path):
                     checked += 1
                 listed += len(record.records)
     assert checked == listed > 900
+
+
+def test_the_session_names_its_platform_as_platform_does_without_a_process(monkeypatch):
+    import platform
+
+    from labctl.session import recorder as rec
+
+    if platform.system() != "Linux" or platform.processor() not in ("", platform.machine()):
+        pytest.skip("the cheap name equals platform.platform() where Linux's processor is the machine or unknown")
+    expected = platform.platform()
+    monkeypatch.setattr(subprocess, "Popen", None)  # platform.platform() would start `uname -p`
+    assert rec.platform_name() == expected and rec.versions()["platform"] == expected

@@ -137,8 +137,19 @@ def versions() -> dict[str, str]:
         "labctl": __version__,
         "python": sys.version.split()[0],
         "numpy": numpy.__version__,
-        "platform": platform.platform(),
+        "platform": platform_name(),
     }
+
+
+def platform_name() -> str:
+    """``platform.platform()`` without the ``uname -p`` process it starts on Linux (4–9 ms of a
+    session's start, far more on a loaded machine): the same string wherever that processor
+    name is the machine's or unknown, as Linux reports it."""
+    u = os.uname()
+    if u.sysname != "Linux":
+        return platform.platform()
+    libc, version = platform.libc_ver()
+    return "-".join(part for part in (u.sysname, u.release, u.machine, "with", libc + version) if part)
 
 
 def _finite(v: float) -> float | None:
