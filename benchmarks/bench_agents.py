@@ -26,6 +26,9 @@
 
     .venv/bin/python benchmarks/bench_agents.py --fleet --layouts 3:3,10:10,30:30,30:6,30:3 \\
         --seconds 30 --rounds 2 --before HEAD~1
+    # issue 14.5, which design: 30 robots in 1/3/6/10/30 agent processes, stand-ins in 2 emulators
+    .venv/bin/python benchmarks/bench_agents.py --fleet --layouts 30:1:1,30:3:2,30:6:2,30:10:2,30:30:2 \\
+        --seconds 30 --rounds 2 --variants "sup: --timer sleep" --keep /tmp
 
 Loopback only, scouting off.
 """
