@@ -20,8 +20,9 @@ What the reader accepts is the model, translated as follows:
 
 from __future__ import annotations
 
+import operator
 import types
-from functools import cache
+from functools import cache, reduce
 from typing import Annotated, Any, NotRequired, TypedDict, Union, get_args, get_origin, get_type_hints
 
 import msgspec
@@ -42,7 +43,7 @@ def _reader_type(tp: Any) -> Any:
     if origin is Annotated:
         return _reader_type(args[0])
     if origin in (Union, types.UnionType):
-        return Union[tuple(_reader_type(a) for a in args)]
+        return reduce(operator.or_, (_reader_type(a) for a in args))
     if origin is tuple:
         items = [_reader_type(a) for a in args]
         if all(i == items[0] for i in items):
@@ -63,7 +64,7 @@ def _reader_model(model: type) -> type:
         optional = get_origin(tp) is NotRequired
         inner = _reader_type(get_args(tp)[0] if optional else tp)
         if key in NULLABLE.get(model.__name__, ()):
-            inner = Union[inner, None]
+            inner = inner | None
         fields[key] = NotRequired[inner] if optional or key in OPTIONAL.get(model.__name__, ()) else inner
     return TypedDict(f"Read{model.__name__}", fields)  # type: ignore[operator]
 
