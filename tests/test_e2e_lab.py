@@ -63,11 +63,13 @@ def test_experiment_1_over_zenoh_with_robot_processes(tmp_path):
     ticks = summary["ticks"]
     print(err[-2000:])
     assert ticks["ticks"] + ticks["missed"] == 2400
-    # converged like the simulation (flat floor, no slip in the robot emulators)
-    assert _metric(summary, "R3", "position", "5-12s") < 0.03  # behaviour, not a figure (busy machine)
+    # the formation is held (behaviour, not figures: an idle machine gives ~0.005 m / 0.003 m /
+    # 0.02 rad, at a load of ~20 missed ticks gave 0.06 rad; a lost formation gives metres and
+    # radians): bounds several times the loaded figures
+    assert _metric(summary, "R3", "position", "5-12s") < 0.1
     for follower in ("R2", "R1"):
-        assert _metric(summary, follower, "distance", "5-12s") < 0.01
-        assert _metric(summary, follower, "angle", "5-12s") < 0.05
+        assert _metric(summary, follower, "distance", "5-12s") < 0.05
+        assert _metric(summary, follower, "angle", "5-12s") < 0.3
     session = read_session(folder)
     assert verify(session).identical
 
@@ -125,8 +127,8 @@ def test_experiment_1_over_bluetooth_ptys_to_emulated_robots(tmp_path):
     print(err[-1500:])
     assert summary["ticks"]["ticks"] + summary["ticks"]["missed"] == 2400
     # behaviour, not figures: on a busy machine a starved pty or emulator trips links (robots stop)
-    assert _metric(summary, "R3", "position", "5-12s") < 0.05
+    assert _metric(summary, "R3", "position", "5-12s") < 0.15
     for follower in ("R2", "R1"):
-        assert _metric(summary, follower, "distance", "5-12s") < 0.03
-        assert _metric(summary, follower, "angle", "5-12s") < 0.15
+        assert _metric(summary, follower, "distance", "5-12s") < 0.1
+        assert _metric(summary, follower, "angle", "5-12s") < 0.5
     assert verify(read_session(folder)).identical
