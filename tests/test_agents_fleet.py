@@ -130,12 +130,12 @@ def test_the_supervisor_lingers_at_close_until_the_agents_leave_within_its_bound
     import asyncio
     import time
 
+    from labctl.drivers.zenoh_bus.session import CLOSE_TIMEOUT_S
+
+    from labctl.agents.bus import UNDECLARE_TIMEOUT_S
     from labctl.agents.supervisor import LINGER_S, AgentSupervisor
     from labctl.runtime.daemon import SHUTDOWN_BUDGET_S
     from labctl.runtime.registry import DriverContext
-
-    from labctl.agents.bus import UNDECLARE_TIMEOUT_S
-    from labctl.drivers.zenoh_bus.session import CLOSE_TIMEOUT_S
 
     assert LINGER_S + UNDECLARE_TIMEOUT_S + CLOSE_TIMEOUT_S < SHUTDOWN_BUDGET_S  # room for the undeclare and release
     profile = load("zenoh-agents-exp1-adrc")

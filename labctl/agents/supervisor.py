@@ -19,7 +19,7 @@ from typing import Any
 
 import orjson
 
-from labctl.agents.agent import CONTROL_QUERY_PERIOD_S, bus_options
+from labctl.agents.agent import bus_options
 from labctl.agents.bus import (
     AgentReport,
     DropCounter,
