@@ -179,3 +179,26 @@ def read_session_meta(folder: Path) -> dict:
     import json
 
     return json.loads((folder / "session.json").read_text())
+
+
+def test_a_lossless_recorder_gives_up_on_a_writer_that_takes_nothing(tmp_path, monkeypatch, run):
+    """Simulation and replay wait for their writer, but not for ever: a writer that reads nothing
+    ends the recording with an error after LOSSLESS_STALL_S without progress (a SIGSTOPped writer
+    held a 300 s labctl sim idle for over 80 s)."""
+    from labctl.session import recorder as session_recorder
+
+    profile, samples = run
+    monkeypatch.setattr(session_recorder, "LOSSLESS_STALL_S", 0.5)
+    monkeypatch.setattr(session_writer, "GARBAGE_GRACE_S", 1.0)
+    _stand_in(tmp_path, monkeypatch, """\
+        import time
+        time.sleep(60)
+        """)
+    t0 = time.monotonic()
+    recorder, _ = _record(tmp_path, profile, samples * 40, queue_length=40, lossless=True, in_process=False)
+    assert time.monotonic() - t0 < CLOSE_BOUND_S
+    assert "took nothing for 0.5 s" in recorder.write_error and recorder.lost > 0
+    recorder.close(timeout_s=2.0, stall_s=0.5)
+    _finalize_bounded(recorder)
+    assert recorder._proc.poll() is not None  # reaped
+    assert read_session_meta(tmp_path / "s")["recorder_error"]

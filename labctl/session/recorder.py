@@ -103,6 +103,10 @@ LAYOUT_CHUNKED = "chunked (zstd), indexed"
 LAYOUT_STREAMED = "unchunked (streamed)"
 LAYOUT_CHUNKED_CUT = "chunked (zstd), cut by a write error (no index)"
 REALTIME_KINDS = ("run", "agent")
+LOSSLESS_STALL_S = 30.0
+"""A lossless recorder (simulation, replay) waits for its writer process to take the next block,
+but not for ever: a writer that takes nothing for this long [s] (stopped, wedged) ends the
+recording with an error, the run goes on, and what is on disk stays readable."""
 """Session kinds whose recorder never waits for its writer (it drops and counts instead)."""
 IN_PROCESS_KINDS = ("agent",)
 """Session kinds written on the caller's loop by default (no writer process: agents run many
@@ -272,7 +276,7 @@ class SessionRecorder:
     Blocks the pipe cannot take yet wait in memory, at most ``queue_length`` ticks (default
     60 s at 200 Hz); beyond that a real-time recorder (``lossless=False``) drops the new block
     and counts its ticks (``writer_drops``), a lossless one (the default; simulation, replay)
-    waits for the writer instead. ``in_process`` (the default for agents, which run many to a
+    waits for the writer instead, up to ``LOSSLESS_STALL_S`` without progress. ``in_process`` (the default for agents, which run many to a
     host) writes each block on the caller's loop instead of in a writer process. ``chunked``:
     the log is written chunked (zstd) and indexed as it goes (for large blocks, as in
     simulation; a real-time run's 20 ms blocks would make chunks of a few ticks).
@@ -436,7 +440,10 @@ class SessionRecorder:
                     self.ticks, self.frames, self.first_tick, self.last_tick = counts
                 self._pump()
                 return
-            self._pump(block=True)
+            self._pump(block=True, stall_s=LOSSLESS_STALL_S)
+            if self._given_up:
+                self._failed(RuntimeError(f"the writer process took nothing for {LOSSLESS_STALL_S:g} s"), n_ticks)
+                return
         try:
             body = marshal.dumps(segments)
         except ValueError as exc:  # a value marshal cannot pack: count the block lost
