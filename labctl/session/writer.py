@@ -332,11 +332,14 @@ def main(argv: list[str]) -> int:
     try:
         for segments in read_blocks(stdin):
             writer.write_block(records_of(segments))
-    except (EOFError, ValueError, TypeError) as exc:  # a block marshal cannot read: end the log here
-        writer._failed(exc)
+    except (EOFError, ValueError, TypeError, KeyError, IndexError) as exc:  # a block marshal cannot read, or not
+        writer._failed(exc)                                                  # of the records' shape: end the log here
     writer.close()
-    sys.stdout.write(json.dumps(writer.counts()) + "\n")
-    sys.stdout.flush()
+    try:
+        sys.stdout.write(json.dumps(writer.counts()) + "\n")
+        sys.stdout.flush()
+    except OSError:  # the recorder's process is gone (Ctrl-C of a sim): the log on disk is what counts
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no BrokenPipeError at exit either
     return 0
 
 
