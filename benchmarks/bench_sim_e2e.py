@@ -93,7 +93,8 @@ def _children_cpu() -> float:
 def run_once(argv: list[str], tree: Path, cache: Path | None) -> tuple[float, float, str]:
     """(wall [s], CPU of the process and its children [s], stderr) of one fresh process."""
     t0, c0 = time.perf_counter(), _children_cpu()
-    proc = subprocess.run(argv, cwd=tree, env=_env(tree, cache), capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(argv, cwd=tree, env=_env(tree, cache), capture_output=True, text=True, timeout=600,
+                          check=False)
     wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
     if proc.returncode != 0:
         raise RuntimeError(f"{tree}: {' '.join(argv[1:])} exited {proc.returncode}: {proc.stderr[-2000:]}")

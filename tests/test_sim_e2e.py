@@ -96,10 +96,11 @@ def test_a_sigkilled_chunked_recording_keeps_every_block_handed_over(tmp_path):
 
 def test_labctl_sim_writes_its_session_chunked_at_once(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "labctl", "sim", "paper-exp1-adrc", "--duration", "1", "-q", "--json",
-                           "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=180)
+                           "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=180, check=False)
     assert proc.returncode == 0, proc.stderr
     folder = json.loads(proc.stdout)["sessions"][0]["session"]
-    meta = json.loads(open(os.path.join(folder, "session.json")).read())
+    with open(os.path.join(folder, "session.json")) as f:
+        meta = json.load(f)
     assert meta["log_layout"] == LAYOUT_CHUNKED and "log_bytes_streamed" not in meta and meta["ticks"] == 200
     assert not any(name.endswith(".chunking") for name in os.listdir(folder))
 
@@ -132,7 +133,8 @@ def test_labctl_sim_imports_only_what_a_simulation_needs(tmp_path):
             assert exc.code in (0, None), exc.code
         print("loaded:" + ",".join(m for m in {NOT_FOR_SIM!r} if m in sys.modules))
     """)
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=180)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=180,
+                          check=False)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1] == "loaded:"
 

@@ -188,9 +188,9 @@ def new_session_dir(root: Path, profile_name: str) -> Path:
 def rewrite_chunked(src: Path, dst: Path) -> int:
     """:func:`labctl.session.finalise.rewrite_chunked` with the recorder's schemas (imported here:
     a process that hands its log to a writer process never needs zstd or the mcap records)."""
-    from labctl.session.finalise import CHUNK_BYTES, rewrite_chunked as rewrite
+    from labctl.session import finalise
 
-    return rewrite(src, dst, SCHEMAS, CHUNK_BYTES)
+    return finalise.rewrite_chunked(src, dst, SCHEMAS, finalise.CHUNK_BYTES)
 
 
 def _fsync_dir(folder: Path) -> None:
