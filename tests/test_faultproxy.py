@@ -1,13 +1,15 @@
 """The fault-injecting TCP proxy (labctl.tools.faultproxy) on loopback, and the robot process's
-stale-command rule (StaleCommands): the building blocks of the namespace fault tests."""
+stale-command and sender-order rules (StaleCommands, SenderOrder): the building blocks of the
+namespace fault tests."""
 
 from __future__ import annotations
 
 import asyncio
 import time
 
-from labctl.drivers.zenoh_bus.robot import StaleCommands
+import pytest
 
+from labctl.drivers.zenoh_bus.robot import StaleCommands
 from labctl.tools.faultproxy import CHUNK_BYTES, FaultProxy, Faults, apply_command
 
 
@@ -88,3 +90,36 @@ def test_a_command_that_arrives_later_than_the_watchdog_beyond_the_quickest_is_s
     assert sum(verdicts) == sum(1 for sent in held if arrival - sent > 0.25 + 0.001)
     # a new sender (seq restarts, another clock) is not judged against the old one's clock
     assert not stale.stale(arrival + 0.01, arrival - 5000.0, 1)
+
+
+def test_replayed_commands_and_a_replaced_sender_never_move_the_robot():
+    """cmd.epoch (KEYS.md): a command not newer than its sender's last is a replay; once a new
+    sender (a restarted agent) has taken over, the old one's commands are refused; stops always
+    pass; senders without an epoch are left to the stale rule."""
+    from labctl.drivers.zenoh_bus.robot import OLD_SENDER, REPLAYED, SenderOrder
+
+    order = SenderOrder(remembered=3)
+    first, second = 11, 22
+    assert order.check(first, 1, False) == (None, True)
+    assert all(order.check(first, seq, False) == (None, False) for seq in range(2, 50))
+    assert order.check(first, 30, False) == (REPLAYED, False)  # captured and sent again
+    assert order.check(first, 49, False) == (REPLAYED, False)  # a duplicate
+    assert order.check(first, 30, True) == (None, False)  # a stop is applied whatever its seq
+    assert order.check(second, 1, False) == (None, True)  # restarted: a new sender, seq from 1
+    assert order.check(first, 50, False) == (OLD_SENDER, False)  # the replaced one, even with a higher seq
+    assert order.check(second, 2, False) == (None, False)
+    assert order.check(99, 5, True) == (None, False) and order.epoch == second  # a stranger's stop takes nothing over
+    for epoch in (31, 32, 33):  # the oldest senders are forgotten beyond `remembered`
+        order.check(epoch, 1, False)
+    assert first not in order._last and len(order._last) == 3
+    assert order.check(0, 1, False) == (None, False)  # no epoch: judged by the stale rule only
+
+
+def test_a_link_stamps_its_epoch_and_the_codec_round_trips_it():
+    from labctl.drivers.zenoh_bus import codec
+
+    cmd = codec.decode_command(codec.encode_command(7, 3, 1.5, 0.1, 0.2, 1.0, 2.0, False, epoch=2**62))
+    assert (cmd.seq, cmd.epoch) == (7, 2**62)
+    assert codec.decode_command(codec.encode_command(7, 3, 1.5, 0.1, 0.2, 1.0, 2.0, False)).epoch == 0
+    with pytest.raises(codec.PayloadError, match="epoch"):
+        codec.decode_command(b'{"seq":1,"tick":0,"t":0,"v":0,"omega":0,"wheel_right":0,"wheel_left":0,"stop":false,"epoch":"x"}')

@@ -503,3 +503,53 @@ def test_agent_callbacks_after_close_are_ignored():
     node._on_leader_telemetry(Sample())
     node.consume([], 0)
     assert supervisor.reports == {} and all(w.report is None for w in node.leaders.values())
+
+
+def test_commands_replayed_on_the_bus_never_move_the_robot(endpoint, spawn_robot):
+    """An attacker on the bus captures the robot's moving commands and puts them again right
+    after the host stopped it, well inside the stale window (so only the sender-order rule,
+    cmd.epoch + seq, can tell): the robot refuses every one as a replay, counts them in its
+    status, and stays stopped."""
+    import json
+
+    import zenoh
+
+    async def scenario():
+        link = make_link(endpoint, {})
+        await link.open()
+        config = zenoh.Config()
+        config.insert_json5("mode", '"client"')
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        attacker = zenoh.open(config)
+        key = codec.robot_key("lab", "R1", "cmd")
+        captured: list[bytes] = []
+        try:
+            attacker.declare_subscriber(key, lambda s: captured.append(s.payload.to_bytes()))
+            spawn_robot("R1")
+            await wait_for(lambda: link.health().up, ROBOT_START_S, "the robot")
+            for k in range(40):
+                link.send(forward(k, v=0.2))
+                link.health()
+                await asyncio.sleep(0.005)
+            await wait_for(lambda: len(captured) >= 40, 5.0, "the attacker to capture the commands")
+            moving = [p for p in captured if not codec.decode_command(p).stop][-20:]
+            for k in range(40, 50):
+                link.stop(forward(k, v=0.0))
+                link.health()
+                await asyncio.sleep(0.005)
+            await wait_for(lambda: (link.health(), link.last_status.stopped)[1], 2.0, "the host's stop")
+            before = link.last_status.rejected
+            for payload in moving:  # the newest of them ~0.05 s old: fresh for the stale rule
+                attacker.put(key, payload)
+            await wait_for(lambda: (link.health(), link.last_status.rejected - before >= len(moving))[1], 5.0,
+                           "the robot to refuse the replays")
+            for _ in range(20):  # and it never moved on them
+                link.health()
+                assert link.last_status.stopped and link.last_status.rejected - before == len(moving)
+                await asyncio.sleep(0.01)
+        finally:
+            attacker.close()
+            await link.close()
+
+    asyncio.run(scenario())

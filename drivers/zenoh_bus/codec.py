@@ -163,10 +163,13 @@ class Command(NamedTuple):
     wheel_right: float
     wheel_left: float
     stop: bool
+    epoch: int = 0
+    """The sending link's identity (random, fixed for its life; 0: a sender without one)."""
 
 
 def encode_command(
-    seq: int, tick: int, t: float, v: float, omega: float, wheel_right: float, wheel_left: float, stop: bool
+    seq: int, tick: int, t: float, v: float, omega: float, wheel_right: float, wheel_left: float, stop: bool,
+    epoch: int = 0,
 ) -> bytes:
     """The ``cmd`` JSON. Non-finite speeds are a caller bug the robot would reject: sent as a stop."""
     if not (math.isfinite(v) and math.isfinite(omega) and math.isfinite(wheel_right) and math.isfinite(wheel_left)):
@@ -182,6 +185,7 @@ def encode_command(
             "wheel_right": wheel_right,
             "wheel_left": wheel_left,
             "stop": stop,
+            **({"epoch": epoch} if epoch else {}),
         }
     )
 
@@ -197,6 +201,7 @@ def decode_command(payload: bytes) -> Command:
         _float(obj, "wheel_right"),
         _float(obj, "wheel_left"),
         _bool(obj, "stop"),
+        _int(obj, "epoch") if "epoch" in obj else 0,
     )
     if not all(math.isfinite(value) for value in cmd[2:7]):
         raise PayloadError("non-finite command", repr(cmd))

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 import time
 
 import zenoh
@@ -85,6 +86,7 @@ class ZenohLink:
         self._drained_at = 0.0
         self._open = False
         self._seq = 0
+        self._epoch = secrets.randbits(62) + 1  # this link's identity in its commands (KEYS.md: cmd.epoch)
         self._sent_seq = [-1] * _RING
         self._sent_t = [0.0] * _RING
         # written by Zenoh callbacks
@@ -216,7 +218,7 @@ class ZenohLink:
         self._put(command.tick, 0.0, 0.0, 0.0, 0.0, True)
 
     def _command_bytes(self, seq: int, tick: int, v: float, omega: float, wr: float, wl: float, stop: bool) -> bytes:
-        return codec.encode_command(seq, tick, time.monotonic(), v, omega, wr, wl, stop)
+        return codec.encode_command(seq, tick, time.monotonic(), v, omega, wr, wl, stop, self._epoch)
 
     def _put(self, tick: int, v: float, omega: float, wr: float, wl: float, stop: bool) -> None:
         publisher = self._publisher
@@ -224,7 +226,7 @@ class ZenohLink:
             return
         self._seq = seq = self._seq + 1
         t = time.monotonic()
-        payload = codec.encode_command(seq, tick, t, v, omega, wr, wl, stop)
+        payload = codec.encode_command(seq, tick, t, v, omega, wr, wl, stop, self._epoch)
         slot = seq % _RING
         self._sent_seq[slot] = seq
         self._sent_t[slot] = t

@@ -112,6 +112,50 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+REPLAYED = "replayed"
+OLD_SENDER = "old_sender"
+
+
+class SenderOrder:
+    """Replayed commands and commands of a sender already replaced (KEYS.md: cmd.epoch).
+
+    Each link stamps its commands with its own random ``epoch`` and a ``seq`` that grows by one
+    per command. A command that moves the robot must be newer than the last one of its sender:
+    a ``seq`` not above it is a replay (``REPLAYED``). A new epoch is a new sender (a restarted
+    daemon or agent) and takes over; the epochs of the last ``remembered`` senders are kept, and
+    a command of one of those is refused (``OLD_SENDER``). Stops are never refused (stopping is
+    the safe direction). Commands without an epoch (0: an older sender) are judged only by the
+    stale rule, as before.
+    """
+
+    def __init__(self, remembered: int = 16) -> None:
+        self.remembered = remembered
+        self.epoch = 0
+        self._last: dict[int, int] = {}  # epoch → its newest seq, oldest sender first
+
+    def check(self, epoch: int, seq: int, stop: bool) -> tuple[str | None, bool]:
+        """(why the command must not move the robot or None, whether it is from a new sender)."""
+        if epoch == 0:
+            return None, False
+        last = self._last.get(epoch)
+        if last is None:
+            if stop:  # applied, but a stop does not make its sender the robot's (a replayed one would)
+                return None, False
+            self._last[epoch] = seq
+            self.epoch = epoch
+            while len(self._last) > self.remembered:
+                del self._last[next(iter(self._last))]
+            return None, True
+        if stop:
+            return None, False
+        if epoch != self.epoch:
+            return OLD_SENDER, False
+        if seq <= last:
+            return REPLAYED, False
+        self._last[epoch] = seq
+        return None, False
+
+
 class StaleCommands:
     """Which commands arrive too late to apply, without synchronised clocks.
 
@@ -119,9 +163,9 @@ class StaleCommands:
     two clocks; its excess over the smallest such value of the last one to two windows of
     ``window_s`` [s] is how much later than the quickest recent command it arrived. More than
     ``max_age_s`` [s] is stale (e.g. held in the sender's TCP buffer while a link was cut, then
-    delivered in a burst when it healed). A ``seq`` that goes back is a new sender (an agent
-    restarted elsewhere, another clock): the baseline starts again. Clock drift over a window
-    is microseconds.
+    delivered in a burst when it healed). A new sender (an agent restarted elsewhere, another
+    clock: a new epoch, :class:`SenderOrder`, or for senders without one a ``seq`` that goes
+    back) starts the baseline again. Clock drift over a window is microseconds.
     """
 
     def __init__(self, max_age_s: float, window_s: float = 30.0) -> None:
@@ -131,8 +175,8 @@ class StaleCommands:
         self._window_start = -math.inf
         self._seq = 0
 
-    def stale(self, arrival_s: float, sent_s: float, seq: int) -> bool:
-        if seq <= self._seq:
+    def stale(self, arrival_s: float, sent_s: float, seq: int, new_sender: bool = False) -> bool:
+        if new_sender or seq <= self._seq:
             self._min = self._previous_min = math.inf
         self._seq = seq
         offset = arrival_s - sent_s
@@ -164,6 +208,7 @@ class EmulatedRobot:
         self.received: list[tuple[float, float, float, float, bool]] = []
         stale_after = args.watchdog if args.stale_after is None else args.stale_after
         self.stale = StaleCommands(stale_after) if stale_after > 0 else None
+        self.order = SenderOrder()
         self._keep_latencies = args.stats_out is not None
         self._state = None  # its _RobotPlant (wheel speeds for the status)
         self._status_pub = None
@@ -200,7 +245,12 @@ class EmulatedRobot:
         except codec.PayloadError as exc:
             self._reject(exc.cause, f"robot {self.name}: rejected a command ({exc}); counting further ones")
             return
-        if self.stale is not None and self.stale.stale(now, cmd.t, cmd.seq):
+        refused, new_sender = self.order.check(cmd.epoch, cmd.seq, cmd.stop)
+        if refused is not None:
+            self._reject(refused, f"robot {self.name}: a command {'seen before' if refused == REPLAYED else 'of a replaced sender'} "
+                                  f"(epoch {cmd.epoch}, seq {cmd.seq}): not applied; counting further ones")
+            return
+        if self.stale is not None and self.stale.stale(now, cmd.t, cmd.seq, new_sender):
             self._reject("stale", f"robot {self.name}: a command arrived {now - cmd.t:.3f} s after it was sent "
                                   "(later than the watchdog beyond the quickest recent one): not applied; counting further ones")
             return
