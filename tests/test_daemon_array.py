@@ -22,7 +22,7 @@ def _run(profile, victim: str):
     names = list(profile.graph().order)
     xyt = lattice_poses(profile, 0.5)
     poses = {n: Pose(*map(float, xyt[i])) for i, n in enumerate(names)}
-    script = lambda k: {n: p for n, p in poses.items() if not (n == victim and k in STALE)}  # noqa: E731
+    script = lambda k: {n: p for n, p in poses.items() if not (n == victim and k in STALE)}
     clock = VirtualClock()
     links = {name: RecordingLink(name) for name in names}
     daemon = Daemon(profile, clock, ScriptedPoseSource(script, clock), links)
@@ -46,8 +46,8 @@ def test_a_stale_body_on_the_array_tick_stops_its_subtree_and_only_it(monkeypatc
             subtree.add(name)
     daemon, outcome, links = _run(profile, victim)
     assert daemon.tick.path == "array" and outcome.exit_code == EXIT_OK
-    first = STALE.start + int(round(profile.safety.stale_pose_s / profile.tick_s)) + 2
-    hold = int(round(profile.safety.resume_hold_s / profile.tick_s))
+    first = STALE.start + round(profile.safety.stale_pose_s / profile.tick_s) + 2
+    hold = round(profile.safety.resume_hold_s / profile.tick_s)
     for k in (first, 150, 199):
         for name, link in links.items():
             assert _moving(link, k) == (name not in subtree), (k, name)
