@@ -26,9 +26,10 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from labctl.session.finalise import rewrite_chunked
+from labctl.session.format import TOPIC_TICK
 from labctl.session.foxglove import SCHEMAS as FOXGLOVE_SCHEMAS
 from labctl.session.mcap_scan import scan_messages
-from labctl.session.recorder import SCHEMAS, TOPIC_TICK
+from labctl.session.writer import SCHEMAS
 
 TICKS_PER_BATCH = 4
 

@@ -44,7 +44,8 @@ c0 = clock()
 import labctl.cli
 from labctl.cli.common import certificate_gate, resolve_profile, metrics_brief, metrics_table, effort_table, human
 from labctl.metrics import command_effort, metrics_to_json, profile_metrics, run_is_bounded
-from labctl.session.recorder import SessionRecorder, new_session_dir
+from labctl.session.format import new_session_dir
+from labctl.session.recorder import SessionRecorder
 from labctl.sim.experiment import simulate
 c1 = clock()
 import typer.main

@@ -158,7 +158,8 @@ def breakdown(n: int, duration: float, record: bool, work: Path) -> None:
     from labctl.formations import FormationRequest, generate_profile
     from labctl.gcpause import collector_paused
     from labctl.profile import parse_profile
-    from labctl.session.recorder import SessionRecorder, new_session_dir
+    from labctl.session.format import new_session_dir
+    from labctl.session.recorder import SessionRecorder
     from labctl.sim.experiment import SimulatedLab
     from labctl.telemetry import TelemetrySample
 
@@ -226,10 +227,10 @@ def crossover(sizes: list[int], rounds: int, ticks: int = 300) -> None:
     against array, interleaved; the paper's plant settings (slip, delay 1)."""
     import numpy as np
 
+    from labctl.build import build_plant
     from labctl.cli.common import resolve_profile
     from labctl.formations import FormationRequest, generate_profile
     from labctl.profile import parse_profile
-    from labctl.build import build_plant
 
     paper = resolve_profile("paper-exp1-adrc").plant.model_dump()
     samples: dict = {(n, vec): [] for n in sizes for vec in (False, True)}
@@ -263,7 +264,8 @@ t1 = time.process_time()
 from pathlib import Path
 from labctl.cli.common import resolve_profile
 from labctl.metrics import metrics_to_json, profile_metrics
-from labctl.session.recorder import SessionRecorder, new_session_dir
+from labctl.session.format import new_session_dir
+from labctl.session.recorder import SessionRecorder
 from labctl.sim.experiment import simulate
 t2 = time.process_time()
 p = resolve_profile("paper-exp1-adrc")

@@ -29,7 +29,8 @@ from pathlib import Path
 from labctl.cli.common import resolve_profile
 from labctl.identification.session import identified_profile, identify_session, plant_section
 from labctl.profile import Profile, parse_profile
-from labctl.session.recorder import SessionRecorder, new_session_dir
+from labctl.session.format import new_session_dir
+from labctl.session.recorder import SessionRecorder
 from labctl.sim.experiment import simulate
 from labctl.tuning.evaluate import summarize
 

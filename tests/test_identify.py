@@ -15,7 +15,8 @@ from labctl.core.kinematics import Pose
 from labctl.identification import IdentificationError, Wheels, identify, prepare
 from labctl.identification.model import body_travel, tick_travel, wheel_targets
 from labctl.profile import PlantSpec, load_profile, parse_profile
-from labctl.session.recorder import SessionRecorder, new_session_dir
+from labctl.session.format import new_session_dir
+from labctl.session.recorder import SessionRecorder
 from labctl.sim.experiment import simulate
 from labctl.sim.plant import Plant, PlantConfig
 from tests.conftest import profile_dict

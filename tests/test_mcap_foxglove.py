@@ -17,10 +17,11 @@ import pytest
 from mcap.reader import make_reader
 
 from labctl.session import foxglove
+from labctl.session.format import TOPIC_FRAME, TOPIC_TICK
 from labctl.session.mcap_scan import scan_messages
 from labctl.session.reader import read_session
-from labctl.session.recorder import SCHEMAS, TOPIC_FRAME, TOPIC_TICK
 from labctl.session.schemas import PoseFrame, Tick, json_schema
+from labctl.session.writer import SCHEMAS
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
 FOXGLOVE_CHANNELS = {

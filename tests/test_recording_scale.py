@@ -22,8 +22,9 @@ from hypothesis import strategies as st
 from labctl.metrics import RunMetrics, clip_windows, compute_metrics, run_end_s, window_key
 from labctl.runlog import RunLog, RunLogBuilder
 from labctl.session import packing
+from labctl.session.packing import sample_records
 from labctl.session.reader import read_session
-from labctl.session.recorder import SessionRecorder, _pack_sample
+from labctl.session.recorder import SessionRecorder
 from labctl.session.writer import records_of
 from labctl.sim.experiment import SimulatedLab
 from tests.conftest import load, stop_processes
@@ -69,7 +70,7 @@ def test_tick_rows_rebuild_the_records_json_byte_for_byte(samples):
     segments.append(("t", tuple(layout), rows.tobytes()))
     expected: list = []
     for s in got:
-        _pack_sample(expected, s)
+        sample_records(expected, s)
     rebuilt = records_of(segments)
     assert [orjson.dumps(r) for r in rebuilt] == [orjson.dumps(r) for r in expected]
 

@@ -7,10 +7,11 @@ import orjson
 import pytest
 
 from labctl.session.files import read_log_bytes
+from labctl.session.format import TOPIC_TICK, TOPIC_TRUTH
 from labctl.session.mcap_scan import scan_messages
 from labctl.session.reader import read_session
 from labctl.session.record_checks import TOPIC_MODELS, decoder, problem
-from labctl.session.recorder import TOPIC_TICK, TOPIC_TRUTH, SessionRecorder
+from labctl.session.recorder import SessionRecorder
 from labctl.session.replay import verify
 from labctl.sim.experiment import simulate
 from tests.conftest import load

@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from labctl.drivers.mock import RecordingLink
+
 from labctl.errors import LabctlError
 from labctl.profile import parse_profile
 from labctl.runtime.clock import VirtualClock
@@ -206,7 +206,7 @@ def test_a_session_without_faults_keeps_the_old_finalize_call(sim_session):
 @pytest.mark.parametrize("code, status", [(0, "completed"), (1, "diverged"), (3, "preflight failed"), (4, "fault"),
                                           (130, "interrupted"), (143, "interrupted"), (7, "ended (exit 7)"), (None, "ended")])
 def test_the_recorded_status_follows_the_exit_code(code, status):
-    from labctl.session.recorder import status_of
+    from labctl.session.format import status_of
 
     assert status_of(code) == status
 
@@ -235,7 +235,7 @@ def test_faults_are_recorded_and_shown_by_sessions_replay_and_report(tmp_path):
 
 
 def test_a_record_of_the_wrong_shape_ends_the_readable_part(tmp_path):
-    from labctl.session.recorder import TOPIC_TICK
+    from labctl.session.format import TOPIC_TICK
 
     profile = load("paper-exp1-adrc", duration_s=1.0)
     folder = tmp_path / "odd"

@@ -15,9 +15,10 @@ import time
 import pytest
 from mcap.reader import make_reader
 
+from labctl.session.format import LAYOUT_CHUNKED
 from labctl.session.mcap_scan import scan_messages
 from labctl.session.reader import read_session
-from labctl.session.recorder import LAYOUT_CHUNKED, SessionRecorder
+from labctl.session.recorder import SessionRecorder
 from labctl.sim.experiment import simulate
 from tests.conftest import load, stop_processes
 
@@ -168,7 +169,7 @@ def test_every_message_index_entry_points_at_its_message(tmp_path):
 def test_the_session_names_its_platform_as_platform_does_without_a_process(monkeypatch):
     import platform
 
-    from labctl.session import recorder as rec
+    from labctl.session import format as rec
 
     if platform.system() != "Linux" or platform.processor() not in ("", platform.machine()):
         pytest.skip("the cheap name equals platform.platform() where Linux's processor is the machine or unknown")

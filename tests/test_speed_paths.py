@@ -128,8 +128,8 @@ def test_an_array_tick_packs_the_same_row_as_its_per_robot_objects():
 @pytest.mark.parametrize("u, wrong", [([1.0, None], False), ([1, 2.0], False), ([1.0], True), ([1.0, "x"], True),
                                       ([True, 0.0], True), ([1.0, 2.0, 3.0], True), (None, True)])
 def test_the_record_check_finds_a_malformed_vector(u, wrong):
+    from labctl.session.format import TOPIC_FRAME, TOPIC_TICK
     from labctl.session.reader import _malformed
-    from labctl.session.recorder import TOPIC_FRAME, TOPIC_TICK
 
     robot = {"u": u, "e": [0.0, 0.0], "z_hat": [0.0, 0.0], "meas": [0.0, 0.0], "ref": [0.0, 0.0], "status": "ok", "sat": False}
     tick = {"tick": 1, "t": 0.0, "now": 0.0, "link_up": {}, "applied": {}, "robots": {"R1": robot}}

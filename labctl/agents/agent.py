@@ -409,7 +409,8 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
     the supervisor's start time (with ``wait_for_start``: 3 × ``preflight_timeout_s`` in all).
     """
     from labctl.agents.access import install_agent_access
-    from labctl.session.recorder import SessionRecorder, new_session_dir
+    from labctl.session.format import new_session_dir
+    from labctl.session.recorder import SessionRecorder
 
     robots = [robots] if isinstance(robots, str) else list(dict.fromkeys(robots))
     unknown = [r for r in robots if r not in profile.agents.robots]

@@ -4,8 +4,8 @@ robot's controller): start-up, the run, and a session finalised whatever happene
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 import sys
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Optional
 
@@ -14,9 +14,6 @@ from rich.markup import escape
 from rich.table import Table
 
 from labctl import settings
-from labctl.errors import LabctlError, ProfileError
-from labctl.runtime.clock import TimerMode
-from labctl.runtime.keepawake import KeepAwakeMode
 from labctl.cli.common import (
     AllowUncertified,
     app,
@@ -33,6 +30,9 @@ from labctl.cli.common import (
     with_overrides,
 )
 from labctl.cli.conventions import examples
+from labctl.errors import LabctlError, ProfileError
+from labctl.runtime.clock import TimerMode
+from labctl.runtime.keepawake import KeepAwakeMode
 
 if TYPE_CHECKING:
     from labctl.metrics import RobotMetrics
@@ -152,7 +152,8 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
         sys.stderr.write(("\r\x1b[K" if live else "") + "  " + format_event(e, p.tick_s) + "\n")
         sys.stderr.flush()
 
-    from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
+    from labctl.session.format import SessionError, new_session_dir
+    from labctl.session.recorder import SessionRecorder
 
     try:
         folder = new_session_dir(out, p.name)

@@ -10,11 +10,10 @@ from typing import Annotated, Optional
 
 import typer
 
-from labctl.errors import LabctlError
 from labctl.cli.common import (
     DEFAULT_PROFILE,
-    AllowUncertified,
     EXIT_DIVERGED,
+    AllowUncertified,
     JsonFlag,
     app,
     certificate_gate,
@@ -31,6 +30,7 @@ from labctl.cli.common import (
     write_figures_progress,
 )
 from labctl.cli.conventions import emit_json, examples
+from labctl.errors import LabctlError
 from labctl.settings import DEFAULT_SESSIONS
 
 SIM_KEYS = ("ok", "sessions", "figures")
@@ -55,7 +55,8 @@ def sim(
 ) -> None:
     """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
     from labctl.metrics import command_effort, metrics_to_json, profile_metrics, run_is_bounded
-    from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
+    from labctl.session.format import SessionError, new_session_dir
+    from labctl.session.recorder import SessionRecorder
     from labctl.sim.experiment import simulate
 
     refs = profiles or [DEFAULT_PROFILE]

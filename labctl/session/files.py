@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from labctl.profile import Profile, parse_profile
+from labctl.session.format import FORMAT, FORMAT_VERSION, TOPIC_TICK, SessionError
 from labctl.session.mcap_scan import ChunkedLog, LogExtent, scan_extent
-from labctl.session.recorder import FORMAT, FORMAT_VERSION, TOPIC_TICK, SessionError
 
 META_FILE, PROFILE_FILE, LOG_FILE = "session.json", "profile.json", "log.mcap"
 JSON_LIMIT_BYTES = 4 << 20

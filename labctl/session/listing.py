@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import Any
 
 from labctl.session.files import LOG_FILE, META_FILE, PROFILE_FILE, SessionDamaged, log_extent, read_meta, read_profile
+from labctl.session.format import STATUS_RECORDING, SessionError
 from labctl.session.mcap_scan import LogExtent
 from labctl.session.reader import faults_of, session_state
-from labctl.session.recorder import STATUS_RECORDING, SessionError
 
 STATE_DAMAGED = "damaged"
 STATE_NOT_A_SESSION = "not a session"

@@ -22,7 +22,8 @@ import math
 from array import array
 from typing import Any, NamedTuple
 
-from labctl.session.schemas import PoseFrame, RobotTick, SimTruth, Tick
+from labctl.session.format import TOPIC_EVENT, TOPIC_FRAME, TOPIC_TICK, TOPIC_TRUTH
+from labctl.session.schemas import PoseFrame, RobotTick, SafetyEvent, SimTruth, Tick
 
 STATUSES = ("ok", "out_of_view", "singular", "no_data")
 STATUS_CODE = {s: float(i) for i, s in enumerate(STATUSES)}
@@ -140,8 +141,6 @@ def _f(v: float) -> float | None:
 
 def unpack_ticks(data: bytes, layout: Layout) -> list[tuple[str, int, float, dict]]:
     """The records (topic, tick, t, payload) of a block of tick rows, in order."""
-    from labctl.session.writer import TOPIC_FRAME, TOPIC_TICK
-
     rows = memoryview(data).cast("d")
     width = layout.width
     out: list[tuple[str, int, float, dict]] = []
@@ -177,8 +176,6 @@ def unpack_ticks(data: bytes, layout: Layout) -> list[tuple[str, int, float, dic
 
 def unpack_truths(data: bytes, keys: tuple[str, ...]) -> list[tuple[str, int, float, dict]]:
     """The truth records of a block of truth rows, in order."""
-    from labctl.session.writer import TOPIC_TRUTH
-
     rows = memoryview(data).cast("d")
     width = 2 + PER_TRUTH * len(keys)
     out = []
@@ -192,3 +189,48 @@ def unpack_truths(data: bytes, keys: tuple[str, ...]) -> list[tuple[str, int, fl
             dist[n] = (v[j + 3], v[j + 4])
         out.append((TOPIC_TRUTH, tick, v[1], SimTruth(tick=tick, poses=poses, disturbances=dist)))
     return out
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def sample_records(records: list[tuple], s) -> None:
+    """Append a telemetry sample's records (frame, tick, events) as plain dicts and tuples (what
+    marshal packs): the recorder's way for ticks whose rows do not pack (:class:`Irregular`)."""
+    out = s.out
+    frame = s.frame
+    if frame is not None:
+        record = PoseFrame(
+            tick=s.tick,
+            frame_number=frame.frame_number,
+            receive_time=frame.receive_time,
+            capture_time=frame.capture_time,
+            poses={b: (p[0], p[1], p[2]) for b, p in frame.poses.items()},
+        )
+        if frame.stamps:  # per-body sender stamps [counter, capture s or null, receive s]
+            record["stamps"] = {b: (st[0], st[1], st[2]) for b, st in frame.stamps.items()}
+        if frame.capture_on_daemon_clock:
+            record["capture_on_daemon_clock"] = True
+        records.append((TOPIC_FRAME, s.tick, s.time_s, record))
+    robots = {}
+    for name, res in out.results.items():
+        o = res.output
+        robots[name] = RobotTick(u=tuple(o.u), e=tuple(o.e), z_hat=tuple(o.z_hat), meas=tuple(res.measurement),
+                                 ref=tuple(o.reference), status=o.status, sat=res.saturated)
+    records.append((TOPIC_TICK, s.tick, s.time_s, Tick(
+        tick=s.tick,
+        t=s.time_s,
+        now=s.now,
+        lateness=_finite(s.lateness_s),
+        compute=_finite(s.compute_s),
+        link_up=dict(s.link_up),
+        requests=[(r[0], r[1]) for r in s.requests],
+        extra_stops=dict(s.extra_stops or {}),
+        applied={n: (u[0], u[1]) for n, u in out.applied.items()},
+        robots=robots,
+    )))
+    for e in out.events:
+        records.append((TOPIC_EVENT, s.tick, s.time_s, SafetyEvent(
+            tick=e.tick, time_s=e.time_s, kind=e.kind, robot=e.robot, reason=e.reason,
+        )))

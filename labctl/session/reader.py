@@ -22,10 +22,16 @@ from labctl.gcpause import collector_paused
 from labctl.profile import Profile
 from labctl.runlog import STATUS_CODES, RunLog
 from labctl.runtime.ports import BodyStamp, PoseFrame
-from labctl.session.files import LOG_FILE, META_FILE, SessionDamaged, read_log_bytes, read_meta, read_profile, require_regular
-from labctl.session.mcap_scan import ChunkedLog, scan_messages
-from labctl.session.record_checks import RecordError, decoder, problem
-from labctl.session.recorder import (
+from labctl.session.files import (
+    LOG_FILE,
+    META_FILE,
+    SessionDamaged,
+    read_log_bytes,
+    read_meta,
+    read_profile,
+    require_regular,
+)
+from labctl.session.format import (
     STATUS_RECORDING,
     TOPIC_EVENT,
     TOPIC_FRAME,
@@ -34,6 +40,8 @@ from labctl.session.recorder import (
     SessionError,
     status_of,
 )
+from labctl.session.mcap_scan import ChunkedLog, scan_messages
+from labctl.session.record_checks import RecordError, decoder, problem
 
 __all__ = ["Session", "SessionDamaged", "SessionError", "read_session", "session_state", "faults_of"]
 

@@ -27,7 +27,7 @@ from typing import Annotated, Any, NotRequired, TypedDict, Union, get_args, get_
 
 import msgspec
 
-from labctl.session.writer import MODELS as TOPIC_MODELS  # topic -> the model its messages are built with
+from labctl.session.format import MODELS as TOPIC_MODELS  # topic -> the model its messages are built with
 
 OPTIONAL: dict[str, tuple[str, ...]] = {"Tick": ("requests", "extra_stops", "lateness", "compute"), "PoseFrame": ("stamps",)}
 """Keys of a model that the reader reads as optional, per model name."""

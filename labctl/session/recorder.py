@@ -63,7 +63,6 @@ import json
 import marshal
 import math
 import os
-import platform
 import select
 import subprocess
 import sys
@@ -72,42 +71,43 @@ from array import array
 from pathlib import Path
 from typing import Any, Mapping
 
-from labctl import __version__
 from labctl.errors import LabctlError
 from labctl.profile import Profile
 from labctl.session import packing
-from labctl.session.schemas import PoseFrame, RobotTick, SafetyEvent, SimTruth, Tick
+from labctl.session.format import (
+    FORMAT,
+    FORMAT_VERSION,
+    LAYOUT_CHUNKED,
+    LAYOUT_CHUNKED_CUT,
+    LAYOUT_STREAMED,
+    TOPIC_TRUTH,
+    SessionError,
+    fsync_dir,
+    status_of,
+    versions,
+)
+from labctl.session.schemas import SimTruth
 from labctl.session.writer import (
     HEADER,
     SCHEMAS,
-    TOPIC_EVENT,
-    TOPIC_FRAME,
-    TOPIC_TICK,
-    TOPIC_TRUTH,
-    WRITE_ERRORS as _WRITE_ERRORS,
     LogWriter,
     parse_counts,
     read_result,
     records_of,
-    write_json_atomically as _write_json_atomically,
 )
+from labctl.session.writer import WRITE_ERRORS as _WRITE_ERRORS
+from labctl.session.writer import write_json_atomically as _write_json_atomically
 from labctl.telemetry import TelemetrySample
-
-FORMAT = "labctl-session"
-FORMAT_VERSION = 1
 
 VIEW_PERIOD_S = 0.1
 """Control time [s] between two Foxglove views of the formation (10 Hz: smooth enough for robots
 at a few tenths of a m/s; the view then adds ~7 µs a tick to the recorder's ~15 µs)."""
-LAYOUT_CHUNKED = "chunked (zstd), indexed"
-LAYOUT_STREAMED = "unchunked (streamed)"
-LAYOUT_CHUNKED_CUT = "chunked (zstd), cut by a write error (no index)"
 REALTIME_KINDS = ("run", "agent")
+"""Session kinds whose recorder never waits for its writer (it drops and counts instead)."""
 LOSSLESS_STALL_S = 30.0
 """A lossless recorder (simulation, replay) waits for its writer process to take the next block,
 but not for ever: a writer that takes nothing for this long [s] (stopped, wedged) ends the
 recording with an error, the run goes on, and what is on disk stays readable."""
-"""Session kinds whose recorder never waits for its writer (it drops and counts instead)."""
 IN_PROCESS_KINDS = ("agent",)
 """Session kinds written on the caller's loop by default (no writer process: agents run many
 to a host, and each writer process would cost ~30 MB and its start-up)."""
@@ -117,88 +117,12 @@ CHUNK_AFTER_EXIT_CODES = (0, 1)
 pre-flight-failed run keeps its streamed log (complete and readable) so it exits at once."""
 
 
-class SessionError(LabctlError, ValueError):
-    """A session folder cannot be written or read; the message says what and how much was readable."""
-
-
-STATUS_BY_EXIT = {0: "completed", 1: "diverged", 2: "bad input", 3: "preflight failed", 4: "fault",
-                  130: "interrupted", 143: "interrupted"}
-STATUS_RECORDING = "recording"
-
-
-def status_of(exit_code: object) -> str:
-    """How a run ended, by its exit code: ``completed``, ``interrupted``, ``fault``, ..."""
-    if type(exit_code) is not int:
-        return "ended"
-    return STATUS_BY_EXIT.get(exit_code, f"ended (exit {exit_code})")
-
-
-def versions() -> dict[str, str]:
-    """Versions of what shaped a run's numbers."""
-    import numpy
-
-    return {
-        "labctl": __version__,
-        "python": sys.version.split()[0],
-        "numpy": numpy.__version__,
-        "platform": platform_name(),
-    }
-
-
-def platform_name() -> str:
-    """``platform.platform()`` without the ``uname -p`` process it starts on Linux (4–9 ms of a
-    session's start, far more on a loaded machine): the same string wherever that processor
-    name is the machine's or unknown, as Linux reports it."""
-    u = os.uname()
-    if u.sysname != "Linux":
-        return platform.platform()
-    libc, version = platform.libc_ver()
-    return "-".join(part for part in (u.sysname, u.release, u.machine, "with", libc + version) if part)
-
-
-def _finite(v: float) -> float | None:
-    return v if math.isfinite(v) else None
-
-
-def new_session_dir(root: Path, profile_name: str) -> Path:
-    """A fresh folder ``root/<UTC time>-<profile>`` (suffixed if it exists), always directly in ``root``.
-
-    SessionError for a name that is not one safe path component (``/``, NUL, ``..``) or whose
-    folder would resolve outside ``root`` (a symlink); OSError if ``root`` cannot be created.
-    """
-    root = Path(root)
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    leaf = f"{stamp}-{profile_name}"
-    if not profile_name or "/" in profile_name or "\x00" in profile_name or profile_name in (".", ".."):
-        raise SessionError(f"session name {profile_name!r}: not a safe folder name (no '/', NUL, '.' or '..')")
-    root.mkdir(parents=True, exist_ok=True)
-    inside = root.resolve()
-    n = 1
-    while True:
-        path = root / (leaf if n == 1 else f"{leaf}-{n}")
-        if path.resolve().parent != inside:
-            raise SessionError(f"session name {profile_name!r}: its folder {path} would leave {root}")
-        try:
-            path.mkdir()
-            return path
-        except FileExistsError:
-            n += 1
-
-
 def rewrite_chunked(src: Path, dst: Path) -> int:
     """:func:`labctl.session.finalise.rewrite_chunked` with the recorder's schemas (imported here:
     a process that hands its log to a writer process never needs zstd or the mcap records)."""
     from labctl.session import finalise
 
     return finalise.rewrite_chunked(src, dst, SCHEMAS, finalise.CHUNK_BYTES)
-
-
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 PIPE_BYTES = 1 << 20
@@ -225,47 +149,6 @@ def _start_writer(folder: Path, params: Mapping[str, Any]) -> subprocess.Popen:
     os.write(pipe, (json.dumps(params) + "\n").encode())
     os.set_blocking(pipe, False)
     return proc
-
-
-def _pack_sample(records: list[tuple], s: TelemetrySample) -> None:
-    """Append a tick's records (frame, tick, events) as plain dicts and tuples (what marshal packs)."""
-    out = s.out
-    frame = s.frame
-    if frame is not None:
-        record = PoseFrame(
-            tick=s.tick,
-            frame_number=frame.frame_number,
-            receive_time=frame.receive_time,
-            capture_time=frame.capture_time,
-            poses={b: (p[0], p[1], p[2]) for b, p in frame.poses.items()},
-        )
-        if frame.stamps:  # per-body sender stamps [counter, capture s or null, receive s]
-            record["stamps"] = {b: (st[0], st[1], st[2]) for b, st in frame.stamps.items()}
-        if frame.capture_on_daemon_clock:
-            record["capture_on_daemon_clock"] = True
-        records.append((TOPIC_FRAME, s.tick, s.time_s, record))
-    robots = {}
-    for name, res in out.results.items():
-        o = res.output
-        robots[name] = RobotTick(u=tuple(o.u), e=tuple(o.e), z_hat=tuple(o.z_hat), meas=tuple(res.measurement),
-                                 ref=tuple(o.reference), status=o.status, sat=res.saturated)
-    records.append((TOPIC_TICK, s.tick, s.time_s, Tick(
-        tick=s.tick,
-        t=s.time_s,
-        now=s.now,
-        lateness=_finite(s.lateness_s),
-        compute=_finite(s.compute_s),
-        link_up=dict(s.link_up),
-        requests=[(r[0], r[1]) for r in s.requests],
-        extra_stops=dict(s.extra_stops or {}),
-        applied={n: (u[0], u[1]) for n, u in out.applied.items()},
-        robots=robots,
-    )))
-    for e in out.events:
-        records.append((TOPIC_EVENT, s.tick, s.time_s, SafetyEvent(
-            tick=e.tick, time_s=e.time_s, kind=e.kind, robot=e.robot, reason=e.reason,
-        )))
-
 
 
 class SessionRecorder:
@@ -381,7 +264,7 @@ class SessionRecorder:
             del self._rows[start:]
         self._cut()
         self._open = "r"
-        _pack_sample(self._records, s)
+        packing.sample_records(self._records, s)
 
     def write_truth(self, tick: int, t: float, poses: Mapping[str, Any], disturbances: Mapping[str, Any]) -> None:
         """Simulation ground truth for a tick (not available in the lab), sent with the next block."""
@@ -559,7 +442,7 @@ class SessionRecorder:
             streamed = log.stat().st_size
             rewrite_chunked(log, tmp)
             os.replace(tmp, log)
-            _fsync_dir(self.folder)
+            fsync_dir(self.folder)
         except (*_WRITE_ERRORS, LabctlError) as exc:
             self.meta["log_layout"] = f"{LAYOUT_STREAMED}; finalising failed: {type(exc).__name__}: {exc}"
             try:

@@ -43,17 +43,13 @@ import orjson
 
 from labctl import __version__
 from labctl.session import foxglove
-from labctl.session.schemas import PoseFrame, SafetyEvent, SimTruth, Tick, json_schema
+from labctl.session.format import MODELS, TOPIC_FRAME, TOPIC_TICK
+from labctl.session.schemas import json_schema
 
 if TYPE_CHECKING:  # imported where a streamed log is written: not in a process that hands its log over
     from mcap.writer import Writer
 
-TOPIC_FRAME = "/labctl/frame"
-TOPIC_TICK = "/labctl/tick"
-TOPIC_TRUTH = "/labctl/truth"
-TOPIC_EVENT = "/labctl/event"
 
-MODELS: dict[str, type] = {TOPIC_FRAME: PoseFrame, TOPIC_TICK: Tick, TOPIC_TRUTH: SimTruth, TOPIC_EVENT: SafetyEvent}
 SCHEMAS: dict[str, dict] = {
     **{topic: json_schema(model) for topic, model in MODELS.items()},
     **foxglove.SCHEMAS,

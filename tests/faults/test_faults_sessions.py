@@ -21,9 +21,10 @@ import pytest
 from labctl.runtime.assembly import build_drivers
 from labctl.runtime.clock import VirtualClock
 from labctl.runtime.daemon import EXIT_OK, Daemon
+from labctl.session.format import SessionError, new_session_dir
 from labctl.session.mcap_scan import MAGIC
 from labctl.session.reader import read_session
-from labctl.session.recorder import SessionError, SessionRecorder, new_session_dir
+from labctl.session.recorder import SessionRecorder
 from tests.conftest import load, stop_processes
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0", "COLUMNS": "400"}
