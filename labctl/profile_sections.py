@@ -101,8 +101,9 @@ class AgentsSpec(_Model):
     (docs/zenoh-access-control.md); leader_timeout_s: a follower's agent stops its robot when its leader's agent has been
     silent this long [s] or its liveliness token is gone; supervisor_timeout_s: an agent whose
     supervisor has answered none of its control queries (one each 0.5 s) for this long [s] after
-    the start stops its robots and ends its run (exit 4); a partition that heals sooner only
-    stops the robots (stale poses) until it heals; wait_for_start: agents hold their
+    the start stops its robots and ends its run (exit 4; restarted, it rejoins the experiment);
+    a partition that heals sooner only stops the robots (stale poses) until it heals, so make it
+    longer than the partitions the formation should ride out; wait_for_start: agents hold their
     robots until the supervisor starts the experiment; future_tolerance_s: messages stamped
     further ahead than this [s] of the receiver's clock are dropped.
     """
@@ -113,7 +114,7 @@ class AgentsSpec(_Model):
     supervisor_bus: dict[str, object] = {}
     drivers: Optional[DriversSpec] = None
     leader_timeout_s: positive(60.0) = 0.1
-    supervisor_timeout_s: positive(3600.0) = 10.0
+    supervisor_timeout_s: positive(3600.0) = 30.0
     wait_for_start: bool = True
     future_tolerance_s: positive(60.0) = 0.5
     access_control: Optional[dict[str, object]] = None

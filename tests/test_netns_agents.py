@@ -80,6 +80,9 @@ class Run:
         hub = lab.address("sup")
         path, data = _profile(tmp_path, PORT, duration_s, host=hub)
         data["insecure"] = True  # listeners on the namespaces' own 10.213.0.0/24, reachable from nowhere else
+        # the partitions here must heal, not end the agents: a cut's `ip` calls took over 10 s in a
+        # CI run (the kernel's rtnl lock), and an agent whose supervisor is silent longer ends its run
+        data["agents"]["supervisor_timeout_s"] = 120.0
         for drivers in (data["drivers"], data["agents"]["drivers"]):
             drivers["preflight_timeout_s"] = PREFLIGHT_S
         path.write_text(yaml.safe_dump(data))
