@@ -86,3 +86,22 @@ def test_a_missed_stop_arrives_with_a_control_reply_and_a_silent_supervisor_ends
     assert node.control_seen_at == seen and node.drops.counts["undecodable control payload"] == 1
     node._on_control_reply(type("Reply", (), {"ok": _Sample(orjson.dumps({"run": False, "reason": "duration reached"}))})())
     assert node.end_reason(node.control_seen_at) == ("supervisor: duration reached", 0)
+
+
+def test_an_agent_that_does_not_wait_takes_the_supervisors_not_started_yet_for_no_stop():
+    """With ``wait_for_start: false`` the agent runs from the start, and the supervisor answers its
+    control queries with ``run: false`` until the experiment starts: that is no stop; a stop after
+    the supervisor said the experiment runs is."""
+    from labctl.agents.agent import AgentNode
+    from labctl.runtime.registry import DriverContext
+    from tests.conftest import load
+
+    base = load("zenoh-agents-exp1-adrc")
+    profile = base.model_copy(update={"agents": base.agents.model_copy(update={"wait_for_start": False})})
+    node = AgentNode(profile, ["R3"], DriverContext(profile, None))
+    assert node.started
+    node._on_control(_Sample(orjson.dumps({"run": False, "reason": "supervisor: not started yet"})))
+    assert node.stop_requested is None and node.end_reason(node.control_seen_at) is None
+    node._on_control(_Sample(orjson.dumps({"run": True, "start_unix": 1.7e9})))
+    node._on_control(_Sample(orjson.dumps({"run": False, "reason": "supervisor: run ended"})))
+    assert node.end_reason(node.control_seen_at) == ("supervisor: run ended", 0)

@@ -123,3 +123,53 @@ def test_a_link_stamps_its_epoch_and_the_codec_round_trips_it():
     assert codec.decode_command(codec.encode_command(7, 3, 1.5, 0.1, 0.2, 1.0, 2.0, False)).epoch == 0
     with pytest.raises(codec.PayloadError, match="epoch"):
         codec.decode_command(b'{"seq":1,"tick":0,"t":0,"v":0,"omega":0,"wheel_right":0,"wheel_left":0,"stop":false,"epoch":"x"}')
+
+
+class _Cmd:
+    """A cmd sample as the robot's Zenoh callback receives it."""
+
+    def __init__(self, payload: bytes) -> None:
+        import zenoh
+
+        self.kind = zenoh.SampleKind.PUT
+        self.payload = type("Payload", (), {"to_bytes": lambda _self: payload})()
+
+
+@pytest.mark.parametrize("intruder", ["the old sender's close stop", "a replayed stop of the sender"])
+def test_a_stop_of_another_sender_or_a_replayed_stop_never_opens_the_stale_rule(monkeypatch, intruder):
+    """Agent B took over from A; B's link is cut and its commands are held. Meanwhile a stop
+    arrives that is not B's newest: A's close stop (A's clock 5 s behind B's) or one of B's old
+    stops put again 3 s after it was sent. Neither starts the stale rule's baseline again, so B's
+    held burst arriving 2 s late is refused (before, a seq that went back reset the baseline to
+    that stop's clock and the whole burst was applied)."""
+    from labctl.drivers.zenoh_bus import codec
+    from labctl.drivers.zenoh_bus.robot import EmulatedRobot, parse_args
+
+    clock = [100.0]
+    monkeypatch.setattr(time, "monotonic", lambda: clock[0])
+    robot = EmulatedRobot("R1", parse_args(["--robot", "R1", "--pose", "0,0,0"]))
+    a, b = 11, 22
+
+    def put(epoch, seq, sent, stop=False, after=0.001):
+        clock[0] = sent + after
+        before = robot.rx
+        robot._on_cmd(_Cmd(codec.encode_command(seq, seq, sent, 0.0 if stop else 0.2, 0.0, 0.0, 0.0, stop, epoch)))
+        return robot.rx > before  # applied
+
+    t = 100.0
+    for seq in range(1, 50):  # A drives
+        t += 0.005
+        assert put(a, seq, t)
+    b_stop_sent = t + 0.005
+    assert put(b, 1, b_stop_sent, stop=True)  # B takes over (a restarted agent on another host), a stop first
+    for seq in range(2, 100):
+        t += 0.005
+        assert put(b, seq, t + 0.005)
+    cut_at = t + 0.005
+    if intruder == "the old sender's close stop":
+        assert put(a, 50, cut_at + 0.5 - 5.0, stop=True, after=5.0)  # applied: a stop
+    else:
+        put(b, 1, b_stop_sent, stop=True, after=3.0 + cut_at - b_stop_sent)  # 3 s after it was sent
+    held = [(100 + i, cut_at + 0.005 * (i + 1)) for i in range(6)]  # B's commands through the cut
+    applied = [put(b, seq, sent, after=2.0) for seq, sent in held]  # delivered 2 s late
+    assert applied == [False] * 6 and robot.rejected.get("stale", 0) >= 6, robot.rejected

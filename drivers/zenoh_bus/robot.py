@@ -175,8 +175,10 @@ class StaleCommands:
         self._window_start = -math.inf
         self._seq = 0
 
-    def stale(self, arrival_s: float, sent_s: float, seq: int, new_sender: bool = False) -> bool:
-        if new_sender or seq <= self._seq:
+    def stale(self, arrival_s: float, sent_s: float, seq: int, new_sender: bool = False, ordered: bool = False) -> bool:
+        """``ordered``: the command has an epoch (:class:`SenderOrder` decides who sends), so only
+        ``new_sender`` starts the baseline again; a seq that goes back (a replayed stop) does not."""
+        if new_sender or (not ordered and seq <= self._seq):
             self._min = self._previous_min = math.inf
         self._seq = seq
         offset = arrival_s - sent_s
@@ -250,7 +252,8 @@ class EmulatedRobot:
             self._reject(refused, f"robot {self.name}: a command {'seen before' if refused == REPLAYED else 'of a replaced sender'} "
                                   f"(epoch {cmd.epoch}, seq {cmd.seq}): not applied; counting further ones")
             return
-        if self.stale is not None and self.stale.stale(now, cmd.t, cmd.seq, new_sender):
+        foreign = cmd.epoch != 0 and cmd.epoch != self.order.epoch  # a stop of another sender: applied, no clock of ours
+        if self.stale is not None and not foreign and self.stale.stale(now, cmd.t, cmd.seq, new_sender, cmd.epoch != 0):
             self._reject("stale", f"robot {self.name}: a command arrived {now - cmd.t:.3f} s after it was sent "
                                   "(later than the watchdog beyond the quickest recent one): not applied; counting further ones")
             return

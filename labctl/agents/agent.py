@@ -156,6 +156,9 @@ class AgentNode:
         self.started = not profile.agents.wait_for_start
         self.start_unix: float | None = None
         self.stop_requested: str | None = None
+        self.heard_run = False
+        """Whether the supervisor has said the experiment runs (only then is ``run: false`` a stop:
+        before its start the supervisor answers ``run: false``, also to agents that do not wait)."""
         self.control_seen_at: float | None = None
         """When the last valid control message (put or query reply) arrived [s, time.monotonic]."""
         self.joining: set[str] = set()
@@ -233,7 +236,7 @@ class AgentNode:
         the supervisor stopped the experiment (0), or after the start it has been silent longer
         than ``agents.supervisor_timeout_s`` (:data:`EXIT_FAULT`)."""
         if self.stop_requested:
-            return f"supervisor: {self.stop_requested}", 0
+            return _from_supervisor(self.stop_requested), 0
         seen, timeout = self.control_seen_at, self.profile.agents.supervisor_timeout_s
         if self.started and seen is not None and now - seen > timeout:
             return f"{SUPERVISOR_LOST}: no control reply for {now - seen:.1f} s (agents.supervisor_timeout_s {timeout:g} s)", EXIT_FAULT
@@ -275,11 +278,11 @@ class AgentNode:
             return
         self.control_seen_at = time.monotonic()
         if run:
-            self.started = True
+            self.started = self.heard_run = True
             start = data.get("start_unix")
             if isinstance(start, (int, float)):
                 self.start_unix = float(start)
-        elif self.started:
+        elif self.heard_run:
             self.stop_requested = str(data.get("reason", "supervisor stopped the experiment"))
 
     def _on_leader_alive(self, sample) -> None:
@@ -371,10 +374,15 @@ class StartWait:
 
     def __call__(self) -> str | None:
         if self.node.stop_requested:
-            self.request_stop(f"supervisor: {self.node.stop_requested}")
+            self.request_stop(_from_supervisor(self.node.stop_requested))
         if self.node.start_unix is not None:
             return None
         return "no start time from the supervisor yet"
+
+
+def _from_supervisor(reason: str) -> str:
+    """The supervisor's stop reason as the agent's run ends with it (its reasons name it already)."""
+    return reason if reason.startswith("supervisor") else f"supervisor: {reason}"
 
 
 def _tick_zero(node: AgentNode, tick_s: float) -> float:
