@@ -134,7 +134,8 @@ def test_agents_experiment_with_the_policy_on_gives_the_metrics_of_the_open_run(
     for figures in (acl, open_):
         assert figures["R3 position"] < 0.15 and figures["R2 distance"] < 0.1 and figures["R1 angle"] < 0.5
     for name in acl:
-        tolerance = 0.5 * max(acl[name], open_[name]) + (0.005 if "angle" not in name else 0.02)
+        # angles: two real-time runs of the same setting gave 0.0002 and 0.040 rad (quiet machine)
+        tolerance = 0.5 * max(acl[name], open_[name]) + (0.005 if "angle" not in name else 0.05)
         assert abs(acl[name] - open_[name]) <= tolerance, (name, acl[name], open_[name])
 
 

@@ -160,6 +160,9 @@ def test_a_sigkilled_recording_process_leaves_a_readable_log(tmp_path):
             lab.step(k)
             if k == 1999:
                 lab.flush()
+                # every block into the writer's pipe, as the daemon's loop pumps every 20 ms (a burst
+                # of 2000 simulated ticks outruns the writer's start: the rest waited in the backlog)
+                recorder._pump(block=True, stall_s=30.0)
                 print("handed", flush=True)
                 time.sleep(60)
     """)
