@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import cProfile
 import json
-import os
 import pstats
 import resource
 import statistics
@@ -36,7 +35,8 @@ from pathlib import Path
 
 import yaml
 
-ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from worktrees import ROOT, compared_trees, tree_env
 
 LOOP_SCRIPT = """
 import json, sys, time, gc
@@ -50,17 +50,10 @@ print(json.dumps({"wall": time.perf_counter() - t0, "cpu": time.process_time() -
 """
 
 
-def _tree_env(tree: Path) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(tree)
-    env.pop("PYTHONSTARTUP", None)
-    return env
-
-
 def loop_wall(tree: Path, profile_path: Path) -> tuple[float, float]:
     """(wall, CPU) time [s] of simulate() alone in a fresh process of ``tree``."""
     out = subprocess.run([sys.executable, "-c", LOOP_SCRIPT, str(profile_path)], capture_output=True, text=True,
-                         cwd=tree, env=_tree_env(tree), check=True, timeout=3600)
+                         cwd=tree, env=tree_env(tree), check=True, timeout=3600)
     doc = json.loads(out.stdout.strip().splitlines()[-1])
     return doc["wall"], doc["cpu"]
 
@@ -75,7 +68,7 @@ def e2e_wall(tree: Path, profile_ref: str, sessions: Path) -> tuple[float, float
     included) of ``tree``."""
     t0, c0 = time.perf_counter(), _children_cpu()
     proc = subprocess.run([sys.executable, "-m", "labctl", "sim", profile_ref, "--out", str(sessions), "-q", "--json"],
-                          capture_output=True, text=True, cwd=tree, env=_tree_env(tree), check=False, timeout=3600)
+                          capture_output=True, text=True, cwd=tree, env=tree_env(tree), check=False, timeout=3600)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{tree}: labctl sim {profile_ref} exited {proc.returncode}: {proc.stderr[-2000:]}")
@@ -86,24 +79,15 @@ def bench_scale(robots: list[int], rounds: int, duration: float, baseline: str |
                 work: Path) -> None:
     from labctl.formations import FormationRequest, generate_profile
 
-    trees = {}
-    for label, rev in ((f"before {baseline}", baseline), (f"after {after}", after)):
-        if rev:
-            wt = work / f"tree-{len(trees)}"
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(wt), rev], check=True,
-                           capture_output=True)
-            trees[label] = wt
-    if not after:
-        trees["working tree"] = ROOT
     profiles = {}
     for n in robots:
         path = work / f"chain-{n}.yaml"
         path.write_text(yaml.safe_dump(generate_profile(FormationRequest("chain", n, duration_s=duration))))
         profiles[n] = path
-    loop: dict = {(t, n): [] for t in trees for n in robots}
-    e2e: dict = {(t, n): [] for t in trees for n in robots}
-    exp1: dict = {t: [] for t in trees}
-    try:
+    with compared_trees(baseline, after) as trees:
+        loop: dict = {(t, n): [] for t in trees for n in robots}
+        e2e: dict = {(t, n): [] for t in trees for n in robots}
+        exp1: dict = {t: [] for t in trees}
         for r in range(rounds):
             for n in robots:  # trees side by side for each size: the load drifts less between them
                 for tree_name, tree in trees.items():
@@ -112,11 +96,6 @@ def bench_scale(robots: list[int], rounds: int, duration: float, baseline: str |
             for tree_name, tree in trees.items():
                 exp1[tree_name].append(e2e_wall(tree, "paper-exp1-adrc", work / "sessions"))
             print(f"round {r + 1}/{rounds} done", file=sys.stderr)
-    finally:
-        for tree in trees.values():
-            if tree != ROOT:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False,
-                               capture_output=True)
     print(f"== labctl sim of an N-robot chain ({duration:.0f} s simulated): real-time factor = simulated / CPU time "
           f"[simulated / wall time], median of {rounds} interleaved rounds ==")
     print("   (CPU time is the figure that holds on a loaded machine; wall time shows the load)")
@@ -295,7 +274,7 @@ def phases(rounds: int, work: Path) -> None:
         subprocess.run([sys.executable, "-c", "pass"], check=True)
         start = time.perf_counter() - t0
         out = subprocess.run([sys.executable, "-c", PHASES_SCRIPT, str(work / "sessions")], capture_output=True,
-                             text=True, check=True, env=_tree_env(ROOT), timeout=600)
+                             text=True, check=True, env=tree_env(ROOT), timeout=600)
         runs.append({"python start": start, **json.loads(out.stdout.strip().splitlines()[-1])})
     print(f"== labctl sim paper-exp1-adrc by phase, CPU time of the process (the session writer process not "
           f"included; python start: wall), median of {rounds} runs ==")
