@@ -258,6 +258,20 @@ def test_a_pose_bridge_publishes_its_bodies_only(lab):
     assert_dropped(lab.seen, ["pose-r3", "mocap-status"], mocap, "labctl/lab/pose/R1", "pose-r1")
 
 
+def test_pose_batches_are_granted_to_no_device_or_agent(lab):
+    """A batch names bodies inside its payload, which the ACL cannot read: only the supervisor
+    (everything) may put one, and the runs' pose sources take none (POSE_BATCHES_OFF)."""
+    forged = '{"bodies": {"R1": [99, null, 5.0, 5.0, 0.0]}}'
+    for name in ("mocap", "R1"):
+        lab.session(name).put("labctl/lab/poses/R1", f"{name}:{forged}")
+    lab.robot.put("labctl/lab/poses/R1", f"robot:{forged}")
+    forbidden = [f"{name}:{forged}" for name in ("mocap", "R1", "robot")]
+    assert_dropped(lab.seen, forbidden, lab.robot, "labctl/lab/pose/R1", "batch-canary")
+    principals_with_batches = [p.id for p in principals(lab.spec, ROLES) if p.role != "supervisor"
+                               and any("poses" in k for g in p.grants for k in g.key_exprs)]
+    assert principals_with_batches == []
+
+
 def test_an_operator_sets_and_clears_the_estop_and_commands_nothing(lab):
     op = lab.session("console")
     assert put_until_received(op, ESTOP, '{"active": true}', lab.seen) is not None

@@ -13,6 +13,8 @@ import re
 import struct
 from typing import NamedTuple
 
+import orjson
+
 from labctl.core.kinematics import Pose
 from labctl.errors import LabctlError
 
@@ -30,6 +32,15 @@ def pose_key(lab: str, body: str) -> str:
 
 def pose_selector(lab: str) -> str:
     return f"{ROOT}/{lab}/pose/**"
+
+
+def pose_batch_key(lab: str, sender: str) -> str:
+    """``labctl/<lab>/poses/<sender>``: one sender's bodies of one frame in one sample."""
+    return f"{ROOT}/{lab}/poses/{sender}"
+
+
+def pose_batch_selector(lab: str) -> str:
+    return f"{ROOT}/{lab}/poses/*"
 
 
 def robot_key(lab: str, robot: str, leaf: str) -> str:
@@ -138,7 +149,10 @@ def encode_pose(frame: int, x: float, y: float, theta: float, capture_time: floa
 
 def decode_pose(payload: bytes) -> PoseSample:
     """A pose sample; PayloadError("non-finite pose") for NaN/inf (JSON's NaN tokens included)."""
-    obj = _object(payload)
+    return _checked_pose(_object(payload))
+
+
+def _checked_pose(obj: dict) -> PoseSample:
     x, y, theta = _float(obj, "x"), _float(obj, "y"), _float(obj, "theta")
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
         raise PayloadError("non-finite pose", f"({x}, {y}, {theta})")
@@ -149,6 +163,57 @@ def decode_pose(payload: bytes) -> PoseSample:
         if not math.isfinite(capture):
             raise PayloadError("non-finite capture_time", repr(capture))
     return PoseSample(frame, capture, Pose(x, y, theta))
+
+
+MAX_BATCH_BODIES = 256
+"""Most bodies in one pose batch [-] (the pose source tracks at most as many)."""
+MAX_BATCH_BYTES = 128 * MAX_BATCH_BODIES
+"""Largest pose batch decoded [bytes] (a body's entry is under 100); larger ones are dropped
+unread (``oversized``)."""
+
+
+def encode_pose_batch(poses: dict[str, tuple[int, float | None, float, float, float]]) -> bytes:
+    """Several bodies' poses of one frame, ``{"bodies": {body: [frame, capture_time, x, y, θ]}}``."""
+    return orjson.dumps({"bodies": {body: list(entry) for body, entry in poses.items()}})
+
+
+def decode_pose_batch(payload: bytes) -> tuple[list[tuple[str, PoseSample]], list[str]]:
+    """A pose batch: its valid bodies' samples in order, and the causes of the entries dropped
+    (each entry is checked as :func:`decode_pose` checks one sample; a bad one is dropped alone).
+    PayloadError when the batch as a whole is unusable (size, nesting, shape, too many bodies)."""
+    if len(payload) > MAX_BATCH_BYTES:
+        raise PayloadError("oversized", f"{len(payload)} bytes > {MAX_BATCH_BYTES}")
+    if payload.count(b"[") + payload.count(b"{") > MAX_BATCH_BODIES + 2:
+        raise PayloadError("nested too deeply")
+    try:
+        value = orjson.loads(payload)
+    except orjson.JSONDecodeError as exc:
+        raise PayloadError("not JSON", str(exc)) from None
+    bodies = value.get("bodies") if isinstance(value, dict) else None
+    if not isinstance(bodies, dict):
+        raise PayloadError("not a pose batch", type(value).__name__)
+    if len(bodies) > MAX_BATCH_BODIES:
+        raise PayloadError("pose batch has too many bodies", str(len(bodies)))
+    samples: list[tuple[str, PoseSample]] = []
+    bad: list[str] = []
+    for body, entry in bodies.items():
+        try:
+            samples.append((body, _batch_entry(body, entry)))
+        except PayloadError as exc:
+            bad.append(exc.cause)
+    return samples, bad
+
+
+_BODY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def _batch_entry(body: str, entry: object) -> PoseSample:
+    if not _BODY_CHUNK.match(body):
+        raise PayloadError("pose key is not labctl/<lab>/pose/<body>", body)
+    if not isinstance(entry, list) or len(entry) != 5:
+        raise PayloadError("pose batch entry of the wrong shape", repr(entry)[:40])
+    frame, capture, x, y, theta = entry
+    return _checked_pose({"frame": frame, "capture_time": capture, "x": x, "y": y, "theta": theta})
 
 
 # -- command ---------------------------------------------------------------------------------

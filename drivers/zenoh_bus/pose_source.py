@@ -1,4 +1,5 @@
-"""``ZenohPoseSource``: pose frames from ``labctl/<lab>/pose/<body>`` (one body per sample).
+"""``ZenohPoseSource``: pose frames from ``labctl/<lab>/pose/<body>`` (one body per sample) and
+``labctl/<lab>/poses/<sender>`` (one sender's bodies of one frame in one sample, a *batch*).
 
 A frame is what arrived since the previous ``latest()`` call: the newest pose of every body
 that sent one (a body that sent nothing is absent, and the daemon's stale-pose rule handles
@@ -19,6 +20,16 @@ With ``ros2`` the poses come instead from ROS 2 topics on rmw_zenoh, one per bod
 subscribed with its own ring): heading = yaw of the orientation quaternion, capture time = the
 header stamp (the sender's wall clock), sender counter = the rmw_zenoh attachment's sequence
 number (the header stamp in ns when a sample has none).
+
+Batches (not with ``ros2``, and not on a lab with access control: ``POSE_BATCHES_OFF`` in the
+run's shared dict, set by :mod:`labctl.agents.access` — the policy grants ``poses/*`` to no one
+but the supervisor, as an agent may see only its two bodies) wait in a ring of their own
+(``BATCH_RING_CAPACITY``). A drain decodes the newest batch of each sender (older ones only
+while the newer are invalid), each costing one of the ``DECODE_MAX`` decodes; every body in it
+is checked and counted exactly as a single sample of that body is (unknown body, too many
+bodies, non-finite pose, …), with the batch's arrival time. A body's single sample of the same
+drain replaces its batch entry. Per-body counters go on to the safety supervisor as before, so
+the replay and freshness rules are the same for batched and single poses.
 
 Samples wait in a bounded ring inside Zenoh (``RING_CAPACITY``, the newest kept; no Python
 code runs per arriving sample, so a flood never contends for the interpreter with the tick).
@@ -61,6 +72,10 @@ DECODE_MAX = 64
 body's search; a flood of invalid ones costs at most this much of a tick (``backlog``)."""
 MAX_BODIES = 256
 """Most bodies one source tracks [-]; further names are dropped (``too many bodies``)."""
+BATCH_RING_CAPACITY = 32
+"""Pose batches held by Zenoh between two drains [-] (the newest kept)."""
+POSE_BATCHES_OFF = "zenoh_pose_batches_off"
+"""Key of the run's shared dict: when true, pose sources do not subscribe to batches."""
 
 
 class ZenohPoseSource:
@@ -84,6 +99,9 @@ class ZenohPoseSource:
             else None
         )
         self._subscribers: list = []
+        self._batches = None
+        """The batch subscriber (None: batches not taken)."""
+        self._batch_prefix = codec.pose_batch_key(options.lab, "")
         self._pending: dict[str, tuple[Pose, BodyStamp]] = {}
         self._seen: set[str] = set()
         self.capture_times: dict[str, float | None] = {}
@@ -103,10 +121,14 @@ class ZenohPoseSource:
         try:
             for key in keys:
                 self._subscribers.append(session.declare_subscriber(key, zenoh.handlers.RingChannel(RING_CAPACITY)))
+            if self._ros2_bodies is None and not self._shared.get(POSE_BATCHES_OFF):
+                key = codec.pose_batch_selector(self.options.lab)
+                self._batches = session.declare_subscriber(key, zenoh.handlers.RingChannel(BATCH_RING_CAPACITY))
         except zenoh.ZError as exc:
             for subscriber in self._subscribers:
                 _undeclare(subscriber)
             self._subscribers = []
+            self._batches = None
             await pool.release(self.options)
             raise DriverError(f"zenoh pose source: cannot subscribe to {key}: {_clean(exc)}") from None
         self._session = session
@@ -136,6 +158,9 @@ class ZenohPoseSource:
             return
         self._started = False
         subscribers, self._subscribers = self._subscribers, []
+        if self._batches is not None:
+            subscribers.append(self._batches)
+            self._batches = None
         pool = pool_of(self._shared)
         session, self._session = self._session, None
         if not pool.is_stuck(session):
@@ -163,6 +188,7 @@ class ZenohPoseSource:
         wall = time.time()
         since = self._drained_at
         waiting: dict[str, list[zenoh.Sample]] = {}
+        batches: dict[str, list[zenoh.Sample]] = {}
         emptied = True
         try:
             for subscriber in subscribers:
@@ -175,9 +201,19 @@ class ZenohPoseSource:
                         waiting.setdefault(body, []).append(sample)
                 else:
                     emptied = False
+            if self._batches is not None:
+                emptied = self._take_batches(batches) and emptied
         except zenoh.ZError:  # the session is closing
             return
         budget = DECODE_MAX
+        for samples in batches.values():
+            for sample in reversed(samples):
+                if budget == 0:
+                    self._drop("backlog", self.selector)
+                    return
+                budget -= 1
+                if self._accept_batch(sample, arrival_time(sample, started, wall, since)):
+                    break
         for body, samples in waiting.items():
             for sample in reversed(samples):
                 if budget == 0:
@@ -190,6 +226,40 @@ class ZenohPoseSource:
             self._drained_at = started
         else:
             self._drop("backlog", self.selector)
+
+    def _take_batches(self, batches: dict[str, list[zenoh.Sample]]) -> bool:
+        """Move the waiting batches into ``batches`` by sender; False if the ring was full."""
+        for _ in range(BATCH_RING_CAPACITY):
+            sample = self._batches.try_recv()
+            if sample is None:
+                return True
+            if sample.kind != zenoh.SampleKind.PUT:
+                continue
+            key = str(sample.key_expr)
+            sender = key[len(self._batch_prefix):] if key.startswith(self._batch_prefix) else ""
+            if not sender or "/" in sender:
+                self._drop("pose batch key is not labctl/<lab>/poses/<sender>", key)
+                continue
+            batches.setdefault(sender, []).append(sample)
+        return False
+
+    def _accept_batch(self, sample: zenoh.Sample, arrived: float) -> bool:
+        """Decode one batch into the pending frame, each body as :meth:`_accept` takes a single
+        sample; False (counted) when the batch as a whole is invalid."""
+        key = str(sample.key_expr)
+        try:
+            if len(sample.payload) > codec.MAX_BATCH_BYTES:
+                raise codec.PayloadError("oversized")
+            entries, bad = codec.decode_pose_batch(sample.payload.to_bytes())
+        except codec.PayloadError as exc:
+            self._drop(exc.cause, key)
+            return False
+        for cause in bad:
+            self._drop(cause, key)
+        for body, decoded in entries:
+            if self._body_allowed(body, key):
+                self._take(body, decoded, arrived)
+        return True
 
     def _drop(self, cause: str, key: str) -> None:
         count = self.dropped.get(cause, 0) + 1
@@ -209,13 +279,17 @@ class ZenohPoseSource:
         if not body or "/" in body:
             self._drop("pose key is not labctl/<lab>/pose/<body>", key)
             return None
+        return body if self._body_allowed(body, key) else None
+
+    def _body_allowed(self, body: str, key: str) -> bool:
+        """Whether this source takes ``body`` (counted when not: unknown, or one too many)."""
         if self.expected_bodies is not None and body not in self.expected_bodies:
             self._drop("unknown body", key)
-            return None
+            return False
         if body not in self._seen and len(self._seen) >= MAX_BODIES:
             self._drop("too many bodies", key)
-            return None
-        return body
+            return False
+        return True
 
     def _accept(self, body: str, sample: zenoh.Sample, arrived: float) -> bool:
         """Decode one body's sample into the pending frame; False (counted) when it is invalid."""
@@ -226,12 +300,15 @@ class ZenohPoseSource:
         except codec.PayloadError as exc:
             self._drop(exc.cause, str(sample.key_expr))
             return False
+        self._take(body, decoded, arrived)
+        return True
+
+    def _take(self, body: str, decoded: codec.PoseSample, arrived: float) -> None:
         self._pending[body] = (decoded.pose, BodyStamp(decoded.frame, decoded.capture_time, arrived))
         if body not in self._seen:
             self._seen.add(body)
         self.capture_times[body] = decoded.capture_time
         self.received += 1
-        return True
 
     def _ros2_sample(self, sample: zenoh.Sample, payload: bytes) -> codec.PoseSample:
         """A ROS 2 pose message as a pose sample (raises codec.PayloadError)."""

@@ -14,7 +14,9 @@ process's robots, fixed step ``--rate`` Hz), and publishes
 
 * ``.../status`` — at once for every valid command (``seq_ack`` = its seq, so the host measures
   the round trip) and every ``--status-period`` seconds;
-* ``labctl/<lab>/pose/<robot>`` — its pose every step, as a motion-capture bridge would.
+* ``labctl/<lab>/pose/<robot>`` — its pose every step, as a motion-capture bridge would; with
+  several robots, all of them in one sample ``labctl/<lab>/poses/<first robot>`` instead (one
+  put per step, one receive per step for every subscriber; ``--pose-singles``: one per robot).
 
 Watchdog: no valid command for ``--watchdog`` seconds (0.25 s, KEYS.md) → wheels commanded to
 zero and ``stopped: true``. A ``stop: true`` command stops it too. A command that arrives later
@@ -96,6 +98,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-express", dest="express", action="store_false",
                    help="let Zenoh batch this process's pose and status messages (a bench's stand-ins for several "
                         "robots: one write per step instead of one per message; up to Zenoh's batching time later)")
+    p.add_argument("--pose-singles", action="store_true",
+                   help="several robots: publish each robot's pose on its own key (default: one batch per step)")
     p.add_argument("--stats-out", default=None,
                    help="write a JSON summary here at exit (several robots: a path with {robot}, one file each)")
     args = p.parse_args(argv)
@@ -218,15 +222,17 @@ class EmulatedRobot:
         self._declared: list = []
         self.next_status = -math.inf
 
-    def declare(self, session: zenoh.Session, state) -> None:
-        """Token, status and pose publishers (DROP: never stall; express unless --no-express), command subscriber."""
+    def declare(self, session: zenoh.Session, state, own_pose: bool = True) -> None:
+        """Token, status and (``own_pose``) pose publishers (DROP: never stall; express unless
+        --no-express), command subscriber."""
         drop, express = zenoh.CongestionControl.DROP, self.args.express
         self._state = state
         token = session.liveliness().declare_token(self.keys["alive"])
         self._status_pub = session.declare_publisher(self.keys["status"], congestion_control=drop, express=express)
-        self._pose_pub = session.declare_publisher(self.pose_key, congestion_control=drop, express=express)
+        if own_pose:
+            self._pose_pub = session.declare_publisher(self.pose_key, congestion_control=drop, express=express)
         subscriber = session.declare_subscriber(self.keys["cmd"], self._on_cmd)
-        self._declared = [subscriber, self._pose_pub, self._status_pub, token]
+        self._declared = [e for e in (subscriber, self._pose_pub, self._status_pub, token) if e is not None]
 
     def undeclare(self) -> None:
         for entity in self._declared:
@@ -293,6 +299,7 @@ class EmulatedRobot:
         return (0.0, 0.0) if self.stopped else (cmd.v, cmd.omega)
 
     def publish_pose(self, frame: int, pose: Pose, now: float) -> None:
+        """Its pose on its own key (when it has one) and the status heartbeat when due."""
         pub = self._pose_pub
         if pub is not None:
             pub.put(codec.encode_pose(frame, pose.x, pose.y, pose.theta, capture_time=now))
@@ -321,6 +328,8 @@ class RobotProcess:
         self.plant = Plant(config, {name: (pose, geometry) for name, pose in zip(self.names, args.poses)})
         self.robots = [EmulatedRobot(name, args) for name in self.names]
         self._running = True
+        self._batch_pub = None
+        """One publisher of all robots' poses (``poses/<first>``), or None: each robot its own key."""
         self.closing: threading.Thread | None = None
         """The session's close, left to finish in its thread when it took longer than CLOSE_TIMEOUT_S."""
 
@@ -331,14 +340,22 @@ class RobotProcess:
         self.plant.apply({r.name: r.wheels(now) for r in self.robots})
         self.plant.advance()
         poses = self.plant.measure()
+        if self._batch_pub is not None:
+            self._batch_pub.put(codec.encode_pose_batch(
+                {name: (frame, now, p.x, p.y, p.theta) for name, p in poses.items()}))
         for r in self.robots:
             r.publish_pose(frame, poses[r.name], now)
 
     def run(self) -> int:
         args = self.args
         session = open_session(args.mode, args.listen, args.connect, not args.no_scouting, not args.no_scouting, auth_overlay(args))
+        batched = len(self.robots) > 1 and not args.pose_singles
+        if batched:
+            self._batch_pub = session.declare_publisher(
+                codec.pose_batch_key(args.lab, self.names[0]), congestion_control=zenoh.CongestionControl.DROP,
+                express=args.express)
         for r in self.robots:
-            r.declare(session, self.plant.robots[r.name])
+            r.declare(session, self.plant.robots[r.name], own_pose=not batched)
         for name in self.names:
             print(f"ready {name}", flush=True)
         t0 = time.monotonic()
@@ -363,6 +380,12 @@ class RobotProcess:
             cpu = time.process_time() - cpu0
             for r in self.robots:
                 r.undeclare()
+            if self._batch_pub is not None:
+                try:
+                    self._batch_pub.undeclare()
+                except zenoh.ZError:
+                    pass
+                self._batch_pub = None
             closer = threading.Thread(target=_close_quietly, args=(session,), daemon=True)
             closer.start()
             closer.join(CLOSE_TIMEOUT_S)  # Zenoh waits 10 s for a host that stopped reading: do not

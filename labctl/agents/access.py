@@ -325,9 +325,13 @@ def session_overlay(snippet: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _install(shared: dict, snippet: Mapping[str, Any]) -> None:
+    """The run's Zenoh sessions get ``snippet``'s access settings; its pose sources take no pose
+    batches (``poses/*`` is granted to no one but the supervisor: an agent sees only its two bodies)."""
+    from labctl.drivers.zenoh_bus.pose_source import POSE_BATCHES_OFF
     from labctl.drivers.zenoh_bus.session import pool_of
 
     pool_of(shared).overlay = session_overlay(snippet)
+    shared[POSE_BATCHES_OFF] = True
 
 
 def install_supervisor_access(
