@@ -17,9 +17,7 @@ the live capture the temporal chunks per second of run and per flush (the writer
 from __future__ import annotations
 
 import argparse
-import os
 import re
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -27,7 +25,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_viewer_lag import REPO, _free_port, _wait_listening, _worktree
+from bench_viewer_lag import _free_port, _wait_listening
+from worktrees import compared_trees, tree_env
 
 RERUN_BIN = Path(__import__("rerun_cli").__file__).with_name("rerun")
 
@@ -50,7 +49,7 @@ def rrd_stats(path: Path) -> dict[str, float]:
 
 
 def measure(tree: Path, label: str, args: argparse.Namespace, work: Path) -> dict:
-    env = {**os.environ, "RERUN_ANALYTICS": "0", "CI": "1", "PYTHONPATH": str(tree)}
+    env = tree_env(tree, RERUN_ANALYTICS="0", CI="1")
     port = _free_port()
     live, saved = work / f"live-{label}.rrd", work / f"saved-{label}.rrd"
     server = subprocess.Popen([str(RERUN_BIN), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
@@ -81,23 +80,14 @@ def main() -> None:
     parser.add_argument("--flush", type=float, nargs=2, default=(1.0, 0.25), metavar=("BEFORE", "AFTER"),
                         help="the writer's flush_s [s] in each tree (to print chunks per flush)")
     args = parser.parse_args()
-    work = Path(tempfile.mkdtemp(prefix="bench-rerun-chunks-"))
-    trees: list[tuple[str, Path, float]] = []
     results = []
-    try:
-        if args.before:
-            trees.append(("before", _worktree(args.before, work), args.flush[0]))
-        trees.append(("after", REPO, args.flush[1]))
-        for label, tree, flush in trees:
-            r = measure(tree, label, args, work)
-            r["flush_s"] = flush
+    flush = {"before": args.flush[0], "after": args.flush[1]}
+    with tempfile.TemporaryDirectory(prefix="bench-rerun-chunks-") as tmp, \
+            compared_trees(args.before, names=("before", "", "after")) as trees:
+        for label, tree in trees.items():
+            r = measure(tree, label, args, Path(tmp))
+            r["flush_s"] = flush[label]
             results.append(r)
-    finally:
-        for _, tree, _ in trees:
-            if tree != REPO:
-                subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)],
-                               capture_output=True)
-        shutil.rmtree(work, ignore_errors=True)
     print(f"{args.profile}, {args.seconds:g} s real-time runs; chunks of the recording store (blueprint left out)")
     print(f"{'tree':<8}{'live chunks':>12}{'per s':>8}{'flush_s':>9}{'per flush':>10}"
           f"{'saved chunks':>14}{'effective':>11}{'lower bound':>13}{'ratio':>7}")

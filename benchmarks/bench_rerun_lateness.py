@@ -4,15 +4,15 @@
 
     .venv/bin/python benchmarks/bench_rerun_lateness.py                        # 12 rounds × 10 s
     .venv/bin/python benchmarks/bench_rerun_lateness.py --rounds 20 --slice 10
-    git worktree add /tmp/e-base <commit>
-    .venv/bin/python benchmarks/bench_rerun_lateness.py --baseline /tmp/e-base  # before / after
+    .venv/bin/python benchmarks/bench_rerun_lateness.py --baseline <commit>     # before / after
 
 Each slice is a fresh process (``--one-slice``) running one real-time daemon
 (``bench_telemetry.run_slice``: RealTimeClock, the sim drivers of paper-exp1-adrc, h = 5 ms),
 set up as ``labctl run`` sets itself up: SCHED_FIFO (when permitted) taken *before* the Rerun
 writer starts, the keep-awake pin (``--keep-cpu-awake``) after it. The order of the variants
-rotates every round, so the machine's noise hits each alike. ``--baseline DIR`` adds the same
-variants run with the code of DIR (a git worktree, on PYTHONPATH), in the same rounds.
+rotates every round, so the machine's noise hits each alike. ``--baseline REV`` adds the same
+variants run with the code of REV (a temporary git worktree, :mod:`worktrees`, on PYTHONPATH; or
+an existing checkout given as a directory), in the same rounds.
 
 Lateness is kept in ns (CLOCK_MONOTONIC) and p99s are printed to 0.01 µs. Per variant: the
 median over rounds of the slice p99 and max, missed ticks and drops (totals), and the paired
@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from worktrees import code_tree, tree_env
 
 VARIANTS = ("off", "serve", "save")
 LIMIT = 1.10
@@ -93,9 +94,7 @@ def one_slice(args: argparse.Namespace) -> dict:
 
 def run_one(args: argparse.Namespace, variant: str, code: Path | None) -> dict:
     """One slice in a fresh process; ``code``: a checkout whose labctl it imports (None: this one)."""
-    env = dict(os.environ)
-    if code is not None:
-        env["PYTHONPATH"] = str(code) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env = tree_env(code) if code is not None else dict(os.environ)
     cmd = [sys.executable, __file__, "--one-slice", variant, "--slice", str(args.slice), "--port", str(args.port),
            "--warmup", str(args.warmup), "--keep-cpu-awake", args.keep_cpu_awake] + ([] if args.fifo else ["--no-fifo"])
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.slice * 4 + 120,
@@ -138,7 +137,7 @@ def main() -> None:
     parser.add_argument("--port", type=int, default=9877, help="gRPC port of the serve variant")
     parser.add_argument("--warmup", type=float, default=1.5, help="s between starting the writer and the slice")
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma list of off, serve, save (off always runs)")
-    parser.add_argument("--baseline", type=Path, default=None, help="a checkout (git worktree) to measure beside this one")
+    parser.add_argument("--baseline", help="a git revision (a temporary worktree) or checkout directory to measure beside this one")
     parser.add_argument("--resamples", type=int, default=10000, help="bootstrap resamples")
     parser.add_argument("--no-fifo", dest="fifo", action="store_false", help="do not try SCHED_FIFO")
     parser.add_argument("--keep-cpu-awake", choices=[m.value for m in KeepAwakeMode], default="auto")
@@ -147,8 +146,17 @@ def main() -> None:
     if args.one_slice:
         print(json.dumps(one_slice(args)))
         return
+    if args.baseline:
+        with code_tree(args.baseline, "lateness-base") as base:
+            compare(args, base)
+    else:
+        compare(args, None)
+
+
+def compare(args: argparse.Namespace, base: Path | None) -> None:
+    """The interleaved rounds of every variant, for this checkout and ``base`` (a source tree, or None); the table."""
     variants = ["off"] + [v for v in args.variants.split(",") if v in VARIANTS and v != "off"]
-    codes: list[tuple[str, Path | None]] = [("", None)] + ([("@base", args.baseline.resolve())] if args.baseline else [])
+    codes: list[tuple[str, Path | None]] = [("", None)] + ([("@base", base)] if base is not None else [])
     runs = [(v + tag, v, code) for tag, code in codes for v in variants]
     rounds: dict[str, list[dict]] = {name: [] for name, _, _ in runs}
     load_before = _loadavg()

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -36,8 +34,7 @@ from urllib.parse import quote
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from viewer_cdp import CdpError, Chromium
-
-REPO = Path(__file__).resolve().parent.parent
+from worktrees import ROOT, compared_trees, tree_env
 PROBES_S = (10.0, 30.0, 60.0)
 FPS_JS = """new Promise(done => { let n = 0; const t0 = performance.now();
   const step = () => { n++; const dt = performance.now() - t0;
@@ -178,7 +175,7 @@ def _run_time_at(session_dir: Path, probes_mono: list[float]) -> list[Optional[f
 def measure(tree: Path, label: str, args: argparse.Namespace, work: Path,
             screenshot: Optional[Path] = None) -> dict:
     """One run from source tree ``tree`` with a headless web viewer; probes and lags."""
-    env = {**os.environ, "RERUN_ANALYTICS": "0", "CI": "1", "PYTHONPATH": str(tree)}
+    env = tree_env(tree, RERUN_ANALYTICS="0", CI="1")
     grpc, web = _free_port(), _free_port()
     out = work / f"sessions-{label}"
     duration = max(args.probes) + args.lead + 8.0
@@ -245,16 +242,6 @@ def measure(tree: Path, label: str, args: argparse.Namespace, work: Path,
     return {"label": label, "tree": str(tree), "probes": probes}
 
 
-def _worktree(rev: str, work: Path) -> Path:
-    path = work / f"tree-{rev.replace('/', '_').replace('~', '-')}"
-    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), rev],
-                   check=True, capture_output=True, text=True)
-    # the venv's editable install maps labctl.drivers to this checkout's drivers/: point the
-    # worktree's labctl at its own drivers/ so the old tree runs its own code throughout
-    (path / "labctl" / "drivers").symlink_to(Path("..") / "drivers")
-    return path
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--profile", default="paper-exp1-adrc")
@@ -268,21 +255,12 @@ def main() -> None:
     parser.add_argument("--screenshot-at", type=float, default=30.0, help="at this probe [s after opening]")
     parser.add_argument("--json", type=Path, help="write the results here too")
     args = parser.parse_args()
-    work = Path(tempfile.mkdtemp(prefix="bench-viewer-lag-"))
     results = []
-    trees: list[tuple[str, Path]] = []
-    try:
-        if args.before:
-            trees.append((f"before ({args.before})", _worktree(args.before, work)))
-        trees.append(("after (this tree)", REPO))
-        for label, tree in trees:
-            shot = args.screenshot if tree == REPO else None
-            results.append(measure(tree, label.split()[0], args, work, shot))
-    finally:
-        for label, tree in trees:
-            if tree != REPO:
-                subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], capture_output=True)
-        shutil.rmtree(work, ignore_errors=True)
+    with tempfile.TemporaryDirectory(prefix="bench-viewer-lag-") as tmp, \
+            compared_trees(args.before, names=("before ({})", "", "after (this tree)")) as trees:
+        for label, tree in trees.items():
+            shot = args.screenshot if tree == ROOT else None
+            results.append(measure(tree, label.split()[0], args, Path(tmp), shot))
     print(f"{'tree':<8} {'after open [s]':>14} {'run [s]':>8} {'viewer [s]':>10} {'latest [s]':>10} {'lag [s]':>8}"
           f" {'± [s]':>6} {'fps':>5} {'load':>5}")
     for r in results:
