@@ -3,14 +3,17 @@ log's own models, the same values as a plain JSON decode, and ``inputs_only`` fo
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import orjson
 import pytest
 
 from labctl.session.files import read_log_bytes
-from labctl.session.format import TOPIC_TICK, TOPIC_TRUTH
+from labctl.session.format import TOPIC_FRAME, TOPIC_TICK, TOPIC_TRUTH
 from labctl.session.mcap_scan import scan_messages
 from labctl.session.reader import read_session
-from labctl.session.record_checks import TOPIC_MODELS, decoder, problem
+from labctl.session.record_checks import TOPIC_MODELS, RecordError, decoder, problem
 from labctl.session.recorder import SessionRecorder
 from labctl.session.replay import verify
 from labctl.sim.experiment import simulate
@@ -73,3 +76,65 @@ def test_a_malformed_record_ends_the_readable_part_even_where_a_verify_does_not_
         session = read_session(folder, inputs_only=inputs_only)
         assert session.truncated and f"{topic} record after tick 199: malformed" in session.problem, session.problem
         assert len(session.ticks) == 200
+
+
+class _CraftingRecorder(SessionRecorder):
+    """Records what the run gives, except the frame number of one tick's frame (a crafted log)."""
+
+    def __init__(self, *args, at_tick: int, frame_number: int, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.at_tick, self.frame_number = at_tick, frame_number
+
+    def consume(self, samples, dropped):
+        samples = [s._replace(frame=s.frame._replace(frame_number=self.frame_number))
+                   if s.tick == self.at_tick and s.frame is not None else s for s in samples]
+        super().consume(samples, dropped)
+
+
+def _crafted(folder, at_tick: int, frame_number: int):
+    profile = load("paper-exp1-adrc", duration_s=1.0)
+    recorder = _CraftingRecorder(folder, profile, "sim", at_tick=at_tick, frame_number=frame_number)
+    simulate(profile, recorder=recorder, path="array")  # the array tick keeps frame counters in int64
+    recorder.finalize(exit_code=0, reason="test")
+    return folder
+
+
+def _run_labctl(*args):
+    return subprocess.run([sys.executable, "-m", "labctl", *args], capture_output=True, text=True, timeout=120, check=False)
+
+
+def test_every_integer_of_a_record_must_fit_in_int64():
+    frame = b'{"tick": 3, "frame_number": %d, "receive_time": 0.0, "capture_time": null, "poses": {}}'
+    for n in (2**63 - 1, -(2**63)):
+        assert decoder(TOPIC_FRAME).decode(frame % n)["frame_number"] == n
+    for n in (2**63, 2**64 - 1, 2**64, -(2**63) - 1):
+        with pytest.raises(RecordError, match="frame_number"):
+            decoder(TOPIC_FRAME).decode(frame % n)
+    stamps = b'{"tick": 3, "frame_number": 1, "receive_time": 0.0, "capture_time": null, "poses": {}, "stamps": {"B": [%d, null, 0.0]}}'
+    with pytest.raises(RecordError, match="stamps"):
+        decoder(TOPIC_FRAME).decode(stamps % 2**63)
+    tick = b'{"tick": %d, "t": 0.0, "now": 0.0, "link_up": {}, "applied": {}, "robots": {}}'
+    with pytest.raises(RecordError, match="tick"):
+        decoder(TOPIC_TICK).decode(tick % 2**63)
+    assert "malformed" in problem(TOPIC_TICK, orjson.loads(tick % 2**63))
+
+
+def test_a_frame_number_outside_int64_ends_the_readable_part_named_never_a_traceback(tmp_path):
+    folder = _crafted(tmp_path / "crafted", 100, 2**63)  # the doubles the recorder packs hold it exactly
+    session = read_session(folder, inputs_only=True)
+    assert session.truncated and len(session.ticks) == 100
+    assert "/labctl/frame record after tick 99: malformed" in session.problem and "frame_number" in session.problem
+    proc = _run_labctl("replay", str(folder), "-q")
+    assert "Traceback" not in proc.stderr and proc.returncode == 0, proc.stderr
+    warning = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warning) == 1 and "frame_number" in warning[0] and "9223372036854775807" in warning[0], proc.stderr
+    assert "replay reproduces all 300 commands of 100 ticks bit for bit" in proc.stderr
+
+
+def test_a_session_whose_first_frame_number_is_outside_int64_is_refused_in_one_line(tmp_path):
+    folder = _crafted(tmp_path / "crafted", 0, 2**63 + 2**11)
+    for args in (("replay", str(folder)), ("replay", str(folder), "--controller", "pi"), ("report", str(folder), "-q")):
+        proc = _run_labctl(*args)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+        (line,) = [line for line in proc.stderr.splitlines() if line.strip()]
+        assert line.startswith("error:") and "nothing readable" in line and "frame_number" in line, proc.stderr

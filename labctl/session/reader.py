@@ -281,7 +281,8 @@ def read_session(path: str | Path, inputs_only: bool = False) -> Session:
                 try:
                     record = decode(data)
                 except RecordError as exc:
-                    raise _Malformed(f"{topic} record after tick {ticks[-1]['tick'] if ticks else '-'}: malformed: {exc}") from None
+                    where = f"after tick {ticks[-1]['tick']}" if ticks else "before the first tick"
+                    raise _Malformed(f"{topic} record {where}: malformed: {exc}") from None
                 if topic == TOPIC_TICK:
                     if inputs_only:
                         del record["robots"]
@@ -295,7 +296,10 @@ def read_session(path: str | Path, inputs_only: bool = False) -> Session:
                     events.append(record)
         except Exception as exc:  # any decoding failure ends the readable part; keep what came before
             truncated = True
-            problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            if isinstance(exc, _Malformed):
+                problem = str(exc)
+            else:
+                problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
     if not ticks:
         if truncated:
             raise SessionDamaged(f"{log_path}: corrupted log, nothing readable ({problem})")

@@ -12,6 +12,9 @@ What the reader accepts is the model, translated as follows:
 * a tuple of one type (a vector ``[v, ω]``, a pose ``[x, y, θ]``) reads as a list of exactly
   that many items; a tuple of mixed types (a body stamp) reads as a tuple, checked per item;
 * a JSON integer reads as a float where the model says float (the recorder writes floats);
+* an integer (a tick, a frame number, a body's counter) must fit in int64
+  (:data:`INT64_MIN` … :data:`INT64_MAX`), as the array tick and the Zenoh codec hold it: a
+  crafted frame number of 2^63 is a malformed record, not an overflow deep in a replay;
 * fields the reader has always read as optional stay optional (:data:`OPTIONAL`): a tick's
   ``requests``, ``extra_stops``, ``lateness`` and ``compute``, a frame's ``stamps``; and a
   tick's ``extra_stops`` and a frame's ``stamps`` may be ``null`` (:data:`NULLABLE`);
@@ -31,6 +34,9 @@ from labctl.session.format import MODELS as TOPIC_MODELS  # topic -> the model i
 
 OPTIONAL: dict[str, tuple[str, ...]] = {"Tick": ("requests", "extra_stops", "lateness", "compute"), "PoseFrame": ("stamps",)}
 """Keys of a model that the reader reads as optional, per model name."""
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+INT64 = Annotated[int, msgspec.Meta(ge=INT64_MIN, le=INT64_MAX)]
+"""An integer as the reader accepts it: what an int64 holds (JSON and msgspec read up to 2^64 and beyond)."""
 NULLABLE: dict[str, tuple[str, ...]] = {"Tick": ("extra_stops",), "PoseFrame": ("stamps",)}
 """Keys of a model that the reader also reads as ``null`` (none), per model name."""
 
@@ -40,6 +46,8 @@ def _reader_type(tp: Any) -> Any:
     if isinstance(tp, type) and issubclass(tp, dict) and hasattr(tp, "__required_keys__"):
         return _reader_model(tp)
     origin, args = get_origin(tp), get_args(tp)
+    if tp is int:
+        return INT64
     if origin is Annotated:
         return _reader_type(args[0])
     if origin in (Union, types.UnionType):
