@@ -105,3 +105,35 @@ def test_an_agent_that_does_not_wait_takes_the_supervisors_not_started_yet_for_n
     node._on_control(_Sample(orjson.dumps({"run": True, "start_unix": 1.7e9})))
     node._on_control(_Sample(orjson.dumps({"run": False, "reason": "supervisor: run ended"})))
     assert node.end_reason(node.control_seen_at) == ("supervisor: run ended", 0)
+
+
+def test_an_exception_in_the_control_poll_thread_ends_the_run_with_its_reason():
+    """Not a ZError: the thread used to end silently and the agent ran on until the supervisor
+    timeout; now the next tick (or the pre-flight) ends the run with the exception as its reason."""
+    import threading
+
+    from labctl.agents.agent import StartWait
+    from labctl.agents.node import POLL_FAILED, AgentNode
+    from labctl.runtime.daemon import EXIT_FAULT
+    from labctl.runtime.registry import DriverContext
+    from tests.conftest import load
+
+    profile = load("zenoh-agents-exp1-adrc")
+    node = AgentNode(profile, ["R3"], DriverContext(profile, None))
+    asked = threading.Event()
+
+    def broken() -> None:
+        asked.set()
+        raise RuntimeError("injected")
+
+    node.query_control = broken
+    assert node.end_reason(0.0) is None
+    node.start_control_poll()
+    assert asked.wait(10.0)
+    node._poller.join(10.0)
+    assert not node._poller.is_alive()
+    expected = (f"{POLL_FAILED}: RuntimeError: injected", EXIT_FAULT)
+    assert node.end_reason(0.0) == expected
+    stops = []
+    assert StartWait(node, lambda reason, code: stops.append((reason, code)))() is not None  # still no start time
+    assert stops == [expected]

@@ -4,6 +4,7 @@ follower; the supervisor's session records when and why."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -175,3 +176,67 @@ def test_an_agent_whose_supervisor_is_killed_stops_and_ends_its_run(tmp_path):
     assert s.meta["exit_code"] == 4 and "supervisor unreachable" in s.meta["reason"]
     after = [t for t in s.ticks if t["now"] > killed_at + 1.0]
     assert after and all(t["applied"]["R3"] == [0.0, 0.0] for t in after)
+
+
+BROKEN_POLL = r'''
+import runpy, sys
+from labctl.agents import node
+calls = []
+fail_after = int(sys.argv.pop(1))
+original = node.AgentNode.query_control
+def query_control(self):
+    calls.append(1)
+    if len(calls) > fail_after:
+        raise RuntimeError("injected poll failure")
+    original(self)
+node.AgentNode.query_control = query_control
+sys.argv[0] = "labctl"
+runpy.run_module("labctl", run_name="__main__")
+'''
+
+
+def test_an_agent_whose_control_poll_thread_fails_ends_at_once_with_that_reason_and_its_robot_stopped(tmp_path):
+    """An exception in the poll thread (not a ZError) ends the run at the next tick, exit 4, with
+    the exception as the reason in the session, and the robot's last command a stop — not 30 s
+    later as "supervisor unreachable"."""
+    port = free_port()
+    path, data = _profile(tmp_path, port, duration_s=40.0)
+    data["agents"]["robots"] = ["R3"]
+    path.write_text(yaml.safe_dump(data))
+    endpoint = f"tcp/127.0.0.1:{port}"
+    stats = tmp_path / "R3.json"
+    procs = []
+    try:
+        supervisor = subprocess.Popen(
+            [sys.executable, "-m", "labctl", "run", str(path), "--out", str(tmp_path / "sup"), "--no-keyboard"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV,
+        )
+        procs.append(supervisor)
+        time.sleep(1.5)
+        for r in data["robots"]:
+            extra = ["--stats-out", str(stats)] if r["name"] == "R3" else []
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", "--robot", r["name"], "--mode", "client",
+                 "--connect", endpoint, "--no-scouting", "--pose", ",".join(str(v) for v in r["initial_pose"]), *extra],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV,
+            ))
+        robot = procs[-len(data["robots"]) + [r["name"] for r in data["robots"]].index("R3")]
+        agent = subprocess.Popen(  # the thread fails on its 12th query (~6 s: some ticks moving first)
+            [sys.executable, "-c", BROKEN_POLL, "11", "agent", str(path), "--robot", "R3",
+             "--out", str(tmp_path / "agent"), "--duration", "60"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV,
+        )
+        procs.append(agent)
+        _, err = agent.communicate(timeout=120)
+        robot.terminate()
+        robot.wait(timeout=10)
+    finally:
+        stop_processes(procs)
+    assert agent.returncode == 4, err[-2000:]
+    s = read_session(_sessions(tmp_path / "agent")[0])
+    assert s.meta["reason"] == "control poll thread failed: RuntimeError: injected poll failure", s.meta["reason"]
+    ticks = s.meta["ticks_stats"]["ticks"]
+    assert 0 < ticks < 20 / 0.005, ticks  # ended well before the 30 s supervisor timeout would have
+    received = json.loads(stats.read_text())["received"]
+    assert received and received[-1][4] is True, received[-3:]  # its last command: a stop
+    assert any(not r[4] and r[2] != 0.0 for r in received)  # it had moved before

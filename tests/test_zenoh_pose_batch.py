@@ -8,10 +8,10 @@ import time
 
 import orjson
 import pytest
-
 from labctl.drivers.zenoh_bus import codec
 from labctl.drivers.zenoh_bus.pose_source import POSE_BATCHES_OFF
 from labctl.drivers.zenoh_bus.session import open_session
+
 from labctl.runtime.pose_checks import PoseGate
 from tests.test_zenoh_bus import endpoint, make_source  # noqa: F401 - fixture
 

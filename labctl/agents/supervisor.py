@@ -19,7 +19,6 @@ from typing import Any
 
 import orjson
 
-from labctl.agents.agent import bus_options
 from labctl.agents.bus import (
     AgentReport,
     DropCounter,
@@ -32,6 +31,7 @@ from labctl.agents.bus import (
     release_node_session,
     robot_of_key,
 )
+from labctl.agents.node import bus_options
 from labctl.core.control import ControlOutput
 from labctl.core.formation import RobotResult
 from labctl.profile import Profile
