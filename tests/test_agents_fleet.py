@@ -134,7 +134,7 @@ def test_the_supervisor_lingers_at_close_until_the_agents_leave_within_its_bound
 
     from labctl.agents.bus import UNDECLARE_TIMEOUT_S
     from labctl.agents.supervisor import LINGER_S, AgentSupervisor
-    from labctl.runtime.daemon import SHUTDOWN_BUDGET_S
+    from labctl.runtime.shutdown import SHUTDOWN_BUDGET_S
     from labctl.runtime.registry import DriverContext
 
     assert LINGER_S + UNDECLARE_TIMEOUT_S + CLOSE_TIMEOUT_S < SHUTDOWN_BUDGET_S  # room for the undeclare and release

@@ -8,7 +8,12 @@ Lifecycle of :meth:`Daemon.run`:
 3. tick at ``t0 + k·h`` until the duration ends (exit 0), SIGINT (130), SIGTERM (143), or an
    exception in the tick or any task (exit 4);
 4. whatever happened: a stop command to every robot, links and pose source closed
-   concurrently under one deadline (:data:`SHUTDOWN_BUDGET_S`), the run log flushed.
+   concurrently under one deadline (:data:`labctl.runtime.shutdown.SHUTDOWN_BUDGET_S`), the
+   run log flushed.
+
+The phases before the first tick are :mod:`labctl.runtime.startup`'s, the ones after the last
+:mod:`labctl.runtime.shutdown`'s, how a run ended (exit codes, :class:`RunOutcome`)
+:mod:`labctl.runtime.outcome`'s; this module holds the tick and the order of the phases.
 
 SIGINT/SIGTERM are honoured in every phase: opening and pre-flight are raced against the
 stop request and cancelled at once (a driver stuck in ``open`` cannot hold the process),
@@ -29,61 +34,40 @@ import gc
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
 from typing import Awaitable, Callable, Mapping
 
 from labctl.errors import ProfileError
 from labctl.profile import Profile
-from labctl.runlog import RunLog, RunLogBuilder
-from labctl.runtime.clock import Clock
+from labctl.runlog import RunLogBuilder
 from labctl.runtime.assembly import estop_watchers
+from labctl.runtime.clock import Clock
 from labctl.runtime.control_tick import ControlTick, TickOutput
 from labctl.runtime.operator import StatusLine, keyboard_loop
-from labctl.runtime.threads import DaemonThreadExecutor
-from labctl.runtime.ports import PoseFrame, PoseSource, RobotCommand, RobotLink, fault_counts_of
+from labctl.runtime.outcome import EXIT_FAULT, EXIT_OK, EXIT_PREFLIGHT, EXIT_SIGINT, EXIT_SIGTERM, RunOutcome
+from labctl.runtime.ports import PoseFrame, PoseSource, RobotLink, fault_counts_of
 from labctl.runtime.registry import DriverContext
 from labctl.runtime.safety import SafetyEvent
-from labctl.runtime.tick_engine import TickEngine, TickStatsSnapshot
+from labctl.runtime.shutdown import close_within, stop_every_link
+from labctl.runtime.startup import needed_bodies, open_drivers, preflight, unless_stopped
+from labctl.runtime.threads import DaemonThreadExecutor
+from labctl.runtime.tick_engine import TickEngine
 from labctl.telemetry import TelemetryConsumer, TelemetryHub, TelemetrySample
 
-EXIT_OK = 0
-EXIT_PREFLIGHT = 3
-EXIT_FAULT = 4
-EXIT_SIGINT = 130
-EXIT_SIGTERM = 143
+__all__ = [  # the exit codes and the outcome stay importable from here: most callers take them with Daemon
+    "EXIT_FAULT",
+    "EXIT_OK",
+    "EXIT_PREFLIGHT",
+    "EXIT_SIGINT",
+    "EXIT_SIGTERM",
+    "Daemon",
+    "RunOutcome",
+]
 
-SHUTDOWN_BUDGET_S = 1.5
-"""Closing every link, the pose source and the run's extra resources together takes at most
-this long [s]; whatever has not closed by then is abandoned and named in the outcome (the
-robots already got their stop command). It leaves room inside the 2 s a stopped run has to
-exit in for the session to be finalised."""
 FAULTS_EVERY_S = 0.5
 """Fault totals are gathered off the tick and attached to a telemetry sample this often [s]."""
 DRAIN_EVERY_TICKS = 4
 """Telemetry consumers get a slice right after every 4th tick (20 ms at 5 ms), when the most
 time is left before the next deadline; the hub's own loop is only a backstop."""
-
-
-@dataclass
-class RunOutcome:
-    """How a run ended: exit code, reason, tick statistics, safety events, the run log."""
-
-    exit_code: int
-    reason: str
-    stats: TickStatsSnapshot | None
-    events: list[SafetyEvent]
-    log: RunLog | None
-    rejections: dict[str, int] = field(default_factory=dict)
-    wall_s: float = 0.0
-    telemetry_drops: dict[str, int] = field(default_factory=dict)
-    faults: dict[str, int] = field(default_factory=dict)
-    """Every fault counter of the run by flat key (``link.R1.<cause>``, ``pose_source.<cause>``,
-    ``safety.<cause>``, ``telemetry.<consumer>.dropped``); zero counts left out."""
-    stop_latency_s: float | None = None
-    """From the stop request (signal, key, fault, end of duration) to the stop command on every
-    link [s, monotonic]; None when nothing requested a stop before the run ended by itself."""
-    shutdown_s: float | None = None
-    """From the stop request to the end of :meth:`Daemon.run` (links, source, telemetry closed) [s]."""
 
 
 class Daemon:
@@ -278,102 +262,34 @@ class Daemon:
         return {key: n for key, n in totals.items() if n}
 
     # -- lifecycle ---------------------------------------------------------------------
-    async def _open(self) -> str | None:
-        try:
-            await self.source.start()
-            for link in self.links.values():
-                await link.open()
-            if self.context is not None:
-                self._estop_watchers = estop_watchers(self.context)
-            if self.open_extra is not None:
-                await self.open_extra()
-        except Exception as exc:  # any driver failure at open is a pre-flight failure, reported by name
-            return f"could not open drivers: {exc}"
-        return None
+    async def _open_extras(self) -> None:
+        if self.context is not None:
+            self._estop_watchers = estop_watchers(self.context)
+        if self.open_extra is not None:
+            await self.open_extra()
 
     async def _unless_stopped(self, phase: Awaitable[str | None]) -> str | None:
-        """Run an opening phase unless a stop (signal, keyboard) is requested first: then the
-        phase is cancelled at once and the stop's reason is returned (exit code already set)."""
-        work = asyncio.ensure_future(phase)
-        stopped = asyncio.ensure_future(self._stop.wait())
-        try:
-            await asyncio.wait({work, stopped}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            stopped.cancel()
-        if work.done():
-            return work.result()
-        work.cancel()
-        with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError, Exception):
-            await asyncio.wait_for(work, 0.2)
-        return self._stop_reason[1] if self._stop_reason is not None else "stopped"
+        """Run an opening phase unless a stop (signal, keyboard) is requested first (then its reason)."""
+        return await unless_stopped(phase, self._stop, lambda: self._stop_reason[1] if self._stop_reason else "stopped")
 
-    async def _preflight(self) -> str | None:
-        deadline = time.monotonic() + self.profile.drivers.preflight_timeout_s
-        while True:
-            seen = {self._body_to_robot.get(b, b) for b in self.source.bodies()}
-            needed = list(self.names) + [
-                leader for n in self.names if (leader := self.tick.graph.leader_of[n]) is not None and leader not in self.names
-            ]
-            missing_bodies = [n for n in needed if n not in seen]
-            down = {n: link.health() for n, link in self.links.items() if not link.health().up}
-            others = [problem for check in self.preflight_checks if (problem := check()) is not None]
-            if not missing_bodies and not down and not others:
-                return None
-            if time.monotonic() >= deadline:
-                problems = []
-                if missing_bodies:
-                    bodies = ", ".join(f"{n} (body {self.profile.body_of(n)!r})" for n in missing_bodies)
-                    problems.append(f"not tracked: {bodies}")
-                if down:
-                    problems.append("links down: " + ", ".join(f"{n} ({h.detail})" for n, h in down.items()))
-                problems.extend(others)
-                return "pre-flight failed after " f"{self.profile.drivers.preflight_timeout_s:g} s: " + "; ".join(problems)
-            await asyncio.sleep(0.05)
-
-    def _stop_all(self) -> None:
-        k = self._k
-        for name, link in self.links.items():
-            command = RobotCommand(k, k * self.tick.h, 0.0, 0.0, 0.0, 0.0, stop=True)
-            with contextlib.suppress(Exception):
-                link.stop(command)
+    def _preflight(self) -> Awaitable[str | None]:
+        return preflight(
+            needed_bodies(self.names, self.tick.graph.leader_of),
+            lambda: {self._body_to_robot.get(b, b) for b in self.source.bodies()},
+            self.links,
+            self.preflight_checks,
+            self.profile.body_of,
+            self.profile.drivers.preflight_timeout_s,
+        )
 
     async def _close_all(self) -> list[str]:
-        """Close links, pose source and extras concurrently; at most ``SHUTDOWN_BUDGET_S``."""
-        closers = {f"link {name}": link.close for name, link in self.links.items()}
+        """Close links, pose source and extras concurrently (a second stop request abandons the rest)."""
+        closers: dict[str, Callable[[], Awaitable[object]]] = {f"link {name}": link.close for name, link in self.links.items()}
         closers["pose source"] = self.source.close
         if self.close_extra is not None:
             closers["extra"] = self.close_extra
-        tasks: dict[asyncio.Task, str] = {}
-        problems = []
-        for what, close in closers.items():
-            try:
-                tasks[asyncio.ensure_future(close())] = what
-            except Exception as exc:  # closing must go on for the others whatever one does
-                problems.append(f"{what}: {exc!r}")
-        if not tasks:
-            return problems
         self._closing = asyncio.Event()
-        interrupted = asyncio.ensure_future(self._closing.wait())
-        try:
-            closing = set(tasks)
-            deadline = time.monotonic() + SHUTDOWN_BUDGET_S
-            while closing and not interrupted.done() and (left := deadline - time.monotonic()) > 0:
-                _, closing = await asyncio.wait(closing | {interrupted}, timeout=left, return_when=asyncio.FIRST_COMPLETED)
-                closing.discard(interrupted)
-        finally:
-            interrupted.cancel()
-        done = {t for t in tasks if t.done()}
-        pending = set(tasks) - done
-        why = "a second stop request" if self._closing.is_set() else f"{SHUTDOWN_BUDGET_S:g} s"
-        for task in pending:
-            task.cancel()
-            problems.append(f"{tasks[task]}: did not close before {why} (abandoned)")
-        for task in done:
-            if not task.cancelled() and task.exception() is not None:
-                problems.append(f"{tasks[task]}: {task.exception()!r}")
-        if pending:
-            await asyncio.wait(pending, timeout=0.1)
-        return problems
+        return await close_within(closers, self._closing)
 
     def _install_signals(self, loop: asyncio.AbstractEventLoop) -> list[int]:
         if not self.install_signal_handlers:
@@ -464,7 +380,7 @@ class Daemon:
         ticking_since = wall0
         gc_was_enabled = False
         try:
-            problem = await self._unless_stopped(self._open())
+            problem = await self._unless_stopped(open_drivers(self.source, self.links.values(), self._open_extras))
             if problem is None:
                 problem = await self._unless_stopped(self._preflight())
             if problem is not None:
@@ -506,7 +422,7 @@ class Daemon:
         except Exception as exc:  # the tick or a driver raised: stop robots, report, exit 4
             self._stop_reason = (EXIT_FAULT, f"fault: {type(exc).__name__}: {exc}")
         finally:
-            self._stop_all()
+            stop_every_link(self.links.values(), self._k, self.tick.h)
             stopped_at = time.monotonic()
             if gc_was_enabled:
                 gc.enable()

@@ -22,10 +22,10 @@ from labctl.runtime.daemon import (
     EXIT_OK,
     EXIT_SIGINT,
     EXIT_SIGTERM,
-    SHUTDOWN_BUDGET_S,
     Daemon,
 )
 from labctl.runtime.ports import LinkHealth
+from labctl.runtime.shutdown import SHUTDOWN_BUDGET_S
 from tests.conftest import load, profile_dict, stop_processes
 
 ENV = {**os.environ, "RERUN": "off", "PYTHONUNBUFFERED": "1"}
