@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
 import math
 import os
@@ -53,7 +54,10 @@ import orjson
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from tests.conftest import stop_processes  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from worktrees import ROOT, compared_trees, tree_env
+
+from tests.conftest import stop_processes
 
 PUBLISHER = r'''
 import json, sys, time, orjson, zenoh
@@ -276,7 +280,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     endpoint = f"tcp/127.0.0.1:{port}"
     work.mkdir(parents=True)
     path, data = fleet_profile(n, port, work)
-    env = dict(ENV, PYTHONPATH=str(tree)) if tree is not None else dict(ENV)
+    env = tree_env(tree, ENV) if tree is not None else dict(ENV)
     env.update(extra_env or {})
     py = [sys.executable, "-m"]
     names = [r["name"] for r in data["robots"]]
@@ -348,12 +352,12 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     stats = sup_meta.get("ticks_stats") or {}
     return {
         "robots": n, "agents": p, "emulators": k, "load_1min": load,
-        "tree": "before" if tree is not None else "after",
         "args": " ".join([*agent_args, *(["sup:", *sup_args] if sup_args else []), *(["emu:", *emu_args] if emu_args else []),
                           *(["env:", *(f"{k}={v}" for k, v in extra_env.items())] if extra_env else [])]),
+        "missed_per_agent": known,
         "missed_median": float(np.median(known)) if known else None, "missed_max": max(known) if known else None,
         "agents_without_ticks": len(missed) - len(known),
-        "ticks_per_agent": int(round(seconds / data["tick_s"])),
+        "ticks_per_agent": round(seconds / data["tick_s"]),
         "sup_missed": stats.get("missed"), "sup_cpu_pct": sup_cpu,
         "agent_cpu_pct_median": float(np.median(agent_cpu)) if agent_cpu else float("nan"),
         "agent_cpu_pct_total": float(np.sum(agent_cpu)) if agent_cpu else float("nan"),
@@ -366,14 +370,6 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
         "problems": ([sup_err.strip().splitlines()[-1]] if not _clean(sup_err) and sup_err.strip() else [])
                     + sorted({e.strip().splitlines()[-1] for e in agent_errs if not _clean(e) and e.strip()})[:3],
     }
-
-
-def _worktree(rev: str, work: Path) -> Path:
-    path = work / "before-tree"
-    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), rev],
-                   check=True, capture_output=True, text=True)
-    (path / "labctl" / "drivers").symlink_to(Path("..") / "drivers")  # the venv maps labctl.drivers to this checkout
-    return path
 
 
 def _split_variant(words: list[str]) -> tuple[list[str], tuple[str, ...], tuple[str, ...], dict[str, str]]:
@@ -391,38 +387,64 @@ def _split_variant(words: list[str]) -> tuple[list[str], tuple[str, ...], tuple[
 
 def fleet_main(args) -> None:
     layouts = [tuple(int(v) for v in item.split(":")) for item in args.layouts.split(",")]
-    variants = [(None, [])] + [(None, v.split()) for v in args.variants]  # (tree, agent args [sup: supervisor args])
+    variants = [[]] + [v.split() for v in args.variants]  # agent args [sup: supervisor args] [emu: …] [env: …]
     work = Path(tempfile.mkdtemp(prefix="bench-fleet-", dir=args.keep))
-    before = _worktree(args.before, work) if args.before else None
     results = []
-    try:
-        for rnd in range(args.rounds):
-            for n, p, *k in layouts:
-                runs = list(variants)
-                if before is not None and n == p and not k:
-                    runs.insert(0, (before, []))
-                for tree, words in runs:
-                    tag = f"r{rnd}-{n}-{p}-{'b' if tree else 'a'}-{len(results)}"
-                    agent_args, sup_args, emu_args, env = _split_variant(words)
-                    r = run_fleet(n, p, args.seconds, work / tag, tree, agent_args, k[0] if k else None, sup_args, emu_args, env)
-                    r["round"] = rnd
-                    results.append(r)
-                    print(json.dumps(r), flush=True)
-    finally:
-        if before is not None:
-            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(before)], capture_output=True)
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
+    with compared_trees(args.before, args.after) as trees:
+        try:
+            for rnd in range(args.rounds):
+                for n, p, *k in layouts:
+                    for words in variants:
+                        for label, tree in trees.items():
+                            tag = f"r{rnd}-{n}-{p}-{'a' if tree == ROOT else 'b'}-{len(results)}"
+                            agent_args, sup_args, emu_args, env = _split_variant(words)
+                            r = run_fleet(n, p, args.seconds, work / tag, None if tree == ROOT else tree, agent_args,
+                                          k[0] if k else None, sup_args, emu_args, env)
+                            r.update(round=rnd, tree=label)
+                            results.append(r)
+                            print(json.dumps(r), flush=True)
+        finally:
+            if args.keep is None:
+                shutil.rmtree(work, ignore_errors=True)
     print()
     print("| tree | robots / agent / emulator processes | agent options | load (1 min) | missed ticks per agent, median / max (of N) | "
           "supervisor missed | CPU % supervisor / agents (sum; median) / emulators (sum) | telemetry p99 [ms] | start + close ok |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in results:
-        ok = r["sup_exit"] == 0 and r["sup_clean"] and r["agent_exits"] == [0] and r["agents_clean"] == r["agents"]
         print(f"| {r['tree']} | {r['robots']} / {r['agents']} / {r['emulators']} | {r['args'] or 'default'} | {r['load_1min']:.1f} | "
               f"{r['missed_median']} / {r['missed_max']} (of {r['ticks_per_agent']}) | {r['sup_missed']} | "
               f"{r['sup_cpu_pct']:.0f} / {r['agent_cpu_pct_total']:.0f}; {r['agent_cpu_pct_median']:.0f} / {r['emulator_cpu_pct_total']:.0f} | "
-              f"{r['latency_p99_ms']:.1f} | {'yes' if ok else _failure(r)} |")
+              f"{r['latency_p99_ms']:.1f} | {'yes' if _ok(r) else _failure(r)} |")
+    print()
+    print(f"Over {args.rounds} round(s), every agent process of every round pooled:")
+    print("| tree | robots / agent / emulator processes | options | missed per agent: median / p99 / max (of N) | "
+          "missed % (p99) | supervisor CPU % median | agents CPU % (sum) median | emulators CPU % (sum) median | "
+          "telemetry p99 [ms] median | runs ok |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["tree"], r["robots"], r["agents"], r["emulators"], r["args"]), []).append(r)
+    for (tree, n, p, k, opts), rs in groups.items():
+        missed = np.asarray([m for r in rs for m in r["missed_per_agent"]], dtype=float)
+        ticks = rs[0]["ticks_per_agent"]
+        q = _quantile
+        med = functools.partial(_median_of, rs)
+        print(f"| {tree} | {n} / {p} / {k} | {opts or 'default'} | {q(missed, 0.5):.1f} / {q(missed, 0.99):.1f} / "
+              f"{q(missed, 1.0):.0f} (of {ticks}) | {100 * q(missed, 0.99) / ticks:.2f} | {med('sup_cpu_pct'):.0f} | "
+              f"{med('agent_cpu_pct_total'):.0f} | {med('emulator_cpu_pct_total'):.0f} | {med('latency_p99_ms'):.1f} | "
+              f"{sum(map(_ok, rs))} of {len(rs)} |")
+
+
+def _quantile(values: np.ndarray, f: float) -> float:
+    return float(np.quantile(values, f)) if values.size else float("nan")
+
+
+def _median_of(runs: list[dict], key: str) -> float:
+    return float(np.nanmedian([r[key] for r in runs]))
+
+
+def _ok(r: dict) -> bool:
+    return r["sup_exit"] == 0 and r["sup_clean"] and r["agent_exits"] == [0] and r["agents_clean"] == r["agents"]
 
 
 def _failure(r: dict) -> str:
@@ -441,7 +463,11 @@ def main() -> None:
                              "'env:', e.g. '--keep-cpu-awake off sup: --timer sleep emu: --no-express env: NAME=VALUE' (repeatable)")
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--keep", help="keep the runs' sessions and stderr in a new folder under this one")
-    parser.add_argument("--before", help="git revision to run the N:N layouts from too (a temporary git worktree)")
+    parser.add_argument("--before", help="git revision (or a checkout's folder) to run every layout and variant from too, "
+                                         "interleaved run by run (a temporary git worktree; its emulator must take several "
+                                         "--robot when K < N)")
+    parser.add_argument("--after", help="git revision (or folder) to run as 'after' instead of this working tree (which "
+                                        "other edits in progress may break)")
     args = parser.parse_args()
     if args.fleet:
         fleet_main(args)

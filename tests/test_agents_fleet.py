@@ -176,3 +176,16 @@ def test_exit_waits_for_abandoned_zenoh_calls_and_leaves_without_a_blocked_one()
     t0 = time.monotonic()
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=ENV, check=False)
     assert done.returncode == 3 and done.stdout == "leaving\n" and time.monotonic() - t0 < 30
+
+
+def test_the_supervisor_sleeps_when_every_robot_runs_on_an_agent():
+    from labctl.agents.supervisor import supervisor_timer
+    from labctl.runtime.clock import TimerMode
+    from tests.conftest import load
+
+    every = load("zenoh-agents-exp1-adrc")
+    assert set(every.agents.robots) == {r.name for r in every.robots}
+    assert supervisor_timer(every) == TimerMode.sleep
+    some = every.model_copy(update={"agents": every.agents.model_copy(update={"robots": ["R3"]})})
+    assert supervisor_timer(some) == TimerMode.spin
+    assert supervisor_timer(load("paper-exp1-adrc")) == TimerMode.spin

@@ -47,6 +47,17 @@ past which the close would be abandoned and the session left open."""
 LINGER_PUT_S = 0.1
 
 
+def supervisor_timer(profile: Profile):
+    """The ``labctl run`` timer when none is given: ``sleep`` when every robot's controller runs
+    on an agent (the supervisor computes nothing, and a spinning wait takes 10 % of a core the
+    agents share: measured with 30 robots, benchmarks/bench_agents.py), else ``spin``."""
+    from labctl.runtime.clock import TimerMode
+
+    robots = [r.name for r in profile.robots]
+    on_agents = set(profile.agents.robots)
+    return TimerMode.sleep if robots and all(r in on_agents for r in robots) else TimerMode.spin
+
+
 class AgentSupervisor:
     """The supervisor's side of the agents' bus."""
 

@@ -63,8 +63,9 @@ def run(
     keep_cpu_awake: Annotated[KeepAwakeMode, keep_awake_option()] = KeepAwakeMode.auto,
     insecure_rerun: Annotated[bool, typer.Option("--insecure-rerun", help="Allow --rerun serve beyond loopback (Rerun's server has no authentication): warned and recorded.")] = False,
     allow_uncertified: AllowUncertified = False,
-    timer: Annotated[TimerMode, typer.Option(case_sensitive=False, help=TIMER_HELP + " A supervisor whose robots all "
-                                             "run on agents computes nothing: sleep leaves the CPU to them.")] = TimerMode.spin,
+    timer: Annotated[Optional[TimerMode], typer.Option(case_sensitive=False, help=TIMER_HELP + " Default: sleep when "
+                                                       "every robot runs on an agent (the supervisor computes nothing), "
+                                                       "else spin.")] = None,
 ) -> None:
     """Run a profile in real time: poses in, ADRC/PI at the profile's tick, commands out to the links.
 
@@ -96,7 +97,7 @@ def warn_insecure(exposure) -> None:
 
 
 def run_command(profile, duration, dry_run, virtual, out, realtime_priority, keyboard, rerun, keep_cpu_awake,
-                insecure_rerun: bool = False, allow_uncertified: bool = False, timer: TimerMode = TimerMode.spin) -> None:
+                insecure_rerun: bool = False, allow_uncertified: bool = False, timer: TimerMode | None = None) -> None:
     """``labctl run`` after argument parsing. Until the daemon's loop takes them over, SIGINT and
     SIGTERM raise :class:`labctl.runtime.signals.Interrupted` (see ``labctl.__main__``)."""
     import asyncio
@@ -121,6 +122,10 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
             if spawn_problem():
                 raise ViewerError(spawn_problem())
         exposure = security_gate(p, "run", target, insecure_rerun)
+        if timer is None:
+            from labctl.agents.supervisor import supervisor_timer
+
+            timer = supervisor_timer(p)
         clock = VirtualClock() if virtual else realtime_clock(timer)
         central = [r for r in p.graph().order if r not in p.agents.robots]
         source, links, context = build_drivers(p, clock, robots=central)
