@@ -20,6 +20,7 @@ from labctl.core.kinematics import (
     Matrix2,
     PairMeasurement,
     Pose,
+    TWO_PI,
     Vector2,
     VIEW_MARGIN_RAD,
     front_point,
@@ -216,8 +217,9 @@ def _leader_command(pose: Pose, reference: Vector2, l: float, k: Vector2, correc
     A_n = [[cos θ, −l sin θ], [sin θ, l cos θ]] (eq. 2), det A_n = l, so
     A_n⁻¹ = [[cos θ, sin θ], [−sin θ / l, cos θ / l]].
     """
-    c, s = math.cos(pose.theta), math.sin(pose.theta)
-    e = (pose.x + l * c - reference[0], pose.y + l * s - reference[1])
+    x, y, theta = pose
+    c, s = math.cos(theta), math.sin(theta)
+    e = (x + l * c - reference[0], y + l * s - reference[1])
     r0 = -(k[0] * e[0] + correction[0])
     r1 = -(k[1] * e[1] + correction[1])
     u = (c * r0 + s * r1, (c * r1 - s * r0) / l)
@@ -291,13 +293,17 @@ def _follower_command(
     B_ij = [[cos α, −l sin α], [−sin α / d, −(1 + (l/d) cos α)]] (eq. 6), det B_ij = −(l/d + cos α).
     """
     d, alpha = eta
-    e = (d - eta_ref.d, wrap_angle(alpha - eta_ref.alpha))
-    reference = (eta_ref.d, eta_ref.alpha)
+    d_ref, alpha_ref = eta_ref
+    e = (d - d_ref, (alpha - alpha_ref + math.pi) % TWO_PI - math.pi)  # α error wrapped as kinematics.wrap_angle
+    reference = (d_ref, alpha_ref)
     if not d > MIN_PAIR_DISTANCE_M:  # coincident front points: no bearing, B_ij undefined
         return ControlOutput((0.0, 0.0), e, correction, STATUS_SINGULAR, ((0.0, 0.0), (0.0, 0.0)), reference)
     c, s = math.cos(alpha), math.sin(alpha)
     l_d = l / d
-    b11, b12, b21, b22 = c, -l * s, -s / d, -(1.0 + l_d * c)
+    b11 = c
+    b12 = -l * s
+    b21 = -s / d
+    b22 = -(1.0 + l_d * c)
     minus_b = ((-b11, -b12), (-b21, -b22))
     det = -(l_d + c)
     if abs(det) < singular_margin:
@@ -305,10 +311,10 @@ def _follower_command(
     status = STATUS_OK if leader_in_view(alpha, view_margin_rad) else STATUS_OUT_OF_VIEW
     r0 = k[0] * e[0] + correction[0]
     r1 = k[1] * e[1] + correction[1]
-    u = ((b22 * r0 - b12 * r1) / det, (b11 * r1 - b21 * r0) / det)
-    if not (math.isfinite(u[0]) and math.isfinite(u[1])):  # an overflow (a disturbance estimate run away): no command
+    v, omega = (b22 * r0 - b12 * r1) / det, (b11 * r1 - b21 * r0) / det
+    if not (math.isfinite(v) and math.isfinite(omega)):  # an overflow (a disturbance estimate run away): no command
         return ControlOutput((0.0, 0.0), e, correction, STATUS_SINGULAR, minus_b, reference)
-    return _new(ControlOutput, (u, e, correction, status, minus_b, reference))
+    return _new(ControlOutput, ((v, omega), e, correction, status, minus_b, reference))
 
 
 def pi_gains(wbar: Vector2) -> tuple[Vector2, Vector2]:

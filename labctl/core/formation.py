@@ -141,7 +141,8 @@ class FormationController:
         new_state = state
         results: dict[str, RobotResult] = {}
         l = self.l
-        cos, sin, atan2, hypot = math.cos, math.sin, math.atan2, math.hypot
+        cos, sin = math.cos, math.sin
+        atan2, hypot = math.atan2, math.hypot
         pi, two_pi = math.pi, TWO_PI
         root = self.graph.root
         leader_pose = poses.get(root)
@@ -153,13 +154,13 @@ class FormationController:
                 new_state = dict(state)
                 x = new_state[root] = law.initial_state(leader_error(leader_pose, ref, l))
             out = law.compute(x, leader_pose, ref)
-            chi = (leader_pose.x + l * cos(leader_pose.theta), leader_pose.y + l * sin(leader_pose.theta))
+            x_n, y_n, theta_n = leader_pose
+            chi = (x_n + l * cos(theta_n), y_n + l * sin(theta_n))  # the front point χ_n (section 2.1)
             results[root] = _result(out, chi, self.geometry[root])
-        given = pair_measurements or {}
         for name, leader, law, schedule, geometry in self._followers:
             if only is not None and name not in only:
                 continue
-            eta = given.get(name)
+            eta = None if pair_measurements is None else pair_measurements.get(name)
             if eta is None:
                 p_i = poses.get(name)
                 p_j = poses.get(leader)
@@ -170,7 +171,10 @@ class FormationController:
                 x_j, y_j, theta_j = p_j
                 dx = (x_j + l * cos(theta_j)) - (x_i + l * cos(theta_i))
                 dy = (y_j + l * sin(theta_j)) - (y_i + l * sin(theta_i))
-                eta = _new(PairMeasurement, (hypot(dx, dy), (theta_i - atan2(dy, dx) + pi) % two_pi - pi))
+                d, alpha = hypot(dx, dy), (theta_i - atan2(dy, dx) + pi) % two_pi - pi
+                eta = _new(PairMeasurement, (d, alpha))
+            else:
+                d, alpha = eta
             eta_ref = schedule.reference(t)
             x = state.get(name)
             if x is None:
@@ -178,7 +182,7 @@ class FormationController:
                     new_state = dict(state)
                 x = new_state[name] = law.initial_state(follower_error(eta, eta_ref), (eta_ref.d, eta_ref.alpha))
             out = law.compute(x, eta, eta_ref)
-            results[name] = _result(out, (eta[0], eta[1]), geometry)
+            results[name] = _result(out, (d, alpha), geometry)
         return new_state, results
 
     def update(

@@ -99,7 +99,19 @@ class FormationSchedule:
             raise ConfigurationError("a formation schedule needs at least one segment")
         self.starts = [s[0] for s in ordered]
         self.values = [PairMeasurement(s[1], s[2]) for s in ordered]
+        self._segment = self._segment_at(-math.inf)
+
+    def _segment_at(self, t: float) -> tuple[float, float, PairMeasurement]:
+        """(from [s], until [s], η*) of the segment holding at t: the first segment also holds before its start."""
+        starts = self.starts
+        i = max(bisect.bisect_right(starts, t) - 1, 0)
+        until = starts[i + 1] if i + 1 < len(starts) else math.inf
+        return (starts[i] if i > 0 else -math.inf), until, self.values[i]
 
     def reference(self, t: float) -> PairMeasurement:
-        i = bisect.bisect_right(self.starts, t) - 1
-        return self.values[max(i, 0)]
+        """η* at t [s]. The segment found last is kept: a tick inside it needs no search."""
+        since, until, value = self._segment
+        if since <= t < until:
+            return value
+        self._segment = segment = self._segment_at(t)
+        return segment[2]

@@ -171,19 +171,19 @@ class PoseGate:
         tracks = self.tracks
         stale = self.stale
         if frame is not None:
-            stamps = frame.stamps
-            on_daemon_clock = frame.capture_on_daemon_clock
+            n0, r0, poses, c0, stamps, on_daemon_clock = frame  # PoseFrame's fields, in their order
             known = self.known
             isfinite = math.isfinite
-            n0, c0, r0 = frame.frame_number, frame.capture_time, frame.receive_time
             has_capture0 = c0 is not None
             if not has_capture0:
                 c0 = r0
             n, c, r, has_capture = n0, c0, r0, has_capture0  # the frame's stamps, unless a body has its own
-            h, v_max, w_max, window = self.h, self.v_max, self.w_max, self.window
+            h, v_max, w_max = self.h, self.v_max, self.w_max
+            window = self.window
             span = window / _BUCKETS
+            stale_after = stale + 1e-12  # a track older than this at ``now`` [s] is stale
             pi, hypot = math.pi, math.hypot
-            for body, pose in frame.poses.items():
+            for body, pose in poses.items():
                 if body not in known:
                     self._reject(None, UNKNOWN_BODY)
                     continue
@@ -200,23 +200,25 @@ class PoseGate:
                         has_capture = c is not None
                         if not has_capture:
                             c = r
-                tr = tracks.get(body)
-                if tr is None:
+                try:
+                    tr = tracks[body]
+                except KeyError:
                     tr = tracks[body] = BodyTrack()
-                elif tr.counter is not None:
+                last_capture = tr.capture
+                if tr.counter is not None:
                     if n <= tr.counter:
-                        if not (has_capture and c > tr.capture and r - c - (0.0 if on_daemon_clock else tr.o_min) <= stale):
+                        if not (has_capture and c > last_capture and r - c - (0.0 if on_daemon_clock else tr.o_min) <= stale):
                             self._reject(body, COUNTER_NOT_ADVANCING)
                             tr.streak = 0
                             continue
                         self._reject(body, COUNTER_RESET)  # a restarted sender: resume from scratch
                         tr.recovering = True
                         tr.streak = 0
-                    if has_capture and c <= tr.capture:
+                    if has_capture and c <= last_capture:
                         self._reject(body, CAPTURE_NOT_ADVANCING)
                         tr.streak = 0
                         continue
-                    if (c - tr.capture) - (r - tr.receive) > stale:
+                    if (c - last_capture) - (r - tr.receive) > stale:
                         self._reject(body, CAPTURE_AHEAD)
                         tr.streak = 0
                         continue
@@ -227,22 +229,26 @@ class PoseGate:
                     tr.streak = 0
                     continue
                 recovering = tr.recovering
-                if not recovering and tr.pose is not None and now - tr.mapped > stale + 1e-12:
+                if not recovering and tr.pose is not None and now - tr.mapped > stale_after:
                     recovering = tr.recovering = True  # stale: the old track is no jump reference
                     tr.streak = 0
                 prev = None if recovering and tr.streak == 0 else tr.prev_pose
                 if prev is not None:
-                    dt = c - tr.capture
+                    dt = c - last_capture
                     if dt < h:
                         dt = h
-                    turn = (theta - prev[2] + pi) % TWO_PI - pi
-                    if hypot(x - prev[0], y - prev[1]) > v_max * dt or abs(turn) > w_max * dt:
+                    x_prev, y_prev, theta_prev = prev
+                    turn = (theta - theta_prev + pi) % TWO_PI - pi
+                    if hypot(x - x_prev, y - y_prev) > v_max * dt or abs(turn) > w_max * dt:
                         self._reject(body, POSE_JUMP)
                         tr.streak = 0
                         continue
                 if type(pose) is not Pose:
                     pose = Pose(float(x), float(y), float(theta))
-                tr.counter, tr.capture, tr.receive, tr.prev_pose = n, c, r, pose
+                tr.counter = n
+                tr.capture = c
+                tr.receive = r
+                tr.prev_pose = pose
                 if not on_daemon_clock:
                     buckets = tr.buckets
                     if not buckets or r - tr.bucket_start >= span or o < buckets[-1]:

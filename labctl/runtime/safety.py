@@ -92,6 +92,7 @@ class SafetyState:
     stopped: dict[str, frozenset[str]] = field(default_factory=dict)
     clear_since: dict[str, float] = field(default_factory=dict)
     last_wheels: dict[str, tuple[float, float]] = field(default_factory=dict)
+    """Wheel speeds (right, left) [rad/s] last applied per robot; (0, 0) before its first command."""
     estop_reason: str | None = None
 
 
@@ -117,11 +118,13 @@ class SafetySupervisor:
         wanted = set(graph.order if controlled is None else controlled)
         self.robots = [r for r in graph.order if r in wanted]
         self.known = set(graph.order)
-        self.state = SafetyState(latched={r: set() for r in self.robots})
+        self.state = SafetyState(latched={r: set() for r in self.robots}, last_wheels={r: (0.0, 0.0) for r in self.robots})
         self.events: list[SafetyEvent] = []
         self._chains = {r: self._leader_chain(r) for r in self.robots}
         if leader_chain == "direct":
             self._chains = {r: chain[:1] for r, chain in self._chains.items()}
+        self._robot_chains = list(self._chains.items())
+        """(robot, the leaders whose stale pose stops it) in formation order."""
         self._max_wheel_step = limits.wheel_accel_max * h
         self._leader = {r: graph.leader_of[r] for r in self.robots}
         self._wheels = {r: (g, g.wheel_radius, g.wheel_speed_max, g.half_base) for r, g in self.geometry.items()}
@@ -183,7 +186,7 @@ class SafetySupervisor:
         fence = lim.geofence
         (x_lo, x_hi), (y_lo, y_hi) = self._fence
         chains = self._chains
-        for name in self.robots:
+        for name, chain in self._robot_chains:
             pose = fresh.get(name)
             res = results.get(name)
             if (
@@ -194,7 +197,7 @@ class SafetySupervisor:
                 and x_lo <= pose.x <= x_hi
                 and y_lo <= pose.y <= y_hi
             ):
-                for leader in chains[name]:
+                for leader in chain:
                     if leader not in fresh:
                         break
                 else:
@@ -204,7 +207,7 @@ class SafetySupervisor:
                 found.add(STALE)
             elif fence is not None and not (x_lo <= pose.x <= x_hi and y_lo <= pose.y <= y_hi):
                 found.add(GEOFENCE)
-            for leader in chains[name]:
+            for leader in chain:
                 if leader not in fresh:
                     found.add(STALE_LEADER)
                     break
@@ -259,11 +262,13 @@ class SafetySupervisor:
             for name, reason in extra_stops.items():
                 if name in st.latched:
                     conditions.setdefault(name, set()).add(reason)
+        all_latched, stopped, limit = st.latched, st.stopped, self._limit
+        if not conditions and not stopped and not any(all_latched.values()):
+            return {name: limit(name, results[name].command) for name in self.robots}  # nothing to stop, hold or resume
         applied: dict[str, Vector2] = {}
         manual = lim.resume == "manual"
         halted: set[str] = set()  # robots with a stop reason this tick (their followers stop)
         leader_of = self._leader
-        all_latched, stopped, limit = st.latched, st.stopped, self._limit
         for name in self.robots:
             latched = all_latched[name]
             now_reasons = conditions.get(name)
@@ -319,10 +324,11 @@ class SafetySupervisor:
             w_r, w_l = w_r * scale, w_l * scale
             changed = True
         last_wheels = self.state.last_wheels
-        prev_r, prev_l = last_wheels.get(name, (0.0, 0.0))
+        prev_r, prev_l = last_wheels[name]
         max_step = self._max_wheel_step
         dr, dl = w_r - prev_r, w_l - prev_l
-        big = abs(dr) if abs(dr) > abs(dl) else abs(dl)
+        step_r, step_l = abs(dr), abs(dl)
+        big = step_r if step_r > step_l else step_l
         if big > max_step:
             scale = max_step / big
             w_r, w_l = prev_r + dr * scale, prev_l + dl * scale
