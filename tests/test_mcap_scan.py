@@ -12,7 +12,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from labctl.session.mcap_scan import ChunkedLog, McapDamage, scan_messages
-from labctl.session.reader import _log_messages
+from labctl.session.log_records import log_messages as _log_messages
 
 
 def _reference(buf: bytes) -> list[tuple[str, int, bytes]]:

@@ -3,19 +3,23 @@ log's own models, the same values as a plain JSON decode, and ``inputs_only`` fo
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
+import threading
 
 import orjson
 import pytest
 
-from labctl.session.files import read_log_bytes
-from labctl.session.format import TOPIC_FRAME, TOPIC_TICK, TOPIC_TRUTH
+from labctl.session.files import LOG_FILE, read_log_bytes
+from labctl.session.format import TOPIC_FRAME, TOPIC_TICK, TOPIC_TRUTH, SessionError
 from labctl.session.mcap_scan import scan_messages
 from labctl.session.reader import read_session
 from labctl.session.record_checks import TOPIC_MODELS, RecordError, decoder, problem
 from labctl.session.recorder import SessionRecorder
 from labctl.session.replay import verify
+from labctl.session.replay_inputs import read_in_child, read_packed
 from labctl.sim.experiment import simulate
 from tests.conftest import load
 
@@ -43,12 +47,48 @@ def test_every_record_reads_as_the_plain_json_decode_bit_for_bit(session_folder)
 
 def test_inputs_only_keeps_what_a_verify_uses_and_verifies_the_same(session_folder):
     full, lean = read_session(session_folder), read_session(session_folder, inputs_only=True)
-    assert lean.inputs_only and not lean.truth and full.truth
-    assert lean.ticks == [{k: v for k, v in rec.items() if k != "robots"} for rec in full.ticks]
-    assert lean.frames == full.frames and lean.events == full.events
+    assert lean.inputs_only and not lean.truth and not lean.ticks and full.truth
+    assert list(lean.tick_inputs()) == list(full.tick_inputs())
+    assert lean.tick_count == full.tick_count == 200 and lean.duration_s == full.duration_s
+    assert lean.events == full.events and lean.summary_line() == full.summary_line()
     assert verify(lean) == verify(full) and verify(lean).identical
     with pytest.raises(ValueError, match="inputs_only"):
         lean.to_runlog()
+
+
+def test_the_child_reads_the_same_inputs_bit_for_bit_and_is_reaped(session_folder):
+    here = read_packed(session_folder / LOG_FILE)
+    child = read_in_child(session_folder / LOG_FILE)
+    assert child is not None
+    there = child.result()
+    assert orjson.dumps(there.inputs.rows) == orjson.dumps(here.inputs.rows)  # shortest round-trip text: same doubles
+    assert orjson.dumps(there.inputs.keys) == orjson.dumps(here.inputs.keys)
+    assert (there.events, there.truncated, there.problem) == (here.events, here.truncated, here.problem)
+    assert list(there.inputs) == list(here.inputs)
+    with pytest.raises(ChildProcessError):
+        os.waitpid(child.pid, os.WNOHANG)
+
+
+def test_a_child_that_cannot_deliver_leaves_the_read_to_this_process(session_folder):
+    child = read_in_child(session_folder / LOG_FILE)
+    os.kill(child.pid, signal.SIGKILL)
+    session = read_session(session_folder, inputs_only=True, child=child)
+    assert session.tick_count == 200 and verify(session).identical
+    with pytest.raises(ChildProcessError):
+        os.waitpid(child.pid, os.WNOHANG)
+    child = read_in_child(session_folder / LOG_FILE)
+    with pytest.raises(SessionError, match="no such session folder"):  # the parent's checks come first
+        read_session(session_folder / "missing", inputs_only=True, child=child)
+    with pytest.raises(ChildProcessError):
+        os.waitpid(child.pid, os.WNOHANG)
+    stop = threading.Event()
+    thread = threading.Thread(target=stop.wait, args=(10,))
+    thread.start()
+    try:
+        assert read_in_child(session_folder / LOG_FILE) is None  # a fork would not carry the thread
+    finally:
+        stop.set()
+        thread.join()
 
 
 def test_the_optional_fields_are_optional_and_null_only_where_the_reader_allows():
@@ -75,7 +115,7 @@ def test_a_malformed_record_ends_the_readable_part_even_where_a_verify_does_not_
     for inputs_only in (False, True):
         session = read_session(folder, inputs_only=inputs_only)
         assert session.truncated and f"{topic} record after tick 199: malformed" in session.problem, session.problem
-        assert len(session.ticks) == 200
+        assert session.tick_count == 200
 
 
 class _CraftingRecorder(SessionRecorder):
@@ -122,7 +162,7 @@ def test_every_integer_of_a_record_must_fit_in_int64():
 def test_a_frame_number_outside_int64_ends_the_readable_part_named_never_a_traceback(tmp_path):
     folder = _crafted(tmp_path / "crafted", 100, 2**63)  # the doubles the recorder packs hold it exactly
     session = read_session(folder, inputs_only=True)
-    assert session.truncated and len(session.ticks) == 100
+    assert session.truncated and session.tick_count == 100
     assert "/labctl/frame record after tick 99: malformed" in session.problem and "frame_number" in session.problem
     proc = _run_labctl("replay", str(folder), "-q")
     assert "Traceback" not in proc.stderr and proc.returncode == 0, proc.stderr

@@ -36,9 +36,10 @@ SESSIONS_KEYS = ("root", "sessions")
 SESSION_ITEM_KEYS = ("session", "path", "kind", "profile", "robots", "controller", "duration_s", "ticks",
                      "faults_total", "faults", "state", "problems", "reason")
 
-def open_session(ref: str, inputs_only: bool = False):
+def open_session(ref: str, inputs_only: bool = False, child=None):
     """A session read back; a damaged one with nothing to use is exit 1, a path that is not a
-    session (or one from a newer labctl) exit 2 — both one message, no traceback.
+    session (or one from a newer labctl) exit 2 — both one message, no traceback. ``child``:
+    its log already being read (see :func:`labctl.session.reader.read_session`).
 
     The records read (acyclic dicts and lists, ~1 million objects for a minute at 200 Hz) are
     moved out of the cyclic collector's sight (``gc.freeze``): otherwise the first collection
@@ -50,7 +51,7 @@ def open_session(ref: str, inputs_only: bool = False):
     from labctl.session.reader import SessionDamaged, read_session
 
     try:
-        session = read_session(ref, inputs_only)
+        session = read_session(ref, inputs_only, child)
     except SessionDamaged as exc:
         err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
         raise typer.Exit(1) from None  # the session's data is unusable: the run's record fails, not the input
@@ -91,12 +92,20 @@ def replay(
     first divergent tick and robot otherwise). With --controller/--set: a what-if comparison on
     the same recorded inputs (open loop). With --rerun: play the session back into Rerun.
     """
-    from labctl.session.replay import verify, what_if
-
     if as_json and rerun is not None:
         raise fail_with(LabctlError("--json does not apply to a --rerun playback"))
+    verifying = rerun is None and controller is None and not set_
     t_read = time.perf_counter()
-    s = open_session(session, inputs_only=rerun is None and controller is None and not set_)  # a verify needs no more
+    child = None
+    if verifying:  # the log is read in a child while this process imports the tick (on two cores)
+        from labctl.session.files import LOG_FILE
+        from labctl.session.reader import session_folder
+        from labctl.session.replay_inputs import read_in_child
+
+        child = read_in_child(session_folder(session) / LOG_FILE)
+    from labctl.session.replay import verify, what_if
+
+    s = open_session(session, inputs_only=verifying, child=child)  # a verify needs the inputs only
     t_read = time.perf_counter() - t_read
     if rerun is not None:
         from labctl.session.playback import play_to_rerun
@@ -116,7 +125,7 @@ def replay(
             raise fail_with(exc) from None
         recorded = s.to_runlog()
         with progress_bar("what-if", quiet) as bar:
-            task = bar.add_task("what-if", total=len(s.ticks))
+            task = bar.add_task("what-if", total=s.tick_count)
             t0 = time.perf_counter()
             alt = what_if(s, other, lambda d, t: bar.update(task, completed=d))
             wall = time.perf_counter() - t0
@@ -133,7 +142,7 @@ def replay(
                        "runs": [{"label": label, "robots": metrics_to_json(m)} for label, m in rows]})
         return
     with progress_bar("verify", quiet) as bar:
-        task = bar.add_task("verify", total=len(s.ticks))
+        task = bar.add_task("verify", total=s.tick_count)
         t0 = time.perf_counter()
         result = verify(s, lambda d, t: bar.update(task, completed=d))
         wall = time.perf_counter() - t0

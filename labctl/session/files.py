@@ -15,11 +15,13 @@ import json
 import math
 import stat
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from labctl.profile import Profile, parse_profile
 from labctl.session.format import FORMAT, FORMAT_VERSION, TOPIC_TICK, SessionError
 from labctl.session.mcap_scan import ChunkedLog, LogExtent, scan_extent
+
+if TYPE_CHECKING:
+    from labctl.profile import Profile
 
 META_FILE, PROFILE_FILE, LOG_FILE = "session.json", "profile.json", "log.mcap"
 JSON_LIMIT_BYTES = 4 << 20
@@ -157,6 +159,8 @@ def read_meta(folder: Path) -> dict[str, Any]:
 
 def read_profile(folder: Path) -> Profile:
     """The recorded (resolved) profile; SessionDamaged if it is missing or invalid."""
+    from labctl.profile import parse_profile  # here: reading a log (a replay's reader child) needs no profile models
+
     data = read_json_file(folder / PROFILE_FILE)
     try:
         return parse_profile(data, PROFILE_FILE)

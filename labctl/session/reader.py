@@ -9,41 +9,31 @@ or hand-edited log ends the readable part instead of crashing a replay.
 
 from __future__ import annotations
 
-import io
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from labctl.core.kinematics import Pose
-from labctl.gcpause import collector_paused
-from labctl.profile import Profile
-from labctl.runlog import STATUS_CODES, RunLog
-from labctl.runtime.ports import BodyStamp, PoseFrame
 from labctl.session.files import (
     LOG_FILE,
     META_FILE,
     SessionDamaged,
-    read_log_bytes,
     read_meta,
     read_profile,
     require_regular,
 )
-from labctl.session.format import (
-    STATUS_RECORDING,
-    TOPIC_EVENT,
-    TOPIC_FRAME,
-    TOPIC_TICK,
-    TOPIC_TRUTH,
-    SessionError,
-    status_of,
-)
-from labctl.session.mcap_scan import ChunkedLog, scan_messages
-from labctl.session.record_checks import RecordError, decoder, problem
+from labctl.session.format import STATUS_RECORDING, SessionError, status_of
+from labctl.session.log_records import read_log_records
+from labctl.session.record_checks import problem as record_problem
+from labctl.session.replay_inputs import ChildRead, ReplayInputs, TickInput, frame_of, read_packed
 
-__all__ = ["Session", "SessionDamaged", "SessionError", "read_session", "session_state", "faults_of"]
+if TYPE_CHECKING:
+    from labctl.profile import Profile
+    from labctl.runlog import RunLog
+    from labctl.runtime.ports import PoseFrame
+
+__all__ = ["Session", "SessionDamaged", "SessionError", "faults_of", "read_session", "session_folder", "session_state"]
 
 
 def session_state(meta: dict[str, Any]) -> str:
@@ -77,12 +67,28 @@ class Session:
     truncated: bool = False
     problem: str = ""
     inputs_only: bool = False
-    """Read with ``inputs_only``: the ticks lack ``robots`` and there is no truth (see read_session)."""
+    """Read with ``inputs_only``: no ticks, frames or truth, only ``inputs`` (see read_session)."""
+    inputs: ReplayInputs | None = None
+    """The recorded inputs a verify uses, packed (read with ``inputs_only``)."""
+
+    @property
+    def tick_count(self) -> int:
+        """Readable ticks."""
+        return len(self.inputs) if self.inputs is not None else len(self.ticks)
+
+    @property
+    def first_tick(self) -> int | None:
+        return self.inputs.first_tick if self.inputs is not None else self.ticks[0]["tick"] if self.ticks else None
+
+    @property
+    def last_tick(self) -> int | None:
+        return self.inputs.last_tick if self.inputs is not None else self.ticks[-1]["tick"] if self.ticks else None
 
     @property
     def duration_s(self) -> float:
         """Control time [s] the readable ticks span: first to last recorded tick, plus one tick."""
-        return 0.0 if not self.ticks else (max(self.ticks[-1]["tick"] - self.ticks[0]["tick"], 0) + 1) * self.profile.tick_s
+        first, last = self.first_tick, self.last_tick
+        return 0.0 if first is None or last is None else (max(last - first, 0) + 1) * self.profile.tick_s
 
     @property
     def recorded_ticks(self) -> int | None:
@@ -100,30 +106,35 @@ class Session:
     def frame(self, tick: int) -> PoseFrame | None:
         """The pose frame tick ``tick`` read, as the daemon saw it (None if none)."""
         f = self.frames.get(tick)
-        if f is None:
-            return None
-        make = Pose._make
-        poses = {b: make(p) if None not in p else _pose(p) for b, p in f["poses"].items()}
-        stamps = f.get("stamps")
-        if stamps is not None:
-            stamps = {b: BodyStamp(int(n), c, r) for b, (n, c, r) in stamps.items()}
-        return PoseFrame(
-            f["frame_number"], f["receive_time"], poses, f["capture_time"], stamps, bool(f.get("capture_on_daemon_clock"))
-        )
+        return None if f is None else frame_of(f)
+
+    def tick_inputs(self) -> Iterator[TickInput]:
+        """Per readable tick: (k, now [s], link_up, requests, extra_stops, frame, recorded applied)."""
+        if self.inputs is not None:
+            yield from self.inputs
+            return
+        for rec in self.ticks:
+            k = rec["tick"]
+            yield k, rec["now"], rec["link_up"], rec.get("requests", []), rec.get("extra_stops"), self.frame(k), rec["applied"]
 
     def summary_line(self) -> str:
-        readable = f"{len(self.ticks)} ticks ({self.duration_s:.2f} s)"
+        readable = f"{self.tick_count} ticks ({self.duration_s:.2f} s)"
         recorded = self.recorded_ticks
-        if recorded is not None and recorded > len(self.ticks):
+        if recorded is not None and recorded > self.tick_count:
             readable += f" of {recorded} recorded ({recorded * self.profile.tick_s:.2f} s)"
         if self.truncated:
-            return f"truncated log: readable up to tick {self.ticks[-1]['tick'] if self.ticks else '-'}, {readable}; {self.problem}"
+            last = self.last_tick
+            return f"truncated log: readable up to tick {'-' if last is None else last}, {readable}; {self.problem}"
         return readable
 
     def to_runlog(self) -> RunLog:
         """The session's ticks as a RunLog (for metrics and figures)."""
         if self.inputs_only:
             raise ValueError(f"{self.path}: read with inputs_only, without the controllers' state a run log needs")
+        import numpy as np
+
+        from labctl.runlog import STATUS_CODES, RunLog
+
         names = list(self.profile.graph().order)
         leader_of = dict(self.profile.graph().leader_of)
         n, r = len(self.ticks), len(names)
@@ -176,43 +187,10 @@ class Session:
         )
 
 
-def _pose(values: list) -> Pose:
-    """A recorded [x, y, θ] as a Pose; null (a non-finite value when recorded) reads as NaN
-    (the reader's records hold floats: a recorded integer was read as a float)."""
-    x, y, theta = values
-    if type(x) is float and type(y) is float and type(theta) is float:
-        return Pose(x, y, theta)
-    return Pose(*(math.nan if v is None else float(v) for v in values))
-
-
-def _log_messages(path: Path) -> Iterator[tuple[str, bytes | memoryview]]:
-    """(topic, data) of every message: the fast scanner for labctl's logs (streamed or
-    finalised), the generic ``mcap`` reader for chunks it cannot decompress."""
-    buf = read_log_bytes(path.parent) if path.name == LOG_FILE else path.read_bytes()
-    scanned = 0
-    try:
-        for topic, _, data in scan_messages(buf):
-            scanned += 1
-            yield topic, data
-        return
-    except ChunkedLog:
-        if scanned:
-            raise
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
-
-    channels: dict[int, str] = {}
-    for record in StreamReader(io.BytesIO(buf)).records:
-        if isinstance(record, Channel):
-            channels[record.id] = record.topic
-        elif isinstance(record, Message):
-            yield channels.get(record.channel_id, "?"), record.data
-
-
 def _malformed(topic: str, rec: object) -> str:
     """What is wrong with a decoded record, as the tools use it ('' if nothing): the rules of
     :mod:`labctl.session.record_checks`, which the reader applies while decoding."""
-    return problem(topic, rec)
+    return record_problem(topic, rec)
 
 
 def _check_against_profile(meta: dict[str, Any], profile: Profile) -> None:
@@ -230,26 +208,34 @@ def _check_against_profile(meta: dict[str, Any], profile: Profile) -> None:
         raise SessionDamaged(f"{META_FILE}: field 'tick_path' is {meta['tick_path']!r}, expected one of {', '.join(PATHS)}")
 
 
-_OWN_TOPICS = frozenset({TOPIC_TICK, TOPIC_FRAME, TOPIC_TRUTH, TOPIC_EVENT})
+def session_folder(path: str | Path) -> Path:
+    """The session folder ``path`` names (the folder, or its log.mcap or session.json)."""
+    folder = Path(path)
+    if folder.is_file() and folder.name in (LOG_FILE, META_FILE):
+        folder = folder.parent
+    return folder
 
 
-class _Malformed(ValueError):
-    """A decoded record does not have the fields and types the tools use."""
-
-
-def read_session(path: str | Path, inputs_only: bool = False) -> Session:
+def read_session(path: str | Path, inputs_only: bool = False, child: ChildRead | None = None) -> Session:
     """Read a session folder. SessionError (exit 2) if it is not a labctl session or was written
     by a newer labctl; SessionDamaged (exit 1) if its files are missing, unreadable or hold no
     tick — each naming the file and, for the log, how much was readable.
 
     Every message is decoded and checked, so damage anywhere in the log is found and reported.
-    With ``inputs_only`` (all a bit-for-bit replay uses), the ticks' recorded controller state
-    (``robots``) and the simulation's truth are decoded and checked but not kept: a minute at
-    200 Hz is then about half as many objects to build.
+    With ``inputs_only`` (all a bit-for-bit replay uses) the Session holds the recorded inputs
+    packed (``inputs``: :mod:`labctl.session.replay_inputs`) instead of the records; ``child``
+    is then the log already being read by :func:`~labctl.session.replay_inputs.read_in_child`
+    for this session (its result is taken when it has one, else the log is read here; the
+    child is reaped in any case).
     """
-    folder = Path(path)
-    if folder.is_file() and folder.name in (LOG_FILE, META_FILE):
-        folder = folder.parent
+    try:
+        return _read(session_folder(path), inputs_only, child)
+    finally:
+        if child is not None:
+            child.cancel()
+
+
+def _read(folder: Path, inputs_only: bool, child: ChildRead | None) -> Session:
     if not folder.is_dir():
         raise SessionError(f"{folder}: no such session folder")
     if not (folder / META_FILE).exists() and not (folder / LOG_FILE).exists():
@@ -265,47 +251,24 @@ def read_session(path: str | Path, inputs_only: bool = False) -> Session:
         require_regular(log_path)
     except SessionDamaged as exc:
         raise SessionDamaged(f"{folder}: damaged session: {exc}") from None
-    ticks: list[dict[str, Any]] = []
-    frames: dict[int, dict[str, Any]] = {}
-    events: list[dict[str, Any]] = []
-    truth: dict[int, dict[str, Any]] = {}
-    truncated, problem = False, ""
+    inputs = None
+    if inputs_only:
+        packed = None if child is None else child.result()
+        if packed is None:
+            packed = read_packed(log_path)
+        inputs, events, truncated, problem = packed.inputs, packed.events, packed.truncated, packed.problem
+        ticks, frames, truth, n = [], {}, {}, len(inputs)
+    else:
+        records = read_log_records(log_path)
+        ticks, frames, events, truth = records.ticks, records.frames, records.events, records.truth
+        truncated, problem, n = records.truncated, records.problem, len(records.ticks)
     finalized = meta.get("status") != STATUS_RECORDING
-    decoders = {topic: decoder(topic).decode for topic in _OWN_TOPICS}
-    with collector_paused():
-        try:
-            for topic, data in _log_messages(log_path):
-                decode = decoders.get(topic)
-                if decode is None:
-                    continue  # the Foxglove view of the formation: derived, not read back
-                try:
-                    record = decode(data)
-                except RecordError as exc:
-                    where = f"after tick {ticks[-1]['tick']}" if ticks else "before the first tick"
-                    raise _Malformed(f"{topic} record {where}: malformed: {exc}") from None
-                if topic == TOPIC_TICK:
-                    if inputs_only:
-                        del record["robots"]
-                    ticks.append(record)
-                elif topic == TOPIC_FRAME:
-                    frames[record["tick"]] = record
-                elif topic == TOPIC_TRUTH:
-                    if not inputs_only:
-                        truth[record["tick"]] = record
-                elif topic == TOPIC_EVENT:
-                    events.append(record)
-        except Exception as exc:  # any decoding failure ends the readable part; keep what came before
-            truncated = True
-            if isinstance(exc, _Malformed):
-                problem = str(exc)
-            else:
-                problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-    if not ticks:
+    if not n:
         if truncated:
             raise SessionDamaged(f"{log_path}: corrupted log, nothing readable ({problem})")
         raise SessionDamaged(f"{log_path}: the log holds no ticks (run {session_state(meta)}: {meta.get('reason', 'no reason recorded')})")
-    if not truncated and finalized and type(meta.get("ticks")) is int and meta["ticks"] > len(ticks):
-        truncated, problem = True, f"session.json says {meta['ticks']} ticks were recorded, the log holds {len(ticks)}"
+    if not truncated and finalized and type(meta.get("ticks")) is int and meta["ticks"] > n:
+        truncated, problem = True, f"session.json says {meta['ticks']} ticks were recorded, the log holds {n}"
     if not finalized and truncated:
         problem = f"session never finalised (killed or still running); {problem}"
-    return Session(folder, meta, profile, ticks, frames, events, truth, truncated, problem, inputs_only)
+    return Session(folder, meta, profile, ticks, frames, events, truth, truncated, problem, inputs_only, inputs)

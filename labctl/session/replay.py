@@ -13,13 +13,15 @@ have moved.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, cast
+from typing import TYPE_CHECKING, Callable, Mapping, cast
 
 from labctl.gcpause import collector_paused
 from labctl.profile import Profile
-from labctl.runlog import RunLog, RunLogBuilder
-from labctl.runtime.control_tick import ControlTick
+from labctl.runtime.control_tick import ControlTick, TickOutput
 from labctl.session.reader import Session
+
+if TYPE_CHECKING:
+    from labctl.runlog import RunLog
 
 
 @dataclass(frozen=True)
@@ -45,29 +47,31 @@ class VerifyResult:
 
 
 def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], None] | None,
-           on_tick: Callable[[dict, object, ControlTick], bool] | None = None, record: bool = True) -> RunLog | None:
+           on_tick: Callable[[int, Mapping, TickOutput, ControlTick], bool] | None = None,
+           record: bool = True) -> RunLog | None:
+    """The recorded inputs through a fresh tick of ``profile``; ``on_tick(k, recorded applied,
+    output, tick)`` after each tick (False stops); the run log of the re-run when ``record``."""
     controlled = session.meta.get("controlled")
     tick = ControlTick(profile, controlled, session.meta.get("leader_chain", "full"), session.meta.get("tick_path", "auto"))
-    names = list(tick.graph.order)
-    log = RunLogBuilder(names, dict(tick.graph.leader_of), profile.controller, profile.tick_s)
-    total = len(session.ticks)
+    log = None
+    if record:
+        from labctl.runlog import RunLogBuilder
+
+        log = RunLogBuilder(list(tick.graph.order), dict(tick.graph.leader_of), profile.controller, profile.tick_s)
+    total = session.tick_count
+    estop, clear, run = tick.supervisor.estop, tick.supervisor.clear, tick.run
     with collector_paused():
-        for i, rec in enumerate(session.ticks):
-            k = rec["tick"]
-            for kind, reason in rec.get("requests", ()):
-                if kind == "estop":
-                    tick.supervisor.estop(k, rec["now"], reason)
-                else:
-                    tick.supervisor.clear(k, rec["now"], reason)
-            frame = session.frame(k)
-            out = tick.run(k, frame, rec["link_up"], rec["now"], rec.get("extra_stops") or None)
-            if record:
+        for i, (k, now, link_up, requests, extra_stops, frame, applied) in enumerate(session.tick_inputs()):
+            for kind, reason in requests:
+                (estop if kind == "estop" else clear)(k, now, reason)
+            out = run(k, frame, link_up, now, extra_stops or None)
+            if log is not None:
                 log.record(out, frame.poses if frame is not None else {})
-            if on_tick is not None and not on_tick(rec, out, tick):
+            if on_tick is not None and not on_tick(k, applied, out, tick):
                 break
             if progress is not None and (i % 500 == 0 or i == total - 1):
                 progress(i + 1, total)
-    if not record:
+    if log is None:
         return None
     return log.build({"profile": profile.name, "front_point_l": profile.geometry.front_point_l, "replay_of": str(session.path)})
 
@@ -77,16 +81,16 @@ def verify(session: Session, progress: Callable[[int, int], None] | None = None)
     found: list[Divergence] = []
     counted = [0, 0]
 
-    def compare(rec: dict, out, tick: ControlTick) -> bool:
+    def compare(k: int, recorded: Mapping, out: TickOutput, tick: ControlTick) -> bool:
         counted[0] += 1
-        recorded, replayed = rec["applied"], out.applied
+        replayed = out.applied
         for name in tick.supervisor.robots:  # formation order: the first divergent robot is named
             r, p = recorded.get(name), replayed.get(name)
             if r is None and p is None:
                 continue
             counted[1] += 1
             if r is None or p is None or r[0] != p[0] or r[1] != p[1]:
-                found.append(Divergence(rec["tick"], name, None if r is None else (r[0], r[1]), p))
+                found.append(Divergence(k, name, None if r is None else (r[0], r[1]), p))
                 return False
         return True
 
@@ -96,4 +100,4 @@ def verify(session: Session, progress: Callable[[int, int], None] | None = None)
 
 def what_if(session: Session, profile: Profile, progress: Callable[[int, int], None] | None = None) -> RunLog:
     """The recorded inputs through ``profile`` (open loop); returns the what-if run log."""
-    return cast(RunLog, _rerun(session, profile, progress))
+    return cast("RunLog", _rerun(session, profile, progress))
