@@ -3,6 +3,7 @@ robot's controller): start-up, the run, and a session finalised whatever happene
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 from dataclasses import asdict
@@ -15,6 +16,7 @@ from rich.table import Table
 
 from labctl import settings
 from labctl.cli.common import (
+    EXIT_BAD_INPUT,
     AllowUncertified,
     app,
     certificate_gate,
@@ -169,63 +171,61 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
     except (OSError, SessionError) as exc:
         raise fail_with(SessionError(f"cannot create a session under {out}: {exc}")) from None
     err_console.print(f"session: {folder}")
-    consumers: list = [recorder]
-    rerun_sink = None
-    if target is not None:
-        from labctl.telemetry.rerun import RerunTelemetry
-
-        rerun_sink = RerunTelemetry(p, target, recording_name=folder.name)
-        rerun_sink.start()
-        consumers.append(rerun_sink)
-        err_console.print(f"rerun: {target.describe()}")
-    extra: dict = {}
-    from labctl.agents.access import install_supervisor_access
-
-    try:  # credentials in memory (a memfd), gone with the process even after SIGKILL
-        secret = install_supervisor_access(p, context.shared)
-    except LabctlError as exc:
-        raise fail_with(exc) from None
-    if secret is not None:
-        err_console.print("access control: on (least privilege per principal, derived from the profile)")
-    if p.agents.robots:
-        from labctl.agents.supervisor import AgentSupervisor
-
-        supervisor = AgentSupervisor(p, context)
-
-        async def close_supervisor() -> None:
-            supervisor.publish_control(False, "supervisor: run ended")
-            await supervisor.close()
-
-        extra = dict(
-            controlled=central, merge_out=supervisor.merge, preflight_checks=[supervisor.preflight],
-            start_at=supervisor.start_at, on_estop=supervisor.publish_estop,
-            open_extra=supervisor.open, close_extra=close_supervisor,
-        )
-        err_console.print(f"supervisor mode: agents {', '.join(p.agents.robots)} compute their own robots")
-    from labctl.security import InsecureSetupError, unenforced
-
-    refusal = unenforced(exposure, context.shared)
-    if refusal is not None:
-        if rerun_sink is not None:
-            rerun_sink.close()
-        recorder.finalize(exit_code=2, reason=refusal)
-        raise fail_with(InsecureSetupError(refusal))
-    daemon = Daemon(
-        p, clock, source, links, dry_run=dry_run, status=None if virtual else show,
-        status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
-        telemetry=consumers, context=context, **extra,
-    )
-
-    awake = keep_awake(keep_cpu_awake, virtual)
+    started = contextlib.ExitStack()  # what is started from here on, closed (last first) on every way out
+    if hasattr(clock, "close"):
+        started.callback(clock.close)
+    supervisor = None
     try:
-        outcome = asyncio.run(daemon.run())
-    finally:
+        consumers: list = [recorder]
+        rerun_sink = None
+        if target is not None:
+            from labctl.telemetry.rerun import RerunTelemetry
+
+            rerun_sink = RerunTelemetry(p, target, recording_name=folder.name)
+            started.callback(rerun_sink.close)  # nothing left to do once the daemon closed it
+            consumers.append(rerun_sink)
+            err_console.print(f"rerun: {target.describe()}")
+        extra: dict = {}
+        from labctl.agents.access import install_supervisor_access
+
+        secret = install_supervisor_access(p, context.shared)  # credentials in a memfd, gone with the process
         if secret is not None:
-            secret.close()
-        if awake is not None:
-            awake.stop()
-        if hasattr(clock, "close"):
-            clock.close()
+            started.callback(secret.close)
+            err_console.print("access control: on (least privilege per principal, derived from the profile)")
+        if p.agents.robots:
+            from labctl.agents.supervisor import AgentSupervisor
+
+            supervisor = AgentSupervisor(p, context)
+
+            async def close_supervisor() -> None:
+                supervisor.publish_control(False, "supervisor: run ended")
+                await supervisor.close()
+
+            extra = dict(
+                controlled=central, merge_out=supervisor.merge, preflight_checks=[supervisor.preflight],
+                start_at=supervisor.start_at, on_estop=supervisor.publish_estop,
+                open_extra=supervisor.open, close_extra=close_supervisor,
+            )
+            err_console.print(f"supervisor mode: agents {', '.join(p.agents.robots)} compute their own robots")
+        from labctl.security import InsecureSetupError, unenforced
+
+        refusal = unenforced(exposure, context.shared)
+        if refusal is not None:
+            raise InsecureSetupError(refusal)
+        daemon = Daemon(
+            p, clock, source, links, dry_run=dry_run, status=None if virtual else show,
+            status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
+            telemetry=consumers, context=context, **extra,
+        )
+        start_placed(started, keep_cpu_awake, virtual, rerun_sink)
+    except BaseException as exc:  # a start-up failure or signal: what started is closed, the session says why
+        started.close()
+        end_session_early(recorder, exc)
+        if isinstance(exc, LabctlError):
+            raise fail_with(exc) from None
+        raise
+    with started:
+        outcome = asyncio.run(daemon.run())
     if p.agents.robots and supervisor.start_unix is not None:
         recorder.meta["start_unix"] = supervisor.start_unix  # the run's identity for labctl merge
     from labctl.runtime.signals import signals_deferred
@@ -234,6 +234,33 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
         finish_run(p, outcome, recorder, rerun_sink, folder, mode, dry_run, live)
     code = outcome.exit_code if late_signal.exit_code is None or outcome.exit_code != 0 else late_signal.exit_code
     exit_clear_of_abandoned_calls(code)
+
+
+def start_placed(started: contextlib.ExitStack, keep_cpu_awake: KeepAwakeMode, virtual: bool, rerun_sink) -> None:
+    """The tick's CPU placement first (``--keep-cpu-awake``: this thread pinned, a spinner there),
+    then the Rerun writer, which reads that placement when it starts and moves off the tick's CPU
+    (:func:`labctl.telemetry.rerun.child.writer_cpus`); both closed by ``started``."""
+    awake = keep_awake(keep_cpu_awake, virtual)
+    if awake is not None:
+        started.callback(awake.stop)
+    if rerun_sink is not None:
+        rerun_sink.start()
+
+
+def end_session_early(recorder, exc: BaseException) -> None:
+    """Finalise the session of a run that failed or was interrupted before ticking: exit 2 for a
+    user error, the signal's code, else 4 (signals deferred while writing)."""
+    from labctl.runtime.outcome import EXIT_FAULT
+    from labctl.runtime.signals import Interrupted, signals_deferred
+
+    if isinstance(exc, LabctlError):
+        code, reason = EXIT_BAD_INPUT, str(exc)
+    elif isinstance(exc, Interrupted):
+        code, reason = exc.exit_code, f"{exc} during start-up"
+    else:
+        code, reason = EXIT_FAULT, f"fault during start-up: {type(exc).__name__}: {exc}"
+    with signals_deferred():
+        recorder.finalize(exit_code=code, reason=reason)
 
 
 ABANDONED_CALLS_WAIT_S = 1.0
