@@ -8,8 +8,10 @@
 
 Each slice is a fresh process (``--one-slice``) running one real-time daemon
 (``bench_telemetry.run_slice``: RealTimeClock, the sim drivers of paper-exp1-adrc, h = 5 ms),
-set up as ``labctl run`` sets itself up: SCHED_FIFO (when permitted) taken *before* the Rerun
-writer starts, the keep-awake pin (``--keep-cpu-awake``) after it. The order of the variants
+set up as ``labctl run`` sets itself up: SCHED_FIFO (when permitted), then the keep-awake pin
+(``--keep-cpu-awake``), then the Rerun writer, which moves off the pinned CPU. ``--orders
+pin-first,writer-first`` adds the order ``labctl run`` had before (writer started before the
+pin: it stays on every CPU) as variants ``…/writer-first`` in the same rounds. The order of the variants
 rotates every round, so the machine's noise hits each alike. ``--baseline REV`` adds the same
 variants run with the code of REV (a temporary git worktree, :mod:`worktrees`, on PYTHONPATH; or
 an existing checkout given as a directory), in the same rounds.
@@ -41,6 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from worktrees import code_tree, tree_env
 
 VARIANTS = ("off", "serve", "save")
+ORDERS = ("pin-first", "writer-first")
 LIMIT = 1.10
 """The issue's criterion: p99 with Rerun on ≤ 1.10 × p99 with Rerun off."""
 
@@ -66,10 +69,13 @@ def one_slice(args: argparse.Namespace) -> dict:
     awake = None
 
     class Sink(bench_telemetry.RerunTelemetry):  # type: ignore[misc, valid-type]
-        def start(self) -> None:  # the keep-awake pin after the writer started, as labctl run does
+        def start(self) -> None:  # pin-first: as labctl run does; writer-first: as it did before
             nonlocal awake
+            if args.order == "pin-first":
+                awake = start_if_wanted(args.keep_cpu_awake)
             super().start()
-            awake = start_if_wanted(args.keep_cpu_awake)
+            if args.order == "writer-first":
+                awake = start_if_wanted(args.keep_cpu_awake)
 
     bench_telemetry.RerunTelemetry = Sink
     if variant == "off":
@@ -92,11 +98,11 @@ def one_slice(args: argparse.Namespace) -> dict:
             "pinned": awake is not None, "code": str(Path(sys.modules["labctl"].__file__).resolve().parent.parent)}
 
 
-def run_one(args: argparse.Namespace, variant: str, code: Path | None) -> dict:
+def run_one(args: argparse.Namespace, variant: str, code: Path | None, order: str) -> dict:
     """One slice in a fresh process; ``code``: a checkout whose labctl it imports (None: this one)."""
     env = tree_env(code) if code is not None else dict(os.environ)
     cmd = [sys.executable, __file__, "--one-slice", variant, "--slice", str(args.slice), "--port", str(args.port),
-           "--warmup", str(args.warmup), "--keep-cpu-awake", args.keep_cpu_awake] + ([] if args.fifo else ["--no-fifo"])
+           "--warmup", str(args.warmup), "--keep-cpu-awake", args.keep_cpu_awake, "--order", order] + ([] if args.fifo else ["--no-fifo"])
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.slice * 4 + 120,
                           check=False)
     try:
@@ -141,6 +147,9 @@ def main() -> None:
     parser.add_argument("--resamples", type=int, default=10000, help="bootstrap resamples")
     parser.add_argument("--no-fifo", dest="fifo", action="store_false", help="do not try SCHED_FIFO")
     parser.add_argument("--keep-cpu-awake", choices=[m.value for m in KeepAwakeMode], default="auto")
+    parser.add_argument("--orders", default="pin-first",
+                        help="comma list of pin-first (labctl run now), writer-first (before): keep-awake pin vs writer start")
+    parser.add_argument("--order", choices=ORDERS, default="pin-first", help=argparse.SUPPRESS)
     parser.add_argument("--one-slice", choices=VARIANTS, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one_slice:
@@ -156,31 +165,33 @@ def main() -> None:
 def compare(args: argparse.Namespace, base: Path | None) -> None:
     """The interleaved rounds of every variant, for this checkout and ``base`` (a source tree, or None); the table."""
     variants = ["off"] + [v for v in args.variants.split(",") if v in VARIANTS and v != "off"]
-    codes: list[tuple[str, Path | None]] = [("", None)] + ([("@base", base)] if base is not None else [])
-    runs = [(v + tag, v, code) for tag, code in codes for v in variants]
-    rounds: dict[str, list[dict]] = {name: [] for name, _, _ in runs}
+    orders = [o for o in args.orders.split(",") if o in ORDERS] or ["pin-first"]
+    trees: list[tuple[str, Path | None]] = [("", None)] + ([("@base", base)] if base is not None else [])
+    codes = [(tag + ("" if order == "pin-first" else f"/{order}"), code, order) for tag, code in trees for order in orders]
+    runs = [(v + tag, v, code, order) for tag, code, order in codes for v in variants]
+    rounds: dict[str, list[dict]] = {name: [] for name, _, _, _ in runs}
     load_before = _loadavg()
     for r in range(args.rounds):
-        order = runs[r % len(runs):] + runs[: r % len(runs)]
-        for name, v, code in order:
-            rounds[name].append(run_one(args, v, code))
-        print(f"  round {r + 1}/{args.rounds} ({', '.join(n for n, _, _ in order)}), load {_loadavg()}",
+        turn = runs[r % len(runs):] + runs[: r % len(runs)]
+        for name, v, code, order in turn:
+            rounds[name].append(run_one(args, v, code, order))
+        print(f"  round {r + 1}/{args.rounds} ({', '.join(n for n, _, _, _ in turn)}), load {_loadavg()}",
               file=sys.stderr, flush=True)
     first = rounds["off"][0]
     print(f"{args.rounds} rounds × {args.slice:g} s slices per variant (fresh process each), h = 5 ms, "
           f"{os.cpu_count()} CPUs; SCHED_FIFO {'used' if first['fifo'] else 'not used'}, "
           f"tick pinned {'yes' if first['pinned'] else 'no'}; load average {load_before} → {_loadavg()}")
-    for tag, _ in codes:
+    for tag, _, _ in codes:
         print(f"code{tag or ''}: {rounds['off' + tag][0].get('code', '?')}")
-    print(f"{'variant':<12}{'p99 µs':>9}{'max µs':>9}{'missed':>8}{'drops':>7}"
+    print(f"{'variant':<20}{'p99 µs':>9}{'max µs':>9}{'missed':>8}{'drops':>7}"
           f"{'p99 / off, paired: median [95 % CI]':>38}  verdict")
-    for tag, _ in codes:
+    for tag, _, _ in codes:
         off = np.array([x["p99_us"] for x in rounds["off" + tag]])
         for v in variants:
             rows = rounds[v + tag]
             p99 = np.array([x["p99_us"] for x in rows])
             mx = np.array([x["max_us"] for x in rows])
-            line = (f"{v + tag:<12}{np.nanmedian(p99):>9.2f}{np.nanmedian(mx):>9.0f}"
+            line = (f"{v + tag:<20}{np.nanmedian(p99):>9.2f}{np.nanmedian(mx):>9.0f}"
                     f"{sum(x['missed'] for x in rows):>8}{sum(x['drops'] for x in rows):>7}")
             if v != "off":
                 med, lo, hi = bootstrap_median(p99 / off, args.resamples)
@@ -192,7 +203,7 @@ def compare(args: argparse.Namespace, base: Path | None) -> None:
     for what in ("p99_us", "max_us"):
         print(f"{what[:-3]} per round [µs]:")
         for name, rows in rounds.items():
-            print(f"  {name:<10} " + " ".join(f"{x[what]:.2f}" if what == "p99_us" else f"{x[what]:.0f}"
+            print(f"  {name:<20} " + " ".join(f"{x[what]:.2f}" if what == "p99_us" else f"{x[what]:.0f}"
                                                for x in rows))
 
 
