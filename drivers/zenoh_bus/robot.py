@@ -13,7 +13,8 @@ It declares its liveliness token ``labctl/<lab>/robot/<robot>/alive``, takes com
 process's robots, fixed step ``--rate`` Hz), and publishes
 
 * ``.../status`` — at once for every valid command (``seq_ack`` = its seq, so the host measures
-  the round trip) and every ``--status-period`` seconds;
+  the round trip; ``--ack-every N``: for every Nth command and every stop, the heartbeat carrying
+  the newest seq between) and every ``--status-period`` seconds;
 * ``labctl/<lab>/pose/<robot>`` — its pose every step, as a motion-capture bridge would; with
   several robots, all of them in one sample ``labctl/<lab>/poses/<first robot>`` instead (one
   put per step, one receive per step for every subscriber; ``--pose-singles``: one per robot).
@@ -98,6 +99,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-express", dest="express", action="store_false",
                    help="let Zenoh batch this process's pose and status messages (a bench's stand-ins for several "
                         "robots: one write per step instead of one per message; up to Zenoh's batching time later)")
+    p.add_argument("--ack-every", type=int, default=1,
+                   help="acknowledge every Nth valid command at once (stops always), the others with the next heartbeat "
+                        "(the host's loss count is exact from rx; its round trip is measured on the acknowledged ones); "
+                        "N commands must take less than the host's status timeout (0.25 s)")
     p.add_argument("--pose-singles", action="store_true",
                    help="several robots: publish each robot's pose on its own key (default: one batch per step)")
     p.add_argument("--stats-out", default=None,
@@ -111,8 +116,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--user: one robot per process on a lab with access control (each device authenticates as its robot)")
     if len(args.robot) > 1 and args.stats_out and "{robot}" not in args.stats_out:
         p.error("--stats-out: with several robots the path needs {robot} (one file per robot)")
-    if not args.rate > 0 or not args.status_period > 0 or not args.watchdog > 0:
-        p.error("--rate, --status-period and --watchdog must be positive")
+    if not args.rate > 0 or not args.status_period > 0 or not args.watchdog > 0 or args.ack_every < 1:
+        p.error("--rate, --status-period, --watchdog and --ack-every must be positive")
     return args
 
 
@@ -265,11 +270,12 @@ class EmulatedRobot:
             return
         with self._lock:  # arrival order is the host's order (one publisher, one reliable link)
             self._cmd, self._cmd_at, self._seq_ack = cmd, now, cmd.seq
-        self.rx += 1
+            self.rx += 1  # with seq_ack: a status between the two would count a command lost
         if self._keep_latencies and len(self.latencies) < 1_000_000:
             self.latencies.append(now - cmd.t)
             self.received.append((now, cmd.t, cmd.v, cmd.omega, cmd.stop))
-        self.publish_status()
+        if cmd.stop or self.rx % self.args.ack_every == 0:
+            self.publish_status()
 
     def _reject(self, cause: str, message: str) -> None:
         count = self.rejected.get(cause, 0) + 1
@@ -281,8 +287,10 @@ class EmulatedRobot:
         pub, s = self._status_pub, self._state
         if pub is None or s is None:
             return
+        with self._lock:
+            seq_ack, rx = self._seq_ack, self.rx
         status = codec.Status(
-            self._seq_ack, time.monotonic(), self.args.battery_v, s.w_right, s.w_left, self.stopped, self.rx,
+            seq_ack, time.monotonic(), self.args.battery_v, s.w_right, s.w_left, self.stopped, rx,
             sum(self.rejected.values()),
         )
         try:
