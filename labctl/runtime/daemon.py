@@ -273,6 +273,7 @@ class Daemon:
         return await unless_stopped(phase, self._stop, lambda: self._stop_reason[1] if self._stop_reason else "stopped")
 
     def _preflight(self) -> Awaitable[str | None]:
+        """Wait (bounded) until every robot and the leaders it follows are tracked and every link is up."""
         return preflight(
             needed_bodies(self.names, self.tick.graph.leader_of),
             lambda: {self._body_to_robot.get(b, b) for b in self.source.bodies()},

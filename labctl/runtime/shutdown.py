@@ -31,10 +31,12 @@ def stop_every_link(links: Iterable[RobotLink], k: int, h: float) -> None:
 async def close_within(
     closers: Mapping[str, Callable[[], Awaitable[object]]],
     interrupted: asyncio.Event,
-    budget_s: float = SHUTDOWN_BUDGET_S,
+    budget_s: float | None = None,
 ) -> list[str]:
     """Run every closer (what → ``close``) concurrently until all are done, ``budget_s`` [s]
-    passes or ``interrupted`` is set (a second stop request); the problems, one line each."""
+    (default :data:`SHUTDOWN_BUDGET_S`) passes or ``interrupted`` is set (a second stop request);
+    the problems, one line each."""
+    budget_s = SHUTDOWN_BUDGET_S if budget_s is None else budget_s
     tasks: dict[asyncio.Future, str] = {}
     problems = []
     for what, close in closers.items():
