@@ -161,7 +161,8 @@ class RerunTelemetry:
 
     def start(self) -> None:
         """Launch the writer process; returns at once (idempotent). The writer runs SCHED_OTHER,
-        niced, and off the calling (tick) thread's CPU when that thread is pinned (:data:`.child.ENTRY`)."""
+        niced, and off the calling (tick) thread's CPU when that thread is pinned (:data:`.child.ENTRY`):
+        pin the tick first (``labctl run`` does, ``tests/test_run_writer_placement.py``)."""
         if self._proc is not None or self._closed:
             return
         parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
