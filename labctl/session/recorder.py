@@ -285,6 +285,24 @@ class SessionRecorder:
                 disturbances={n: (d[0], d[1]) for n, d in disturbances.items()},
             ))
 
+    def consume_rows(self, layout: packing.Layout, tick_rows: bytes, truth_keys: tuple[str, ...], truth_rows: bytes,
+                     first_tick: int, last_tick: int, n_ticks: int) -> None:
+        """A block of ``n_ticks`` ticks (each with a frame) already packed in bulk (simulation):
+        the block that ``write_truth`` and then ``consume`` of the same ticks would hand over."""
+        if self.write_error or self._closed:
+            self.lost += n_ticks
+            return
+        counts = (self.ticks, self.frames, self.first_tick, self.last_tick)
+        self._cut()
+        self._segments += [("x", truth_keys, truth_rows), ("t", tuple(layout), tick_rows)]
+        self._truth_keys, self._layout = truth_keys, layout
+        self.ticks += n_ticks
+        self.frames += n_ticks
+        if self.first_tick is None:
+            self.first_tick = first_tick
+        self.last_tick = last_tick
+        self._hand_over(n_ticks, counts)
+
     def _put(self, topic: str, tick: int, t: float, payload: Mapping[str, Any]) -> None:
         """Queue one raw record (topic, tick, control time [s], plain dict) for the next block."""
         if self._open != "r":
