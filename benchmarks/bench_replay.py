@@ -1,29 +1,32 @@
 """Replay speed: ``labctl replay SESSION`` end to end, this tree against a baseline commit, side by side.
 
-    .venv/bin/python benchmarks/bench_replay.py [--rounds 7] [--durations 60,10] [--baseline ff6baac]
+    .venv/bin/python benchmarks/bench_replay.py [--rounds 7] [--durations 60,10] [--baseline a850bfd]
         [--older 8fc543f] [--repeats 5] [SESSION]
 
 For each tree (this one; a ``git worktree`` of ``--baseline`` and optionally of ``--older``, made
-in /tmp and removed at the end) the paper's three-robot experiment 1 is simulated for each of
-``--durations`` seconds with that tree's own ``labctl sim`` (the session it writes is what its
-``labctl replay`` reads). Then, in ``--rounds`` interleaved rounds (the trees' order alternates),
-each tree's ``labctl replay SESSION -q`` runs as a fresh process — python start, imports,
-reading, bit-for-bit verification and exit — timed in wall and CPU time (user + system of the
-child). Printed: median and p99 per tree and duration, and the real-time factor of the medians
-(session seconds / replay seconds). Target: ≥ 100× end to end for sessions ≥ 60 s.
+by benchmarks/worktrees.py in /tmp and removed at the end) the paper's three-robot experiment 1 is
+simulated for each of ``--durations`` seconds with that tree's own ``labctl sim`` (the session it
+writes is what its ``labctl replay`` reads). Then, in ``--rounds`` interleaved rounds (the trees'
+order alternates), each tree's ``labctl replay SESSION -q`` runs as a fresh process — python
+start, imports, reading, bit-for-bit verification and exit — timed in wall and CPU time (user +
+system of the process and of its children: since 902f672 the log is read in a child process
+while the parent imports the tick, so CPU exceeds wall on two cores). Printed: median and p99 per
+tree and duration, and the real-time factor of the medians (session seconds / replay seconds).
+Target: ≥ 100× end to end for sessions ≥ 60 s (wall, on a quiet machine).
 
 Then, for this tree only (``--repeats`` in-process runs, after one warm-up): CPU time of reading
-(``read_session(inputs_only=True)``, as the command reads), of verifying (``verify``) and of the re-run tick inside it (``ControlTick.run``,
-timed in a separate pass: the timer adds ~1 µs a tick), and of the imports. With SESSION, only
-that session is replayed (this tree, end to end and in process).
+(``read_session(inputs_only=True)`` in this process), of verifying (``verify``) and of the re-run
+tick inside it (``ControlTick.run``, timed in a separate pass: the timer adds ~1 µs a tick), and of
+the imports. With SESSION, only that session is replayed (this tree, end to end and in process).
 
-CPU time is the figure to compare on a loaded machine; wall time is what a user sees on a quiet one.
+Wall time is what a user sees on a quiet machine; on a loaded one, compare the trees side by side
+in the same run (interleaved rounds), and read the in-process CPU figures for where the time goes.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import contextlib
 import resource
 import subprocess
 import sys
@@ -33,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from worktrees import ROOT, code_tree, tree_env  # noqa: E402
+
 PROFILE = "paper-exp1-adrc"
 
 
@@ -42,16 +47,11 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def _env(tree: Path) -> dict[str, str]:
-    """Run ``tree``'s labctl: its folder first on the path (before the editable install of this one)."""
-    return {**os.environ, "PYTHONPATH": str(tree), "LABCTL_LOG_LEVEL": "warning"}
-
-
 def labctl(tree: Path, *args: str, timeout: float = 600) -> tuple[float, float, subprocess.CompletedProcess]:
     """(wall [s], CPU [s], process) of one ``labctl ARGS`` of ``tree`` in a fresh process."""
     t0, c0 = time.perf_counter(), _children_cpu()
-    proc = subprocess.run([sys.executable, "-m", "labctl", *args], cwd=tree, env=_env(tree), capture_output=True,
-                          text=True, check=False, timeout=timeout)
+    proc = subprocess.run([sys.executable, "-m", "labctl", *args], cwd=tree, env=tree_env(tree, LABCTL_LOG_LEVEL="warning"),
+                          capture_output=True, text=True, check=False, timeout=timeout)
     wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
     if proc.returncode != 0:
         raise SystemExit(f"{tree}: labctl {' '.join(args)} exited {proc.returncode}: {proc.stderr[-2000:]}")
@@ -63,16 +63,6 @@ def record(tree: Path, out: Path, duration_s: float) -> Path:
     labctl(tree, "sim", PROFILE, "--duration", f"{duration_s:g}", "--out", str(out), "-q")
     (folder,) = [p for p in out.iterdir() if p.is_dir()]
     return folder
-
-
-def worktree(commit: str, where: Path) -> Path:
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-f", str(where), commit],
-                   check=True, capture_output=True)
-    return where
-
-
-def remove_worktree(where: Path) -> None:
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(where)], check=False, capture_output=True)
 
 
 def stats(values: list[float]) -> tuple[float, float]:
@@ -93,10 +83,10 @@ def end_to_end(trees: dict[str, Path], sessions: dict[tuple[str, float], Path], 
                         raise SystemExit(f"{label}: replay of {folder} did not reproduce: {proc.stderr[-2000:]}")
                     runs[(name, duration)].append((wall, cpu))
     print(f"labctl replay SESSION -q end to end ({rounds} interleaved rounds; wall | CPU of the process):")
-    print(f"  {'tree':28s} {'session':>8s}  {'wall median':>11s} {'p99':>7s}  {'CPU median':>10s} {'p99':>7s}  {'x real time (wall / CPU)':>24s}")
+    print(f"  {'tree':28s} {'session':>8s}  {'wall median':>11s} {'p99':>7s}  {'CPU median':>10s} {'p99':>7s}  {'x real time (wall)':>18s}")
     for (label, duration), values in sorted(runs.items(), key=lambda kv: (-kv[0][1], labels.index(kv[0][0]))):
         (wm, wp), (cm, cp) = stats([w for w, _ in values]), stats([c for _, c in values])
-        print(f"  {label:28s} {duration:7.0f}s  {wm:10.3f}s {wp:6.3f}s  {cm:9.3f}s {cp:6.3f}s  {duration / wm:10.0f}x / {duration / cm:.0f}x")
+        print(f"  {label:28s} {duration:7.0f}s  {wm:10.3f}s {wp:6.3f}s  {cm:9.3f}s {cp:6.3f}s  {duration / wm:17.0f}x")
 
 
 def in_process(folder: Path, repeats: int) -> None:
@@ -119,7 +109,7 @@ def in_process(folder: Path, repeats: int) -> None:
 
     for i in range(repeats + 1):
         c0 = time.process_time()
-        session = read_session(folder, inputs_only=True)  # as labctl replay reads for a verify
+        session = read_session(folder, inputs_only=True)  # what labctl replay reads for a verify, here in process
         c1 = time.process_time()
         result = verify(session)
         c2 = time.process_time()
@@ -147,39 +137,30 @@ def main() -> None:
     parser.add_argument("session", nargs="?", type=Path, help="replay this session only (this tree)")
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--durations", default="60,10", help="simulated seconds of the sessions made, comma-separated")
-    parser.add_argument("--baseline", default="ff6baac", help="commit to compare with ('' for none)")
+    parser.add_argument("--baseline", default="a850bfd", help="commit to compare with ('' for none): a850bfd is session 5's head")
     parser.add_argument("--older", default="", help="a further commit to compare with, e.g. 8fc543f (the README's 144x)")
     parser.add_argument("--repeats", type=int, default=5, help="in-process runs of this tree (0: none)")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory(prefix="labctl-bench-replay-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="labctl-bench-replay-") as tmp, contextlib.ExitStack() as stack:
         trees = {"this tree": ROOT}
-        made: list[Path] = []
-        try:
+        sessions: dict[tuple[str, float], Path] = {}
+        if args.session:
+            from labctl.session.reader import read_session
+
+            sessions[("this tree", read_session(args.session).duration_s)] = args.session
+        else:
             for label, commit in (("baseline", args.baseline), ("older", args.older)):
                 if commit:
-                    where = Path(f"/tmp/partB-{label}-{commit}")
-                    remove_worktree(where)
-                    made.append(worktree(commit, where))
-                    trees[f"{label} {commit}"] = where
-            sessions: dict[tuple[str, float], Path] = {}
-            if args.session:
-                trees = {"this tree": ROOT}
-                from labctl.session.reader import read_session
-
-                sessions[("this tree", read_session(args.session).duration_s)] = args.session
-            else:
-                for label, tree in trees.items():
-                    for duration in (float(d) for d in args.durations.split(",")):
-                        out = Path(tmp) / f"{label.replace(' ', '-')}-{duration:g}"
-                        sessions[(label, duration)] = record(tree, out, duration)
-            if args.rounds:
-                end_to_end(trees, sessions, args.rounds)
-            if args.repeats:
-                longest = max((k for k in sessions if k[0] == "this tree"), key=lambda k: k[1])
-                in_process(sessions[longest], args.repeats)
-        finally:
-            for where in made:
-                remove_worktree(where)
+                    trees[f"{label} {commit}"] = stack.enter_context(code_tree(commit, f"partB-{label}"))
+            for label, tree in trees.items():
+                for duration in (float(d) for d in args.durations.split(",")):
+                    out = Path(tmp) / f"{label.replace(' ', '-')}-{duration:g}"
+                    sessions[(label, duration)] = record(tree, out, duration)
+        if args.rounds:
+            end_to_end(trees, sessions, args.rounds)
+        if args.repeats:
+            longest = max((k for k in sessions if k[0] == "this tree"), key=lambda k: k[1])
+            in_process(sessions[longest], args.repeats)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import msgspec
 
+from labctl.gcpause import collector_paused
 from labctl.session.files import SessionDamaged
 from labctl.session.log_records import LogRecords, read_log_records
 
@@ -151,7 +152,9 @@ def pack(records: LogRecords) -> PackedLog:
 
 def read_packed(log_path: Path) -> PackedLog:
     """The log read, checked and packed in this process."""
-    return pack(read_log_records(log_path, inputs_only=True))
+    records = read_log_records(log_path, inputs_only=True)
+    with collector_paused():  # tens of thousands of small lists, no cycles
+        return pack(records)
 
 
 _ERROR = "damaged"
@@ -177,7 +180,8 @@ class ChildRead:
         if self.status != 0:
             return None
         try:
-            reply = msgspec.msgpack.decode(b"".join(chunks))
+            with collector_paused():
+                reply = msgspec.msgpack.decode(b"".join(chunks))
         except msgspec.DecodeError:
             return None
         if reply[0] == _ERROR:
