@@ -109,9 +109,9 @@ class SimulatedLab:
             return False
         _, out, frame, truth, _ = pending[0]
         rows = self._block_rows
-        if rows is None or not rows.regular(frame, out, self.link_up, truth):
+        if rows is None or not (rows.links(self.link_up) and rows.regular(frame, out, truth)):
             rows = self._block_rows = BlockRows.of(self.names, frame, out, self.link_up, truth)
-        if rows is None or not all(rows.regular(f, o, self.link_up, t) for _, o, f, t, _ in pending):
+        if rows is None or not all(rows.regular(f, o, t) for _, o, f, t, _ in pending):
             return False
         width = len(self.names) * self.log.WIDTH
         table = np.frombuffer(self.log.rows, dtype=float)[first * width:].reshape(len(pending), width)

@@ -71,15 +71,19 @@ class BlockRows:
             return None
         return cls(names, layout, tuple(truth), tuple(1.0 if up else 0.0 for up in link_up.values()))
 
-    def regular(self, frame: Any, out: Any, link_up: Mapping[str, bool], truth: Mapping[str, Any]) -> bool:
-        """Whether a tick's rows are this layout's and hold only what a row holds
-        (the conditions of :func:`labctl.session.packing.pack_tick`)."""
+    def regular(self, frame: Any, out: Any, truth: Mapping[str, Any]) -> bool:
+        """Whether a tick's rows are this layout's and hold only what a row holds (the conditions
+        of :func:`labctl.session.packing.pack_tick`; its statuses are the run log's, which knows
+        only the codes both logs share, and its link_up is checked once per block by :meth:`links`)."""
         if out.events or frame.stamps or frame.capture_on_daemon_clock:
             return False
-        return (tuple(frame.poses) == self.layout.frame and tuple(out.results) == self.layout.results
-                and tuple(out.applied) == self.layout.applied and tuple(truth) == self.truth_keys
-                and tuple(link_up) == self.layout.link and tuple(1.0 if u else 0.0 for u in link_up.values()) == self.link_values
-                and all(r.output.status in packing.STATUS_CODE for r in out.results.values()))
+        layout = self.layout
+        return (tuple(frame.poses) == layout.frame and tuple(out.results) == layout.results
+                and tuple(out.applied) == layout.applied and tuple(truth) == self.truth_keys)
+
+    def links(self, link_up: Mapping[str, bool]) -> bool:
+        """Whether ``link_up`` (a block's, read when the block is handed over) is this layout's."""
+        return tuple(link_up) == self.layout.link and tuple(1.0 if up else 0.0 for up in link_up.values()) == self.link_values
 
     def rows(self, heads: np.ndarray, table: np.ndarray) -> tuple[bytes, bytes]:
         """(tick rows, truth rows) as bytes of doubles. ``heads``: (n, HEAD) tick, t, now,
