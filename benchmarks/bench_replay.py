@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from worktrees import ROOT, code_tree, tree_env  # noqa: E402
+from worktrees import ROOT, code_tree, tree_env
 
 PROFILE = "paper-exp1-adrc"
 

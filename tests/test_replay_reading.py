@@ -61,6 +61,7 @@ def test_the_child_reads_the_same_inputs_bit_for_bit_and_is_reaped(session_folde
     child = read_in_child(session_folder / LOG_FILE)
     assert child is not None
     there = child.result()
+    assert there.provisional and child.confirm() is there and not there.provisional  # the full check: whole
     assert orjson.dumps(there.inputs.rows) == orjson.dumps(here.inputs.rows)  # shortest round-trip text: same doubles
     assert orjson.dumps(there.inputs.keys) == orjson.dumps(here.inputs.keys)
     assert (there.events, there.truncated, there.problem) == (here.events, here.truncated, here.problem)
@@ -116,6 +117,19 @@ def test_a_malformed_record_ends_the_readable_part_even_where_a_verify_does_not_
         session = read_session(folder, inputs_only=inputs_only)
         assert session.truncated and f"{topic} record after tick 199: malformed" in session.problem, session.problem
         assert session.tick_count == 200
+    child = read_in_child(folder / LOG_FILE)
+    first = read_session(folder, inputs_only=True, child=child, provisional=True)
+    assert first.pending is child and not first.truncated  # the first look does not check it
+    assert first.tick_count == (201 if topic == TOPIC_TICK else 200)  # the tick's inputs themselves are well formed
+    settled = first.confirmed()
+    assert settled is not first and settled.truncated and settled.tick_count == 200 and settled.problem == session.problem
+    with pytest.raises(ChildProcessError):
+        os.waitpid(child.pid, os.WNOHANG)
+    proc = _run_labctl("replay", str(folder), "-q")
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    (warning,) = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
+    assert "record after tick 199: malformed" in warning
+    assert "replay reproduces all 600 commands of 200 ticks bit for bit" in proc.stderr
 
 
 class _CraftingRecorder(SessionRecorder):

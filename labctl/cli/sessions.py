@@ -36,22 +36,35 @@ SESSIONS_KEYS = ("root", "sessions")
 SESSION_ITEM_KEYS = ("session", "path", "kind", "profile", "robots", "controller", "duration_s", "ticks",
                      "faults_total", "faults", "state", "problems", "reason")
 
-def open_session(ref: str, inputs_only: bool = False, child=None):
+def open_session(ref: str, inputs_only: bool = False, child=None, provisional: bool = False):
     """A session read back; a damaged one with nothing to use is exit 1, a path that is not a
-    session (or one from a newer labctl) exit 2 — both one message, no traceback. ``child``:
-    its log already being read (see :func:`labctl.session.reader.read_session`).
+    session (or one from a newer labctl) exit 2 — both one message, no traceback. ``child``,
+    ``provisional``: its log already being read (see :func:`labctl.session.reader.read_session`;
+    a provisional session is then settled by :func:`settled`).
 
     The records read (acyclic dicts and lists, ~1 million objects for a minute at 200 Hz) are
     moved out of the cyclic collector's sight (``gc.freeze``): otherwise the first collection
     after the read scans them all, and the next ones again (~150 ms for a minute). Reference
     counting still frees them; this command's process ends soon after.
     """
+    from labctl.session.reader import read_session
+
+    return _usable(lambda: read_session(ref, inputs_only, child, provisional))
+
+
+def settled(session):
+    """A session read ``provisional`` once its whole log is checked (itself if the log is whole;
+    else as the full check reads it, warned about as :func:`open_session` does)."""
+    return session if session.pending is None else _usable(session.confirmed)
+
+
+def _usable(read):
     import gc
 
-    from labctl.session.reader import SessionDamaged, read_session
+    from labctl.session.reader import SessionDamaged
 
     try:
-        session = read_session(ref, inputs_only, child)
+        session = read()
     except SessionDamaged as exc:
         err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
         raise typer.Exit(1) from None  # the session's data is unusable: the run's record fails, not the input
@@ -105,7 +118,7 @@ def replay(
         child = read_in_child(session_folder(session) / LOG_FILE)
     from labctl.session.replay import verify, what_if
 
-    s = open_session(session, inputs_only=verifying, child=child)  # a verify needs the inputs only
+    s = open_session(session, inputs_only=verifying, child=child, provisional=True)  # a verify needs the inputs only
     t_read = time.perf_counter() - t_read
     if rerun is not None:
         from labctl.session.playback import play_to_rerun
@@ -141,11 +154,16 @@ def replay(
                        "largest_command_difference": diff,
                        "runs": [{"label": label, "robots": metrics_to_json(m)} for label, m in rows]})
         return
-    with progress_bar("verify", quiet) as bar:
-        task = bar.add_task("verify", total=s.tick_count)
-        t0 = time.perf_counter()
-        result = verify(s, lambda d, t: bar.update(task, completed=d))
-        wall = time.perf_counter() - t0
+    while True:  # once; again if the rest of the log, checked meanwhile, ends its readable part sooner
+        with progress_bar("verify", quiet) as bar:
+            task = bar.add_task("verify", total=s.tick_count)
+            t0 = time.perf_counter()
+            result = verify(s, lambda d, t, task=task: bar.update(task, completed=d))
+            wall = time.perf_counter() - t0
+        whole = settled(s)
+        if whole is s:
+            break
+        s = whole
     total = wall + t_read
     speedup = s.duration_s / total if total > 0 else math.inf
     agents = s.meta.get("agents") or []

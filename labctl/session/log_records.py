@@ -18,7 +18,7 @@ from labctl.gcpause import collector_paused
 from labctl.session.files import LOG_FILE, read_log_bytes
 from labctl.session.format import TOPIC_EVENT, TOPIC_FRAME, TOPIC_TICK, TOPIC_TRUTH
 from labctl.session.mcap_scan import ChunkedLog, scan_messages
-from labctl.session.record_checks import RecordError, decoder
+from labctl.session.record_checks import RecordError, decoder, verify_decoder
 
 OWN_TOPICS = frozenset({TOPIC_TICK, TOPIC_FRAME, TOPIC_TRUTH, TOPIC_EVENT})
 """The topics read back; the Foxglove view of the formation is derived, not read."""
@@ -65,16 +65,22 @@ def log_messages(path: Path) -> Iterator[tuple[str, bytes | memoryview]]:
             yield channels.get(record.channel_id, "?"), record.data
 
 
-def read_log_records(log_path: Path, inputs_only: bool = False) -> LogRecords:
+def read_log_records(log_path: Path, inputs_only: bool = False, lean: bool = False) -> LogRecords:
     """Every message of ``log_path`` decoded and checked (:mod:`labctl.session.record_checks`);
     the first that does not decode or check, or damage in the file, ends the readable part.
 
     With ``inputs_only`` the ticks' controller state (``robots``) and the simulation's truth are
-    decoded and checked but not kept. SessionDamaged if the file is missing or unreadable.
+    decoded and checked but not kept. ``lean`` (a verify's first look, see
+    :mod:`labctl.session.replay_inputs`) decodes only what a verify keeps, leaving the rest
+    unchecked: the same records as ``inputs_only`` for a log that reads whole, and no more than
+    a first look for one that does not. SessionDamaged if the file is missing or unreadable.
     """
     out = LogRecords()
     ticks, frames, events, truth = out.ticks, out.frames, out.events, out.truth
-    decoders = {topic: decoder(topic).decode for topic in OWN_TOPICS}
+    if lean:
+        decoders = {topic: d.decode for topic in OWN_TOPICS if (d := verify_decoder(topic)) is not None}
+    else:
+        decoders = {topic: decoder(topic).decode for topic in OWN_TOPICS}
     with collector_paused():
         try:
             for topic, data in log_messages(log_path):
@@ -87,7 +93,7 @@ def read_log_records(log_path: Path, inputs_only: bool = False) -> LogRecords:
                     where = f"after tick {ticks[-1]['tick']}" if ticks else "before the first tick"
                     raise Malformed(f"{topic} record {where}: malformed: {exc}") from None
                 if topic == TOPIC_TICK:
-                    if inputs_only:
+                    if inputs_only and not lean:
                         del record["robots"]
                     ticks.append(record)
                 elif topic == TOPIC_FRAME:

@@ -24,9 +24,9 @@ from labctl.session.files import (
     require_regular,
 )
 from labctl.session.format import STATUS_RECORDING, SessionError, status_of
-from labctl.session.log_records import read_log_records
+from labctl.session.log_records import LogRecords, read_log_records
 from labctl.session.record_checks import problem as record_problem
-from labctl.session.replay_inputs import ChildRead, ReplayInputs, TickInput, frame_of, read_packed
+from labctl.session.replay_inputs import ChildRead, PackedLog, ReplayInputs, TickInput, frame_of, read_packed
 
 if TYPE_CHECKING:
     from labctl.profile import Profile
@@ -70,6 +70,22 @@ class Session:
     """Read with ``inputs_only``: no ticks, frames or truth, only ``inputs`` (see read_session)."""
     inputs: ReplayInputs | None = None
     """The recorded inputs a verify uses, packed (read with ``inputs_only``)."""
+    pending: ChildRead | None = None
+    """Read ``provisional`` from a child whose full check of the log is still running."""
+
+    def confirmed(self) -> Session:
+        """This session once every record of its log is checked: itself when its log reads whole
+        (or was already read whole), else the session as the full check reads it (SessionDamaged
+        if nothing of it is readable)."""
+        child, self.pending = self.pending, None
+        if child is None:
+            return self
+        packed = child.confirm()
+        if packed is None:
+            packed = read_packed(self.path / LOG_FILE)
+        if packed.inputs is self.inputs:
+            return self
+        return _session_of(self.path, self.meta, self.profile, packed)
 
     @property
     def tick_count(self) -> int:
@@ -216,7 +232,8 @@ def session_folder(path: str | Path) -> Path:
     return folder
 
 
-def read_session(path: str | Path, inputs_only: bool = False, child: ChildRead | None = None) -> Session:
+def read_session(path: str | Path, inputs_only: bool = False, child: ChildRead | None = None,
+                 provisional: bool = False) -> Session:
     """Read a session folder. SessionError (exit 2) if it is not a labctl session or was written
     by a newer labctl; SessionDamaged (exit 1) if its files are missing, unreadable or hold no
     tick — each naming the file and, for the log, how much was readable.
@@ -225,17 +242,22 @@ def read_session(path: str | Path, inputs_only: bool = False, child: ChildRead |
     With ``inputs_only`` (all a bit-for-bit replay uses) the Session holds the recorded inputs
     packed (``inputs``: :mod:`labctl.session.replay_inputs`) instead of the records; ``child``
     is then the log already being read by :func:`~labctl.session.replay_inputs.read_in_child`
-    for this session (its result is taken when it has one, else the log is read here; the
-    child is reaped in any case).
+    for this session (its result is taken when it has one, else the log is read here). With
+    ``provisional`` the Session may come from the child's first look, before the rest of the
+    log is checked: :meth:`Session.confirmed` then gives the session that stands.
     """
     try:
-        return _read(session_folder(path), inputs_only, child)
-    finally:
+        session = _read(session_folder(path), inputs_only, child, provisional)
+    except BaseException:
         if child is not None:
             child.cancel()
+        raise
+    if session.pending is None and child is not None:
+        child.cancel()
+    return session
 
 
-def _read(folder: Path, inputs_only: bool, child: ChildRead | None) -> Session:
+def _read(folder: Path, inputs_only: bool, child: ChildRead | None, provisional: bool) -> Session:
     if not folder.is_dir():
         raise SessionError(f"{folder}: no such session folder")
     if not (folder / META_FILE).exists() and not (folder / LOG_FILE).exists():
@@ -251,17 +273,24 @@ def _read(folder: Path, inputs_only: bool, child: ChildRead | None) -> Session:
         require_regular(log_path)
     except SessionDamaged as exc:
         raise SessionDamaged(f"{folder}: damaged session: {exc}") from None
-    inputs = None
-    if inputs_only:
-        packed = None if child is None else child.result()
-        if packed is None:
-            packed = read_packed(log_path)
-        inputs, events, truncated, problem = packed.inputs, packed.events, packed.truncated, packed.problem
-        ticks, frames, truth, n = [], {}, {}, len(inputs)
-    else:
-        records = read_log_records(log_path)
-        ticks, frames, events, truth = records.ticks, records.frames, records.events, records.truth
-        truncated, problem, n = records.truncated, records.problem, len(records.ticks)
+    if not inputs_only:
+        return _session_of(folder, meta, profile, read_log_records(log_path))
+    packed = None if child is None else child.result()
+    if packed is not None and packed.provisional and not provisional:
+        packed = child.confirm()  # type: ignore[union-attr]
+    if packed is None:
+        packed = read_packed(log_path)
+    session = _session_of(folder, meta, profile, packed)
+    if packed.provisional:
+        session.pending = child
+    return session
+
+
+def _session_of(folder: Path, meta: dict[str, Any], profile: Profile, log: LogRecords | PackedLog) -> Session:
+    """The Session of a log read (records, or packed inputs), with the checks that need session.json."""
+    log_path = folder / LOG_FILE
+    truncated, problem = log.truncated, log.problem
+    n = len(log.inputs) if isinstance(log, PackedLog) else len(log.ticks)
     finalized = meta.get("status") != STATUS_RECORDING
     if not n:
         if truncated:
@@ -271,4 +300,6 @@ def _read(folder: Path, inputs_only: bool, child: ChildRead | None) -> Session:
         truncated, problem = True, f"session.json says {meta['ticks']} ticks were recorded, the log holds {n}"
     if not finalized and truncated:
         problem = f"session never finalised (killed or still running); {problem}"
-    return Session(folder, meta, profile, ticks, frames, events, truth, truncated, problem, inputs_only, inputs)
+    if isinstance(log, PackedLog):
+        return Session(folder, meta, profile, [], {}, log.events, {}, truncated, problem, True, log.inputs)
+    return Session(folder, meta, profile, log.ticks, log.frames, log.events, log.truth, truncated, problem)

@@ -83,6 +83,32 @@ def decoder(topic: str) -> msgspec.json.Decoder:
     return msgspec.json.Decoder(_reader_model(TOPIC_MODELS[topic]))
 
 
+VERIFY_FIELDS: dict[str, tuple[str, ...]] = {
+    "Tick": ("tick", "now", "link_up", "requests", "extra_stops", "applied"),
+    "PoseFrame": ("tick", "frame_number", "receive_time", "capture_time", "poses", "stamps", "capture_on_daemon_clock"),
+    "SafetyEvent": ("tick", "time_s", "kind", "robot", "reason"),
+}
+"""Per model, the fields a bit-for-bit verify uses (a model not named here it does not read)."""
+
+
+@cache
+def verify_decoder(topic: str) -> msgspec.json.Decoder | None:
+    """A decoder of only the fields a verify uses, checked as :func:`decoder` checks them; the
+    other keys (a tick's controller state) are parsed as JSON but neither typed nor built (a
+    third of a tick's cost). None for a topic a verify does not read (the simulation's truth).
+    Whatever it accepts in a log that :func:`decoder` reads whole, it reads the same."""
+    model = TOPIC_MODELS[topic]
+    keep = VERIFY_FIELDS.get(model.__name__)
+    if keep is None:
+        return None
+    full = _reader_model(model)
+    hints = get_type_hints(full, include_extras=True)
+    fields = {key: tp for key, tp in hints.items() if key in keep}
+    if len(fields) == len(hints):
+        return decoder(topic)
+    return msgspec.json.Decoder(TypedDict(f"Verify{model.__name__}", fields))  # type: ignore[operator]
+
+
 RecordError = msgspec.DecodeError
 """Raised by a decoder for a record that is not JSON or not of its model (ValidationError is one)."""
 

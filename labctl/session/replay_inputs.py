@@ -6,12 +6,17 @@ link states, e-stop requests, extra stops, the pose frame) and the applied comma
 key tuples (robot and body names) shared: a minute at 200 Hz is ~2 MB of msgpack that decodes
 in ~10 ms, where the records' dicts cost ~175 ms to decode and check.
 
-:func:`read_in_child` forks a child that reads and checks the whole log (every record, as
-:func:`labctl.session.log_records.read_log_records` does) and sends the packed inputs through
-a pipe, so that on two cores the reading overlaps the parent's imports of the tick (numpy, the
-profile models, ~150 ms). The child imports nothing heavy and ends with ``os._exit``; if it
-cannot be used (no ``fork``, threads running, the child died) the caller reads in process.
-Floats cross the pipe as msgpack float64: the same bits.
+:func:`read_in_child` forks a child that reads the log and sends the packed inputs through a
+pipe, so that on two cores the reading overlaps the parent's imports of the tick (numpy, the
+profile models, ~150 ms). The child first takes a first look that decodes and checks only what
+a verify uses (:func:`labctl.session.record_checks.verify_decoder`: no controller state, no
+truth; ~100 ms instead of ~150) and sends it at once, marked provisional; then it checks every
+record, as :func:`labctl.session.log_records.read_log_records` does, while the parent verifies,
+and sends either "whole" (the first look stands: for a log that reads whole both read the same
+records) or the fully checked inputs, which the parent then verifies instead. A first look that
+finds damage is not sent: the full check's result is. The child imports nothing heavy and ends
+with ``os._exit``; where it cannot be used (no ``fork``, threads running, the child died) the
+caller reads in process. Floats cross the pipe as msgpack float64: the same bits.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import struct
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -115,15 +121,18 @@ def frame_of(record: dict[str, Any]) -> PoseFrame:
 
 @dataclass
 class PackedLog:
-    """A log read for a verify: the packed inputs, the safety events and where reading ended."""
+    """A log read for a verify: the packed inputs, the safety events and where reading ended.
+    ``provisional``: from a first look that checked only what a verify uses (the rest is being
+    checked: :meth:`ChildRead.confirm`)."""
 
     inputs: ReplayInputs
     events: list[dict[str, Any]]
     truncated: bool
     problem: str
+    provisional: bool = False
 
 
-def pack(records: LogRecords) -> PackedLog:
+def pack(records: LogRecords, provisional: bool = False) -> PackedLog:
     """The inputs a verify uses of checked records (ticks read with or without ``robots``)."""
     index: dict[tuple[str, ...], int] = {}
     keys: list[tuple[str, ...]] = []
@@ -138,72 +147,125 @@ def pack(records: LogRecords) -> PackedLog:
 
     frames = records.frames
     rows = []
-    for rec in records.ticks:
-        f = frames.get(rec["tick"])
-        if f is not None:
-            poses = f["poses"]
-            f = [f["frame_number"], f["receive_time"], f["capture_time"], key_of(poses), list(poses.values()),
-                 f.get("stamps"), bool(f.get("capture_on_daemon_clock"))]
-        link_up, applied = rec["link_up"], rec["applied"]
-        rows.append([rec["tick"], rec["now"], key_of(link_up), list(link_up.values()), rec.get("requests", []),
-                     rec.get("extra_stops"), key_of(applied), list(applied.values()), f])
-    return PackedLog(ReplayInputs(rows, keys), records.events, records.truncated, records.problem)
+    with collector_paused():  # tens of thousands of small lists, no cycles
+        for rec in records.ticks:
+            f = frames.get(rec["tick"])
+            if f is not None:
+                poses = f["poses"]
+                f = [f["frame_number"], f["receive_time"], f["capture_time"], key_of(poses), list(poses.values()),
+                     f.get("stamps"), bool(f.get("capture_on_daemon_clock"))]
+            link_up, applied = rec["link_up"], rec["applied"]
+            rows.append([rec["tick"], rec["now"], key_of(link_up), list(link_up.values()), rec.get("requests", []),
+                         rec.get("extra_stops"), key_of(applied), list(applied.values()), f])
+    return PackedLog(ReplayInputs(rows, keys), records.events, records.truncated, records.problem, provisional)
 
 
 def read_packed(log_path: Path) -> PackedLog:
     """The log read, checked and packed in this process."""
-    records = read_log_records(log_path, inputs_only=True)
-    with collector_paused():  # tens of thousands of small lists, no cycles
-        return pack(records)
+    return pack(read_log_records(log_path, inputs_only=True))
 
 
-_ERROR = "damaged"
-"""First item of a child's reply that carries a SessionDamaged message instead of the log."""
+_DAMAGED, _PACKED, _WHOLE = 0, 1, 2
+"""Kinds of a child's messages: a SessionDamaged message; a packed log; "the log is whole"."""
+_LENGTH = struct.Struct("<Q")  # each message: its length [bytes], then msgpack
+
+
+def _encode(kind: int, packed: PackedLog | None = None, message: str = "") -> bytes:
+    if packed is None:
+        body = msgspec.msgpack.encode([kind, message])
+    else:
+        body = msgspec.msgpack.encode([kind, packed.inputs.rows, packed.inputs.keys, packed.events, packed.truncated,
+                                       packed.problem, packed.provisional])
+    return _LENGTH.pack(len(body)) + body
 
 
 class ChildRead:
-    """A log being read by a child process (see :func:`read_in_child`)."""
+    """A log being read by a child process (see :func:`read_in_child`): first the packed log
+    (:meth:`result`, provisional where the first look found the log whole), then, after a
+    provisional one, the verdict of the full check (:meth:`confirm`)."""
 
     def __init__(self, pid: int, fd: int) -> None:
         self.pid, self.fd = pid, fd
         self.status: int | None = None
+        self._reader = os.fdopen(fd, "rb")
+        self._first: PackedLog | None = None
+
+    def _next(self) -> list | None:
+        """The child's next message, decoded; None if it sent none (it died or ended)."""
+        try:
+            head = self._reader.read(_LENGTH.size)
+            if len(head) < _LENGTH.size:
+                return None
+            (n,) = _LENGTH.unpack(head)
+            body = self._reader.read(n)
+            if len(body) < n:
+                return None
+            with collector_paused():
+                return msgspec.msgpack.decode(body)
+        except (OSError, ValueError, msgspec.DecodeError):
+            return None
+
+    def _packed(self, message: list | None) -> PackedLog | None:
+        if message is None:
+            self.cancel()
+            return None
+        if message[0] == _DAMAGED:
+            self.cancel()
+            raise SessionDamaged(message[1])
+        _, rows, keys, events, truncated, problem, provisional = message
+        packed = PackedLog(ReplayInputs(rows, keys), events, truncated, problem, provisional)
+        if not provisional:
+            self.cancel()
+        return packed
 
     def result(self) -> PackedLog | None:
         """The child's packed log (waits for it); None if the child did not deliver one (the
         caller then reads in process). SessionDamaged as the child met it."""
-        chunks = []
-        try:
-            while chunk := os.read(self.fd, 1 << 20):
-                chunks.append(chunk)
-        finally:
-            self._end()
-        if self.status != 0:
-            return None
-        try:
-            with collector_paused():
-                reply = msgspec.msgpack.decode(b"".join(chunks))
-        except msgspec.DecodeError:
-            return None
-        if reply[0] == _ERROR:
-            raise SessionDamaged(reply[1])
-        rows, keys, events, truncated, problem = reply
-        return PackedLog(ReplayInputs(rows, keys), events, truncated, problem)
+        self._first = self._packed(self._next())
+        return self._first
+
+    def confirm(self) -> PackedLog | None:
+        """After a provisional :meth:`result`: the packed log that stands once every record is
+        checked — that same one when the log is whole, the fully checked one otherwise; None if
+        the child did not say (the caller then reads in process)."""
+        first = self._first
+        if first is None or not first.provisional:
+            return first
+        message = self._next()
+        if message is not None and message[0] == _WHOLE:
+            self.cancel()
+            first.provisional = False
+            return first
+        return self._packed(message)
 
     def cancel(self) -> None:
-        """Stop the child (its result is not wanted) and reap it."""
-        if self.fd >= 0:
+        """Stop the child (its result is not wanted, or all of it was read) and reap it."""
+        if self.status is None:
             try:
                 os.kill(self.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-            self._end()
+            self._reader.close()
+            _, self.status = os.waitpid(self.pid, 0)
 
-    def _end(self) -> None:
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
-            _, status = os.waitpid(self.pid, 0)
-            self.status = status
+
+def _child_main(log_path: Path, out) -> None:
+    """The child's work: a first look (what a verify uses), sent at once; then the full check,
+    and either "whole" or the fully checked log."""
+    try:
+        first = pack(read_log_records(log_path, inputs_only=True, lean=True), provisional=True)
+        if first.truncated:  # damage somewhere: only the full check says where the readable part ends
+            out.write(_encode(_PACKED, read_packed(log_path)))
+            return
+        out.write(_encode(_PACKED, first))
+        out.flush()
+        full = read_log_records(log_path, inputs_only=True)
+        if not full.truncated and len(full.ticks) == len(first.inputs):
+            out.write(_encode(_WHOLE))
+        else:
+            out.write(_encode(_PACKED, pack(full)))
+    except SessionDamaged as exc:
+        out.write(_encode(_DAMAGED, message=str(exc)))
 
 
 def read_in_child(log_path: Path) -> ChildRead | None:
@@ -217,14 +279,8 @@ def read_in_child(log_path: Path) -> ChildRead | None:
         code = 1
         try:
             os.close(r)
-            try:
-                packed = read_packed(log_path)
-                reply = msgspec.msgpack.encode([packed.inputs.rows, packed.inputs.keys, packed.events,
-                                                packed.truncated, packed.problem])
-            except SessionDamaged as exc:
-                reply = msgspec.msgpack.encode([_ERROR, str(exc)])
             with os.fdopen(w, "wb") as out:
-                out.write(reply)
+                _child_main(log_path, out)
             code = 0
         finally:
             os._exit(code)
