@@ -7,15 +7,18 @@ where its time goes.
 1. End to end: the command as a user runs it (a fresh ``python -m labctl sim PROFILE -q``, the
    session log on), wall time and CPU time (the process plus its children: the session
    writer), median and p99 over ``--rounds`` interleaved rounds, for a git worktree of
-   ``--baseline`` (default: the commit issue 14.6's start-up work began from) and the working
+   ``--baseline`` (default: session 6's start, before the session log in bulk) and the working
    tree (or a worktree of ``--after``), the same venv. Twice: with the environment as it is
-   (``PYTHONDONTWRITEBYTECODE=1`` here: every labctl module is compiled from source at each
-   start) and with a bytecode cache (``PYTHONPYCACHEPREFIX``, warmed once: what an installed
-   package gets).
-2. Breakdown (bytecode cache, CPU time of the main process; the writer process's CPU apart):
-   python start, imports, profile + certificate, the loop with the session log, finalise
-   (metrics, runlog.npz, summary.json, ending the log, the tables). The loop share is what the
-   per-tick work (ControlTick, plant) owns; the rest is start-up and finalise.
+   (``PYTHONDONTWRITEBYTECODE=1`` here: a tree's labctl modules without a ``__pycache__`` are
+   compiled from source at each start; the table says how many of each tree's modules have
+   one) and with a bytecode cache (``PYTHONPYCACHEPREFIX``, warmed once: what an installed
+   package, or ``python -m compileall labctl`` once, gives).
+2. Breakdown (bytecode cache, CPU time of the main process): python start, imports, profile +
+   certificate, the loop with the session log, finalise (metrics, runlog.npz, summary.json,
+   ending the log, the tables); apart, the writer process's CPU (on the other core, from the
+   recorder's start to the log's end) and the wall time the main process waits for it at the end.
+   The loop share is what the per-tick work (ControlTick, plant) owns; the rest is start-up and
+   finalise.
 
 The machine is shared: read medians and compare only columns of the same run.
 """
@@ -33,12 +36,14 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-BASELINE = "ff6baac"
-"""The commit before ``labctl sim``'s start-up and finalise work (issue 14.6, second half)."""
+from worktrees import ROOT, compared_trees, tree_env
+
+BASELINE = "a850bfd"
+"""The commit before session 6's work on ``labctl sim`` end to end (the session log in bulk);
+``--baseline ff6baac`` is the one before session 5's start-up and finalise work."""
 
 PHASES = """
-import json, sys, time
+import json, resource, sys, time
 clock = time.process_time
 c0 = clock()
 import labctl.cli
@@ -68,22 +73,35 @@ effort = command_effort(log)
 run_is_bounded(log)
 log.save_npz(folder / "runlog.npz")
 (folder / "summary.json").write_text(json.dumps({"robots": metrics_to_json(metrics), "effort": effort}, indent=2))
+w0 = time.perf_counter()
 recorder.finalize(exit_code=0, reason="simulation completed", metrics=metrics_brief(metrics))
+waited = time.perf_counter() - w0
+child = resource.getrusage(resource.RUSAGE_CHILDREN)
 human(False).print(metrics_table("Tracking errors (simulation)", [(profile.name, metrics)]))
 human(False).print(effort_table("Control effort", [(profile.name, effort)]))
 c4 = clock()
 print(json.dumps({"imports": c1 - c0, "CLI build (typer)": c1b - c1, "profile + certificate": c2 - c1b, "loop with the session log": c3 - c2,
-                  "finalise (metrics, npz, log end, tables)": c4 - c3}), file=sys.stderr)
+                  "finalise (metrics, npz, log end, tables)": c4 - c3,
+                  "apart: writer process CPU": child.ru_utime + child.ru_stime,
+                  "apart: wall waiting for the writer at the end": waited}), file=sys.stderr)
 """
 
 
 def _env(tree: Path, cache: Path | None) -> dict[str, str]:
-    env = {**os.environ, "PYTHONPATH": str(tree), "COLUMNS": "120", "RERUN_ANALYTICS": "0"}
-    env.pop("PYTHONSTARTUP", None)
+    """The tree's environment; with ``cache``, its bytecode read and written there."""
+    env = tree_env(tree, COLUMNS="120", RERUN_ANALYTICS="0")
     if cache is not None:
         env.pop("PYTHONDONTWRITEBYTECODE", None)
         env["PYTHONPYCACHEPREFIX"] = str(cache)
     return env
+
+
+def compiled_share(tree: Path) -> str:
+    """How many of the tree's labctl modules have bytecode in their ``__pycache__`` (any age)."""
+    sources = list((tree / "labctl").rglob("*.py"))
+    tag = sys.implementation.cache_tag
+    have = sum((p.parent / "__pycache__" / f"{p.stem}.{tag}.pyc").exists() for p in sources)
+    return f"{have}/{len(sources)}"
 
 
 def _children_cpu() -> float:
@@ -108,19 +126,6 @@ def p99(values: list[float]) -> float:
     return ordered[min(len(ordered) - 1, max(0, -(-99 * len(ordered) // 100) - 1))]
 
 
-def make_trees(work: Path, baseline: str, after: str | None) -> dict[str, Path]:
-    trees = {}
-    for label, rev in ((f"before {baseline}", baseline), (f"after {after}", after)):
-        if rev:
-            wt = work / f"tree-{len(trees)}"
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(wt), rev], check=True,
-                           capture_output=True)
-            trees[label] = wt
-    if not after:
-        trees["working tree"] = ROOT
-    return trees
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=10)
@@ -129,40 +134,36 @@ def main() -> None:
     parser.add_argument("--profile", default="paper-exp1-adrc")
     parser.add_argument("--no-breakdown", action="store_true")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory(prefix="bench-sim-e2e-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="bench-sim-e2e-") as tmp, compared_trees(args.baseline, args.after) as trees:
         work = Path(tmp)
-        trees = make_trees(work, args.baseline, args.after)
         caches = {name: work / f"pycache-{i}" for i, name in enumerate(trees)}
         modes = {"env as is": lambda name: None, "bytecode cache": lambda name: caches[name]}
         if os.environ.get("PYTHONDONTWRITEBYTECODE") is None:
             modes.pop("env as is")  # the same as the cached column here
+        compiled = {name: compiled_share(tree) for name, tree in trees.items()}
         sim = [sys.executable, "-m", "labctl", "sim", args.profile, "-q", "--out", str(work / "sessions")]
         e2e: dict = {(m, t): [] for m in modes for t in trees}
         phases: dict = {t: [] for t in trees}
         start: list[float] = []
-        try:
-            for name, tree in trees.items():  # warm-up: fills the bytecode caches
-                run_once(sim, tree, caches[name])
-            for r in range(args.rounds):
-                for mode, cache_of in modes.items():
-                    for name, tree in trees.items():  # side by side: the load drifts less between them
-                        wall, cpu, _ = run_once(sim, tree, cache_of(name))
-                        e2e[mode, name].append((wall, cpu))
-                if not args.no_breakdown:
-                    start.append(run_once([sys.executable, "-c", "pass"], ROOT, None)[1])
-                    for name, tree in trees.items():
-                        _, _, err = run_once([sys.executable, "-c", PHASES, str(work / "sessions"), args.profile],
-                                             tree, caches[name])
-                        phases[name].append(json.loads(err.strip().splitlines()[-1]))
-                print(f"round {r + 1}/{args.rounds} done", file=sys.stderr)
-        finally:
-            for tree in trees.values():
-                if tree != ROOT:
-                    subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False,
-                                   capture_output=True)
+        for name, tree in trees.items():  # warm-up: fills the bytecode caches
+            run_once(sim, tree, caches[name])
+        for r in range(args.rounds):
+            for mode, cache_of in modes.items():
+                for name, tree in trees.items():  # side by side: the load drifts less between them
+                    wall, cpu, _ = run_once(sim, tree, cache_of(name))
+                    e2e[mode, name].append((wall, cpu))
+            if not args.no_breakdown:
+                start.append(run_once([sys.executable, "-c", "pass"], ROOT, None)[1])
+                for name, tree in trees.items():
+                    _, _, err = run_once([sys.executable, "-c", PHASES, str(work / "sessions"), args.profile],
+                                         tree, caches[name])
+                    phases[name].append(json.loads(err.strip().splitlines()[-1]))
+            print(f"round {r + 1}/{args.rounds} done", file=sys.stderr)
     print(f"== labctl sim {args.profile} end to end (fresh process, session log on): median / p99 of "
           f"{args.rounds} interleaved rounds [s] ==")
     print(f"{'':32s} | " + " | ".join(f"{t:>24s}" for t in trees))
+    if "env as is" in modes:
+        print(f"{'labctl modules with a __pycache__':32s} | " + " | ".join(f"{compiled[t]:>24s}" for t in trees))
     for mode in modes:
         for i, label in ((0, "wall"), (1, "CPU (+ writer)")):
             cells = []
@@ -178,7 +179,8 @@ def main() -> None:
     for key in next(iter(phases.values()))[0]:
         print(f"{key:42s} | " + " | ".join(f"{statistics.median(p[key] for p in phases[t]) * 1e3:24.1f}" for t in trees))
     for t in trees:
-        total = statistics.median(start) + statistics.median(sum(p.values()) for p in phases[t])
+        total = statistics.median(start) + statistics.median(sum(v for k, v in p.items() if not k.startswith("apart"))
+                                                             for p in phases[t])
         loop = statistics.median(p["loop with the session log"] for p in phases[t])
         print(f"{t}: main process {total * 1e3:.0f} ms CPU, of which the loop {loop * 1e3:.0f} ms "
               f"({100 * loop / total:.0f} %) and start-up + finalise {(total - loop) * 1e3:.0f} ms")
