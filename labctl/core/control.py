@@ -244,15 +244,16 @@ class FollowerADRC(_GpioLaw):
 
     def update(self, state, out: ControlOutput, u_applied: Vector2):  # type: ignore[override]
         ch_d, ch_a, previous = state
-        if previous is not None and previous != out.reference:
-            shift_d = out.reference[0] - previous[0]
-            shift_a = wrap_angle(out.reference[1] - previous[1])
+        reference = out.reference
+        if previous is not None and previous != reference:
+            shift_d = reference[0] - previous[0]
+            shift_a = wrap_angle(reference[1] - previous[1])
             ch_d = (ch_d[0] - shift_d,) + ch_d[1:]
             ch_a = (ch_a[0] - shift_a,) + ch_a[1:]
         new = self._advance(ch_d, ch_a, out, u_applied)
         if self.saturation_aware and u_applied != out.u:
             new = _held(ch_d, ch_a, new)
-        return (new[0], new[1], out.reference)
+        return (new[0], new[1], reference)
 
     def __init__(
         self,

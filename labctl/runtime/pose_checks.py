@@ -261,7 +261,11 @@ class PoseGate:
                     tr.streak = 0
                 tr.pose, tr.mapped = pose, c + o_min
         horizon = now - stale - 1e-12
-        return {name: tr.pose for name, tr in tracks.items() if tr.mapped >= horizon and not tr.recovering}  # type: ignore[misc]
+        fresh: dict[str, Pose] = {}
+        for name, tr in tracks.items():
+            if tr.mapped >= horizon and not tr.recovering:
+                fresh[name] = tr.pose  # type: ignore[assignment]
+        return fresh
 
     def rejections_by_body(self) -> dict[str, dict[str, int]]:
         """Rejection counts per body, then per cause (unknown bodies under ``None``'s key '')."""

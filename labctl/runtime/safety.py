@@ -225,7 +225,10 @@ class SafetySupervisor:
         if len(fresh) > 1 and d_min > 0.0:
             # pairs with |Δx| < d, |Δy| < d and distance < d: a sweep along x over the bodies sorted
             # by x (b after a: x_b − x_a = |Δx| exactly, and it only grows along the sweep)
-            located = sorted([(p.x, p.y, a) for a, p in fresh.items()])
+            located = []
+            for a, p in fresh.items():
+                located.append((p.x, p.y, a))
+            located.sort()
             n = len(located)
             for i in range(n - 1):
                 xa, ya, a = located[i]
@@ -263,9 +266,11 @@ class SafetySupervisor:
                 if name in st.latched:
                     conditions.setdefault(name, set()).add(reason)
         all_latched, stopped, limit = st.latched, st.stopped, self._limit
-        if not conditions and not stopped and not any(all_latched.values()):
-            return {name: limit(name, results[name].command) for name in self.robots}  # nothing to stop, hold or resume
         applied: dict[str, Vector2] = {}
+        if not conditions and not stopped and not any(all_latched.values()):  # nothing to stop, hold or resume
+            for name in self.robots:
+                applied[name] = limit(name, results[name].command)
+            return applied
         manual = lim.resume == "manual"
         halted: set[str] = set()  # robots with a stop reason this tick (their followers stop)
         leader_of = self._leader
