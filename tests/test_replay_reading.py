@@ -3,23 +3,26 @@ log's own models, the same values as a plain JSON decode, and ``inputs_only`` fo
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
 import sys
 import threading
 
+import msgspec
 import orjson
 import pytest
 
 from labctl.session.files import LOG_FILE, read_log_bytes
 from labctl.session.format import TOPIC_FRAME, TOPIC_TICK, TOPIC_TRUTH, SessionError
+from labctl.session.log_records import LogRecords
 from labctl.session.mcap_scan import scan_messages
 from labctl.session.reader import read_session
 from labctl.session.record_checks import TOPIC_MODELS, RecordError, decoder, problem
 from labctl.session.recorder import SessionRecorder
 from labctl.session.replay import verify
-from labctl.session.replay_inputs import read_in_child, read_packed
+from labctl.session.replay_inputs import ReplayInputs, frame_of, pack, read_in_child, read_packed
 from labctl.sim.experiment import simulate
 from tests.conftest import load
 
@@ -192,3 +195,18 @@ def test_a_session_whose_first_frame_number_is_outside_int64_is_refused_in_one_l
         assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
         (line,) = [line for line in proc.stderr.splitlines() if line.strip()]
         assert line.startswith("error:") and "nothing readable" in line and "frame_number" in line, proc.stderr
+
+
+def test_packed_frames_keep_nulls_stamps_and_the_clock_flag_across_the_pipe():
+    frame = {"tick": 0, "frame_number": 7, "receive_time": 0.5, "capture_time": None, "capture_on_daemon_clock": True,
+             "poses": {"R1": [None, 1.0, 2.0], "B": [1.0, 2.0, 3.0]}, "stamps": {"R1": (3, None, 0.25)}}
+    tick = {"tick": 0, "now": 0.5, "link_up": {"R1": True}, "requests": [["estop", "operator"]], "extra_stops": None,
+            "applied": {"R1": [0.0, 0.0]}}
+    packed = pack(LogRecords(ticks=[tick, {**tick, "tick": 1}], frames={0: frame}))
+    piped = msgspec.msgpack.decode(msgspec.msgpack.encode([packed.inputs.rows, packed.inputs.keys]))
+    for inputs in (packed.inputs, ReplayInputs(*piped)):
+        (k, now, link_up, requests, extra, got, applied), second = list(inputs)
+        assert (k, now, link_up, extra, applied) == (0, 0.5, {"R1": True}, None, {"R1": [0.0, 0.0]})
+        assert [tuple(r) for r in requests] == [("estop", "operator")] and second[5] is None
+        assert repr(got) == repr(frame_of(frame)) and math.isnan(got.poses["R1"].x) and got.stamps["R1"].counter == 3
+        assert got.capture_on_daemon_clock is True and got.poses["B"] == (1.0, 2.0, 3.0)

@@ -50,7 +50,8 @@ class ReplayInputs:
 
     ``rows``: per tick ``[k, now, link keys, link values, requests, extra stops, applied keys,
     applied pairs, frame]``; a frame is ``None`` or ``[frame_number, receive_time, capture_time,
-    pose keys, poses, stamps, capture_on_daemon_clock]``. Keys are indices into ``keys``.
+    pose keys, poses, stamps, capture_on_daemon_clock, no null in the poses]``. Keys are indices
+    into ``keys``.
     """
 
     rows: list[list[Any]] = field(default_factory=list)
@@ -69,15 +70,17 @@ class ReplayInputs:
 
     def __iter__(self) -> Iterator[TickInput]:
         """(k, now, link_up, requests, extra_stops, frame, applied) per tick, as the tick takes them."""
+        from labctl.core.kinematics import Pose
         from labctl.runtime.ports import PoseFrame
 
         keys = self.keys
-        new_frame = PoseFrame._make
+        new_frame, new_pose = PoseFrame._make, Pose._make
         for k, now, lk, lv, requests, extra, ak, av, f in self.rows:
             frame = None
             if f is not None:
-                number, receive, capture, pk, poses, stamps, odc = f
-                frame = new_frame((number, receive, poses_of(keys[pk], poses), capture,
+                number, receive, capture, pk, poses, stamps, odc, finite = f
+                frame = new_frame((number, receive, dict(zip(keys[pk], map(new_pose, poses))) if finite
+                                   else poses_of(keys[pk], poses), capture,
                                    None if stamps is None else body_stamps(stamps), odc))
             yield k, now, dict(zip(keys[lk], lv)), requests, extra, frame, dict(zip(keys[ak], av))
 
@@ -152,8 +155,9 @@ def pack(records: LogRecords, provisional: bool = False) -> PackedLog:
             f = frames.get(rec["tick"])
             if f is not None:
                 poses = f["poses"]
-                f = [f["frame_number"], f["receive_time"], f["capture_time"], key_of(poses), list(poses.values()),
-                     f.get("stamps"), bool(f.get("capture_on_daemon_clock"))]
+                values = list(poses.values())
+                f = [f["frame_number"], f["receive_time"], f["capture_time"], key_of(poses), values, f.get("stamps"),
+                     bool(f.get("capture_on_daemon_clock")), all(None not in p for p in values)]
             link_up, applied = rec["link_up"], rec["applied"]
             rows.append([rec["tick"], rec["now"], key_of(link_up), list(link_up.values()), rec.get("requests", []),
                          rec.get("extra_stops"), key_of(applied), list(applied.values()), f])
