@@ -3,8 +3,7 @@
     .venv/bin/python benchmarks/bench_tick_scale.py                       # N = 3 … 3000, chains and trees
     .venv/bin/python benchmarks/bench_tick_scale.py --sizes 3 10 30 --rounds 5 --json out.json
     .venv/bin/python benchmarks/bench_tick_scale.py --sizes 1000 3000 --pose-arrays   # a vectorised source
-    git worktree add /tmp/c-base eff78dd
-    .venv/bin/python benchmarks/bench_tick_scale.py --baseline /tmp/c-base --rounds 15   # 3 robots: this tree vs that one
+    .venv/bin/python benchmarks/bench_tick_scale.py --baseline a850bfd --sizes 3 10 30 --rounds 12   # this tree vs that commit
 
 For each formation (a chain, and a random tree, of N robots built from paper-exp1's settings
 by tests/tick_formations.py) and each path, the same pre-made pose frames (every body present,
@@ -22,7 +21,8 @@ budget with them, for the parts, and half without); the timers cost a few µs pe
 collector is paused inside ticks, as the daemon does. Safety limits are the profile
 defaults except the geofence, ±1000 m (a 3000-robot chain is 900 m long).
 
-``--baseline PATH …`` compares source trees instead (a ``git worktree`` of an older commit): one
+``--baseline TREE_OR_REV …`` compares source trees instead (a directory, or a git revision that gets a
+temporary ``git worktree`` under /tmp, removed at the end: benchmarks/worktrees.py): one
 worker process per tree, each importing labctl from its own tree, runs the scalar whole tick of
 the same lattice frames for ``--sizes`` (default 3) and the ``labctl sim`` loop of paper-exp1-adrc
 (its tick and its whole step: frame, tick, plant, run log), uninstrumented; the workers take
@@ -32,6 +32,7 @@ turns round by round and the table gives each tree's per-tick thread CPU median 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import inspect
 import json
@@ -244,14 +245,33 @@ def worker_main(args: argparse.Namespace) -> None:
 
 
 def compare_main(args: argparse.Namespace) -> None:
-    """Workers for this tree and each ``--baseline`` tree take turns round by round; one table."""
-    trees = [ROOT] + [Path(b).resolve() for b in args.baseline]
-    for tree in trees[1:]:
-        if not (tree / "labctl" / "runtime" / "control_tick.py").exists():
-            sys.exit(f"--baseline {tree}: not a labctl source tree (no labctl/runtime/control_tick.py)")
+    """Each ``--baseline`` (a source tree, or a git revision checked out in a temporary worktree that is
+    removed afterwards: benchmarks/worktrees.py) against this tree."""
+    from worktrees import WorktreeError, code_tree
+
+    with contextlib.ExitStack() as stack:
+        trees = [ROOT]
+        for i, spec in enumerate(args.baseline):
+            if not Path(spec).is_dir() and Path(spec).exists():
+                sys.exit(f"--baseline {spec}: neither a source tree nor a git revision")
+            try:
+                trees.append(stack.enter_context(code_tree(spec, f"tick-base{i}")))
+            except WorktreeError as exc:
+                sys.exit(f"--baseline {spec}: {exc}")
+        for tree, spec in zip(trees[1:], args.baseline):
+            if not (tree / "labctl" / "runtime" / "control_tick.py").exists():
+                sys.exit(f"--baseline {spec}: not a labctl source tree (no labctl/runtime/control_tick.py)")
+        _compare(args, trees)
+
+
+def _compare(args: argparse.Namespace, trees: list[Path]) -> None:
+    """Workers for this tree and the baseline trees take turns round by round; one table."""
+    from worktrees import tree_env
+
     base_cmd = [sys.executable, str(Path(__file__).resolve()), "--ticks", str(args.ticks), "--budget", str(args.budget), "--sizes",
                 *map(str, args.sizes), "--kinds", *args.kinds]
-    workers = [subprocess.Popen([*base_cmd, "--worker", str(tree)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=tree)
+    workers = [subprocess.Popen([*base_cmd, "--worker", str(tree)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=tree,
+                                env=tree_env(tree))
                for tree in trees]
     try:
         for w in workers:
@@ -272,11 +292,11 @@ def compare_main(args: argparse.Namespace) -> None:
         for w in workers:
             w.stdin.close()  # type: ignore[union-attr]
             w.wait(timeout=30)
-    labels = ["this tree"] + [str(t) for t in trees[1:]]
+    labels = ["this tree"] + list(args.baseline)
     print(f"per-tick thread CPU median / p99 [µs]; {args.rounds} interleaved rounds; scalar path, uninstrumented")
     for i, (label, tree) in enumerate(zip(labels, trees)):
         commit = subprocess.run(["git", "-C", str(tree), "log", "-1", "--format=%h %s"], capture_output=True, text=True, check=False).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--", "labctl"], capture_output=True, text=True, check=False).stdout
+        dirty = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--untracked-files=no", "--", "labctl"], capture_output=True, text=True, check=False).stdout
         commit = ("(+ uncommitted labctl changes) " if dirty.strip() else "") + commit
         print(f"  [{i}] {label}: {commit[:90]}")
     head = f"{'':28}" + "".join(f"{f'[{i}] median/p99':>22}" for i in range(len(trees))) + "".join(
@@ -312,8 +332,9 @@ def main() -> None:
         "--pose-arrays", action="store_true",
         help="frames carry a PoseArray (a vectorised source) instead of a dict of Pose (what a mocap driver gives)",
     )
-    ap.add_argument("--baseline", nargs="+", default=[], metavar="PATH",
-                    help="source trees (git worktrees of older commits) to compare with this one: scalar whole tick and sim loop")
+    ap.add_argument("--baseline", nargs="+", default=[], metavar="TREE_OR_REV",
+                    help="source trees or git revisions (a temporary worktree each) to compare with this one: "
+                         "scalar whole tick and sim loop")
     ap.add_argument("--worker", metavar="PATH", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker or args.baseline:
