@@ -278,3 +278,18 @@ def review(profile, role: Role = "run", rerun_target=None, insecure_rerun: bool 
         problems=listener_problems(profile, role), rerun=None if rerun_target is None else rerun_problem(rerun_target),
         rerun_insecure=insecure_rerun,
     )
+
+
+def command_line_problems(listen: "list[str] | tuple[str, ...]" = (), multicast: bool = False,
+                          authentication: Optional[str] = None) -> list[str]:
+    """As :func:`listener_problems`, for a command-line tool's own session: one message per
+    ``--listen`` endpoint beyond loopback (and for ``--scouting``: multicast scouting) when the
+    session authenticates nobody who connects (``authentication`` None; a tool that only presents
+    credentials with ``--user`` checks nobody's)."""
+    if authentication is not None:
+        return []
+    entries = [("--listen", e, endpoint_scope(e)) for e in listen]
+    if multicast:
+        entries.append(("--scouting", MULTICAST_SCOUTING, "every interface (UDP multicast scouting)"))
+    return [f"{flag} {endpoint!r} listens on {beyond} with no authentication: {RISK}"
+            for flag, endpoint, beyond in entries if beyond is not None]

@@ -14,8 +14,13 @@ Setting it from a shell (on a lab with access control, only the supervisor's and
 credentials may; docs/zenoh-access-control.md)::
 
     python -m labctl.drivers.zenoh_bus.estop --connect tcp/127.0.0.1:7460 on --reason "hand in arena"
-    python -m labctl.drivers.zenoh_bus.estop --mode client --connect tcp/127.0.0.1:7460 --no-scouting \
+    python -m labctl.drivers.zenoh_bus.estop --mode client --connect tcp/127.0.0.1:7460 \
         --user operator --password-env LABCTL_OPERATOR_PW off
+
+The tool exits 0 only when a subscriber of the key (the daemon, a supervisor or an agent) was known
+to its session when the sample went out, 1 ("no daemon reached") when none became known within
+``--wait`` seconds, 2 on bad arguments or setup. Zenoh has no end-to-end acknowledgement of a put:
+a subscriber known through a router is the strongest promise available without a daemon change.
 """
 
 from __future__ import annotations
@@ -99,11 +104,51 @@ def publish_estop(session: zenoh.Session, lab: str, active: bool, reason: str = 
     )
 
 
+WAIT_S = 3.0
+"""Default deadline [s] for a subscriber of the e-stop key to become known (``--wait``)."""
+EXIT_DELIVERED, EXIT_NOT_REACHED, EXIT_USAGE = 0, 1, 2
+
+EPILOG = f"""exit status:
+  {EXIT_DELIVERED}  the sample went out to at least one subscriber of labctl/<lab>/estop (a daemon,
+     supervisor or agent of that lab) known to this session
+  {EXIT_NOT_REACHED}  no daemon reached: no subscriber of the key became known within --wait seconds
+     (wrong endpoint or lab, nothing running, access control refusing); the e-stop is NOT known to be set
+  {EXIT_USAGE}  bad arguments or setup: no --connect without --scouting, a malformed endpoint, a missing
+     password
+The tool listens nowhere. Scouting is off unless --scouting (multicast on every interface: warned)."""
+
+
+def deliver_estop(session: zenoh.Session, lab: str, active: bool, reason: str, by: str, wait_s: float,
+                  clock=time.monotonic, sleep=time.sleep) -> bool:
+    """Put one e-stop sample (as :func:`publish_estop`) once a remote subscriber of the key is
+    known, waiting at most ``wait_s`` [s]. True when one was; False when none became known (the
+    sample is still put at the deadline, in case one arrived meanwhile: nothing is retained)."""
+    publisher = session.declare_publisher(
+        codec.estop_key(lab), congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=zenoh.Priority.REAL_TIME, express=True, allowed_destination=zenoh.Locality.REMOTE,
+    )
+    try:
+        deadline = clock() + wait_s
+        matched = publisher.matching_status.matching
+        while not matched and clock() < deadline:
+            sleep(0.01)
+            matched = publisher.matching_status.matching
+        publisher.put(codec.encode_estop(active, reason, by))
+        sleep(0.1)  # let the reliable sample leave before the session closes
+        return matched
+    finally:
+        publisher.undeclare()
+
+
 def main(argv: list[str] | None = None) -> int:
+    from labctl.errors import LabctlError
+    from labctl.security import command_line_problems
+
     from .session import add_auth_arguments, auth_overlay, open_session
 
     parser = argparse.ArgumentParser(
-        prog="python -m labctl.drivers.zenoh_bus.estop", description=__doc__.split("\n")[0]
+        prog="python -m labctl.drivers.zenoh_bus.estop", description=__doc__.split("\n")[0],
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("state", choices=["on", "off"])
     parser.add_argument("--lab", default="lab")
@@ -111,17 +156,37 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reason", default="")
     parser.add_argument("--by", default=f"{getpass.getuser()}@{socket.gethostname()}")
     parser.add_argument("--mode", choices=["peer", "client"], default="peer")
-    parser.add_argument("--connect", action="append", default=[])
-    parser.add_argument("--no-scouting", action="store_true", help="multicast and gossip scouting off")
+    parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of the daemon or router (repeatable)")
+    parser.add_argument("--wait", type=float, default=WAIT_S, metavar="S",
+                        help=f"longest wait for a subscriber of the e-stop key [s] (default {WAIT_S:g})")
+    parser.add_argument("--scouting", action="store_true",
+                        help="multicast and gossip scouting on (multicast listens on every interface, unauthenticated: warned)")
+    parser.add_argument("--no-scouting", action="store_true", help="scouting off (the default; kept for old scripts)")
     args = parser.parse_args(argv)
-    session = open_session(args.mode, [], args.connect, not args.no_scouting, not args.no_scouting, auth_overlay(args))
+    if args.scouting and args.no_scouting:
+        parser.error("--scouting and --no-scouting contradict each other")
+    if not args.connect and not args.scouting:
+        parser.error("give --connect <endpoint of the daemon or router> (scouting is off; --scouting to find peers by multicast)")
+    for problem in command_line_problems((), args.scouting):
+        print(f"warning: {problem}", file=sys.stderr)
+    what = f"e-stop {args.state} on {codec.estop_key(args.lab)}"
     try:
-        time.sleep(0.3)  # let the session reach its peers before the one sample goes out
-        publish_estop(session, args.lab, args.state == "on", args.reason, args.by)
-        time.sleep(0.1)
+        session = open_session(args.mode, [], args.connect, args.scouting, args.scouting, auth_overlay(args))
+    except LabctlError as exc:
+        print(f"estop: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        reached = deliver_estop(session, args.lab, args.state == "on", args.reason, args.by, args.wait)
     finally:
         session.close()
-    return 0
+    if not reached:
+        via = ", ".join(args.connect) or "multicast scouting"
+        print(f"estop: no daemon reached: no subscriber of {codec.estop_key(args.lab)} became known within "
+              f"{args.wait:g} s via {via} ({args.mode}); the e-stop is NOT known to be set — check the endpoint, "
+              "--lab and that the daemon runs, or stop the robots another way", file=sys.stderr)
+        return EXIT_NOT_REACHED
+    print(f"{what}: sent to a subscriber of the key (a daemon, supervisor or agent of lab {args.lab!r})")
+    return EXIT_DELIVERED
 
 
 if __name__ == "__main__":
