@@ -28,13 +28,15 @@ from labctl.errors import LabctlError
 if TYPE_CHECKING:
     from labctl.stability import ProfileCertificate
 
-CHECK_KEYS = ("profile", "formation", "pose_source", "links", "certificate")
+CHECK_KEYS = ("profile", "formation", "pose_source", "links", "certificate", "security")
 DRIVERS_KEYS = ("pose_sources", "robot_links")
 
 
 @app.command(epilog=examples("labctl check paper-exp2-pi", "labctl check my-lab.yaml --json > resolved.json",
                                      json_keys=f"{', '.join(CHECK_KEYS)} (formation: leader, tracks, children, order; "
-                                               "certificate: passed, limits, loops)."))
+                                               "certificate: passed, limits, loops; security: per process role "
+                                               "(run, and agent when agents.robots is set) its listeners, "
+                                               "unauthenticated_beyond_loopback and refusal)."))
 def check(
     profile: Annotated[str, typer.Argument(help="Profile file or profile name (labctl profile list).")],
     as_json: JsonFlag = False,
@@ -49,6 +51,10 @@ def check(
     extended states are conditionally stable), both judged against
     min_gain_margin_db. Exit 2 when a loop fails: sim, run and agent refuse
     such a profile unless --allow-uncertified.
+
+    Security (labctl.security): exit 2 with run's (and agent's) refusal when a
+    Zenoh listener would reach beyond loopback without authentication, so a
+    profile that passes check is one that run and agent start.
     """
     from labctl.runtime.assembly import check_drivers
     from labctl.stability import UncertifiedLoopError, certify_profile
@@ -59,6 +65,7 @@ def check(
     except LabctlError as exc:
         raise fail_with(exc) from None
     cert = certify_profile(p)
+    exposures = security_reviews(p)
     graph = p.graph()
     links = {name: p.link_section(name).driver for name in graph.order}
     if as_json:
@@ -69,6 +76,7 @@ def check(
             "pose_source": p.drivers.pose_source.driver,
             "links": links,
             "certificate": certificate_json(cert),
+            "security": {role: {**e.record(), "refusal": e.refusal()} for role, e in exposures.items()},
         })
     out = human(as_json)
     if not as_json:
@@ -83,9 +91,39 @@ def check(
     for name in graph.order:
         out.print(f"[bold]link[/] {name}: {links[name]} (body {escape(repr(p.body_of(name)))})")
     out.print(certificate_table(cert))
+    for role, exposure in exposures.items():
+        listeners = exposure.listeners
+        beyond = sum(1 for l in listeners if l.beyond is not None)
+        out.print(f"[bold]security[/] ({role}): {len(listeners)} listener(s), {beyond} beyond loopback")
+    _security_outcome(exposures, as_json)
     refusal = cert.refusal()
     if refusal is not None:
         raise fail_with(UncertifiedLoopError(refusal))
+
+
+def security_reviews(p) -> dict:
+    """role → :class:`labctl.security.SecurityReview` of each process the profile starts:
+    ``run``, and ``agent`` when ``agents.robots`` names robots for ``labctl agent``."""
+    from labctl.security import review
+
+    roles = ("run", "agent") if p.agents.robots else ("run",)
+    return {role: review(p, role) for role in roles}
+
+
+def _security_outcome(exposures: dict, as_json: bool) -> None:
+    """Exit 2 with the refusal that ``labctl run`` / ``labctl agent`` would print (the same
+    line), else the warnings they print at every start."""
+    from labctl.cli.run import warn_insecure
+    from labctl.security import InsecureSetupError
+
+    refusals = [(role, e.refusal()) for role, e in exposures.items() if e.refusal() is not None]
+    for _, refusal in refusals[:-1]:
+        fail_with(InsecureSetupError(refusal))
+    if refusals:
+        raise fail_with(InsecureSetupError(refusals[-1][1]))
+    if not as_json:
+        for exposure in exposures.values():
+            warn_insecure(exposure)
 
 
 def certificate_json(cert: ProfileCertificate) -> dict:
