@@ -61,7 +61,9 @@ class SimulatedLab:
             meta["tick_path"] = self.tick.path
         self._rows_in_order = self.world.array_plant and list(self.world.plant.names) == self.names
         """An array plant whose arrays are in the run log's order (they go in whole)."""
-        self._bulk = bulk and recorder is not None and self.tick.path == "scalar" and not self.world.array_plant
+        self._bulk = (bulk and callable(getattr(recorder, "consume_rows", None)) and self.tick.path == "scalar"
+                      and not self.world.array_plant)
+        """Blocks go in bulk: a recorder that takes rows (a SessionRecorder), the scalar tick and plant."""
 
     def step(self, k: int) -> Mapping[str, Vector2]:
         """Run tick k; returns the applied commands (v [m/s], ω [rad/s]) per robot."""
