@@ -329,7 +329,7 @@ def test_fault_counts_name_every_cause_and_count_occlusions(sources):
 
     asyncio.run(run())
     counts = source.fault_counts()
-    assert set(counts) == {"decode_errors", "oversized", "child_deaths", "child_silent", "child_errors",
+    assert set(counts) == {"decode_errors", "oversized", "counter_out_of_range", "child_deaths", "child_silent", "child_errors",
                            "child_warnings", "dropped_in_child", "restarts", "occluded"}
     assert counts["occluded"] >= 5  # the NaN body of every published frame
     assert all(isinstance(v, int) and v >= 0 for v in counts.values())

@@ -43,8 +43,9 @@ into metres. Yaw comes from the quaternion (w, x, y, z) about ``up_axis`` (see
 Faults (each counted, :meth:`MocapPoseSource.fault_counts`): a child that stops answering
 (SIGSTOP, a hung library) or never connects is restarted after ``frame_timeout_s`` /
 ``connect_timeout_s`` (``child_silent``); one that dies gives EOF at once (``child_deaths``);
-garbage or a record over ``wire.MAX_RECORD_BYTES`` restarts it (``decode_errors``,
-``oversized``); a flood costs the reader one header unpack per superseded frame (only the
+garbage, a record over ``wire.MAX_RECORD_BYTES`` or a frame counter beyond int64 restarts it
+(``decode_errors``, ``oversized``, ``counter_out_of_range``); frame numbers that would pass int64
+across restarts fail the source (``counter_out_of_range``, no frame published); a flood costs the reader one header unpack per superseded frame (only the
 newest frame of a read is decoded in full) and the child's own drops (``dropped_in_child``).
 Meanwhile no frame is published, so the bodies go stale and the daemon stops their robots.
 The reader's buffer holds at most one record (``MAX_RECORD_BYTES``) plus one read; ``close()``
@@ -78,7 +79,8 @@ log = logging.getLogger(__name__)
 
 CLOSE_BUDGET_S = 1.4
 """``close()`` returns within this [s] whatever the child and the reader thread do."""
-FAULT_CAUSES = ("decode_errors", "oversized", "child_deaths", "child_silent", "child_errors", "child_warnings")
+FAULT_CAUSES = ("decode_errors", "oversized", "counter_out_of_range", "child_deaths", "child_silent", "child_errors",
+                "child_warnings")
 """Causes counted in ``MocapPoseSource.faults`` (:meth:`~MocapPoseSource.fault_counts` adds the
 child's dropped frames, the restarts and the occluded body-frames)."""
 _BACKOFF_RESET_AFTER_S = 1.0
@@ -190,7 +192,8 @@ class MocapPoseSource:
     # -- health ----------------------------------------------------------------------------
     def fault_counts(self) -> Mapping[str, int]:
         """Running totals by cause: ``dropped_in_child`` (frames the child dropped on a full
-        pipe), ``decode_errors``, ``oversized`` (records), ``child_deaths``, ``child_silent``
+        pipe), ``decode_errors``, ``oversized`` (records), ``counter_out_of_range`` (frames whose
+        counter or frame number does not fit int64), ``child_deaths``, ``child_silent``
         (no frame within the timeouts: stopped, hung, never connected), ``child_errors``
         (connect or frame loop failed, as the child said), ``child_warnings``, ``restarts``,
         ``occluded`` (body-frames with a NaN pose)."""
@@ -338,7 +341,7 @@ class MocapPoseSource:
                     try:
                         newest, said = self._take(reader.payloads(), t_mono)
                     except wire.WireError as exc:
-                        self.faults["oversized" if isinstance(exc, wire.OversizedRecord) else "decode_errors"] += 1
+                        self.faults[_wire_cause(exc)] += 1
                         self._reject(f"undecodable record from child: {exc}")
                         raise _ChildEnded(f"undecodable record from child: {exc}", streamed_s=streamed()) from None
                     child_error = said or child_error
@@ -405,6 +408,11 @@ class MocapPoseSource:
         if not poses.keys() <= self._seen:
             self._seen = self._seen | poses.keys()
         number = self._number_offset + rec.counter
+        if number > wire.MAX_COUNTER:
+            self.faults["counter_out_of_range"] += 1
+            cause = f"frame number {number} (offset {self._number_offset} + counter {rec.counter}) does not fit int64"
+            self._reject(cause)
+            raise _ChildEnded(cause, fatal=True)
         self._last_number = number
         frame = PoseFrame(number, receive_time, poses, None)
         with self._lock:
@@ -462,6 +470,13 @@ class MocapPoseSource:
             if proc is not None and proc.poll() is None:
                 proc.kill()
         self.state, self.status = "closed", "closed"
+
+
+def _wire_cause(exc: wire.WireError) -> str:
+    """The fault cause counted for an undecodable record."""
+    if isinstance(exc, wire.OversizedRecord):
+        return "oversized"
+    return "counter_out_of_range" if isinstance(exc, wire.CounterOutOfRange) else "decode_errors"
 
 
 def _create(options: MocapSourceOptions, context: DriverContext, robot=None) -> MocapPoseSource:

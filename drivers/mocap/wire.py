@@ -23,6 +23,10 @@ is its type:
   configuration that cannot work; the parent does not restart), ERROR (connection failed
   or lost; the parent restarts the child).
 
+``counter`` is carried as u64 but must fit a signed 64-bit integer (``MAX_COUNTER``), as every
+frame number of labctl does (the array tick holds them in int64, the Zenoh codec refuses larger
+ones): a frame with a larger counter is refused (:class:`CounterOutOfRange`).
+
 Records are at most ``MAX_RECORD_BYTES``. A frame of up to ``PIPE_BUF`` (4096) bytes is written atomically by one ``write`` on a pipe,
 so a non-blocking writer either sends the whole frame or none of it.
 """
@@ -64,6 +68,20 @@ class OversizedRecord(WireError):
     """A length prefix over ``MAX_RECORD_BYTES`` (or zero)."""
 
 
+MAX_COUNTER = 2**63 - 1
+"""Largest frame counter accepted (int64, like every frame number in labctl)."""
+
+
+class CounterOutOfRange(WireError):
+    """A frame counter above ``MAX_COUNTER`` (the parent counts it and restarts the child)."""
+
+
+def _checked_counter(counter: int) -> int:
+    if counter > MAX_COUNTER:
+        raise CounterOutOfRange(f"frame counter {counter} does not fit a signed 64-bit integer")
+    return counter
+
+
 class FrameRecord(NamedTuple):
     counter: int
     child_time: float
@@ -98,7 +116,7 @@ def frame_header(payload: bytes | memoryview) -> tuple[int, float]:
     if len(payload) < _FRAME_HEAD.size or bytes(payload[:1]) != FRAME:
         raise WireError(f"frame record of {len(payload)} bytes has no frame header")
     _, counter, child_time, _ = _FRAME_HEAD.unpack_from(payload, 0)
-    return counter, child_time
+    return _checked_counter(counter), child_time
 
 
 def decode_payload(payload: bytes | memoryview) -> FrameRecord | StatusRecord:
@@ -110,6 +128,7 @@ def decode_payload(payload: bytes | memoryview) -> FrameRecord | StatusRecord:
         if len(payload) < _FRAME_HEAD.size:
             raise WireError(f"frame record of {len(payload)} bytes is shorter than its header")
         _, counter, child_time, n = _FRAME_HEAD.unpack_from(payload, 0)
+        _checked_counter(counter)
         at = _FRAME_HEAD.size
         bodies = []
         for _ in range(n):
