@@ -206,7 +206,7 @@ def test_packed_frames_keep_nulls_stamps_and_the_clock_flag_across_the_pipe():
     piped = msgspec.msgpack.decode(msgspec.msgpack.encode([packed.inputs.rows, packed.inputs.keys]))
     for inputs in (packed.inputs, ReplayInputs(*piped)):
         (k, now, link_up, requests, extra, got, applied), second = list(inputs)
-        assert (k, now, link_up, extra, applied) == (0, 0.5, {"R1": True}, None, {"R1": [0.0, 0.0]})
+        assert (k, now, link_up, extra, applied) == (0, 0.5, {"R1": True}, None, {"R1": (0.0, 0.0)})
         assert [tuple(r) for r in requests] == [("estop", "operator")] and second[5] is None
         assert repr(got) == repr(frame_of(frame)) and math.isnan(got.poses["R1"].x) and got.stamps["R1"].counter == 3
         assert got.capture_on_daemon_clock is True and got.poses["B"] == (1.0, 2.0, 3.0)

@@ -125,13 +125,15 @@ class Session:
         return None if f is None else frame_of(f)
 
     def tick_inputs(self) -> Iterator[TickInput]:
-        """Per readable tick: (k, now [s], link_up, requests, extra_stops, frame, recorded applied)."""
+        """Per readable tick: (k, now [s], link_up, requests, extra_stops, frame, recorded applied
+        as robot → (v, ω))."""
         if self.inputs is not None:
             yield from self.inputs
             return
         for rec in self.ticks:
             k = rec["tick"]
-            yield k, rec["now"], rec["link_up"], rec.get("requests", []), rec.get("extra_stops"), self.frame(k), rec["applied"]
+            applied = {name: tuple(u) for name, u in rec["applied"].items()}
+            yield k, rec["now"], rec["link_up"], rec.get("requests", []), rec.get("extra_stops"), self.frame(k), applied
 
     def summary_line(self) -> str:
         readable = f"{self.tick_count} ticks ({self.duration_s:.2f} s)"

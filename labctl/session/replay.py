@@ -79,23 +79,32 @@ def _rerun(session: Session, profile: Profile, progress: Callable[[int, int], No
 def verify(session: Session, progress: Callable[[int, int], None] | None = None) -> VerifyResult:
     """Re-run the recorded profile on the recorded inputs; compare applied commands exactly."""
     found: list[Divergence] = []
-    counted = [0, 0]
+    ticks = commands = 0
+    compared: dict[tuple, int] = {}  # recorded robots (in record order) → how many of them a tick compares
 
     def compare(k: int, recorded: Mapping, out: TickOutput, tick: ControlTick) -> bool:
-        counted[0] += 1
+        nonlocal ticks, commands
+        ticks += 1
         replayed = out.applied
+        if type(replayed) is dict and recorded == replayed:  # the same robots and bits (a NaN is never equal)
+            names = tuple(recorded)
+            n = compared.get(names)
+            if n is None:
+                n = compared[names] = sum(1 for name in tick.supervisor.robots if name in recorded)
+            commands += n
+            return True
         for name in tick.supervisor.robots:  # formation order: the first divergent robot is named
             r, p = recorded.get(name), replayed.get(name)
             if r is None and p is None:
                 continue
-            counted[1] += 1
+            commands += 1
             if r is None or p is None or r[0] != p[0] or r[1] != p[1]:
                 found.append(Divergence(k, name, None if r is None else (r[0], r[1]), p))
                 return False
         return True
 
     _rerun(session, session.profile, progress, compare, record=False)
-    return VerifyResult(counted[0], counted[1], found[0] if found else None)
+    return VerifyResult(ticks, commands, found[0] if found else None)
 
 
 def what_if(session: Session, profile: Profile, progress: Callable[[int, int], None] | None = None) -> RunLog:

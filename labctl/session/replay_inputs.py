@@ -28,6 +28,7 @@ import struct
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -69,12 +70,14 @@ class ReplayInputs:
         return self.rows[-1][0] if self.rows else None
 
     def __iter__(self) -> Iterator[TickInput]:
-        """(k, now, link_up, requests, extra_stops, frame, applied) per tick, as the tick takes them."""
+        """(k, now, link_up, requests, extra_stops, frame, applied) per tick, as the tick takes them
+        (applied: robot → (v, ω), tuples as the tick's own)."""
         from labctl.core.kinematics import Pose
         from labctl.runtime.ports import PoseFrame
 
         keys = self.keys
-        new_frame, new_pose = PoseFrame._make, Pose._make
+        # the NamedTuples without their Python-level _make: the decoder checked each pose has 3 values
+        new_frame, new_pose = partial(tuple.__new__, PoseFrame), partial(tuple.__new__, Pose)
         for k, now, lk, lv, requests, extra, ak, av, f in self.rows:
             frame = None
             if f is not None:
@@ -82,7 +85,7 @@ class ReplayInputs:
                 frame = new_frame((number, receive, dict(zip(keys[pk], map(new_pose, poses))) if finite
                                    else poses_of(keys[pk], poses), capture,
                                    None if stamps is None else body_stamps(stamps), odc))
-            yield k, now, dict(zip(keys[lk], lv)), requests, extra, frame, dict(zip(keys[ak], av))
+            yield k, now, dict(zip(keys[lk], lv)), requests, extra, frame, dict(zip(keys[ak], map(tuple, av)))
 
 
 def poses_of(names, values) -> dict:
