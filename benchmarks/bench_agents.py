@@ -161,9 +161,10 @@ PROBED = 3
 """Robots whose telemetry the latency probe subscribes to (first, middle, last of the chain)."""
 
 
-def fleet_profile(n: int, port: int, folder: Path) -> tuple[Path, dict]:
+def fleet_profile(n: int, port: int, folder: Path, settings: dict[str, str] | None = None) -> tuple[Path, dict]:
     """The zenoh-agents profile with a chain of ``n`` robots (R0 circles, R{i} follows R{i-1} at
-    d = 0.25 m, α = π/2, so the chain stands radially outside the circle), on router ``port``."""
+    d = 0.25 m, α = π/2, so the chain stands radially outside the circle), on router ``port``;
+    ``settings``: dotted profile keys → YAML values set last (e.g. ``agents.drivers.default_link.express``)."""
     data = yaml.safe_load((REPO / "profiles" / "zenoh-agents-exp1-adrc.yaml").read_text())
     endpoint = [f"tcp/127.0.0.1:{port}"]
     robots = [{"name": "R0", "trajectory": {"kind": "circle", "center": [0.0, 0.0], "radius": 0.5, "period_s": 30.0,
@@ -180,6 +181,12 @@ def fleet_profile(n: int, port: int, folder: Path) -> tuple[Path, dict]:
     data["metrics"]["windows_s"] = [[0.0, 5.0]]
     # 60 processes starting on 2 shared cores take longer than the default 20 s pre-flight
     data["drivers"]["preflight_timeout_s"] = data["agents"]["drivers"]["preflight_timeout_s"] = PREFLIGHT_S
+    for dotted, value in (settings or {}).items():
+        *parents, leaf = dotted.split(".")
+        node = data
+        for key in parents:
+            node = node.setdefault(key, {})
+        node[leaf] = yaml.safe_load(value)
     path = folder / f"fleet-{n}.yaml"
     path.write_text(yaml.safe_dump(data))
     return path, data
@@ -270,7 +277,8 @@ def _cpu_pct(samples: list[tuple[float, float]], window: tuple[float, float]) ->
 
 
 def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, agent_args: list[str], k: int | None = None,
-              sup_args: tuple[str, ...] = (), emu_args: tuple[str, ...] = (), extra_env: dict[str, str] | None = None) -> dict:
+              sup_args: tuple[str, ...] = (), emu_args: tuple[str, ...] = (), extra_env: dict[str, str] | None = None,
+              settings: dict[str, str] | None = None) -> dict:
     """One fleet run (see the module docstring); ``tree``: a checkout to run instead of this one;
     ``k``: robot-emulator processes (default one per robot; several robots each need a tree
     whose emulator takes several ``--robot``)."""
@@ -279,7 +287,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     work.mkdir(parents=True)
-    path, data = fleet_profile(n, port, work)
+    path, data = fleet_profile(n, port, work, settings)
     env = tree_env(tree, ENV) if tree is not None else dict(ENV)
     env.update(extra_env or {})
     py = [sys.executable, "-m"]
@@ -353,7 +361,8 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     return {
         "robots": n, "agents": p, "emulators": k, "load_1min": load,
         "args": " ".join([*agent_args, *(["sup:", *sup_args] if sup_args else []), *(["emu:", *emu_args] if emu_args else []),
-                          *(["env:", *(f"{k}={v}" for k, v in extra_env.items())] if extra_env else [])]),
+                          *(["env:", *(f"{k}={v}" for k, v in extra_env.items())] if extra_env else []),
+                          *(["profile:", *(f"{k}={v}" for k, v in settings.items())] if settings else [])]),
         "missed_per_agent": known,
         "missed_median": float(np.median(known)) if known else None, "missed_max": max(known) if known else None,
         "agents_without_ticks": len(missed) - len(known),
@@ -372,17 +381,19 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     }
 
 
-def _split_variant(words: list[str]) -> tuple[list[str], tuple[str, ...], tuple[str, ...], dict[str, str]]:
+def _split_variant(words: list[str]) -> tuple[list[str], tuple[str, ...], tuple[str, ...], dict[str, str], dict[str, str]]:
     """A variant's words as (agent, supervisor after ``sup:``, robot emulators after ``emu:``)
-    options and the environment (``env: NAME=VALUE …``) of every process of the run."""
-    parts: dict[str, list[str]] = {"": [], "sup:": [], "emu:": [], "env:": []}
+    options, the environment (``env: NAME=VALUE …``) of every process of the run and the
+    profile's settings (``profile: dotted.key=VALUE …``, VALUE in YAML)."""
+    parts: dict[str, list[str]] = {"": [], "sup:": [], "emu:": [], "env:": [], "profile:": []}
     part = ""
     for word in words:
         if word in parts:
             part = word
         else:
             parts[part].append(word)
-    return parts[""], tuple(parts["sup:"]), tuple(parts["emu:"]), dict(w.split("=", 1) for w in parts["env:"])
+    pairs = (lambda name: dict(w.split("=", 1) for w in parts[name]))
+    return parts[""], tuple(parts["sup:"]), tuple(parts["emu:"]), pairs("env:"), pairs("profile:")
 
 
 def fleet_main(args) -> None:
@@ -397,9 +408,9 @@ def fleet_main(args) -> None:
                     for words in variants:
                         for label, tree in trees.items():
                             tag = f"r{rnd}-{n}-{p}-{'a' if tree == ROOT else 'b'}-{len(results)}"
-                            agent_args, sup_args, emu_args, env = _split_variant(words)
+                            agent_args, sup_args, emu_args, env, settings = _split_variant(words)
                             r = run_fleet(n, p, args.seconds, work / tag, None if tree == ROOT else tree, agent_args,
-                                          k[0] if k else None, sup_args, emu_args, env)
+                                          k[0] if k else None, sup_args, emu_args, env, settings)
                             r.update(round=rnd, tree=label)
                             results.append(r)
                             print(json.dumps(r), flush=True)

@@ -170,10 +170,11 @@ def test_link_waits_for_the_robot_token_before_it_is_up(endpoint):
     asyncio.run(scenario())
 
 
-def test_commands_move_the_robot_and_poses_come_back(endpoint, spawn_robot):
+@pytest.mark.parametrize("express", [True, False])
+def test_commands_move_the_robot_and_poses_come_back(endpoint, spawn_robot, express):
     async def scenario():
         shared: dict = {}
-        link = make_link(endpoint, shared)
+        link = make_link(endpoint, shared, express=express)
         source = make_source(endpoint, shared)
         await link.open()
         await source.start()

@@ -1,7 +1,8 @@
 """``ZenohLink``: a robot link over Zenoh (keys and payloads in KEYS.md).
 
 * ``send``/``stop`` put one ``cmd`` sample per call on ``labctl/<lab>/robot/<robot>/cmd``
-  through a declared publisher (congestion control DROP, priority REAL_TIME, express): the put
+  through a declared publisher (congestion control DROP, priority REAL_TIME, express unless
+  the options say ``express: false``): the put
   hands the bytes to Zenoh's transmission queue and returns; it never waits on the network.
   With ``ros2_cmd_vel_namespace`` the same command also goes out as a CDR Twist; with
   ``ros2`` as a ROS 2 topic for a robot on rmw_zenoh (:mod:`ros2_link`), and the link's
@@ -116,14 +117,14 @@ class ZenohLink:
                 self.cmd_key,
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.REAL_TIME,
-                express=True,
+                express=self.options.express,
             )
             if self.cmd_vel_key is not None:
                 self._twist_publisher = session.declare_publisher(
                     self.cmd_vel_key,
                     congestion_control=zenoh.CongestionControl.DROP,
                     priority=zenoh.Priority.REAL_TIME,
-                    express=True,
+                    express=self.options.express,
                 )
             self._status_sub = session.declare_subscriber(self.status_key, zenoh.handlers.RingChannel(STATUS_RING))
             self._subscribers.append(self._status_sub)

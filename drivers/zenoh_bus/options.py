@@ -122,10 +122,16 @@ class ZenohLinkOptions(ZenohSessionOptions):
     ``Twist`` or ``TwistStamped``). The link is then up while a ROS 2 subscription on that
     topic and type is alive (its rmw_zenoh token; ``liveliness_required``), and
     ``status_timeout_s`` defaults to ``null`` (a ROS 2 robot sends no labctl status).
+    express: send each command at once instead of through Zenoh's batching queue. Measured on
+    loopback (five links in one process, 200 Hz): an express put takes 45–80 µs against 8–10 µs,
+    with the same one-way latency (median 0.14–0.21 ms, p99 3–4 ms) and some express commands
+    dropped; in a 30-robot fleet on two loaded cores express puts took 260 µs each, most of an
+    agent's tick. ``false`` for agents that drive several robots on a shared host.
     """
 
     driver: Literal["zenoh"] = "zenoh"
     robot_key: Optional[str] = None
+    express: bool = True
     ros2_cmd_vel_namespace: Optional[str] = None
     liveliness_required: bool = True
     status_timeout_s: Optional[PositiveFloat] = 0.25
