@@ -210,3 +210,11 @@ def test_packed_frames_keep_nulls_stamps_and_the_clock_flag_across_the_pipe():
         assert [tuple(r) for r in requests] == [("estop", "operator")] and second[5] is None
         assert repr(got) == repr(frame_of(frame)) and math.isnan(got.poses["R1"].x) and got.stamps["R1"].counter == 3
         assert got.capture_on_daemon_clock is True and got.poses["B"] == (1.0, 2.0, 3.0)
+
+
+def test_the_cli_is_single_threaded_where_replay_forks_its_reader():
+    """labctl replay forks its reader child before importing the tick: an import that starts
+    threads before that point (numpy's BLAS pool) would quietly send the read back in process."""
+    code = "import os, pydantic, labctl.cli, labctl.cli.sessions, labctl.session.reader\nprint(len(os.listdir('/proc/self/task')))"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 0 and proc.stdout.split() == ["1"], proc.stderr

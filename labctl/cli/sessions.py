@@ -30,7 +30,8 @@ from labctl.settings import DEFAULT_SESSIONS, SESSIONS
 
 REPLAY_KEYS = ("session", "mode", "state", "reason", "ticks", "truncated", "faults", "identical", "commands",
                "divergence", "read_s", "replay_s")
-"""--json of labctl replay (verify); a what-if has session, mode, controller, ticks, largest_command_difference, runs."""
+"""--json of labctl replay (verify); a what-if has session, mode, controller, ticks, largest_command_difference, runs.
+read_s [s]: until the inputs are ready, including the tick's imports, which overlap the read (a child reads the log)."""
 REPORT_KEYS = ("out", "figures", "sessions")
 SESSIONS_KEYS = ("root", "sessions")
 SESSION_ITEM_KEYS = ("session", "path", "kind", "profile", "robots", "controller", "duration_s", "ticks",
@@ -191,7 +192,8 @@ def replay(
     if result.identical:
         err_console.print(
             f"replay reproduces all {result.commands} commands of {result.ticks} ticks bit for bit "
-            f"({s.duration_s:.2f} s of session: read {t_read:.3f} s + replay {wall:.3f} s, {speedup:.0f}× real time)"
+            f"({s.duration_s:.2f} s of session: read with the tick's imports {t_read:.3f} s + replay {wall:.3f} s, "
+            f"{speedup:.0f}× real time)"
         )
         return
     err_console.print(f"[red]replay diverges[/] at tick {d.tick} ({d.tick * s.profile.tick_s:.3f} s), robot {d.robot}: recorded {d.recorded}, replayed {d.replayed}")

@@ -277,7 +277,8 @@ def _child_main(log_path: Path, out) -> None:
 
 def read_in_child(log_path: Path) -> ChildRead | None:
     """Start reading ``log_path`` in a forked child; None where a child cannot be used (no
-    ``fork``, or threads running in this process, which a fork would not carry)."""
+    ``fork``, or Python threads running, which a fork would not carry). The child runs only
+    Python, msgspec and zstd; ``labctl replay`` forks it while single-threaded (tested)."""
     if not hasattr(os, "fork") or threading.active_count() > 1:
         return None
     r, w = os.pipe()
