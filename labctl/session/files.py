@@ -173,15 +173,18 @@ def read_log_bytes(folder: Path) -> bytes:
     return _read_regular(folder / LOG_FILE, None)
 
 
-def log_extent(folder: Path) -> LogExtent:
+def log_extent(folder: Path, tail=None) -> LogExtent:
     """How much log.mcap holds (ticks, their first/last log time, where damage starts);
-    SessionDamaged if the file is missing or cannot be read at all."""
+    SessionDamaged if the file is missing or cannot be read at all. ``tail``: as for
+    :func:`~labctl.session.mcap_scan.scan_extent` (left empty for a chunked log)."""
     buf = read_log_bytes(folder)
     if not buf:
         return LogExtent(0, 0, 0, None, None, "log is empty (0 bytes)")
     try:
-        return scan_extent(buf, TOPIC_TICK)
+        return scan_extent(buf, TOPIC_TICK, tail)
     except ChunkedLog:
+        if tail is not None:
+            tail.clear()
         return _chunked_extent(buf)
 
 

@@ -19,6 +19,8 @@ caller can fall back to the generic reader. :func:`scan_extent` says how much a 
 
 from __future__ import annotations
 
+import collections
+
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -207,14 +209,17 @@ class LogExtent:
         return span + tick_s
 
 
-def scan_extent(buf: bytes, tick_topic: str) -> LogExtent:
+def scan_extent(buf: bytes, tick_topic: str, tail: "collections.deque | None" = None) -> LogExtent:
     """Messages, ticks on ``tick_topic`` and their first/last log time; raises ChunkedLog for
-    chunks it cannot decompress. Never raises McapDamage: damage is reported in the result."""
+    chunks it cannot decompress. Never raises McapDamage: damage is reported in the result.
+    ``tail``: (topic, data) of every message is appended to it (a bounded deque keeps the last)."""
     messages = ticks = 0
     first = last = None
     damage = ""
     try:
-        for topic, log_time, _ in scan_messages(buf):
+        for topic, log_time, data in scan_messages(buf):
+            if tail is not None:
+                tail.append((topic, data))
             messages += 1
             if topic == tick_topic:
                 ticks += 1
