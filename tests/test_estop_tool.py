@@ -12,7 +12,8 @@ import pytest
 
 from labctl.drivers.zenoh_bus import codec, estop
 from labctl.drivers.zenoh_bus.estop import EstopWatcher
-from labctl.drivers.zenoh_bus.session import open_session
+from labctl.drivers.zenoh_bus import session as zenoh_session
+from tests.test_zenoh_access import lab, open_session  # noqa: F401 - fixtures: the enforcing router and its sessions
 from tests.conftest import free_port
 
 
@@ -35,7 +36,7 @@ def test_nothing_listening_exits_1_with_no_daemon_reached(capsys):
 
 
 def test_a_router_without_subscriber_is_not_a_daemon(endpoint, capsys):
-    router = open_session("router", [endpoint], [], False, False)
+    router = zenoh_session.open_session("router", [endpoint], [], False, False)
     try:
         rc = estop.main(["on", "--mode", "client", "--connect", endpoint, "--wait", "0.5"])
     finally:
@@ -44,7 +45,7 @@ def test_a_router_without_subscriber_is_not_a_daemon(endpoint, capsys):
 
 
 def test_a_watching_peer_gets_it_and_the_tool_exits_0(endpoint, capsys):
-    daemon = open_session("peer", [endpoint], [], False, False)
+    daemon = zenoh_session.open_session("peer", [endpoint], [], False, False)
     watcher = EstopWatcher(daemon, "lab7")
     try:
         rc = estop.main(["on", "--lab", "lab7", "--connect", endpoint, "--wait", "10", "--reason", "hand", "--by", "op"])
@@ -57,8 +58,8 @@ def test_a_watching_peer_gets_it_and_the_tool_exits_0(endpoint, capsys):
 
 
 def test_through_a_router_in_client_mode(endpoint):
-    router = open_session("router", [endpoint], [], False, False)
-    daemon = open_session("peer", [], [endpoint], False, False)
+    router = zenoh_session.open_session("router", [endpoint], [], False, False)
+    daemon = zenoh_session.open_session("peer", [], [endpoint], False, False)
     watcher = EstopWatcher(daemon, "lab")
     try:
         rc = estop.main(["off", "--mode", "client", "--connect", endpoint, "--wait", "10"])
@@ -71,7 +72,7 @@ def test_through_a_router_in_client_mode(endpoint):
 
 
 def test_another_lab_is_not_reached(endpoint):
-    daemon = open_session("peer", [endpoint], [], False, False)
+    daemon = zenoh_session.open_session("peer", [endpoint], [], False, False)
     watcher = EstopWatcher(daemon, "other")
     try:
         rc = estop.main(["on", "--lab", "lab", "--connect", endpoint, "--wait", "0.5"])
@@ -131,3 +132,24 @@ class FakeSession:
 
     def close(self) -> None:
         pass
+
+
+# -- with access control (the lab's enforcing router, as tests/test_zenoh_access.py builds it) ----------
+
+def test_an_operator_through_access_control_reaches_the_daemon(lab, monkeypatch):  # noqa: F811
+    daemon = lab.session("supervisor")
+    watcher = EstopWatcher(daemon, "lab")
+    monkeypatch.setenv("G_OP_PW", "op-secret")
+    try:
+        rc = estop.main(["on", "--mode", "client", "--connect", lab.endpoint, "--user", "operator",
+                         "--password-env", "G_OP_PW", "--wait", "10", "--reason", "acl"])
+        states = [s for s in received(watcher) if s.reason == "acl"]
+    finally:
+        watcher.close()
+    assert rc == 0 and states and states[0].active
+
+
+def test_a_peer_the_access_controlled_router_refuses_reaches_nobody(lab, capsys):  # noqa: F811
+    rc = estop.main(["on", "--connect", lab.endpoint, "--wait", "0.5"])  # no credentials: a peer opens, unlinked
+    assert rc == 1 and "no daemon reached" in capsys.readouterr().err
+
