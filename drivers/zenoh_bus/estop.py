@@ -169,7 +169,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give --connect <endpoint of the daemon or router> (scouting is off; --scouting to find peers by multicast)")
     for problem in command_line_problems((), args.scouting):
         print(f"warning: {problem}", file=sys.stderr)
-    what = f"e-stop {args.state} on {codec.estop_key(args.lab)}"
     try:
         session = open_session(args.mode, [], args.connect, args.scouting, args.scouting, auth_overlay(args))
     except LabctlError as exc:
@@ -185,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{args.wait:g} s via {via} ({args.mode}); the e-stop is NOT known to be set — check the endpoint, "
               "--lab and that the daemon runs, or stop the robots another way", file=sys.stderr)
         return EXIT_NOT_REACHED
-    print(f"{what}: sent to a subscriber of the key (a daemon, supervisor or agent of lab {args.lab!r})")
+    print(f"e-stop {args.state}: sent to a subscriber of {codec.estop_key(args.lab)} (a daemon, supervisor or agent)")
     return EXIT_DELIVERED
 
 
