@@ -189,3 +189,21 @@ def test_the_supervisor_sleeps_when_every_robot_runs_on_an_agent():
     some = every.model_copy(update={"agents": every.agents.model_copy(update={"robots": ["R3"]})})
     assert supervisor_timer(some) == TimerMode.spin
     assert supervisor_timer(load("paper-exp1-adrc")) == TimerMode.spin
+
+
+def test_an_agents_zenoh_links_queue_their_commands_unless_the_profile_says_express():
+    from labctl.agents.agent import agent_profile
+    from labctl.drivers.zenoh_bus.link import ZenohLink
+    from labctl.runtime.assembly import build_drivers
+    from tests.conftest import load
+
+    base = load("zenoh-agents-exp1-adrc")
+    _, links, _ = build_drivers(agent_profile(base), None, robots=["R1"])
+    assert isinstance(links["R1"], ZenohLink) and links["R1"].options.express is False
+    drivers = base.agents.drivers
+    express = drivers.default_link.model_copy(update={"express": True})
+    explicit = base.model_copy(update={"agents": base.agents.model_copy(
+        update={"drivers": drivers.model_copy(update={"default_link": express})})})
+    _, links, _ = build_drivers(agent_profile(explicit), None, robots=["R1"])
+    assert links["R1"].options.express is True
+    assert agent_profile(load("paper-exp1-adrc")).drivers.default_link.driver == "sim"

@@ -46,10 +46,27 @@ from labctl.runtime.daemon import Daemon, RunOutcome
 
 
 def agent_profile(profile: Profile) -> Profile:
-    """The profile as an agent uses it: ``agents.drivers`` in place of ``drivers`` when given."""
-    if profile.agents.drivers is None:
-        return profile
-    return profile.model_copy(update={"drivers": profile.agents.drivers})
+    """The profile as an agent uses it: ``agents.drivers`` in place of ``drivers`` when given,
+    and its Zenoh links ``express: false`` unless they say otherwise (:func:`queued_links`)."""
+    drivers = profile.drivers if profile.agents.drivers is None else profile.agents.drivers
+    drivers = queued_links(drivers)
+    return profile if drivers is profile.drivers else profile.model_copy(update={"drivers": drivers})
+
+
+def queued_links(drivers):
+    """``drivers`` with every Zenoh link that does not set ``express`` set to ``express: false``:
+    an express put costs 45–80 µs against 8–10 µs at the same latency (measured,
+    ``ZenohLinkOptions.express``), and an agent puts one command per robot every tick on a host
+    it shares with other agents."""
+    def queued(section):
+        if section.driver != "zenoh" or "express" in (section.model_extra or {}):
+            return section
+        return section.model_copy(update={"express": False})
+
+    default, links = queued(drivers.default_link), [queued(link) for link in drivers.links]
+    if default is drivers.default_link and all(a is b for a, b in zip(links, drivers.links)):
+        return drivers
+    return drivers.model_copy(update={"default_link": default, "links": links})
 
 
 class StartWait:
