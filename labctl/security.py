@@ -280,8 +280,8 @@ def review(profile, role: Role = "run", rerun_target=None, insecure_rerun: bool 
     )
 
 
-def command_line_problems(listen: "list[str] | tuple[str, ...]" = (), multicast: bool = False,
-                          authentication: Optional[str] = None) -> list[str]:
+def command_line_problems(listen: list[str] | tuple[str, ...] = (), multicast: bool = False,
+                          authentication: str | None = None) -> list[str]:
     """As :func:`listener_problems`, for a command-line tool's own session: one message per
     ``--listen`` endpoint beyond loopback (and for ``--scouting``: multicast scouting) when the
     session authenticates nobody who connects (``authentication`` None; a tool that only presents

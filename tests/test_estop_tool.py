@@ -9,12 +9,12 @@ from __future__ import annotations
 import time
 
 import pytest
-
 from labctl.drivers.zenoh_bus import codec, estop
-from labctl.drivers.zenoh_bus.estop import EstopWatcher
 from labctl.drivers.zenoh_bus import session as zenoh_session
-from tests.test_zenoh_access import lab, open_session  # noqa: F401 - fixtures: the enforcing router and its sessions
+from labctl.drivers.zenoh_bus.estop import EstopWatcher
+
 from tests.conftest import free_port
+from tests.test_zenoh_access import lab, open_session  # noqa: F401 - fixtures: the enforcing router and its sessions
 
 
 @pytest.fixture
@@ -87,7 +87,7 @@ def test_scouting_is_off_by_default_and_warned_when_asked(monkeypatch, capsys):
     monkeypatch.setattr("labctl.drivers.zenoh_bus.session.open_session", lambda *a: opened.append(a) or FakeSession())
     assert estop.main(["on", "--connect", "tcp/127.0.0.1:7460", "--wait", "0"]) == 1
     assert estop.main(["on", "--connect", "tcp/127.0.0.1:7460", "--no-scouting", "--wait", "0"]) == 1
-    mode, listen, _connect, multicast, gossip, _overlay = opened[0]
+    _mode, listen, _connect, multicast, gossip, _overlay = opened[0]
     assert (listen, multicast, gossip) == ([], False, False)
     assert opened[1][3:5] == (False, False)
     assert "warning" not in capsys.readouterr().err
@@ -118,7 +118,7 @@ def test_a_bad_endpoint_exits_2_in_one_line(capsys):
 
 class FakeSession:
     class _Publisher:
-        class matching_status:  # noqa: N801 - mirrors zenoh's MatchingStatus
+        class matching_status:  # mirrors zenoh's MatchingStatus
             matching = False
 
         def put(self, payload) -> None:

@@ -8,18 +8,19 @@ frames a child with a garbled counter would write; every wait is bounded, the so
 from __future__ import annotations
 
 import asyncio
+import itertools
 import sys
 import textwrap
 import time
 
 import pytest
-
-from labctl.core.kinematics import Pose
 from labctl.drivers.mocap import MocapPoseSource, MocapSourceOptions, wire
 from labctl.drivers.mocap.source import _ChildEnded
+
+from labctl.core.kinematics import Pose
 from labctl.runtime.clock import RealTimeClock
-from labctl.runtime.pose_gate_array import ArrayPoseGate
 from labctl.runtime.ports import PoseFrame
+from labctl.runtime.pose_gate_array import ArrayPoseGate
 
 pytest.importorskip("motioncapture")  # the source refuses to start without it
 
@@ -86,7 +87,7 @@ def test_a_child_sending_counter_2_63_is_counted_restarted_and_never_published(t
     assert counts["counter_out_of_range"] >= 2 and counts["decode_errors"] == 0
     assert source.restarts >= 2
     assert numbers and all(0 < n <= wire.MAX_COUNTER for n in numbers)
-    assert all(b > a for a, b in zip(numbers, numbers[1:]))  # still increasing across restarts
+    assert all(b > a for a, b in itertools.pairwise(numbers))  # still increasing across restarts
     assert any("64-bit" in cause for cause in source.rejected)
 
 

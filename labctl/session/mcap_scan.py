@@ -20,7 +20,6 @@ caller can fall back to the generic reader. :func:`scan_extent` says how much a 
 from __future__ import annotations
 
 import collections
-
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -209,7 +208,7 @@ class LogExtent:
         return span + tick_s
 
 
-def scan_extent(buf: bytes, tick_topic: str, tail: "collections.deque | None" = None) -> LogExtent:
+def scan_extent(buf: bytes, tick_topic: str, tail: collections.deque | None = None) -> LogExtent:
     """Messages, ticks on ``tick_topic`` and their first/last log time; raises ChunkedLog for
     chunks it cannot decompress. Never raises McapDamage: damage is reported in the result.
     ``tail``: (topic, data) of every message is appended to it (a bounded deque keeps the last)."""
