@@ -43,7 +43,8 @@ class SimulatedLab:
         self.recorder = recorder
         self.batch = batch
         self._pending: list[tuple] = []
-        """Ticks not yet handed to the recorder: (k, out, frame, truth, disturbances)."""
+        """Ticks not yet handed to the recorder: (k, out, frame, truth, disturbances), the truth
+        only in bulk (else it went to the recorder at once)."""
         self._heads = array("d")
         """The pending ticks' head columns of a tick row (:data:`labctl.session.packing.HEAD` each)."""
         self._block_rows: BlockRows | None = None
@@ -81,11 +82,14 @@ class SimulatedLab:
         if self.recorder is not None:
             if not isinstance(disturbances, dict):
                 disturbances = world.disturbances()
-            self._pending.append((k, out, frame, world.last_truth, disturbances))
-            if self._bulk:
+            if self._bulk:  # the truth waits for the block (its rows come from the run log's, else tick by tick)
+                self._pending.append((k, out, frame, world.last_truth, disturbances))
                 ct = frame.capture_time
                 self._heads.extend((k, out.time_s, out.time_s, 0.0, math.nan, 1.0, frame.frame_number, frame.receive_time,
                                     math.nan if ct is None else ct))
+            else:
+                self._pending.append((k, out, frame, None, None))
+                self.recorder.write_truth(k, out.time_s, world.last_truth, disturbances)
             if len(self._pending) >= self.batch:
                 self.flush()
         return out.applied
@@ -97,11 +101,13 @@ class SimulatedLab:
             return
         pending, heads, self._pending, self._heads = self._pending, self._heads, [], array("d")
         start, self._block_start = self._block_start, (self.log.spilled, len(self.log.t))
-        if not (self._bulk and self._hand_rows(pending, heads, start)):
+        if self._bulk and self._hand_rows(pending, heads, start):
+            return
+        if self._bulk:
             for k, out, _, truth, disturbances in pending:
                 self.recorder.write_truth(k, out.time_s, truth, disturbances)
-            self.recorder.consume([TelemetrySample(k, out.time_s, out.time_s, 0.0, math.nan, frame, self.link_up, (), out)
-                                   for k, out, frame, _, _ in pending], 0)
+        self.recorder.consume([TelemetrySample(k, out.time_s, out.time_s, 0.0, math.nan, frame, self.link_up, (), out)
+                               for k, out, frame, _, _ in pending], 0)
 
     def _hand_rows(self, pending: list[tuple], heads: array, start: tuple[int, int]) -> bool:
         """Hand ``pending`` over as rows gathered from the run log's; False (nothing handed)
