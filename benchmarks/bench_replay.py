@@ -8,11 +8,12 @@ by benchmarks/worktrees.py in /tmp and removed at the end) the paper's three-rob
 simulated for each of ``--durations`` seconds with that tree's own ``labctl sim`` (the session it
 writes is what its ``labctl replay`` reads). Then, in ``--rounds`` interleaved rounds (the trees'
 order alternates), each tree's ``labctl replay SESSION -q`` runs as a fresh process — python
-start, imports, reading, bit-for-bit verification and exit — timed in wall and CPU time (user +
-system of the process and of its children: since 902f672 the log is read in a child process
-while the parent imports the tick, so CPU exceeds wall on two cores). Printed: median and p99 per
-tree and duration, and the real-time factor of the medians (session seconds / replay seconds).
-Target: ≥ 100× end to end for sessions ≥ 60 s (wall, on a quiet machine).
+start, imports, reading, bit-for-bit verification and exit — timed in wall time and CPU time
+(user + system) of all its processes and of its main process alone: since 902f672 the log is
+read in a child process while the main one imports the tick, so on two cores the main process's
+CPU is the critical path (the figure a loaded machine moves least) and CPU of all exceeds wall.
+Printed: median and p99 per tree and duration, and the real-time factor of the wall medians
+(session seconds / replay seconds). Target: ≥ 100× end to end for sessions ≥ 60 s (wall, quiet).
 
 Then, for this tree only (``--repeats`` in-process runs, after one warm-up): CPU time of reading
 (``read_session(inputs_only=True)`` in this process), of verifying (``verify``) and of the re-run
@@ -47,15 +48,34 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def labctl(tree: Path, *args: str, timeout: float = 600) -> tuple[float, float, subprocess.CompletedProcess]:
-    """(wall [s], CPU [s], process) of one ``labctl ARGS`` of ``tree`` in a fresh process."""
-    t0, c0 = time.perf_counter(), _children_cpu()
-    proc = subprocess.run([sys.executable, "-m", "labctl", *args], cwd=tree, env=tree_env(tree, LABCTL_LOG_LEVEL="warning"),
-                          capture_output=True, text=True, check=False, timeout=timeout)
-    wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
+MAIN_CPU = (
+    "import atexit, resource, runpy, sys\n"
+    "out = sys.argv.pop(1)\n"
+    "def _main_cpu():\n"
+    "    u = resource.getrusage(resource.RUSAGE_SELF)\n"
+    "    open(out, 'w').write(repr(u.ru_utime + u.ru_stime))\n"
+    "atexit.register(_main_cpu)\n"
+    "sys.argv[0] = 'labctl'\n"
+    "runpy.run_module('labctl', run_name='__main__')\n"
+)
+"""``python -c MAIN_CPU FILE ARGS``: ``python -m labctl ARGS``, writing its own CPU time (not its
+children's) to FILE at exit: the main process's share, the critical path when its reader child
+is hidden behind it (the Python teardown after atexit, a few ms, is not counted)."""
+
+
+def labctl(tree: Path, *args: str, timeout: float = 600) -> tuple[float, float, float, subprocess.CompletedProcess]:
+    """(wall [s], CPU [s] with children, CPU [s] of the main process, process) of one
+    ``labctl ARGS`` of ``tree`` in a fresh process."""
+    with tempfile.NamedTemporaryFile("r", suffix=".cpu") as main_cpu:
+        t0, c0 = time.perf_counter(), _children_cpu()
+        proc = subprocess.run([sys.executable, "-c", MAIN_CPU, main_cpu.name, *args], cwd=tree,
+                              env=tree_env(tree, LABCTL_LOG_LEVEL="warning"), capture_output=True, text=True,
+                              check=False, timeout=timeout)
+        wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
+        own = float(main_cpu.read() or "nan")
     if proc.returncode != 0:
         raise SystemExit(f"{tree}: labctl {' '.join(args)} exited {proc.returncode}: {proc.stderr[-2000:]}")
-    return wall, cpu, proc
+    return wall, cpu, own, proc
 
 
 def record(tree: Path, out: Path, duration_s: float) -> Path:
@@ -70,7 +90,7 @@ def stats(values: list[float]) -> tuple[float, float]:
 
 
 def end_to_end(trees: dict[str, Path], sessions: dict[tuple[str, float], Path], rounds: int) -> None:
-    runs: dict[tuple[str, float], list[tuple[float, float]]] = {key: [] for key in sessions}
+    runs: dict[tuple[str, float], list[tuple[float, float, float]]] = {key: [] for key in sessions}
     labels = list(trees)
     for (label, _), folder in sessions.items():  # a warm-up each: bytecode caches written, files in the page cache
         labctl(trees[label], "replay", str(folder), "-q")
@@ -78,15 +98,18 @@ def end_to_end(trees: dict[str, Path], sessions: dict[tuple[str, float], Path], 
         for label in labels if r % 2 == 0 else labels[::-1]:
             for (name, duration), folder in sessions.items():
                 if name == label:
-                    wall, cpu, proc = labctl(trees[label], "replay", str(folder), "-q")
+                    wall, cpu, own, proc = labctl(trees[label], "replay", str(folder), "-q")
                     if "bit for bit" not in proc.stderr:
                         raise SystemExit(f"{label}: replay of {folder} did not reproduce: {proc.stderr[-2000:]}")
-                    runs[(name, duration)].append((wall, cpu))
-    print(f"labctl replay SESSION -q end to end ({rounds} interleaved rounds; wall | CPU of the process):")
-    print(f"  {'tree':28s} {'session':>8s}  {'wall median':>11s} {'p99':>7s}  {'CPU median':>10s} {'p99':>7s}  {'x real time (wall)':>18s}")
+                    runs[(name, duration)].append((wall, cpu, own))
+    print(f"labctl replay SESSION -q end to end ({rounds} interleaved rounds; wall | CPU of all its processes | "
+          "CPU of the main process):")
+    print(f"  {'tree':28s} {'session':>8s}  {'wall median':>11s} {'p99':>7s}  {'CPU median':>10s} {'p99':>7s}  "
+          f"{'main CPU':>8s} {'p99':>7s}  {'x real time (wall)':>18s}")
     for (label, duration), values in sorted(runs.items(), key=lambda kv: (-kv[0][1], labels.index(kv[0][0]))):
-        (wm, wp), (cm, cp) = stats([w for w, _ in values]), stats([c for _, c in values])
-        print(f"  {label:28s} {duration:7.0f}s  {wm:10.3f}s {wp:6.3f}s  {cm:9.3f}s {cp:6.3f}s  {duration / wm:17.0f}x")
+        (wm, wp), (cm, cp), (om, op) = (stats([v[i] for v in values]) for i in range(3))
+        print(f"  {label:28s} {duration:7.0f}s  {wm:10.3f}s {wp:6.3f}s  {cm:9.3f}s {cp:6.3f}s  "
+              f"{om:7.3f}s {op:6.3f}s  {duration / wm:17.0f}x")
 
 
 def in_process(folder: Path, repeats: int) -> None:
