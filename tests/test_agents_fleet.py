@@ -134,8 +134,8 @@ def test_the_supervisor_lingers_at_close_until_the_agents_leave_within_its_bound
 
     from labctl.agents.bus import UNDECLARE_TIMEOUT_S
     from labctl.agents.supervisor import LINGER_S, AgentSupervisor
-    from labctl.runtime.shutdown import SHUTDOWN_BUDGET_S
     from labctl.runtime.registry import DriverContext
+    from labctl.runtime.shutdown import SHUTDOWN_BUDGET_S
 
     assert LINGER_S + UNDECLARE_TIMEOUT_S + CLOSE_TIMEOUT_S < SHUTDOWN_BUDGET_S  # room for the undeclare and release
     profile = load("zenoh-agents-exp1-adrc")
@@ -192,8 +192,9 @@ def test_the_supervisor_sleeps_when_every_robot_runs_on_an_agent():
 
 
 def test_an_agents_zenoh_links_queue_their_commands_unless_the_profile_says_express():
-    from labctl.agents.agent import agent_profile
     from labctl.drivers.zenoh_bus.link import ZenohLink
+
+    from labctl.agents.agent import agent_profile
     from labctl.runtime.assembly import build_drivers
     from tests.conftest import load
 
