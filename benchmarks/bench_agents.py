@@ -21,14 +21,20 @@
    telemetry latency p99 (a probe subscribed to
    three robots' telemetry, on their own keys or in their agent's batch: receive time minus the
    message's HLC stamp), and whether every
-   process started and closed cleanly (exit 0, no traceback). ``--before REV`` runs the same
-   single-robot layouts from a git worktree of REV too, interleaved round by round.
+   process started and closed cleanly (exit 0, no traceback). ``--before REV`` runs every
+   layout and variant from a git worktree of REV too (``--after REV``: a worktree instead of
+   this working tree), interleaved run by run (benchmarks/worktrees.py). At the end, per tree,
+   layout and variant, every agent process of every round pooled: missed ticks median / p99 /
+   max, and the median over rounds of each CPU figure and of the telemetry p99. A variant is
+   agent options, then supervisor options after ``sup:``, emulator options after ``emu:``,
+   every process's environment after ``env:`` and profile keys after ``profile:``
+   (``profile: agents.drivers.default_link.express=true``).
 
     .venv/bin/python benchmarks/bench_agents.py --fleet --layouts 3:3,10:10,30:30,30:6,30:3 \\
         --seconds 30 --rounds 2 --before HEAD~1
-    # issue 14.5, which design: 30 robots in 1/3/6/10/30 agent processes, stand-ins in 2 emulators
-    .venv/bin/python benchmarks/bench_agents.py --fleet --layouts 30:1:1,30:3:2,30:6:2,30:10:2,30:30:2 \\
-        --seconds 30 --rounds 2 --variants "sup: --timer sleep" --keep /tmp
+    # issue 14.5 before/after (session 6): 30 robots in 6 and 10 agent processes, stand-ins in 2 emulators
+    mkdir -p /tmp/d-final && .venv/bin/python benchmarks/bench_agents.py --fleet --layouts 30:6:2,30:10:2 \\
+        --seconds 30 --rounds 2 --variants "sup: --timer sleep" --before a850bfd --keep /tmp/d-final
 
 Loopback only, scouting off.
 """
