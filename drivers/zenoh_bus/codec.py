@@ -52,6 +52,16 @@ def estop_key(lab: str) -> str:
     return f"{ROOT}/{lab}/estop"
 
 
+def estop_state_key(lab: str, who: str) -> str:
+    """``labctl/<lab>/estop/state/<who>``: one e-stop watcher's queryable (``who``: one key chunk)."""
+    return f"{ROOT}/{lab}/estop/state/{who}"
+
+
+def estop_state_selector(lab: str) -> str:
+    """Every e-stop watcher's queryable of the lab."""
+    return f"{ROOT}/{lab}/estop/state/*"
+
+
 def cmd_vel_key(namespace: str) -> str:
     return f"{namespace.strip('/')}/cmd_vel"
 
@@ -325,6 +335,38 @@ def decode_estop(payload: bytes) -> EstopState:
     if not isinstance(reason, str) or not isinstance(by, str):
         raise PayloadError("bad field 'reason' or 'by'", repr((reason, by)))
     return EstopState(active, reason, by)
+
+
+class EstopLatch(NamedTuple):
+    """What one e-stop watcher answers on its state key: the state its daemon took last, when
+    (``t``: Unix time [s], None before any), and who answers (``who``: host:pid or a name)."""
+
+    active: bool
+    reason: str
+    by: str
+    t: float | None
+    who: str
+
+
+MAX_LATCH_TEXT = 100
+"""Longest reason, by or who in an :class:`EstopLatch` [characters]: longer ones are cut, so a
+reply stays under ``MAX_PAYLOAD_BYTES`` even with every character escaped (≤ 12 bytes each)."""
+
+
+def encode_estop_latch(latch: EstopLatch) -> bytes:
+    n = MAX_LATCH_TEXT
+    return _dumps({"active": bool(latch.active), "reason": str(latch.reason)[:n], "by": str(latch.by)[:n],
+                   "t": latch.t, "who": str(latch.who)[:n]})
+
+
+def decode_estop_latch(payload: bytes) -> EstopLatch:
+    check_size(len(payload))
+    obj = _object(payload)
+    texts = [obj.get(name, "") for name in ("reason", "by", "who")]
+    if not all(isinstance(text, str) for text in texts):
+        raise PayloadError("bad field 'reason', 'by' or 'who'", repr(texts))
+    t = None if obj.get("t") is None else _float(obj, "t")
+    return EstopLatch(_bool(obj, "active"), texts[0], texts[1], t, texts[2])
 
 
 # -- ROS 2 geometry_msgs/msg/Twist in CDR ----------------------------------------------------
