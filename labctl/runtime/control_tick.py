@@ -38,7 +38,8 @@ from labctl.runtime.tick_views import Applied, ControllerState, FreshPoses, Resu
 
 ARRAY_MIN_ROBOTS = 40
 """From this many robots on, ``path="auto"`` runs the array tick; below it the scalar tick is faster
-(measured crossover: 30-40 robots, chains and trees alike; benchmarks/bench_tick_scale.py)."""
+(measured crossover: 40-50 robots, chains and trees alike, the two within the noise at 40;
+benchmarks/bench_tick_scale.py)."""
 PATHS = ("auto", "scalar", "array")
 _new = tuple.__new__
 """``_new(TickOutput, (…))``: the NamedTuple without its generated ``__new__`` (every tick)."""
