@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from labctl.core.kinematics import (
+    TWO_PI,
+    VIEW_MARGIN_RAD,
     Matrix2,
     PairMeasurement,
     Pose,
-    TWO_PI,
     Vector2,
-    VIEW_MARGIN_RAD,
     front_point,
     leader_in_view,
     wrap_angle,
