@@ -1,12 +1,15 @@
-"""The e-stop command-line tool: it says whether anything received the e-stop, and listens nowhere.
+"""The e-stop command-line tool: it exits 0 only when the daemons' e-stop watchers acknowledge
+the state, and listens nowhere.
 
 Loopback only (``tcp/127.0.0.1:<free port>``), scouting off in every session the tests open.
+A daemon is an :class:`EstopWatcher` polled every 10 ms by a thread (:func:`ticking`, its tick).
 Waits are bounded by the tool's own ``--wait`` deadline; no assertion depends on speed.
 """
 
 from __future__ import annotations
 
-import time
+import contextlib
+import threading
 
 import pytest
 from labctl.drivers.zenoh_bus import codec, estop
@@ -22,11 +25,25 @@ def endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def received(watcher: EstopWatcher, timeout_s: float = 5.0) -> list[codec.EstopState]:
-    deadline = time.monotonic() + timeout_s
-    while not watcher.received and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return watcher.poll()
+@contextlib.contextmanager
+def ticking(watcher: EstopWatcher):
+    """Polls ``watcher`` every 10 ms, as the daemon's tick does; yields the states it took.
+    Closes the watcher at the end."""
+    took: list[codec.EstopState] = []
+    stop = threading.Event()
+
+    def tick() -> None:
+        while not stop.wait(0.01):
+            took.extend(watcher.poll())
+
+    thread = threading.Thread(target=tick, daemon=True)
+    thread.start()
+    try:
+        yield took
+    finally:
+        stop.set()
+        thread.join(5.0)
+        watcher.close()
 
 
 def test_nothing_listening_exits_1_with_no_daemon_reached(capsys):
@@ -44,40 +61,37 @@ def test_a_router_without_subscriber_is_not_a_daemon(endpoint, capsys):
     assert rc == 1 and "no daemon reached" in capsys.readouterr().err
 
 
-def test_a_watching_peer_gets_it_and_the_tool_exits_0(endpoint, capsys):
+def test_a_daemon_acknowledges_and_the_tool_exits_0_naming_it(endpoint, capsys):
     daemon = zenoh_session.open_session("peer", [endpoint], [], False, False)
-    watcher = EstopWatcher(daemon, "lab7")
     try:
-        rc = estop.main(["on", "--lab", "lab7", "--connect", endpoint, "--wait", "10", "--reason", "hand", "--by", "op"])
-        states = received(watcher)
+        with ticking(EstopWatcher(daemon, "lab7", name="daemon-7")) as took:
+            rc = estop.main(["on", "--lab", "lab7", "--connect", endpoint, "--wait", "10", "--reason", "hand", "--by", "op"])
     finally:
-        watcher.close()
         daemon.close()
-    assert rc == 0, capsys.readouterr().err
-    assert states == [codec.EstopState(True, "hand", "op")]
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert took == [codec.EstopState(True, "hand", "op")]
+    assert "acknowledged by 1 watcher(s): daemon-7 (labctl/lab7/estop/state/" in out and "active since" in out
 
 
 def test_through_a_router_in_client_mode(endpoint):
     router = zenoh_session.open_session("router", [endpoint], [], False, False)
     daemon = zenoh_session.open_session("peer", [], [endpoint], False, False)
-    watcher = EstopWatcher(daemon, "lab")
     try:
-        rc = estop.main(["off", "--mode", "client", "--connect", endpoint, "--wait", "10"])
-        states = received(watcher)
+        with ticking(EstopWatcher(daemon, "lab")) as took:
+            rc = estop.main(["off", "--mode", "client", "--connect", endpoint, "--wait", "10"])
     finally:
-        watcher.close()
         daemon.close()
         router.close()
-    assert rc == 0 and [s.active for s in states] == [False]
+    assert rc == 0 and [s.active for s in took] == [False]
 
 
 def test_another_lab_is_not_reached(endpoint):
     daemon = zenoh_session.open_session("peer", [endpoint], [], False, False)
-    watcher = EstopWatcher(daemon, "other")
     try:
-        rc = estop.main(["on", "--lab", "lab", "--connect", endpoint, "--wait", "0.5"])
+        with ticking(EstopWatcher(daemon, "other")):
+            rc = estop.main(["on", "--lab", "lab", "--connect", endpoint, "--wait", "0.5"])
     finally:
-        watcher.close()
         daemon.close()
     assert rc == 1
 
@@ -138,14 +152,11 @@ class FakeSession:
 
 def test_an_operator_through_access_control_reaches_the_daemon(lab, monkeypatch):  # noqa: F811
     daemon = lab.session("supervisor")
-    watcher = EstopWatcher(daemon, "lab")
     monkeypatch.setenv("G_OP_PW", "op-secret")
-    try:
+    with ticking(EstopWatcher(daemon, "lab")) as took:
         rc = estop.main(["on", "--mode", "client", "--connect", lab.endpoint, "--user", "operator",
                          "--password-env", "G_OP_PW", "--wait", "10", "--reason", "acl"])
-        states = [s for s in received(watcher) if s.reason == "acl"]
-    finally:
-        watcher.close()
+    states = [s for s in took if s.reason == "acl"]
     assert rc == 0 and states and states[0].active
 
 

@@ -10,6 +10,12 @@ Watcher::
 so an e-stop that is set and cleared between two ticks is still seen. Fail-safe: a sample on the
 key that does not decode is reported as an *active* e-stop whose reason names the cause.
 
+Acknowledgement: each watcher also declares a queryable on ``labctl/<lab>/estop/state/<zid>``
+(its session's Zenoh id) that answers its :class:`codec.EstopLatch`: the newest state its daemon
+took with ``poll`` (the tick latches it in the safety supervisor in the same call), when (Unix
+time), and who answers (``host:pid`` unless named). A state received but not yet polled is not
+answered: a daemon whose tick is stuck never acknowledges.
+
 Setting it from a shell (on a lab with access control, only the supervisor's and the operators'
 credentials may; docs/zenoh-access-control.md)::
 
@@ -17,22 +23,28 @@ credentials may; docs/zenoh-access-control.md)::
     python -m labctl.drivers.zenoh_bus.estop --mode client --connect tcp/127.0.0.1:7460 \
         --user operator --password-env LABCTL_OPERATOR_PW off
 
-The tool exits 0 only when a subscriber of the key (the daemon, a supervisor or an agent) was known
-to its session when the sample went out, 1 ("no daemon reached") when none became known within
-``--wait`` seconds, 2 on bad arguments or setup. Zenoh has no end-to-end acknowledgement of a put:
-a subscriber known through a router is the strongest promise available without a daemon change.
+The tool puts the sample once a subscriber of the key is known (Zenoh's matching status, the
+early "nobody is listening" check), then queries ``labctl/<lab>/estop/state/*`` until every
+watcher that answers shows the requested state (taken by its daemon). Exit 0 only then, naming
+who acknowledged; 1 when no subscriber became known ("no daemon reached") or the answers did not
+all show the state within ``--wait`` seconds (each phase), naming what it saw; 2 on bad arguments
+or setup. A subscriber that is no watcher (a recorder on ``labctl/**``) acknowledges nothing;
+with access control only the supervisor and agents may answer on the state key.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import datetime
 import getpass
 import logging
+import os
 import socket
 import sys
 import threading
 import time
+from typing import NamedTuple
 
 import zenoh
 
@@ -42,19 +54,28 @@ log = logging.getLogger(__name__)
 
 
 class EstopWatcher:
-    """Subscribes to ``labctl/<lab>/estop``; ``poll()`` hands the states over without blocking."""
+    """Subscribes to ``labctl/<lab>/estop``; ``poll()`` hands the states over without blocking.
+
+    Answers queries on :attr:`state_key` with :attr:`latched` (``name``: who it says it is,
+    default ``host:pid``; ``wall_clock``: Unix time [s] of a poll that took a state)."""
 
     MAX_PENDING = 64
 
-    def __init__(self, session: zenoh.Session, lab: str) -> None:
+    def __init__(self, session: zenoh.Session, lab: str, name: str | None = None, wall_clock=time.time) -> None:
         self.lab = lab
         self.key = codec.estop_key(lab)
+        self.state_key = codec.estop_state_key(lab, str(session.info.zid()))
         self._pending: collections.deque[codec.EstopState] = collections.deque(maxlen=self.MAX_PENDING)
         self._lock = threading.Lock()
+        self._wall_clock = wall_clock
         self.state: codec.EstopState | None = None
+        self.latched = codec.EstopLatch(False, "", "", None, name or f"{socket.gethostname()}:{os.getpid()}")
         self.received = 0
         self.malformed = 0
+        self.answered = 0
+        self.reply_failed = 0
         self._subscriber = session.declare_subscriber(self.key, self._on_sample)
+        self._queryable = session.declare_queryable(self.state_key, self._on_query)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
@@ -78,19 +99,33 @@ class EstopWatcher:
         return state is not None and state.active
 
     def poll(self) -> list[codec.EstopState]:
-        """States received since the previous call, oldest first ([] at once when none)."""
+        """States received since the previous call, oldest first ([] at once when none); the
+        newest becomes :attr:`latched`, stamped with the wall clock."""
         if not self._pending:
             return []
         with self._lock:
             out = list(self._pending)
             self._pending.clear()
+        newest = out[-1]
+        self.latched = codec.EstopLatch(newest.active, newest.reason, newest.by, self._wall_clock(), self.latched.who)
         return out
 
-    def close(self) -> None:
+    def _on_query(self, query: zenoh.Query) -> None:
         try:
-            self._subscriber.undeclare()
-        except zenoh.ZError:
-            pass
+            query.reply(self.state_key, codec.encode_estop_latch(self.latched))
+        except zenoh.ZError as exc:
+            self.reply_failed += 1
+            if self.reply_failed == 1:
+                log.warning("e-stop state reply on %s failed: %s", self.state_key, exc)
+            return
+        self.answered += 1
+
+    def close(self) -> None:
+        for declared in (self._queryable, self._subscriber):
+            try:
+                declared.undeclare()
+            except zenoh.ZError:
+                pass
 
 
 def publish_estop(session: zenoh.Session, lab: str, active: bool, reason: str = "", by: str = "") -> None:
@@ -105,14 +140,22 @@ def publish_estop(session: zenoh.Session, lab: str, active: bool, reason: str = 
 
 
 WAIT_S = 3.0
-"""Default deadline [s] for a subscriber of the e-stop key to become known (``--wait``)."""
+"""Default deadline [s] of each phase (``--wait``): a subscriber of the e-stop key becoming known,
+then every answering watcher showing the requested state."""
+QUERY_S = 1.0
+"""Longest wait for one round of replies on the state key [s] (a round normally ends as soon as
+every watcher replied; the last one may end up to this much after ``--wait``)."""
+MAX_REPLIES = 256
+"""Replies read per round [-]; more are left unread (a lab has one watcher per daemon session)."""
 EXIT_DELIVERED, EXIT_NOT_REACHED, EXIT_USAGE = 0, 1, 2
 
 EPILOG = f"""exit status:
-  {EXIT_DELIVERED}  the sample went out to at least one subscriber of labctl/<lab>/estop (a daemon,
-     supervisor or agent of that lab) known to this session
+  {EXIT_DELIVERED}  acknowledged: every e-stop watcher that answered on labctl/<lab>/estop/state/* (a
+     daemon or agent of that lab; at least one) shows the requested state, taken by its daemon's tick
   {EXIT_NOT_REACHED}  no daemon reached: no subscriber of the key became known within --wait seconds
-     (wrong endpoint or lab, nothing running, access control refusing); the e-stop is NOT known to be set
+     (wrong endpoint or lab, nothing running, access control refusing); or not acknowledged: no watcher
+     answered, or one shows another state, within --wait seconds after the put (the answers are
+     printed); the e-stop is NOT known to be set
   {EXIT_USAGE}  bad arguments or setup: no --connect without --scouting, a malformed endpoint, a missing
      password
 The tool listens nowhere. Scouting is off unless --scouting (multicast on every interface: warned)."""
@@ -140,6 +183,65 @@ def deliver_estop(session: zenoh.Session, lab: str, active: bool, reason: str, b
         publisher.undeclare()
 
 
+class Answer(NamedTuple):
+    """One reply on the state key: its key, and the latch or why it did not decode."""
+
+    key: str
+    latch: codec.EstopLatch | None
+    problem: str = ""
+
+
+def acknowledged(answers: list[Answer], active: bool) -> bool:
+    """True when there are answers and every one shows ``active`` taken by its daemon (pure)."""
+    return bool(answers) and all(a.latch is not None and a.latch.t is not None and a.latch.active == active
+                                 for a in answers)
+
+
+def query_latches(session: zenoh.Session, lab: str, timeout_s: float) -> list[Answer]:
+    """One round of replies of every watcher of the lab, waiting at most ``timeout_s`` [s]."""
+    out: list[Answer] = []
+    replies = session.get(codec.estop_state_selector(lab), target=zenoh.QueryTarget.ALL, timeout=timeout_s)
+    for reply in replies:
+        if len(out) >= MAX_REPLIES:
+            break
+        if reply.ok is None:  # the round's timeout, or an error from something that is no watcher
+            continue
+        key = str(reply.ok.key_expr)
+        try:
+            out.append(Answer(key, codec.decode_estop_latch(reply.ok.payload.to_bytes())))
+        except codec.PayloadError as exc:
+            out.append(Answer(key, None, f"malformed reply ({exc.cause})"))
+    return out
+
+
+def await_acknowledgement(session: zenoh.Session, lab: str, active: bool, wait_s: float,
+                          clock=time.monotonic, sleep=time.sleep) -> tuple[bool, list[Answer]]:
+    """Query the watchers until every answer shows ``active`` or ``wait_s`` [s] passed (at least
+    one round). Returns whether they did, and the answers of the last round that had any."""
+    deadline = clock() + wait_s
+    seen: list[Answer] = []
+    while True:
+        answers = query_latches(session, lab, QUERY_S)
+        seen = answers or seen
+        if acknowledged(answers, active):
+            return True, answers
+        if clock() >= deadline:
+            return False, seen
+        sleep(0.05)
+
+
+def describe(answer: Answer) -> str:
+    """``host:12 (labctl/lab/estop/state/<zid>): active since 2026-…Z, reason 'x', by 'op'``."""
+    latch = answer.latch
+    if latch is None:
+        return f"{answer.key}: {answer.problem}"
+    if latch.t is None:
+        return f"{latch.who} ({answer.key}): has taken no e-stop state yet"
+    when = datetime.datetime.fromtimestamp(latch.t, datetime.UTC).isoformat(timespec="milliseconds")
+    return (f"{latch.who} ({answer.key}): {'active' if latch.active else 'clear'} since {when}, "
+            f"reason {latch.reason!r}, by {latch.by!r}")
+
+
 def main(argv: list[str] | None = None) -> int:
     from labctl.errors import LabctlError
     from labctl.security import command_line_problems
@@ -158,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", choices=["peer", "client"], default="peer")
     parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of the daemon or router (repeatable)")
     parser.add_argument("--wait", type=float, default=WAIT_S, metavar="S",
-                        help=f"longest wait for a subscriber of the e-stop key [s] (default {WAIT_S:g})")
+                        help=f"longest wait for a subscriber of the e-stop key, then for the acknowledgement [s] (default {WAIT_S:g} each)")
     parser.add_argument("--scouting", action="store_true",
                         help="multicast and gossip scouting on (multicast listens on every interface, unauthenticated: warned)")
     parser.add_argument("--no-scouting", action="store_true", help="scouting off (the default; kept for old scripts)")
@@ -174,8 +276,10 @@ def main(argv: list[str] | None = None) -> int:
     except LabctlError as exc:
         print(f"estop: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    active = args.state == "on"
     try:
-        reached = deliver_estop(session, args.lab, args.state == "on", args.reason, args.by, args.wait)
+        reached = deliver_estop(session, args.lab, active, args.reason, args.by, args.wait)
+        acked, answers = await_acknowledgement(session, args.lab, active, args.wait) if reached else (False, [])
     finally:
         session.close()
     if not reached:
@@ -184,7 +288,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{args.wait:g} s via {via} ({args.mode}); the e-stop is NOT known to be set — check the endpoint, "
               "--lab and that the daemon runs, or stop the robots another way", file=sys.stderr)
         return EXIT_NOT_REACHED
-    print(f"e-stop {args.state}: sent to a subscriber of {codec.estop_key(args.lab)} (a daemon, supervisor or agent)")
+    if not acked:
+        saw = "; ".join(describe(a) for a in answers) or f"no e-stop watcher answered on {codec.estop_state_selector(args.lab)}"
+        print(f"estop: not acknowledged within {args.wait:g} s: {saw}; the e-stop is NOT known to be "
+              f"{'set' if active else 'cleared'} — stop the robots another way", file=sys.stderr)
+        return EXIT_NOT_REACHED
+    print(f"e-stop {args.state}: acknowledged by {len(answers)} watcher(s): " + "; ".join(describe(a) for a in answers))
     return EXIT_DELIVERED
 
 

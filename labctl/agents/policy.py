@@ -24,11 +24,13 @@ what the principal sends, *egress* what the node forwards to it; everything else
 * **agent of robot R** (only when the profile runs R through an agent), leader P: puts
   ``L/robot/R/cmd`` and ``L/agent/R/telemetry``, holds the token ``L/agent/R/alive``; receives
   the poses of R and P, R's status and liveliness, ``L/control`` (subscription and the
-  queryable used to rejoin), ``L/estop``, and P's agent telemetry and liveliness.
+  queryable used to rejoin), ``L/estop``, and P's agent telemetry and liveliness; it answers
+  queries on ``L/estop/state/*`` (its e-stop watcher's acknowledgement queryable).
 * **device for robot R**: puts its pose and ``L/robot/R/status``, holds ``L/robot/R/alive``,
   receives only ``L/robot/R/cmd``. A device with ``bodies`` puts those bodies' poses.
 * **operator** (and any entry with ``estop: true``): puts ``L/estop`` (set and clear: the ACL
-  cannot look into payloads), receives the e-stop, control, robots' status and agents' telemetry.
+  cannot look into payloads), receives the e-stop, control, robots' status and agents' telemetry,
+  and queries ``L/estop/state/*`` (the e-stop tool's acknowledgement; it may not answer there).
 
 A principal is matched by a :class:`Subject`: usernames (``transport/auth/usrpwd``) by default;
 :func:`access_control_block` takes ``subjects`` to bind a principal to TLS certificate common
@@ -399,6 +401,11 @@ def _queries(keys: Sequence[str]) -> list[Grant]:
     return [Grant("ingress", (QUERY,), tuple(keys)), Grant("egress", (REPLY, QUERYABLE), tuple(keys))]
 
 
+def _answers(keys: Sequence[str]) -> list[Grant]:
+    """Queryables on ``keys`` (the queries forwarded to it, its replies accepted)."""
+    return [Grant("ingress", (QUERYABLE, REPLY), tuple(keys)), Grant("egress", (QUERY,), tuple(keys))]
+
+
 def _unique(keys: Iterable[str | None]) -> list[str]:
     out: list[str] = []
     for k in keys:
@@ -413,13 +420,14 @@ def principals(spec: AccessControlSpec, roles: LabRoles | None = None) -> list[P
     roles = roles or LabRoles()
     L = f"labctl/{spec.lab}"
     estop, control = f"{L}/estop", f"{L}/control"
+    estop_state = f"{L}/estop/state/*"
     estop_users = set(spec.estop_usernames())
     shared = list(spec.open_key_exprs)
     out: list[Principal] = []
 
     def extra(entry: UserEntry, grants: list[Grant]) -> tuple[Grant, ...]:
         if entry.username in estop_users:
-            grants = grants + _publishes([estop], L) + _receives([estop], [estop])
+            grants = grants + _publishes([estop], L) + _receives([estop], [estop]) + _queries([estop_state])
         if shared:
             grants = grants + [Grant(f, (PUT, SUBSCRIBE), tuple(shared)) for f in ("ingress", "egress")]
         return tuple(grants)
@@ -444,6 +452,7 @@ def principals(spec: AccessControlSpec, roles: LabRoles | None = None) -> list[P
             grants += _receives(declare, data)
             grants += _watches(_unique([f"{L}/robot/{name}/alive", leader_agent and f"{L}/agent/{leader_agent}/alive"]))
             grants += _queries([control])
+            grants += _answers([estop_state])
         out.append(Principal(f"agent-{name}", name, "agent", extra(entry, grants)))
 
     for name, entry in spec.devices.items():
