@@ -295,6 +295,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     work.mkdir(parents=True)
     path, data = fleet_profile(n, port, work, settings)
     env = tree_env(tree, ENV) if tree is not None else dict(ENV)
+    cwd = tree if tree is not None else ROOT  # `python -m` puts the working directory first on sys.path
     env.update(extra_env or {})
     py = [sys.executable, "-m"]
     names = [r["name"] for r in data["robots"]]
@@ -305,7 +306,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
     try:
         sup = subprocess.Popen(py + ["labctl", "run", str(path), "--out", str(work / "sup"), "--no-keyboard",
                                      "--duration", str(seconds), *sup_args],
-                               stdout=subprocess.DEVNULL, stderr=(work / "stderr-supervisor.txt").open("w"), env=env)
+                               stdout=subprocess.DEVNULL, stderr=(work / "stderr-supervisor.txt").open("w"), env=env, cwd=cwd)
         procs.append(sup)
         _wait_listening(port, 60.0)
         emulators = []
@@ -314,7 +315,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
             emulators.append(subprocess.Popen(
                 py + ["labctl.drivers.zenoh_bus.robot", *named, "--mode", "client", "--connect", endpoint, "--no-scouting",
                       *emu_args],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=cwd))
         procs += emulators
         time.sleep(2.0)  # the robots' sessions up before the agents connect
         agents = []
@@ -323,7 +324,7 @@ def run_fleet(n: int, p: int, seconds: float, work: Path, tree: Path | None, age
             agents.append(subprocess.Popen(
                 py + ["labctl", "agent", str(path), *robots, "--out", str(work / f"agent-{i}"),
                       "--duration", str(seconds + 60), *agent_args],
-                stdout=subprocess.DEVNULL, stderr=(work / f"stderr-agent-{i}.txt").open("w"), env=env))
+                stdout=subprocess.DEVNULL, stderr=(work / f"stderr-agent-{i}.txt").open("w"), env=env, cwd=cwd))
         procs += agents
         probe = LatencyProbe(endpoint, [names[0], names[n // 2], names[-1]][:PROBED])
         started = time.monotonic()
