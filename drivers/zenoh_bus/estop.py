@@ -236,7 +236,7 @@ def describe(answer: Answer) -> str:
     if latch is None:
         return f"{answer.key}: {answer.problem}"
     if latch.t is None:
-        return f"{latch.who} ({answer.key}): has taken no e-stop state yet"
+        return f"{latch.who} ({answer.key}): its daemon has taken no e-stop state yet (not ticking: in pre-flight, or stuck)"
     when = datetime.datetime.fromtimestamp(latch.t, datetime.UTC).isoformat(timespec="milliseconds")
     return (f"{latch.who} ({answer.key}): {'active' if latch.active else 'clear'} since {when}, "
             f"reason {latch.reason!r}, by {latch.by!r}")
