@@ -146,6 +146,11 @@ def test_several_daemons_acknowledge_and_are_all_named(router, capsys):
     assert rc == 0 and "acknowledged by 2 watcher(s)" in out and "agent-a (" in out and "agent-b (" in out
 
 
+def test_a_remote_text_is_never_printed_raw():
+    shown = estop.describe(Answer("labctl/lab/estop/state/z", codec.EstopLatch(True, "\x1b[2J", "b", 0.0, "evil\x1b[31m")))
+    assert "\x1b" not in shown and "'evil\\x1b[31m' (labctl/lab/estop/state/z): active since 1970-01-01T00:00:00.000+00:00" in shown
+
+
 def test_acknowledged_needs_every_answer_to_show_the_state_taken():
     def answer(active: bool | None, t: float | None = 5.0) -> Answer:
         return Answer("k", None if active is None else codec.EstopLatch(active, "", "", t, "w"), "malformed")

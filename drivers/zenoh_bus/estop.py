@@ -230,15 +230,21 @@ def await_acknowledgement(session: zenoh.Session, lab: str, active: bool, wait_s
         sleep(0.05)
 
 
+def _shown(text: str) -> str:
+    """``text`` as is when printable, else its repr (a remote's text never reaches the terminal raw)."""
+    return text if text.isprintable() else repr(text)
+
+
 def describe(answer: Answer) -> str:
     """``host:12 (labctl/lab/estop/state/<zid>): active since 2026-…Z, reason 'x', by 'op'``."""
-    latch = answer.latch
+    latch, key = answer.latch, _shown(answer.key)
     if latch is None:
-        return f"{answer.key}: {answer.problem}"
+        return f"{key}: {answer.problem}"
+    who = _shown(latch.who)
     if latch.t is None:
-        return f"{latch.who} ({answer.key}): its daemon has taken no e-stop state yet (not ticking: in pre-flight, or stuck)"
+        return f"{who} ({key}): its daemon has taken no e-stop state yet (not ticking: in pre-flight, or stuck)"
     when = datetime.datetime.fromtimestamp(latch.t, datetime.UTC).isoformat(timespec="milliseconds")
-    return (f"{latch.who} ({answer.key}): {'active' if latch.active else 'clear'} since {when}, "
+    return (f"{who} ({key}): {'active' if latch.active else 'clear'} since {when}, "
             f"reason {latch.reason!r}, by {latch.by!r}")
 
 
