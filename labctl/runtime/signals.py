@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
-from typing import Iterator
+from typing import Callable, Iterator
 
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
@@ -47,14 +47,24 @@ def signals_raise() -> Iterator[None]:
 
 
 class DeferredSignals:
-    """What :func:`signals_deferred` saw: the first signal's exit code, or None."""
+    """What :func:`signals_deferred` saw: the first signal's exit code and number, or None;
+    ``on_repeat``, if set, is called (in the handler: it must only set a flag) at every later one."""
 
     def __init__(self) -> None:
         self.exit_code: int | None = None
+        self.signum: int | None = None
+        self.on_repeat: Callable[[], None] | None = None
+
+    def noted(self) -> bool:
+        """True once a signal came (cheap enough to ask after every simulated tick)."""
+        return self.exit_code is not None
 
     def note(self, signum: int, frame: object) -> None:
         if self.exit_code is None:
             self.exit_code = EXIT_CODES.get(signum, 130)
+            self.signum = signum
+        elif self.on_repeat is not None:
+            self.on_repeat()
 
 
 @contextlib.contextmanager

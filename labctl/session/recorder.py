@@ -108,6 +108,10 @@ LOSSLESS_STALL_S = 30.0
 """A lossless recorder (simulation, replay) waits for its writer process to take the next block,
 but not for ever: a writer that takes nothing for this long [s] (stopped, wedged) ends the
 recording with an error, the run goes on, and what is on disk stays readable."""
+ABANDONED_WAIT_S = 5.0
+"""After :meth:`SessionRecorder.abandon`, how long [s] the writer process gets to write what is in
+its pipe (≤ ``PIPE_BYTES``) and end the file before it is killed (the log then ends at its last
+whole block)."""
 IN_PROCESS_KINDS = ("agent",)
 """Session kinds written on the caller's loop by default (no writer process: agents run many
 to a host, and each writer process would cost ~30 MB and its start-up)."""
@@ -194,7 +198,8 @@ class SessionRecorder:
         self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()
         self._backlog_ticks = 0
         self._sent = 0
-        self._given_up = 0  # ticks packed but never handed to the writer (it stalled at close)
+        self._given_up = 0  # ticks packed but never handed to the writer (it stalled, or waiting was abandoned)
+        self._abandoned = False
         self._closed = False
         graph = profile.graph()
         view = {"names": list(graph.order), "leader_of": dict(graph.leader_of),
@@ -342,9 +347,14 @@ class SessionRecorder:
                 self._pump()
                 return
             self._pump(block=True, stall_s=LOSSLESS_STALL_S)
-            if self._given_up:
+            if self._given_up and not self._abandoned:
                 self._failed(RuntimeError(f"the writer process took nothing for {LOSSLESS_STALL_S:g} s"), n_ticks)
                 return
+        if self._abandoned:  # nothing more goes to the writer (its pipe may end inside a block): counted
+            self.writer_drops += n_ticks
+            if counts:
+                self.ticks, self.frames, self.first_tick, self.last_tick = counts
+            return
         try:
             body = marshal.dumps(segments)
         except ValueError as exc:  # a value marshal cannot pack: count the block lost
@@ -358,12 +368,16 @@ class SessionRecorder:
 
     def _pump(self, block: bool = False, stall_s: float = math.inf) -> None:
         """Write backlog blocks into the pipe until it is full (or empty with ``block``; a writer
-        that takes nothing for ``stall_s`` [s] then is given up on: the rest counted in ``writer_drops``)."""
+        that takes nothing for ``stall_s`` [s], or after :meth:`abandon`, is given up on: the rest
+        counted in ``writer_drops``)."""
         progress = time.monotonic()
         while self._backlog:
             data, n = self._backlog[0]
+            if block and self._abandoned:
+                self._give_up()
+                return
             if block:
-                select.select([], [self._pipe], [], 1.0)
+                select.select([], [self._pipe], [], 0.1)
             try:
                 self._sent += os.write(self._pipe, memoryview(data)[self._sent:])
                 progress = time.monotonic()
@@ -371,10 +385,7 @@ class SessionRecorder:
                 if not block:
                     return
                 if time.monotonic() - progress > stall_s:
-                    self.writer_drops += self._backlog_ticks
-                    self._given_up = self._backlog_ticks
-                    self._backlog.clear()
-                    self._backlog_ticks = 0
+                    self._give_up()
                     return
                 continue
             except OSError as exc:  # the writer process is gone
@@ -386,6 +397,25 @@ class SessionRecorder:
                 self._backlog.popleft()
                 self._backlog_ticks -= n
                 self._sent = 0
+
+    def _give_up(self) -> None:
+        """Drop the backlog (counted in ``writer_drops``): the writer is not waited for any longer."""
+        self.writer_drops += self._backlog_ticks
+        self._given_up += self._backlog_ticks
+        self._backlog.clear()
+        self._backlog_ticks = 0
+        self._sent = 0
+
+    @property
+    def backlog_ticks(self) -> int:
+        """Ticks handed over but not yet in the writer process's pipe."""
+        return self._backlog_ticks
+
+    def abandon(self) -> None:
+        """Wait for the writer no longer (safe in a signal handler: it only sets a flag): a wait
+        for it ends within ~0.1 s, what is not in its pipe yet is dropped and counted in
+        ``writer_drops``, and :meth:`close` gives it ``ABANDONED_WAIT_S`` to end the file."""
+        self._abandoned = True
 
     def _failed(self, exc: BaseException, lost: int) -> None:
         """Stop recording after the first error; keep what is on disk; say so once."""
@@ -424,7 +454,7 @@ class SessionRecorder:
             self._proc.stdin.close()  # type: ignore[union-attr]
         except OSError:
             pass  # the writer is gone; its counts say what it wrote
-        out, sent = read_result(self._proc, timeout_s)
+        out, sent = read_result(self._proc, min(timeout_s, ABANDONED_WAIT_S) if self._abandoned else timeout_s)
         self._adopt(out, sent)
 
     def _adopt(self, out: bytes, sent: int | None = None) -> None:

@@ -144,14 +144,16 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     recorder: SessionRecorder | None = None,
     path: str = "auto",
+    stop: Callable[[], bool] | None = None,
 ) -> RunLog:
     """Run the whole profile as fast as the CPU allows; ``progress(done, total)`` every 200 ticks.
 
     With a recorder, the session log is written every 200 ticks as the run goes (its meta names
-    the tick ``path`` used, which replay runs again).
+    the tick ``path`` used, which replay runs again). ``stop`` is asked after every tick: True
+    ends the run there (the log, and the recorder, then hold every tick run so far).
     """
     lab = SimulatedLab(profile, recorder, path=path)
-    n = profile.n_ticks()
+    n = done = profile.n_ticks()
     with collector_paused():  # young collections run every 200 ticks
         for k in range(n):
             lab.step(k)
@@ -159,7 +161,10 @@ def simulate(
                 gc.collect(0)
                 if progress is not None:
                     progress(k + 1, n)
+            if stop is not None and stop():
+                done = k + 1
+                break
         if progress is not None:
-            progress(n, n)
+            progress(done, n)
     lab.flush()
     return lab.result()
