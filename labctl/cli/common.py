@@ -146,6 +146,32 @@ def check_writable(option: str, target: Path) -> None:
         raise LabctlError(f"{option} {target}: cannot write into {target.parent} ({exc.strerror or exc})") from None
 
 
+def check_file_writable(option: str, target: Path) -> None:
+    """:func:`check_writable` for an output file whose folder the command makes: that folder is
+    made now (with its parents), as it would be later; one line naming the option otherwise."""
+    folder = target.parent
+    try:
+        if target.is_dir():
+            raise LabctlError(f"{option} {target}: a folder, expected a file")
+        if folder.exists() and not folder.is_dir():
+            raise LabctlError(f"{option} {target}: {folder} is not a folder")
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LabctlError(f"{option} {target}: cannot make the folder {folder} ({exc.strerror or exc})") from None
+    check_writable(option, target)
+
+
+def rerun_target(text: str):
+    """``--rerun TEXT`` parsed (:func:`labctl.session.playback.parse_target`), its ``.rrd`` (save:
+    PATH, or the file beside a viewer) checked writable now, before any work."""
+    from labctl.session.playback import parse_target
+
+    target = parse_target(text)
+    if target.path is not None:
+        check_file_writable("--rerun", target.path)
+    return target
+
+
 def with_overrides(profile: Profile, duration: float | None, seed: int | None, controller: str | None) -> Profile:
     from labctl.profile import parse_profile
 

@@ -26,6 +26,7 @@ from labctl.cli.common import (
     keep_awake,
     metrics_brief,
     metrics_table,
+    rerun_target,
     resolve_profile,
     sessions_option,
     tick_table,
@@ -115,9 +116,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
             p = with_overrides(p, duration, None, None)
         check_drivers(p)
         certificate = certificate_gate(p, allow_uncertified)
-        from labctl.session.playback import parse_target
-
-        target = None if rerun is None else parse_target(rerun)
+        target = None if rerun is None else rerun_target(rerun)
         if target is not None and target.mode == "spawn" and target.path is None:
             from labctl.telemetry.rerun.viewer import ViewerError, spawn_problem
 

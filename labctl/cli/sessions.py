@@ -18,11 +18,13 @@ from labctl.cli.common import (
     JsonFlag,
     apply_sets,
     app,
+    check_file_writable,
     err_console,
     fail_with,
     human,
     metrics_table,
     progress_bar,
+    rerun_target,
     write_figures_progress,
 )
 from labctl.cli.conventions import emit_json, examples
@@ -108,6 +110,11 @@ def replay(
     """
     if as_json and rerun is not None:
         raise fail_with(LabctlError("--json does not apply to a --rerun playback"))
+    if rerun is not None:
+        try:
+            rerun_target(rerun)  # a bad target or an .rrd that cannot be written: exit 2 before reading
+        except LabctlError as exc:
+            raise fail_with(exc) from None
     verifying = rerun is None and controller is None and not set_
     t_read = time.perf_counter()
     child = None
@@ -211,6 +218,11 @@ def report(
     """Paper-style figures (Figs. 4-8, 11-16) and the metrics table of recorded sessions."""
     from labctl.metrics import metrics_to_json, profile_metrics
 
+    try:
+        if out is not None:  # before reading: the default, SESSION/report, is checked once it is known
+            check_file_writable("--out", out / "metrics.json")
+    except LabctlError as exc:
+        raise fail_with(exc) from None
     loaded, runs, rows, metrics_json = [], [], [], []
     with progress_bar("report", quiet) as bar:
         task = bar.add_task("report", total=2 * len(sessions))  # read, then metrics, per session
@@ -234,6 +246,10 @@ def report(
             if faults:
                 err_console.print(f"{label}: {faults_line(faults)}", markup=False, highlight=False)
     target = out or (loaded[0].path / "report")
+    try:
+        check_file_writable("--out", target / "metrics.json")
+    except LabctlError as exc:
+        raise fail_with(exc) from None
     paths = write_figures_progress(runs, target, [s.profile for s in loaded], quiet)
     (target / "metrics.json").write_text(json.dumps(metrics_json, indent=2))
     human(as_json).print(metrics_table("Tracking errors (recorded)", rows))

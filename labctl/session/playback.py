@@ -36,13 +36,34 @@ def parse_target(text: str):
         if mode == "serve":
             if rest:
                 host, _, port = rest.rpartition(":")
-                return RerunTarget(mode="serve", host=host or "127.0.0.1", port=int(port))
+                return RerunTarget(mode="serve", host=_checked_host(text, host or "127.0.0.1"), port=int(port))
             return RerunTarget(mode="serve")
         if mode == "connect":
             return RerunTarget(mode="connect", url=rest) if rest else RerunTarget(mode="connect")
-    except (ValidationError, ValueError) as exc:
-        raise PlaybackError(f"--rerun {text!r}: {exc}") from None
+    except PlaybackError:
+        raise
+    except ValidationError as exc:  # one line, without pydantic's layout and links
+        wrong = "; ".join(f"{'.'.join(map(str, e['loc']))} {e.get('input')!r}: {e['msg']}" if e["loc"]
+                          else e["msg"].removeprefix("Value error, ") for e in exc.errors())
+        raise PlaybackError(f"--rerun {text!r}: {wrong}") from None
+    except ValueError:  # int() of the port
+        raise PlaybackError(f"--rerun {text!r}: the port is not a whole number (1-65535)") from None
     raise PlaybackError(f"--rerun {text!r}: expected spawn[:PORT], save:PATH.rrd, serve[:HOST:PORT] or connect[:URL]")
+
+
+def _checked_host(text: str, host: str) -> str:
+    """A ``serve`` host as Rerun's server takes it: an IPv4 address or a bracketed IPv6 one
+    (names such as localhost are not resolved by it)."""
+    import ipaddress
+
+    bare = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        address = ipaddress.ip_address(bare)
+    except ValueError:
+        raise PlaybackError(f"--rerun {text!r}: host {host!r} is not an IP address (e.g. 127.0.0.1 or [::1])") from None
+    if address.version == 6 and bare == host:
+        raise PlaybackError(f"--rerun {text!r}: an IPv6 host goes in brackets, e.g. serve:[{host}]:9876")
+    return host
 
 
 def play_to_rerun(session: Session, target_text: str, speed: float, console=None) -> float:
@@ -71,7 +92,10 @@ def play_to_rerun(session: Session, target_text: str, speed: float, console=None
     except LabctlError as exc:
         raise PlaybackError(f"--rerun {target_text}: {exc}") from None
     if sinks:
-        stream.set_sinks(*sinks)
+        try:
+            stream.set_sinks(*sinks)
+        except RuntimeError as exc:  # the SDK's error for a sink it cannot open (a file it cannot create)
+            raise PlaybackError(f"--rerun {target_text}: {exc}") from None
     if console is not None:
         if problem:
             console.print(f"rerun: {problem}; saving {target.path} only", markup=False)
