@@ -129,10 +129,10 @@ def test_a_malformed_record_ends_the_readable_part_even_where_a_verify_does_not_
     with pytest.raises(ChildProcessError):
         os.waitpid(child.pid, os.WNOHANG)
     proc = _run_labctl("replay", str(folder), "-q")
-    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.returncode == 5 and "Traceback" not in proc.stderr, proc.stderr  # an incomplete verification
     (warning,) = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
     assert "record after tick 199: malformed" in warning
-    assert "replay reproduces all 600 commands of 200 ticks bit for bit" in proc.stderr
+    assert "replay reproduces all 600 commands of the 200 readable ticks bit for bit" in proc.stderr
 
 
 class _CraftingRecorder(SessionRecorder):
@@ -182,10 +182,10 @@ def test_a_frame_number_outside_int64_ends_the_readable_part_named_never_a_trace
     assert session.truncated and session.tick_count == 100
     assert "/labctl/frame record after tick 99: malformed" in session.problem and "frame_number" in session.problem
     proc = _run_labctl("replay", str(folder), "-q")
-    assert "Traceback" not in proc.stderr and proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr and proc.returncode == 5, proc.stderr  # an incomplete verification
     warning = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
     assert len(warning) == 1 and "frame_number" in warning[0] and "9223372036854775807" in warning[0], proc.stderr
-    assert "replay reproduces all 300 commands of 100 ticks bit for bit" in proc.stderr
+    assert "replay reproduces all 300 commands of the 100 readable ticks bit for bit" in proc.stderr
 
 
 def test_a_session_whose_first_frame_number_is_outside_int64_is_refused_in_one_line(tmp_path):

@@ -127,7 +127,7 @@ def test_bad_sessions_get_clear_messages_and_are_not_modified(sim_session, tmp_p
     assert session.truncated and 0 < len(session.ticks) < 6000
     proc = _labctl("replay", str(broken), "-q")
     assert "truncated" in proc.stderr and "Traceback" not in proc.stderr
-    assert proc.returncode == 0, proc.stderr  # the readable part still replays bit for bit
+    assert proc.returncode == 5, proc.stderr  # the readable part still replays bit for bit: an incomplete verification
     assert _sha(broken / "log.mcap") == digest
     # garbage only
     garbage = tmp_path / "garbage"
@@ -246,8 +246,8 @@ def test_a_record_of_the_wrong_shape_ends_the_readable_part(tmp_path):
     session = read_session(folder)
     assert session.truncated and "malformed" in session.problem and len(session.ticks) == 200
     proc = _labctl("replay", str(folder), "-q")
-    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
-    assert "replayed the readable part only: 200 ticks" in proc.stderr
+    assert proc.returncode == 5 and "Traceback" not in proc.stderr, proc.stderr  # an incomplete verification
+    assert "of the 200 readable ticks bit for bit" in proc.stderr and "the log is cut after tick 199" in proc.stderr
 
 
 def test_session_files_are_read_bounded_and_type_checked(tmp_path):

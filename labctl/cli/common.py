@@ -46,6 +46,8 @@ DEFAULT_PROFILE = "paper-exp1-adrc"
 """What ``labctl sim`` runs without a profile (``labctl run`` needs one)."""
 EXIT_DIVERGED = 1
 EXIT_BAD_INPUT = 2
+EXIT_INCOMPLETE = 5
+"""labctl replay: the readable part of a cut log reproduces, the rest could not be verified."""
 
 console = Console()
 if not console.is_terminal:

@@ -15,6 +15,7 @@ from rich.table import Table
 from labctl.errors import LabctlError
 from labctl.cli.common import (
     EXIT_DIVERGED,
+    EXIT_INCOMPLETE,
     JsonFlag,
     apply_sets,
     app,
@@ -107,6 +108,11 @@ def replay(
     Default: verify that they reproduce the recorded commands bit for bit (exit 1 naming the
     first divergent tick and robot otherwise). With --controller/--set: a what-if comparison on
     the same recorded inputs (open loop). With --rerun: play the session back into Rerun.
+
+    Exit codes of a verify: 0 every recorded command reproduced; 1 a command
+    differs, or the session is unusable; 2 bad input; 5 the log is cut (damaged,
+    or ended early when the run was killed) and its readable part reproduces:
+    an incomplete verification.
     """
     if as_json and rerun is not None:
         raise fail_with(LabctlError("--json does not apply to a --rerun playback"))
@@ -180,7 +186,7 @@ def replay(
     faults = faults_line(s.faults)
     err_console.print(f"session {s.state}: {s.meta.get('reason', 'no reason recorded')}" + (f"; {faults}" if faults else "; no faults recorded"),
                       markup=False, highlight=False)
-    if s.truncated:
+    if s.truncated and not result.identical:
         recorded = s.recorded_ticks
         err_console.print(
             f"replayed the readable part only: {result.ticks} ticks ({s.duration_s:.2f} s)"
@@ -198,13 +204,25 @@ def replay(
         })
     if result.identical:
         err_console.print(
-            f"replay reproduces all {result.commands} commands of {result.ticks} ticks bit for bit "
+            f"replay reproduces all {result.commands} commands of {'the ' if s.truncated else ''}{result.ticks} "
+            f"{'readable ' if s.truncated else ''}ticks bit for bit "
             f"({s.duration_s:.2f} s of session: read with the tick's imports {t_read:.3f} s + replay {wall:.3f} s, "
             f"{speedup:.0f}× real time)"
+            + (cut_line(s) if s.truncated else ""), markup=False, highlight=False,
         )
+        if s.truncated:
+            raise typer.Exit(EXIT_INCOMPLETE)
         return
     err_console.print(f"[red]replay diverges[/] at tick {d.tick} ({d.tick * s.profile.tick_s:.3f} s), robot {d.robot}: recorded {d.recorded}, replayed {d.replayed}")
     raise typer.Exit(EXIT_DIVERGED)
+
+
+def cut_line(s) -> str:
+    """Where a truncated session's log is cut and why, for the end of the replay's summary line."""
+    last, recorded = s.last_tick, s.recorded_ticks
+    readable = f"{s.tick_count} of the {recorded} recorded ticks readable; " if recorded and recorded > s.tick_count else ""
+    return (f"; the log is cut after tick {'-' if last is None else last} ({readable}{s.problem}): "
+            f"an incomplete verification, exit {EXIT_INCOMPLETE}")
 
 
 @app.command(epilog=examples("labctl report sessions/A sessions/B --out figures/",

@@ -150,8 +150,8 @@ def test_a_log_cut_at_40_percent_is_listed_with_40_percent_of_its_duration(listi
 def test_replay_of_a_cut_log_says_how_much_it_replayed(damaged_root):
     proc = _labctl("replay", str(damaged_root / "b-cut40"), "-q")
     _no_traceback(proc)
-    assert proc.returncode == 0, proc.stderr  # the readable part still replays bit for bit
-    assert "replayed the readable part only" in proc.stderr and f"of {TICKS} recorded" in proc.stderr
+    assert proc.returncode == 5, proc.stderr  # the readable part still replays bit for bit: an incomplete verification
+    assert "readable ticks bit for bit" in proc.stderr and f"of the {TICKS} recorded ticks readable" in proc.stderr
     assert "bit for bit" in proc.stderr
 
 
