@@ -17,7 +17,7 @@ ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
 def _replay(*args):
-    return subprocess.run([sys.executable, "-m", "labctl", "replay", *args], capture_output=True, text=True, timeout=120, env=ENV)
+    return subprocess.run([sys.executable, "-m", "labctl", "replay", *args], capture_output=True, text=True, timeout=120, env=ENV, check=False)
 
 
 def test_a_cut_log_reproduces_its_readable_part_and_exits_5(tmp_path):

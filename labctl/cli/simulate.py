@@ -54,8 +54,8 @@ def sim(
     allow_uncertified: AllowUncertified = False,
 ) -> None:
     """Run profiles closed-loop against the plant simulator on a virtual clock, as fast as the CPU allows."""
-    from labctl.metrics import command_effort, metrics_to_json, profile_metrics, run_is_bounded
     from labctl.cli.sim_interrupt import drain, kept_line, stop_reason
+    from labctl.metrics import command_effort, metrics_to_json, profile_metrics, run_is_bounded
     from labctl.runtime.signals import signals_deferred
     from labctl.session.format import SessionError, new_session_dir, status_of
     from labctl.session.recorder import SessionRecorder
