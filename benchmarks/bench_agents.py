@@ -469,11 +469,94 @@ def _failure(r: dict) -> str:
     return "NO: " + "; ".join(r["problems"])[:160] + f" (supervisor exit {r['sup_exit']}, agents {r['agent_exits']})"
 
 
+def bench_bus_costs(rounds: int, seconds: float) -> None:
+    """The two per-tick bus costs of an agent process, alternated round by round in one process:
+    draining 15 robots' poses from one emulator process (one batch per step vs one sample per
+    robot, ``--pose-singles``; wall time of ``latest()`` and the process's CPU per drain) and a
+    command put (express vs queued, five publishers, 200 Hz; wall time per put)."""
+    from labctl.drivers.zenoh_bus.options import ZenohPoseSourceOptions
+    from labctl.drivers.zenoh_bus.pose_source import ZenohPoseSource
+    from labctl.drivers.zenoh_bus.session import open_session
+
+    class Clock:
+        def now(self) -> float:
+            return time.monotonic()
+
+    names = [f"R{i}" for i in range(15)]
+    drains: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {}
+    puts: dict[str, list[float]] = {}
+
+    async def drain(mode: str) -> None:
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        options = ZenohPoseSourceOptions(listen=[endpoint], multicast_scouting=False, gossip_scouting=False)
+        source = ZenohPoseSource(options, Clock(), {}, set(names))
+        await source.start()
+        extra = ["--pose-singles"] if mode == "singles" else []
+        robots = [a for n in names for a in ("--robot", n)]
+        emulator = subprocess.Popen([sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", *robots, "--connect", endpoint,  # noqa: ASYNC220 - started once, before the measured loop
+                                     "--no-scouting", *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+        try:
+            deadline = time.monotonic() + 60
+            while len(source.bodies()) < len(names) and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            c0, t0, n = time.process_time(), time.monotonic(), 0
+            while time.monotonic() - t0 < seconds:
+                a = time.perf_counter()
+                source.latest()
+                drains.setdefault(mode, []).append(time.perf_counter() - a)
+                n += 1
+                await asyncio.sleep(0.005)
+            cpu.setdefault(mode, []).append((time.process_time() - c0) / n)
+        finally:
+            stop_processes([emulator])
+            await source.close()
+
+    def put(express: bool) -> None:
+        import zenoh
+
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        router = open_session("router", [endpoint], [], False, False)
+        sender = open_session("client", [], [endpoint], False, False)
+        subs = [router.declare_subscriber(f"bench/R{i}/cmd", lambda sample: None) for i in range(5)]
+        pubs = [sender.declare_publisher(f"bench/R{i}/cmd", congestion_control=zenoh.CongestionControl.DROP,
+                                         priority=zenoh.Priority.REAL_TIME, express=express) for i in range(5)]
+        payload = b'{"seq":1,"tick":1,"t":1.0,"v":0.1,"omega":0.1,"wheel_right":1.0,"wheel_left":1.0,"stop":false}'
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            for pub in pubs:
+                a = time.perf_counter()
+                pub.put(payload)
+                puts.setdefault("express" if express else "queued", []).append(time.perf_counter() - a)
+            time.sleep(0.005)
+        for entity in [*pubs, *subs]:
+            entity.undeclare()
+        sender.close()
+        router.close()
+
+    for _ in range(rounds):
+        for mode in ("batch", "singles"):
+            asyncio.run(drain(mode))
+        for express in (True, False):
+            put(express)
+    print("| what | median [µs] | p99 [µs] | process CPU per drain [µs] (median of rounds) |")
+    print("|---|---|---|---|")
+    for mode, values in drains.items():
+        a = 1e6 * np.asarray(values)
+        print(f"| pose drain, 15 robots, {mode} | {np.median(a):.1f} | {np.quantile(a, 0.99):.1f} | {1e6 * np.median(cpu[mode]):.0f} |")
+    for mode, values in puts.items():
+        a = 1e6 * np.asarray(values)
+        print(f"| command put, {mode} | {np.median(a):.1f} | {np.quantile(a, 0.99):.1f} | |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--counts", default="3,10,30")
     parser.add_argument("--fleet", action="store_true", help="real processes: supervisor, robots and agents")
+    parser.add_argument("--bus-costs", action="store_true",
+                        help="pose drain (batch vs singles) and command put (express vs queued), --rounds alternated")
     parser.add_argument("--layouts", default="3:3,10:10,30:30,30:6,30:3", help="N:P[:K] = N robots in P agent processes (and K robot-emulator processes, default N)")
     parser.add_argument("--variants", action="append", default=[],
                         help="more agent options to run each layout with, e.g. '--timer spin', supervisor (labctl run) options "
@@ -489,6 +572,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.fleet:
         fleet_main(args)
+        return
+    if args.bus_costs:
+        bench_bus_costs(args.rounds, args.seconds)
         return
     print("agents | telemetry latency median / p99 [ms] | supervisor CPU % | merge median / p99 [µs] | received / sent | publisher CPU % per agent")
     for n in (int(c) for c in args.counts.split(",")):
