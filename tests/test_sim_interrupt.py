@@ -15,8 +15,9 @@ from pathlib import Path
 
 import pytest
 
+from labctl.session.files import log_extent
 from labctl.session.reader import read_session
-from labctl.session.recorder import LOSSLESS_STALL_S
+from labctl.session.recorder import ABANDONED_WAIT_S, LOSSLESS_STALL_S
 from tests.conftest import stop_processes
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
@@ -61,22 +62,26 @@ def _let_ticks_queue_up(pid: int, cpu_s: float = 1.0, timeout_s: float = 30.0) -
             last, idle_since = now, time.monotonic()
 
 
-def _run_interrupted(tmp_path: Path, signals: list[signal.Signals]) -> tuple[subprocess.Popen, str, float, Path]:
-    """Start a sim, stop its writer (so ticks queue up), send ``signals`` 1 s apart, let the
-    writer go on; returns the ended process, its stderr, seconds from the last signal to its
-    exit, and the session folder."""
+def _run_interrupted(tmp_path: Path, signals: list[signal.Signals], resume: bool = True,
+                     queue: bool = True) -> tuple[subprocess.Popen, str, float, Path]:
+    """Start a sim, stop its writer (so ticks queue up, unless not ``queue``: the signals come
+    while its pipe still takes them), send ``signals`` 1 s apart, let the writer go on (unless
+    not ``resume``: it stays wedged); returns the ended process, its stderr, seconds from the
+    last signal to its exit, and the session folder."""
     out = tmp_path / "sessions"
     proc = _start_sim(out)
     writer = None
     try:
         writer = _writer_of(proc, out)
         os.kill(writer, signal.SIGSTOP)
-        _let_ticks_queue_up(proc.pid)
+        if queue:
+            _let_ticks_queue_up(proc.pid)
         for sig in signals:
             proc.send_signal(sig)
             time.sleep(1.0)
-        sent = time.monotonic()
-        os.kill(writer, signal.SIGCONT)
+        sent = time.monotonic() - 1.0
+        if resume:
+            os.kill(writer, signal.SIGCONT)
         _, err = proc.communicate(timeout=120)
         return proc, err, time.monotonic() - sent, next(out.iterdir())
     finally:
@@ -113,3 +118,19 @@ def test_a_second_signal_abandons_the_drain(tmp_path):
     session = read_session(folder)
     assert session.tick_count == meta["ticks"] < simulated
     assert f"the log keeps {meta['ticks']} " in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("queue", [False, True], ids=["pipe-took-all", "backlog-given-up"])
+def test_a_second_signal_ends_the_wait_for_a_wedged_writer_and_the_log_is_not_overclaimed(tmp_path, queue):
+    proc, err, after, folder = _run_interrupted(tmp_path, [signal.SIGINT, signal.SIGINT], resume=False, queue=queue)
+    assert proc.returncode == 130, err
+    assert after < 5 * ABANDONED_WAIT_S < LOSSLESS_STALL_S  # the writer got ABANDONED_WAIT_S, not the 60 s default
+    meta = json.loads((folder / "session.json").read_text())
+    simulated = json.loads((folder / "summary.json").read_text())["ticks"]
+    faults = meta["faults"]
+    on_disk = log_extent(folder).ticks
+    assert meta["status"] == "interrupted" and meta["recorder_error"] and faults["recorder.write_error"] == 1
+    assert meta["ticks"] == on_disk < simulated  # what the file holds, not what was handed over
+    assert on_disk + faults.get("recorder.writer_drops", 0) + faults["recorder.lost"] == simulated
+    assert f"the log keeps {on_disk} " in err and "the recording failed" in err
+    assert "the log keeps all" not in err and "Traceback" not in err

@@ -4,9 +4,11 @@ recording's backlog is handed to its writer process, and the session is finalise
 
 The drain waits as long as the writer takes blocks (a full backlog is ``queue_length`` ticks, 60 s
 of log at 200 Hz) but gives it up after ``LOSSLESS_STALL_S`` without progress, as the run's own
-wait does; a second signal abandons it within ~0.1 s (:meth:`SessionRecorder.abandon`). What was
-not written is counted in the session's ``recorder.writer_drops``; ``runlog.npz`` holds every
-simulated tick either way.
+wait does, and then gives the writer up to ``LOSSLESS_STALL_S`` to end the file; a second signal
+abandons either wait within ~0.1 s (:meth:`SessionRecorder.abandon`: the writer then gets
+``ABANDONED_WAIT_S``). What was not written is counted in the session's ``recorder.writer_drops``
+(never handed over) or ``recorder.lost`` (handed over, not in the file: the writer was killed);
+the session's ``ticks`` are those the file holds. ``runlog.npz`` holds every simulated tick either way.
 """
 
 from __future__ import annotations
@@ -35,18 +37,21 @@ def drain(recorder, signals: DeferredSignals, console) -> None:
         again = "Ctrl-C again" if signals.signum == signal.SIGINT else "a second signal"
         console.print(f"{signal_name(signals)}: writing the {recorder.backlog_ticks} queued ticks to the log "
                       f"({again} abandons them)", markup=False, highlight=False)
-    recorder.close(stall_s=LOSSLESS_STALL_S)
+    recorder.close(timeout_s=LOSSLESS_STALL_S, stall_s=LOSSLESS_STALL_S)
 
 
 def kept_line(signals: DeferredSignals, profile: Profile, ticks: int, recorder, folder) -> str:
-    """What an interrupted run kept: every simulated tick in the log, or how many the drain left out."""
+    """What an interrupted run kept: every simulated tick in the log, or how many it holds (the
+    recorder's counts are those of the file) and why the rest is missing."""
     head = f"{profile.name}: {stop_reason(signals, profile, ticks)}"
     if recorder is None:
         return f"{head}; not recorded (--no-record), runlog.npz → {folder}"
-    if recorder.ticks == ticks:
+    if recorder.ticks == ticks and not recorder.write_error:
         kept = f"the log keeps all {ticks}"
     else:
         last = "-" if recorder.last_tick is None else recorder.last_tick
+        why = (f"the recording failed ({recorder.write_error})" if recorder.write_error
+               else "the drain was abandoned or the writer stalled")
         kept = (f"the log keeps {recorder.ticks} (to tick {last}; {ticks - recorder.ticks} not written: "
-                f"the drain was abandoned or the writer stalled), runlog.npz all {ticks}")
+                f"{why}), runlog.npz all {ticks}")
     return f"{head}; {kept} → {folder}; session interrupted (exit {signals.exit_code})"

@@ -348,6 +348,8 @@ class SessionRecorder:
                 return
             self._pump(block=True, stall_s=LOSSLESS_STALL_S)
             if self._given_up and not self._abandoned:
+                if counts:  # the block never reached the writer: counted lost, not recorded
+                    self.ticks, self.frames, self.first_tick, self.last_tick = counts
                 self._failed(RuntimeError(f"the writer process took nothing for {LOSSLESS_STALL_S:g} s"), n_ticks)
                 return
         if self._abandoned:  # nothing more goes to the writer (its pipe may end inside a block): counted
@@ -438,8 +440,9 @@ class SessionRecorder:
     def close(self, timeout_s: float = 60.0, stall_s: float = 10.0) -> None:
         """Hand over the backlog, end the input of the writer process and wait for it to end the
         MCAP file (idempotent; never raises — a write failure is kept in ``write_error``). A writer
-        that takes nothing for ``stall_s`` [s] or does not end within ``timeout_s`` is given up on.
-        The chunked rewrite happens in :meth:`finalize`, after the run."""
+        that takes nothing for ``stall_s`` [s] or does not end within ``timeout_s`` is given up on;
+        one already given up on, or after :meth:`abandon` (even during the wait), gets only
+        ``ABANDONED_WAIT_S`` to end the file. The chunked rewrite happens in :meth:`finalize`."""
         if self._closed:
             return
         self._closed = True
@@ -454,13 +457,17 @@ class SessionRecorder:
             self._proc.stdin.close()  # type: ignore[union-attr]
         except OSError:
             pass  # the writer is gone; its counts say what it wrote
-        out, sent = read_result(self._proc, min(timeout_s, ABANDONED_WAIT_S) if self._abandoned else timeout_s)
+        wedged = self._abandoned or self._given_up
+        out, sent = read_result(self._proc, min(timeout_s, ABANDONED_WAIT_S) if wedged else timeout_s,
+                                stop=lambda: self._abandoned, stop_wait_s=ABANDONED_WAIT_S)
         self._adopt(out, sent)
 
     def _adopt(self, out: bytes, sent: int | None = None) -> None:
         """Take the writer's own counts (what reached the file) over the handed-over ones. A reply
         that is not exactly its counts (``sent`` bytes in all) is counted in ``writer_garbage``;
-        then the handed-over counts stand if the writer ended well and was handed every tick."""
+        then the handed-over counts stand if the writer ended well and was handed every tick, else
+        the counts are those of the log on disk (:meth:`_on_disk`) and the rest of what the writer
+        was handed is counted lost."""
         handed = self.ticks - self._given_up
         counts = parse_counts(out, handed) if sent is None or sent == len(out) else None
         if counts is None and (out.strip() or sent):
@@ -468,7 +475,9 @@ class SessionRecorder:
         code = None if self._proc is None else self._proc.returncode
         if counts is None and not (self.writer_garbage and code == 0 and not self._given_up):
             said = ", garbage on its result channel" if self.writer_garbage else ""
-            self._failed(RuntimeError(f"the writer process ended without its counts (exit {code}{said})"), handed)
+            self.ticks, self.frames, self.first_tick, self.last_tick = self._on_disk()
+            self._failed(RuntimeError(f"the writer process ended without its counts (exit {code}{said})"),
+                         max(handed - self.ticks, 0))
             return
         if counts is None:
             return
@@ -479,6 +488,32 @@ class SessionRecorder:
             if not self.write_error:  # the writer said it on stderr already
                 self.write_error = str(counts["write_error"])
                 self.meta["recorder_error"] = self.write_error
+
+    def _on_disk(self) -> tuple[int, int, int | None, int | None]:
+        """Ticks, frames, first and last tick of the readable part of the log on disk (read back
+        when its writer ended without saying: killed, wedged); nothing if it cannot be read."""
+        from labctl.session.files import read_log_bytes
+        from labctl.session.format import TOPIC_FRAME, TOPIC_TICK
+        from labctl.session.mcap_scan import scan_messages
+
+        ticks = frames = 0
+        first = last = None
+        try:
+            for topic, _, data in scan_messages(read_log_bytes(self.folder)):
+                if topic == TOPIC_FRAME:
+                    frames += 1
+                elif topic == TOPIC_TICK:
+                    ticks += 1
+                    first = data if first is None else first
+                    last = data
+        except LabctlError:  # the readable part ends here (a cut file), or there is none
+            pass
+        if first is None or last is None:
+            return 0, frames, None, None
+        try:
+            return ticks, frames, int(json.loads(bytes(first))["tick"]), int(json.loads(bytes(last))["tick"])
+        except (ValueError, KeyError, TypeError):  # a record the reader would reject: its ticks are not readable
+            return 0, 0, None, None
 
     def _finalise_chunked(self) -> None:
         """Rewrite the streamed log into a chunked, indexed copy and atomically replace it;

@@ -36,6 +36,7 @@ import struct
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, Mapping
 
@@ -243,11 +244,13 @@ COUNT_KEYS = frozenset(("ticks", "frames", "first_tick", "last_tick", "lost", "w
 
 
 def read_result(proc: subprocess.Popen, timeout_s: float, limit: int = RESULT_LIMIT,
-                grace_s: float | None = None) -> tuple[bytes, int]:
+                grace_s: float | None = None, stop: Callable[[], bool] | None = None,
+                stop_wait_s: float = 0.0) -> tuple[bytes, int]:
     """Read the writer's stdout until it ends (its input already closed): the first ``limit``
     bytes and how many came in all. Waits up to ``timeout_s`` [s] for the writer to end, only
-    ``grace_s`` (default ``GARBAGE_GRACE_S``) once it sent more than ``limit``; then kills it.
-    Never raises; reaps the writer."""
+    ``grace_s`` (default ``GARBAGE_GRACE_S``) once it sent more than ``limit``, only
+    ``stop_wait_s`` more once ``stop()`` (asked every ≤ 0.1 s; e.g. a second Ctrl-C) is true;
+    then kills it. Never raises; reaps the writer."""
     grace_s = GARBAGE_GRACE_S if grace_s is None else grace_s
     fd = proc.stdout.fileno()  # type: ignore[union-attr]
     os.set_blocking(fd, False)
@@ -258,11 +261,14 @@ def read_result(proc: subprocess.Popen, timeout_s: float, limit: int = RESULT_LI
     poller.register(fd, select.POLLIN)
     try:
         while True:
+            if stop is not None and stop():
+                deadline = min(deadline, time.monotonic() + stop_wait_s)
+                stop = None
             left = deadline - time.monotonic()
             if left <= 0:
                 proc.kill()
                 break
-            if not poller.poll(min(left, 0.2) * 1e3):
+            if not poller.poll(min(left, 0.1) * 1e3):
                 if proc.poll() is not None:  # ended, yet its stdout is held open (a child of it)
                     break
                 continue
