@@ -276,10 +276,13 @@ def report(
         emit_json({"out": str(target), "figures": [str(p) for p in paths], "sessions": metrics_json})
 
 
-@app.command("sessions", epilog=examples("labctl sessions", "LABCTL_SESSIONS=/data/sessions labctl sessions --json",
+@app.command("sessions", epilog=examples("labctl sessions", "labctl sessions --check",
+                                            "LABCTL_SESSIONS=/data/sessions labctl sessions --json",
                                             json_keys=f"{', '.join(SESSIONS_KEYS)}; each of sessions: {', '.join(SESSION_ITEM_KEYS)}."))
 def sessions_list(
     root: Annotated[Path, typer.Argument(help="Sessions folder.", envvar=SESSIONS, metavar="FOLDER")] = DEFAULT_SESSIONS,
+    check: Annotated[bool, typer.Option("--check", help="Decode and check every record of each log, as `labctl replay` "
+                                        "reads it (slower: every log is read whole); by default only its end records are.")] = False,
     as_json: JsonFlag = False,
 ) -> None:
     """List every session folder: when, profile, robots, controller, duration (from the log), faults and
@@ -288,7 +291,7 @@ def sessions_list(
     from labctl.session.reader import session_state
 
     try:
-        listed = list_sessions(root)
+        listed = list_sessions(root, check=check)
     except LabctlError as exc:
         raise fail_with(exc) from None
     table = Table(title=escape(f"Sessions in {root}"), header_style="bold")
