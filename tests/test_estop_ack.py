@@ -152,14 +152,16 @@ def test_a_remote_text_is_never_printed_raw():
 
 
 def test_acknowledged_needs_every_answer_to_show_the_state_taken():
-    def answer(active: bool | None, t: float | None = 5.0) -> Answer:
-        return Answer("k", None if active is None else codec.EstopLatch(active, "", "", t, "w"), "malformed")
+    def answer(active: bool | None, t: float | None = 5.0, nonce: str = "n1") -> Answer:
+        return Answer("k", None if active is None else codec.EstopLatch(active, "", "", t, "w", nonce), "malformed")
 
-    assert acknowledged([answer(True)], True) and acknowledged([answer(False), answer(False)], False)
-    assert not acknowledged([], True)
-    assert not acknowledged([answer(True), answer(False)], True)
-    assert not acknowledged([answer(False, t=None)], False)  # never took a state: not an acknowledgement of 'off'
-    assert not acknowledged([answer(True), answer(None)], True)
+    assert acknowledged([answer(True)], True, "n1") and acknowledged([answer(False), answer(False)], False, "n1")
+    assert not acknowledged([], True, "n1")
+    assert not acknowledged([answer(True), answer(False)], True, "n1")
+    assert not acknowledged([answer(False, t=None)], False, "n1")  # never took a state: not an acknowledgement of 'off'
+    assert not acknowledged([answer(True), answer(None)], True, "n1")
+    assert not acknowledged([answer(True), answer(True, nonce="n0")], True, "n1")  # one took an older put
+    assert not acknowledged([answer(True, nonce="")], True, "")  # no nonce acknowledges nothing
 
 
 def test_the_latch_payload_is_bounded_and_round_trips():
@@ -174,6 +176,52 @@ def test_the_latch_payload_is_bounded_and_round_trips():
         with pytest.raises(codec.PayloadError) as info:
             codec.decode_estop_latch(bad)
         assert info.value.cause == cause
+
+
+def test_an_older_state_is_no_acknowledgement_of_a_new_put(daemon_host, capsys):
+    """The tick took a first 'on', then stopped: a second 'on' is received but never taken, and the
+    watcher still answers 'active' from the first (before: exit 0 'acknowledged … reason first')."""
+    endpoint, session = daemon_host
+    watcher = EstopWatcher(session, "lab", name="stops-ticking")
+    try:
+        with ticking(watcher, close=False):
+            assert estop.main(tool(endpoint, "--reason", "first", wait=10)) == 0
+        capsys.readouterr()
+        rc = estop.main(tool(endpoint, "--reason", "second", wait=0.5))
+    finally:
+        watcher.close()
+    err = capsys.readouterr().err
+    assert watcher.received == 2 and watcher.latched.reason == "first"  # the second arrived, unread
+    assert rc == 1 and "not acknowledged" in err and "reason 'first'" in err and "not from this put" in err
+
+
+def test_a_state_the_daemon_takes_from_elsewhere_replaces_the_answer(daemon_host):
+    """SIGUSR2 or the keyboard clears in the daemon (Daemon.clear_estop → took_other): the watcher
+    answers that, without a nonce, not the e-stop-key sample it took before."""
+    endpoint, session = daemon_host
+    watcher = EstopWatcher(session, "lab", name="d")
+    try:
+        with ticking(watcher, close=False) as took:
+            assert estop.main(tool(endpoint, "--reason", "key", wait=10)) == 0
+        assert [a.latch.nonce for a in estop.query_latches(session, "lab", 1.0)] == [took[-1].nonce]
+        watcher.took_other(False, "SIGUSR2")
+        (answer,) = estop.query_latches(session, "lab", 1.0)
+    finally:
+        watcher.close()
+    assert answer.latch[:3] == (False, "SIGUSR2", "daemon") and answer.latch.nonce == "" and answer.latch.t is not None
+
+
+def test_the_estop_payload_with_and_without_a_nonce():
+    old = b'{"active":true,"reason":"r","by":"b"}'
+    assert codec.encode_estop(True, "r", "b") == old  # without a nonce: the old payload
+    assert codec.decode_estop(old) == codec.EstopState(True, "r", "b", "")
+    assert codec.decode_estop(codec.encode_estop(False, "", "", "ab12")).nonce == "ab12"
+    assert codec.decode_estop_latch(codec.encode_estop_latch(codec.EstopLatch(True, "", "", 1.0, "w", "ab12"))).nonce == "ab12"
+    assert codec.decode_estop_latch(latch(True)).nonce == ""
+    for bad in (b'{"active":true,"nonce":7}', b'{"active":true,"nonce":"%s"}' % (b"x" * (codec.MAX_NONCE + 1))):
+        with pytest.raises(codec.PayloadError) as info:
+            codec.decode_estop(bad)
+        assert info.value.cause == "bad field 'nonce'"
 
 
 # -- with access control ------------------------------------------------------------------------------
@@ -207,10 +255,12 @@ def test_an_unauthorised_principal_can_neither_answer_nor_forge(lab, monkeypatch
 
 
 def test_the_same_forger_as_an_agent_is_answered_the_control(lab, monkeypatch, capsys):  # noqa: F811
-    """Shows the harness would see a forged answer: an agent may declare the state queryable."""
+    """Shows the harness would see a forged answer: an agent may declare the state queryable (a
+    fixed answer does not echo the put's nonce, so it acknowledges nothing)."""
     forger = Forger(lab.session("R1"), latch(True, who="agent-side"))
-    rc = estop.main(operator(lab, monkeypatch, wait=10))
-    assert rc == 0 and forger.queries >= 1 and "agent-side (" in capsys.readouterr().out
+    rc = estop.main(operator(lab, monkeypatch, wait=1))
+    err = capsys.readouterr().err
+    assert rc == 1 and forger.queries >= 1 and "agent-side (" in err and "not from this put" in err
     forger.close()
 
 
@@ -227,3 +277,34 @@ def test_the_policy_grants_of_the_state_key():
     for pid in ("operator-console", "device-robot-R1", "device-mocap"):
         assert STATE not in keys(pid, "ingress", QUERYABLE) | keys(pid, "ingress", REPLY)
     assert STATE not in keys("device-robot-R1", "ingress", QUERY)
+
+
+def test_the_daemon_tells_its_watchers_of_a_signal_or_the_keyboard():
+    """Daemon.estop / clear_estop (SIGUSR1, SIGUSR2, the keyboard) reach the watchers at the tick
+    that latches them in the supervisor, after which a watcher's own sample may override."""
+    from tests.test_daemon import _profile, _run, _static
+
+    class Watcher:
+        def __init__(self) -> None:
+            self.told: list[tuple[int, bool, str]] = []
+            self.k = 0
+
+        def poll(self) -> list:
+            return []
+
+        def took_other(self, active: bool, reason: str) -> None:
+            self.told.append((self.k, active, reason))
+
+    watcher = Watcher()
+
+    def at(k, request):
+        def hook(daemon, clock):
+            daemon._estop_watchers = [watcher]
+            watcher.k = k
+            request(daemon)
+        return hook
+
+    profile = _profile(duration_s=1.0)
+    _run(profile, _static(profile), hooks={20: at(20, lambda d: d.estop("SIGUSR1")),
+                                           60: at(60, lambda d: d.clear_estop("keyboard"))})
+    assert watcher.told == [(20, True, "SIGUSR1"), (60, False, "keyboard")]

@@ -317,15 +317,28 @@ def decode_status(payload: bytes) -> Status:
 
 # -- e-stop ----------------------------------------------------------------------------------
 class EstopState(NamedTuple):
-    """The e-stop key's state: active, why, and who set it."""
+    """The e-stop key's state: active, why, who set it, and the setter's ``nonce`` (one put's
+    random identity, echoed in the acknowledgement; "" from a setter without one)."""
 
     active: bool
     reason: str
     by: str
+    nonce: str = ""
 
 
-def encode_estop(active: bool, reason: str = "", by: str = "") -> bytes:
-    return _dumps({"active": bool(active), "reason": str(reason), "by": str(by)})
+MAX_NONCE = 64
+"""Longest e-stop nonce [characters]: a longer one makes the sample malformed."""
+
+
+def encode_estop(active: bool, reason: str = "", by: str = "", nonce: str = "") -> bytes:
+    return _dumps({"active": bool(active), "reason": str(reason), "by": str(by), **({"nonce": nonce} if nonce else {})})
+
+
+def _nonce(obj: dict) -> str:
+    nonce = obj.get("nonce", "")
+    if not isinstance(nonce, str) or len(nonce) > MAX_NONCE:
+        raise PayloadError("bad field 'nonce'", repr(nonce)[:80])
+    return nonce
 
 
 def decode_estop(payload: bytes) -> EstopState:
@@ -334,18 +347,21 @@ def decode_estop(payload: bytes) -> EstopState:
     reason, by = obj.get("reason", ""), obj.get("by", "")
     if not isinstance(reason, str) or not isinstance(by, str):
         raise PayloadError("bad field 'reason' or 'by'", repr((reason, by)))
-    return EstopState(active, reason, by)
+    return EstopState(active, reason, by, _nonce(obj))
 
 
 class EstopLatch(NamedTuple):
     """What one e-stop watcher answers on its state key: the state its daemon took last, when
-    (``t``: Unix time [s], None before any), and who answers (``who``: host:pid or a name)."""
+    (``t``: Unix time [s], None before any), who answers (``who``: host:pid or a name), and the
+    nonce of the e-stop-key sample it took last ("" when the daemon's newest state came from
+    elsewhere: a signal, the keyboard, a sample without one)."""
 
     active: bool
     reason: str
     by: str
     t: float | None
     who: str
+    nonce: str = ""
 
 
 MAX_LATCH_TEXT = 100
@@ -356,7 +372,7 @@ reply stays under ``MAX_PAYLOAD_BYTES`` even with every character escaped (≤ 1
 def encode_estop_latch(latch: EstopLatch) -> bytes:
     n = MAX_LATCH_TEXT
     return _dumps({"active": bool(latch.active), "reason": str(latch.reason)[:n], "by": str(latch.by)[:n],
-                   "t": latch.t, "who": str(latch.who)[:n]})
+                   "t": latch.t, "who": str(latch.who)[:n], **({"nonce": latch.nonce} if latch.nonce else {})})
 
 
 def decode_estop_latch(payload: bytes) -> EstopLatch:
@@ -366,7 +382,7 @@ def decode_estop_latch(payload: bytes) -> EstopLatch:
     if not all(isinstance(text, str) for text in texts):
         raise PayloadError("bad field 'reason', 'by' or 'who'", repr(texts))
     t = None if obj.get("t") is None else _float(obj, "t")
-    return EstopLatch(_bool(obj, "active"), texts[0], texts[1], t, texts[2])
+    return EstopLatch(_bool(obj, "active"), texts[0], texts[1], t, texts[2], _nonce(obj))
 
 
 # -- ROS 2 geometry_msgs/msg/Twist in CDR ----------------------------------------------------

@@ -192,6 +192,10 @@ class Daemon:
         supervisor = self.tick.supervisor
         requests: tuple[tuple[str, str], ...] = ()
         local = bool(self._requests)
+        if local:  # the watchers answer the e-stop state the supervisor ends up with (a watcher's poll overrides)
+            kind, reason = self._requests[-1]
+            for watcher in self._estop_watchers:
+                watcher.took_other(kind == "estop", reason)
         for watcher in self._estop_watchers:
             for state in watcher.poll():
                 by = getattr(state, "by", "") or "bus"
