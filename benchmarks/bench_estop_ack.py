@@ -54,10 +54,11 @@ def main() -> int:
             acks, failed, who = [], 0, set()
             try:
                 for i in range(args.rounds):
-                    active = i % 2 == 0
-                    reached = estop.deliver_estop(session, "lab", active, f"bench-{i}", "bench", 5.0, sleep=_fast_sleep)
+                    active, nonce = i % 2 == 0, f"bench-{os.getpid()}-{i}"
+                    reached = estop.deliver_estop(session, "lab", active, f"bench-{i}", "bench", 5.0, sleep=_fast_sleep,
+                                                  nonce=nonce)
                     t1 = time.perf_counter()
-                    acked, answers = estop.await_acknowledgement(session, "lab", active, 5.0)
+                    acked, answers = estop.await_acknowledgement(session, "lab", active, 5.0, nonce)
                     t2 = time.perf_counter()
                     if not (reached and acked):
                         failed += 1
