@@ -8,7 +8,8 @@ import time
 
 import orjson
 import pytest
-from labctl.drivers.zenoh_bus import codec
+import zenoh
+from labctl.drivers.zenoh_bus import codec, pose_source
 from labctl.drivers.zenoh_bus.pose_source import POSE_BATCHES_OFF
 from labctl.drivers.zenoh_bus.session import open_session
 
@@ -147,3 +148,107 @@ def test_a_run_with_access_control_takes_no_batches(endpoint):  # noqa: F811
             await source.close()
 
     asyncio.run(scenario())
+
+
+class _Payload:
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _Sample:
+    """What the drain reads of a Zenoh sample (no timestamp: arrival = the last emptying drain)."""
+
+    kind = zenoh.SampleKind.PUT
+    timestamp = None
+    attachment = None
+
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr, self.payload = key, _Payload(payload)
+
+
+class _Ring:
+    """A subscriber's ring holding ``samples`` (oldest first)."""
+
+    def __init__(self, samples: list) -> None:
+        self._samples = list(samples)
+
+    def try_recv(self):
+        return self._samples.pop(0) if self._samples else None
+
+
+class _Spy:
+    """Counts the drain's batch work: bytes parsed, entries looked at, entries fully checked."""
+
+    def __init__(self, monkeypatch, source) -> None:
+        self.parsed = self.looked_at = self.checked = 0
+        parse, entry, allowed = codec.parse_pose_batch, codec._batch_entry, source._body_allowed
+
+        def spy_parse(payload):
+            self.parsed += len(payload)
+            return parse(payload)
+
+        def spy_entry(body, value):
+            self.checked += 1
+            return entry(body, value)
+
+        def spy_allowed(body, key):
+            self.looked_at += key.startswith(source._batch_prefix)
+            return allowed(body, key)
+
+        monkeypatch.setattr(codec, "parse_pose_batch", spy_parse)
+        monkeypatch.setattr(codec, "_batch_entry", spy_entry)
+        monkeypatch.setattr(source, "_body_allowed", spy_allowed)
+
+
+def _flooded(source, batches: list[tuple[str, bytes]], singles: list[tuple[str, bytes]] = ()) -> None:
+    """Make ``source`` drain these samples as if Zenoh had them waiting (no session)."""
+    lab = source.options.lab
+    source._subscribers = [_Ring([_Sample(codec.pose_key(lab, b), p) for b, p in singles])]
+    source._batches = _Ring([_Sample(codec.pose_batch_key(lab, s), p) for s, p in batches])
+
+
+def _big_batch(prefix: str, n: int = codec.MAX_BATCH_BODIES) -> bytes:
+    """A batch of ``n`` bodies with long names (~27 KB for the most a batch may have)."""
+    return batch(**{f"{prefix}{i:03d}xxxxxxxxxxxxxxxxxxxxxxx": entry(1, 1.0 + i, 1.0e9) for i in range(n)})
+
+
+def test_a_flood_of_batches_costs_one_batch_per_drain(monkeypatch):
+    """32 senders' full batches of bodies the source does not take: one drain parses at most one
+    batch's bytes, looks at at most one batch's entries, fully checks none of them (the name is
+    tested first), and counts every batch it did not read; single samples keep their own budget."""
+    source = make_source("tcp/127.0.0.1:1", {}, bodies={"R1", "R2"})
+    spy = _Spy(monkeypatch, source)
+    flood = [(f"s{n}", _big_batch("U")) for n in range(pose_source.BATCH_RING_CAPACITY)]
+    assert len(flood[0][1]) <= codec.MAX_BATCH_BYTES
+    _flooded(source, flood, [("R1", codec.encode_pose(1, 0.5, 0.0, 0.0))])
+    frame = source.latest()
+    assert spy.parsed <= pose_source.BATCH_BYTES_MAX and spy.looked_at <= pose_source.BATCH_ENTRIES_MAX
+    assert spy.checked == 0
+    assert source.dropped["unknown body"] == spy.looked_at == codec.MAX_BATCH_BODIES
+    assert source.dropped[pose_source.OVER_BUDGET] == len(flood) - 1  # every batch not read is counted
+    assert frame is not None and set(frame.poses) == {"R1"}  # the single sample still gets through
+
+
+def test_a_flood_of_valid_batches_checks_at_most_one_batch_of_entries(monkeypatch):
+    """Bodies the source takes (unknown ones accepted): the entries fully checked in a drain are at
+    most ``BATCH_ENTRIES_MAX``; a sender whose newest batch is over budget gives no pose (its older
+    batches are not read instead: they would be stale)."""
+    source = make_source("tcp/127.0.0.1:1", {}, bodies={"R1"})
+    source.expected_bodies = None
+    spy = _Spy(monkeypatch, source)
+    stale, fresh = batch(R1=entry(1, 0.1)), batch(R1=entry(2, 0.2), **{f"V{i}": entry(2) for i in range(40)})
+    first = _big_batch("A", codec.MAX_BATCH_BODIES - 1)  # leaves room for R1 among the tracked bodies
+    _flooded(source, [("s0", first), ("late", stale), ("s1", _big_batch("B")), ("late", fresh)])
+    frame = source.latest()
+    assert spy.checked <= pose_source.BATCH_ENTRIES_MAX and spy.parsed <= pose_source.BATCH_BYTES_MAX
+    assert len(frame.poses) == codec.MAX_BATCH_BODIES - 1 and "R1" not in frame.poses
+    assert source.dropped[pose_source.OVER_BUDGET] == 2  # late's newest (41 entries > 1 left) and s1's (bytes)
+    _flooded(source, [("late", fresh)])  # the next drain has a budget of its own
+    frame = source.latest()
+    assert frame.poses["R1"] == (0.2, 0.0, 0.0) and frame.stamps["R1"].counter == 2

@@ -189,8 +189,13 @@ def encode_pose_batch(poses: dict[str, tuple[int, float | None, float, float, fl
 
 def decode_pose_batch(payload: bytes) -> tuple[list[tuple[str, PoseSample]], list[str]]:
     """A pose batch: its valid bodies' samples in order, and the causes of the entries dropped
-    (each entry is checked as :func:`decode_pose` checks one sample; a bad one is dropped alone).
-    PayloadError when the batch as a whole is unusable (size, nesting, shape, too many bodies)."""
+    (:func:`parse_pose_batch` then :func:`pose_batch_entries`)."""
+    return pose_batch_entries(parse_pose_batch(payload))
+
+
+def parse_pose_batch(payload: bytes) -> dict:
+    """A pose batch's ``bodies`` object, entries unchecked; PayloadError when the batch as a
+    whole is unusable (size, nesting, shape, too many bodies)."""
     if len(payload) > MAX_BATCH_BYTES:
         raise PayloadError("oversized", f"{len(payload)} bytes > {MAX_BATCH_BYTES}")
     if payload.count(b"[") + payload.count(b"{") > MAX_BATCH_BODIES + 2:
@@ -204,9 +209,19 @@ def decode_pose_batch(payload: bytes) -> tuple[list[tuple[str, PoseSample]], lis
         raise PayloadError("not a pose batch", type(value).__name__)
     if len(bodies) > MAX_BATCH_BODIES:
         raise PayloadError("pose batch has too many bodies", str(len(bodies)))
+    return bodies
+
+
+def pose_batch_entries(bodies: dict, allowed=None) -> tuple[list[tuple[str, PoseSample]], list[str]]:
+    """The valid entries of a parsed batch in order, and the causes of the entries dropped (each
+    is checked as :func:`decode_pose` checks one sample; a bad one is dropped alone).
+    ``allowed(body)`` is asked first, before an entry's checks: a body it refuses is skipped
+    (the caller counts it), so a batch of bodies the receiver does not take costs a lookup each."""
     samples: list[tuple[str, PoseSample]] = []
     bad: list[str] = []
     for body, entry in bodies.items():
+        if allowed is not None and not allowed(body):
+            continue
         try:
             samples.append((body, _batch_entry(body, entry)))
         except PayloadError as exc:

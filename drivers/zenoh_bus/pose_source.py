@@ -25,10 +25,13 @@ Batches (not with ``ros2``, and not on a lab with access control: ``POSE_BATCHES
 run's shared dict, set by :mod:`labctl.agents.access` — the policy grants ``poses/*`` to no one
 but the supervisor, as an agent may see only its two bodies) wait in a ring of their own
 (``BATCH_RING_CAPACITY``). A drain decodes the newest batch of each sender (older ones only
-while the newer are invalid), each costing one of the ``DECODE_MAX`` decodes; every body in it
-is checked and counted exactly as a single sample of that body is (unknown body, too many
-bodies, non-finite pose, …), with the batch's arrival time. A body's single sample of the same
-drain replaces its batch entry. Per-body counters go on to the safety supervisor as before, so
+while the newer are invalid) within a budget of its own, one full batch's worth: at most
+``BATCH_BYTES_MAX`` bytes parsed and ``BATCH_ENTRIES_MAX`` entries looked at, charged before
+the work (a batch that does not fit what is left is dropped unread, counted as ``pose batch
+beyond the drain's budget``, and its sender's older batches with it). Every body in a batch is
+checked and counted exactly as a single sample of that body is (unknown body, too many bodies,
+non-finite pose, …; the name first, so an unknown body costs a lookup), with the batch's
+arrival time. A body's single sample of the same drain replaces its batch entry. Per-body counters go on to the safety supervisor as before, so
 the replay and freshness rules are the same for batched and single poses.
 
 Samples wait in a bounded ring inside Zenoh (``RING_CAPACITY``, the newest kept; no Python
@@ -74,6 +77,13 @@ MAX_BODIES = 256
 """Most bodies one source tracks [-]; further names are dropped (``too many bodies``)."""
 BATCH_RING_CAPACITY = 32
 """Pose batches held by Zenoh between two drains [-] (the newest kept)."""
+BATCH_BYTES_MAX = codec.MAX_BATCH_BYTES
+"""Pose batch bytes parsed per drain [bytes] (one full batch), charged before parsing."""
+BATCH_ENTRIES_MAX = codec.MAX_BATCH_BODIES
+"""Pose batch entries looked at per drain [-] (one full batch; a fully checked entry costs
+about what a single sample's decode does), charged before the entries are checked."""
+OVER_BUDGET = "pose batch beyond the drain's budget"
+"""Drop cause of a batch that does not fit what is left of the drain's batch budget."""
 POSE_BATCHES_OFF = "zenoh_pose_batches_off"
 """Key of the run's shared dict: when true, pose sources do not subscribe to batches."""
 
@@ -179,8 +189,9 @@ class ZenohPoseSource:
     def _drain(self) -> None:
         """Take what waits in the ring (at most ``RING_CAPACITY`` samples, cheap key checks
         only), then decode newest first per body until one is valid (at most ``DECODE_MAX``
-        decodes in all). Every sample arrived after the start of the last drain that emptied
-        the ring (``_drained_at``) and before this one: its receive time is in between."""
+        decodes in all; batches within their own budget, see :meth:`_accept_batch`). Every
+        sample arrived after the start of the last drain that emptied the ring
+        (``_drained_at``) and before this one: its receive time is in between."""
         subscribers = self._subscribers
         if not subscribers:
             return
@@ -205,15 +216,12 @@ class ZenohPoseSource:
                 emptied = self._take_batches(batches) and emptied
         except zenoh.ZError:  # the session is closing
             return
-        budget = DECODE_MAX
+        budget = [BATCH_BYTES_MAX, BATCH_ENTRIES_MAX]
         for samples in batches.values():
             for sample in reversed(samples):
-                if budget == 0:
-                    self._drop("backlog", self.selector)
-                    return
-                budget -= 1
-                if self._accept_batch(sample, arrival_time(sample, started, wall, since)):
+                if self._accept_batch(sample, arrival_time(sample, started, wall, since), budget):
                     break
+        budget = DECODE_MAX
         for body, samples in waiting.items():
             for sample in reversed(samples):
                 if budget == 0:
@@ -243,22 +251,31 @@ class ZenohPoseSource:
             batches.setdefault(sender, []).append(sample)
         return False
 
-    def _accept_batch(self, sample: zenoh.Sample, arrived: float) -> bool:
+    def _accept_batch(self, sample: zenoh.Sample, arrived: float, budget: list[int]) -> bool:
         """Decode one batch into the pending frame, each body as :meth:`_accept` takes a single
-        sample; False (counted) when the batch as a whole is invalid."""
+        sample, charging ``budget`` ([bytes, entries] left in this drain) before each step;
+        False (counted) when the batch as a whole is invalid. True, unread, when it does not fit
+        the budget (counted): its sender's older batches are not looked at either."""
         key = str(sample.key_expr)
+        size = len(sample.payload)
         try:
-            if len(sample.payload) > codec.MAX_BATCH_BYTES:
+            if size > codec.MAX_BATCH_BYTES:
                 raise codec.PayloadError("oversized")
-            entries, bad = codec.decode_pose_batch(sample.payload.to_bytes())
+            if size > budget[0]:
+                raise codec.PayloadError(OVER_BUDGET)
+            budget[0] -= size
+            bodies = codec.parse_pose_batch(sample.payload.to_bytes())
+            if len(bodies) > budget[1]:
+                raise codec.PayloadError(OVER_BUDGET)
+            budget[1] -= len(bodies)
         except codec.PayloadError as exc:
             self._drop(exc.cause, key)
-            return False
+            return exc.cause == OVER_BUDGET
+        entries, bad = codec.pose_batch_entries(bodies, lambda body: self._body_allowed(body, key))
         for cause in bad:
             self._drop(cause, key)
         for body, decoded in entries:
-            if self._body_allowed(body, key):
-                self._take(body, decoded, arrived)
+            self._take(body, decoded, arrived)
         return True
 
     def _drop(self, cause: str, key: str) -> None:
