@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from labctl.drivers.zenoh_bus.robot import StaleCommands
+from labctl.drivers.zenoh_bus.robot import FORM_S, UNCONFIRMED, StaleCommands
 from labctl.tools.faultproxy import CHUNK_BYTES, FaultProxy, Faults, apply_command
 
 
@@ -79,17 +79,20 @@ def test_a_command_that_arrives_later_than_the_watchdog_beyond_the_quickest_is_s
     stale = StaleCommands(max_age_s=0.25)
     offset = 1000.0  # the sender's clock is 1000 s behind: only differences count
     t = 0.0
+    verdicts = []
     for seq in range(1, 100):
         t += 0.005
-        assert not stale.stale(t + 0.001, t - offset, seq)  # one-way delay 1 ms
+        verdicts.append(stale.stale(t + 0.001, t - offset, seq))  # one-way delay 1 ms
+    n_held = verdicts.index(None)  # held until the baseline has formed (FORM_S of commands), then applied
+    assert set(verdicts[:n_held]) == {UNCONFIRMED} and set(verdicts[n_held:]) == {None} and n_held <= FORM_S / 0.005 + 1
     # a partition: commands built in the next 2 s arrive together when it heals
     arrival = t + 2.0
     held = [t + 0.005 * i for i in range(1, 400)]
     verdicts = [stale.stale(arrival, sent - offset, 100 + i) for i, sent in enumerate(held)]
     assert verdicts[0] and not verdicts[-1]  # the old ones are stale, the last few fresh
-    assert sum(verdicts) == sum(1 for sent in held if arrival - sent > 0.25 + 0.001)
-    # a new sender (seq restarts, another clock) is not judged against the old one's clock
-    assert not stale.stale(arrival + 0.01, arrival - 5000.0, 1)
+    assert sum(v is not None for v in verdicts) == sum(1 for sent in held if arrival - sent > 0.25 + 0.001)
+    # a new sender (seq restarts, another clock) is not judged against the old one's clock: it forms its own baseline
+    assert stale.stale(arrival + 0.01, arrival - 5000.0, 1) == UNCONFIRMED
 
 
 def test_replayed_commands_and_a_replaced_sender_never_move_the_robot():
@@ -101,16 +104,21 @@ def test_replayed_commands_and_a_replaced_sender_never_move_the_robot():
     order = SenderOrder(remembered=3)
     first, second = 11, 22
     assert order.check(first, 1, False) == (None, True)
+    assert order.check(first, 1, False) == (REPLAYED, False)  # a candidate's own replay
+    order.take_over()  # its timing confirmed (StaleCommands)
     assert all(order.check(first, seq, False) == (None, False) for seq in range(2, 50))
     assert order.check(first, 30, False) == (REPLAYED, False)  # captured and sent again
     assert order.check(first, 49, False) == (REPLAYED, False)  # a duplicate
     assert order.check(first, 30, True) == (None, False)  # a stop is applied whatever its seq
     assert order.check(second, 1, False) == (None, True)  # restarted: a new sender, seq from 1
-    assert order.check(first, 50, False) == (OLD_SENDER, False)  # the replaced one, even with a higher seq
+    assert order.check(first, 50, False) == (None, False) and order.epoch == first  # not replaced before it is confirmed
+    order.take_over()
+    assert order.check(first, 51, False) == (OLD_SENDER, False)  # the replaced one, even with a higher seq
     assert order.check(second, 2, False) == (None, False)
     assert order.check(99, 5, True) == (None, False) and order.epoch == second  # a stranger's stop takes nothing over
     for epoch in (31, 32, 33):  # the oldest senders are forgotten beyond `remembered`
         order.check(epoch, 1, False)
+        order.take_over()
     assert first not in order._last and len(order._last) == 3
     assert order.check(0, 1, False) == (None, False)  # no epoch: judged by the stale rule only
 
@@ -143,7 +151,7 @@ def test_a_stop_of_another_sender_or_a_replayed_stop_never_opens_the_stale_rule(
     held burst arriving 2 s late is refused (before, a seq that went back reset the baseline to
     that stop's clock and the whole burst was applied)."""
     from labctl.drivers.zenoh_bus import codec
-    from labctl.drivers.zenoh_bus.robot import EmulatedRobot, parse_args
+    from labctl.drivers.zenoh_bus.robot import FORM_S, EmulatedRobot, parse_args
 
     clock = [100.0]
     monkeypatch.setattr(time, "monotonic", lambda: clock[0])
@@ -157,14 +165,15 @@ def test_a_stop_of_another_sender_or_a_replayed_stop_never_opens_the_stale_rule(
         return robot.rx > before  # applied
 
     t = 100.0
-    for seq in range(1, 50):  # A drives
+    for seq in range(1, 50):  # A drives (once its baseline has formed: FORM_S)
         t += 0.005
-        assert put(a, seq, t)
+        assert put(a, seq, t) or t < 100.0 + FORM_S + 0.01
     b_stop_sent = t + 0.005
     assert put(b, 1, b_stop_sent, stop=True)  # B takes over (a restarted agent on another host), a stop first
-    for seq in range(2, 100):
+    for seq in range(2, 100):  # B's moving commands: held until its baseline has formed, then it takes over
         t += 0.005
-        assert put(b, seq, t + 0.005)
+        assert put(b, seq, t + 0.005) or t < b_stop_sent + FORM_S + 0.01
+    assert robot.order.epoch == b
     cut_at = t + 0.005
     if intruder == "the old sender's close stop":
         assert put(a, 50, cut_at + 0.5 - 5.0, stop=True, after=5.0)  # applied: a stop

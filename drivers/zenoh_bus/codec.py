@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import struct
 from typing import NamedTuple
@@ -139,6 +140,13 @@ def _bool(obj: dict, name: str) -> bool:
     return value
 
 
+def _str(obj: dict, name: str, limit: int = 64) -> str:
+    value = obj.get(name)
+    if not isinstance(value, str) or len(value) > limit:
+        raise PayloadError(f"bad field {name!r}", repr(value)[:80])
+    return value
+
+
 def _dumps(obj: dict) -> bytes:
     # allow_nan=False: a NaN never goes on the wire as the non-JSON token NaN.
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
@@ -255,11 +263,30 @@ class Command(NamedTuple):
     stop: bool
     epoch: int = 0
     """The sending link's identity (random, fixed for its life; 0: a sender without one)."""
+    clock: str = ""
+    """The clock domain of ``t`` (:func:`clock_domain`; "": not declared)."""
+
+
+def clock_domain() -> str:
+    """This process's ``CLOCK_MONOTONIC`` domain: the kernel's boot id and time namespace (one
+    value for every process of one host and namespace, so a robot that reads the same value
+    in a command knows its ``t`` is on its own clock); "" where Linux's /proc does not tell."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as f:
+            boot = f.read().strip()
+        namespace = os.readlink("/proc/self/ns/time")
+    except OSError:
+        return ""
+    return f"{boot}/{namespace.removeprefix('time:').strip('[]')}"
+
+
+CLOCK_DOMAIN = clock_domain()
+"""This host's clock domain, stamped on every command a link sends (``cmd.clock``)."""
 
 
 def encode_command(
     seq: int, tick: int, t: float, v: float, omega: float, wheel_right: float, wheel_left: float, stop: bool,
-    epoch: int = 0,
+    epoch: int = 0, clock: str = "",
 ) -> bytes:
     """The ``cmd`` JSON. Non-finite speeds are a caller bug the robot would reject: sent as a stop."""
     if not (math.isfinite(v) and math.isfinite(omega) and math.isfinite(wheel_right) and math.isfinite(wheel_left)):
@@ -276,6 +303,7 @@ def encode_command(
             "wheel_left": wheel_left,
             "stop": stop,
             **({"epoch": epoch} if epoch else {}),
+            **({"clock": clock} if clock else {}),
         }
     )
 
@@ -292,6 +320,7 @@ def decode_command(payload: bytes) -> Command:
         _float(obj, "wheel_left"),
         _bool(obj, "stop"),
         _int(obj, "epoch") if "epoch" in obj else 0,
+        _str(obj, "clock") if "clock" in obj else "",
     )
     if not all(math.isfinite(value) for value in cmd[2:7]):
         raise PayloadError("non-finite command", repr(cmd))

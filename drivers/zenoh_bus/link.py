@@ -219,7 +219,7 @@ class ZenohLink:
         self._put(command.tick, 0.0, 0.0, 0.0, 0.0, True)
 
     def _command_bytes(self, seq: int, tick: int, v: float, omega: float, wr: float, wl: float, stop: bool) -> bytes:
-        return codec.encode_command(seq, tick, time.monotonic(), v, omega, wr, wl, stop, self._epoch)
+        return codec.encode_command(seq, tick, time.monotonic(), v, omega, wr, wl, stop, self._epoch, codec.CLOCK_DOMAIN)
 
     def _put(self, tick: int, v: float, omega: float, wr: float, wl: float, stop: bool) -> None:
         publisher = self._publisher
@@ -227,7 +227,7 @@ class ZenohLink:
             return
         self._seq = seq = self._seq + 1
         t = time.monotonic()
-        payload = codec.encode_command(seq, tick, t, v, omega, wr, wl, stop, self._epoch)
+        payload = codec.encode_command(seq, tick, t, v, omega, wr, wl, stop, self._epoch, codec.CLOCK_DOMAIN)
         slot = seq % _RING
         self._sent_seq[slot] = seq
         self._sent_t[slot] = t

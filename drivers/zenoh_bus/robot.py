@@ -22,7 +22,9 @@ process's robots, fixed step ``--rate`` Hz), and publishes
 Watchdog: no valid command for ``--watchdog`` seconds (0.25 s, KEYS.md) → wheels commanded to
 zero and ``stopped: true``. A ``stop: true`` command stops it too. A command that arrives later
 than the watchdog (``--stale-after``) beyond the quickest recent one is stale (:class:`StaleCommands`:
-e.g. held in a sender's buffer through a partition): counted, not applied, not acked.
+e.g. held in a sender's buffer through a partition): counted, not applied, not acked; a
+sender not yet confirmed (a new epoch, or any sender of a fresh robot process) has its moving
+commands held until its baseline has formed (``unconfirmed``; KEYS.md, 0.1 s from another host).
 Undecodable or non-finite commands are counted by cause (first of each cause reported on
 stderr) and ignored.
 SIGTERM/SIGINT: a final stopped status, token undeclared, session closed (waited for at most
@@ -123,6 +125,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 REPLAYED = "replayed"
 OLD_SENDER = "old_sender"
+STALE = "stale"
+UNCONFIRMED = "unconfirmed"
+FORM_S = 0.1
+"""A new sender's moving commands are held until its commands sent over this long [s] arrived
+consistently with their stamps (:class:`StaleCommands`): the latency it adds to a fresh start."""
+FORM_JITTER_S = 0.05
+"""Consistent: each within this much [s] of the quickest one's ``arrival − t``."""
+FORM_COUNT = 3
+FORM_LIMIT = 1024
 
 
 class SenderOrder:
@@ -131,30 +142,35 @@ class SenderOrder:
     Each link stamps its commands with its own random ``epoch`` and a ``seq`` that grows by one
     per command. A command that moves the robot must be newer than the last one of its sender:
     a ``seq`` not above it is a replay (``REPLAYED``). A new epoch is a new sender (a restarted
-    daemon or agent) and takes over; the epochs of the last ``remembered`` senders are kept, and
-    a command of one of those is refused (``OLD_SENDER``). Stops are never refused (stopping is
-    the safe direction). Commands without an epoch (0: an older sender) are judged only by the
-    stale rule, as before.
+    daemon or agent): the *candidate* (its moving commands are held until the robot confirms
+    their timing, :class:`StaleCommands`), which takes over by :meth:`take_over`; the epochs of
+    the last ``remembered`` senders are kept, and a command of one of those is refused
+    (``OLD_SENDER``). Stops are never refused (stopping is the safe direction). Commands without
+    an epoch (0: an older sender) are judged only by the stale rule, as before.
     """
 
     def __init__(self, remembered: int = 16) -> None:
         self.remembered = remembered
         self.epoch = 0
+        self.candidate = 0
+        """The newest unknown epoch whose moving commands arrived, until it takes over (0: none)."""
+        self._candidate_seq = 0
         self._last: dict[int, int] = {}  # epoch → its newest seq, oldest sender first
 
     def check(self, epoch: int, seq: int, stop: bool) -> tuple[str | None, bool]:
-        """(why the command must not move the robot or None, whether it is from a new sender)."""
+        """(why the command must not move the robot or None, whether its sender is a new
+        candidate: its timing must be confirmed from here on)."""
         if epoch == 0:
             return None, False
         last = self._last.get(epoch)
         if last is None:
             if stop:  # applied, but a stop does not make its sender the robot's (a replayed one would)
                 return None, False
-            self._last[epoch] = seq
-            self.epoch = epoch
-            while len(self._last) > self.remembered:
-                del self._last[next(iter(self._last))]
-            return None, True
+            if epoch == self.candidate and seq <= self._candidate_seq:
+                return REPLAYED, False
+            new = epoch != self.candidate
+            self.candidate, self._candidate_seq = epoch, seq
+            return None, new
         if stop:
             return None, False
         if epoch != self.epoch:
@@ -164,39 +180,83 @@ class SenderOrder:
         self._last[epoch] = seq
         return None, False
 
+    def take_over(self) -> None:
+        """The candidate becomes the robot's sender (its timing was confirmed)."""
+        self._last[self.candidate] = self._candidate_seq
+        self.epoch, self.candidate = self.candidate, 0
+        while len(self._last) > self.remembered:
+            del self._last[next(iter(self._last))]
+
 
 class StaleCommands:
-    """Which commands arrive too late to apply, without synchronised clocks.
+    """Which commands of one sender arrive too late to apply, without synchronised clocks.
 
     A command's ``arrival − cmd.t`` is its one-way delay plus the constant difference of the
     two clocks; its excess over the smallest such value of the last one to two windows of
     ``window_s`` [s] is how much later than the quickest recent command it arrived. More than
-    ``max_age_s`` [s] is stale (e.g. held in the sender's TCP buffer while a link was cut, then
-    delivered in a burst when it healed). A new sender (an agent restarted elsewhere, another
-    clock: a new epoch, :class:`SenderOrder`, or for senders without one a ``seq`` that goes
-    back) starts the baseline again. Clock drift over a window is microseconds.
+    ``max_age_s`` [s] is stale (``STALE``: e.g. held in the sender's TCP buffer while a link was
+    cut, then delivered in a burst when it healed). Clock drift over a window is microseconds.
+
+    That baseline needs commands known to be fresh: until it has formed, a moving command is
+    held (``UNCONFIRMED``; stops pass). It forms from at least ``FORM_COUNT`` commands sent over
+    ``FORM_S`` whose ``arrival − t`` lie within ``FORM_JITTER_S`` of the quickest of them: they
+    arrived as fast as their stamps advanced. A burst held through a partition arrives much
+    faster than its stamps advance (its stamps span far more than its arrivals), so it never
+    forms a baseline alone; the fresh commands after it do, and the burst is then stale. A
+    command stamped on the robot's own clock (``same_clock``: ``cmd.clock`` is the robot's
+    :data:`codec.CLOCK_DOMAIN`) has a known age: more than ``max_age_s`` is stale, else it is
+    applied at once (no hold). For senders without an epoch a ``seq`` that goes back (a new
+    sender) starts the baseline again.
     """
 
     def __init__(self, max_age_s: float, window_s: float = 30.0) -> None:
         self.max_age_s = max_age_s
         self.window_s = window_s
+        self.jitter_s = min(FORM_JITTER_S, max_age_s)
+        self._seq = 0
+        self._restart()
+
+    def _restart(self) -> None:
         self._min = self._previous_min = math.inf
         self._window_start = -math.inf
-        self._seq = 0
+        self.formed = False
+        self._forming: list[tuple[float, float]] = []  # (t, arrival − t) of the consistent commands
 
-    def stale(self, arrival_s: float, sent_s: float, seq: int, new_sender: bool = False, ordered: bool = False) -> bool:
-        """``ordered``: the command has an epoch (:class:`SenderOrder` decides who sends), so only
-        ``new_sender`` starts the baseline again; a seq that goes back (a replayed stop) does not."""
-        if new_sender or (not ordered and seq <= self._seq):
-            self._min = self._previous_min = math.inf
+    def stale(self, arrival_s: float, sent_s: float, seq: int, ordered: bool = False, stop: bool = False,
+              same_clock: bool = False) -> str | None:
+        """Why the command must not be applied (``STALE``, ``UNCONFIRMED``) or None. ``ordered``:
+        the command has an epoch (:class:`SenderOrder` decides who sends), so a seq that goes
+        back (a replayed stop) does not start the baseline again."""
+        if not ordered and seq <= self._seq:
+            self._restart()
         self._seq = seq
         offset = arrival_s - sent_s
-        if offset - min(self._min, self._previous_min) > self.max_age_s:
-            return True
+        if same_clock and offset >= -self.jitter_s:
+            if offset > self.max_age_s:
+                return STALE
+            self.formed = True
+        elif not self.formed:
+            return self._form(arrival_s, sent_s, offset, stop)
+        elif offset - min(self._min, self._previous_min) > self.max_age_s:
+            return STALE
+        self._note(arrival_s, offset)
+        return None
+
+    def _form(self, arrival_s: float, sent_s: float, offset: float, stop: bool) -> str | None:
+        quickest = min(offset, min((o for _, o in self._forming), default=math.inf))
+        if offset <= quickest + self.jitter_s:
+            kept = [c for c in self._forming[-FORM_LIMIT:] if c[1] <= quickest + self.jitter_s]
+            self._forming = kept + [(sent_s, offset)]
+            if len(self._forming) >= FORM_COUNT and sent_s - min(t for t, _ in self._forming) >= FORM_S:
+                self.formed, self._forming = True, []
+                self._note(arrival_s, quickest)
+                return None
+        return None if stop else UNCONFIRMED
+
+    def _note(self, arrival_s: float, offset: float) -> None:
         if arrival_s - self._window_start > self.window_s and math.isfinite(self._min):
             self._previous_min, self._min, self._window_start = self._min, math.inf, arrival_s
         self._min = min(self._min, offset)
-        return False
 
 
 class EmulatedRobot:
@@ -220,6 +280,8 @@ class EmulatedRobot:
         stale_after = args.watchdog if args.stale_after is None else args.stale_after
         self.stale = StaleCommands(stale_after) if stale_after > 0 else None
         self.order = SenderOrder()
+        self._candidate: StaleCommands | None = None
+        """The stale rule of the sender order's candidate (a new epoch), until it takes over."""
         self._keep_latencies = args.stats_out is not None
         self._state = None  # its _RobotPlant (wheel speeds for the status)
         self._status_pub = None
@@ -263,10 +325,12 @@ class EmulatedRobot:
             self._reject(refused, f"robot {self.name}: a command {'seen before' if refused == REPLAYED else 'of a replaced sender'} "
                                   f"(epoch {cmd.epoch}, seq {cmd.seq}): not applied; counting further ones")
             return
-        foreign = cmd.epoch != 0 and cmd.epoch != self.order.epoch  # a stop of another sender: applied, no clock of ours
-        if self.stale is not None and not foreign and self.stale.stale(now, cmd.t, cmd.seq, new_sender, cmd.epoch != 0):
-            self._reject("stale", f"robot {self.name}: a command arrived {now - cmd.t:.3f} s after it was sent "
-                                  "(later than the watchdog beyond the quickest recent one): not applied; counting further ones")
+        if (why := self._timing(now, cmd, new_sender)) is not None:
+            self._reject(why, f"robot {self.name}: a command arrived {now - cmd.t:.3f} s after it was sent "
+                              "(later than the watchdog beyond the quickest recent one): not applied; counting further ones"
+                         if why == STALE else
+                         f"robot {self.name}: a new sender's moving command (epoch {cmd.epoch}, seq {cmd.seq}) held until "
+                         f"its commands arrive as their stamps advance ({FORM_S:g} s of them): not applied; counting further ones")
             return
         with self._lock:  # arrival order is the host's order (one publisher, one reliable link)
             self._cmd, self._cmd_at, self._seq_ack = cmd, now, cmd.seq
@@ -276,6 +340,28 @@ class EmulatedRobot:
             self.received.append((now, cmd.t, cmd.v, cmd.omega, cmd.stop))
         if cmd.stop or self.rx % self.args.ack_every == 0:
             self.publish_status()
+
+    def _timing(self, now: float, cmd: codec.Command, new_sender: bool) -> str | None:
+        """The stale rule's verdict on a command that passed the sender order: the robot's
+        sender's commands against its baseline, a candidate sender's against its own (which
+        becomes the robot's once a moving command passes: the candidate takes over), and a stop
+        of another sender passes (no clock of ours)."""
+        if self.stale is None:  # the stale rule is off (--stale-after 0): a new sender takes over at once
+            if cmd.epoch != 0 and cmd.epoch == self.order.candidate and not cmd.stop:
+                self.order.take_over()
+            return None
+        same_clock = bool(cmd.clock) and cmd.clock == codec.CLOCK_DOMAIN
+        if cmd.epoch == 0 or cmd.epoch == self.order.epoch:
+            return self.stale.stale(now, cmd.t, cmd.seq, cmd.epoch != 0, cmd.stop, same_clock)
+        if cmd.epoch != self.order.candidate:  # a stop of another sender: applied
+            return None
+        if new_sender or self._candidate is None:
+            self._candidate = StaleCommands(self.stale.max_age_s, self.stale.window_s)
+        why = self._candidate.stale(now, cmd.t, cmd.seq, True, cmd.stop, same_clock)
+        if why is None and not cmd.stop:
+            self.order.take_over()
+            self.stale, self._candidate = self._candidate, None
+        return why
 
     def _reject(self, cause: str, message: str) -> None:
         count = self.rejected.get(cause, 0) + 1
