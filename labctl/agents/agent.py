@@ -38,6 +38,7 @@ from labctl.agents.node import (  # noqa: F401 - the node's names, as callers im
     SUPERVISOR_LOST,
     AgentNode,
     bus_options,
+    start_wait_s,
 )
 from labctl.errors import ProfileError
 from labctl.profile import Profile
@@ -84,7 +85,8 @@ class StartWait:
             self.request_stop(*self.node.end_reason(time.monotonic()))
         if self.node.start_unix is not None:
             return None
-        return "no start time from the supervisor yet"
+        rejected = self.node.start_rejected
+        return "no start time from the supervisor yet" + (f" (refused: {rejected})" if rejected else "")
 
 
 def _tick_zero(node: AgentNode, tick_s: float) -> float:
@@ -141,7 +143,7 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
     wait = profile.agents.wait_for_start
     run_profile = profile
     if wait:  # the supervisor's start is one more pre-flight condition: as long as before for it
-        drivers = profile.drivers.model_copy(update={"preflight_timeout_s": 3 * profile.drivers.preflight_timeout_s})
+        drivers = profile.drivers.model_copy(update={"preflight_timeout_s": start_wait_s(profile)})
         run_profile = profile.model_copy(update={"drivers": drivers})
     daemon = Daemon(
         run_profile, clock, source, links, controlled=robots, leader_chain="direct", extra_stops=node.extra_stops,

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -61,6 +62,31 @@ OPEN_RETRY_S = 0.25
 """Pause [s] between attempts to reach the bus at start."""
 BUS_NOT_UP = "bus not reachable yet at start (retried)"
 POLL_FAILED = "control poll thread failed"
+START_WAIT_FACTOR = 3
+"""With ``wait_for_start`` the agent's pre-flight (poses, links, the supervisor's start) may take
+this many ``drivers.preflight_timeout_s`` in all: its start wait deadline."""
+START_NOT_FINITE = "control start_unix not a finite number"
+START_TOO_FAR_AHEAD = "control start_unix too far ahead (beyond the agent's start wait)"
+START_TOO_FAR_BEHIND = "control start_unix too far behind (an experiment that ended)"
+
+
+def start_wait_s(profile: Profile) -> float:
+    """The agent's start wait deadline [s]: how long its pre-flight waits for the start in all."""
+    return START_WAIT_FACTOR * profile.drivers.preflight_timeout_s
+
+
+def start_problem(start: object, now_unix: float, ahead_s: float, behind_s: float) -> str | None:
+    """Why a control message's ``start_unix`` [s, Unix time] must not be used at ``now_unix``, or
+    None: it must be a finite number at most ``ahead_s`` ahead (the agent would wait longer for
+    it than its own start wait deadline: never ticking) and at most ``behind_s`` behind (a
+    start longer ago than the run's duration is an experiment that has ended)."""
+    if isinstance(start, bool) or not isinstance(start, (int, float)) or not math.isfinite(start):
+        return START_NOT_FINITE
+    if start - now_unix > ahead_s:
+        return START_TOO_FAR_AHEAD
+    if now_unix - start > behind_s:
+        return START_TOO_FAR_BEHIND
+    return None
 
 
 def bus_options(profile: Profile, supervisor: bool = False):
@@ -133,6 +159,8 @@ class AgentNode:
         self.drops = DropCounter()
         self.started = not profile.agents.wait_for_start
         self.start_unix: float | None = None
+        self.start_rejected: str | None = None
+        """Why the last ``start_unix`` heard was refused (:func:`start_problem`), None if none was."""
         self.stop_requested: str | None = None
         self.heard_run = False
         """Whether the supervisor has said the experiment runs (only then is ``run: false`` a stop:
@@ -267,8 +295,12 @@ class AgentNode:
         if run:
             self.started = self.heard_run = True
             start = data.get("start_unix")
-            if isinstance(start, (int, float)):
+            problem = start_problem(start, time.time(), start_wait_s(self.profile), self.profile.duration_s)
+            if problem is None:
                 self.start_unix = float(start)
+            elif start is not None:
+                self.start_rejected = problem
+                self.drops.drop(problem)
         elif self.heard_run:
             self.stop_requested = str(data.get("reason", "supervisor stopped the experiment"))
 
