@@ -30,7 +30,7 @@ def test_valid_message_is_used():
 def test_bad_messages_are_dropped_counted_and_reported_once_per_cause():
     drops = DropCounter()
     cases = [
-        (_msg(), "R9", {}, "telemetry from unknown robot 'R9'"),
+        (_msg(), "R9", {}, "telemetry from unknown robot"),
         (b"\x00not json", "R2", {}, "undecodable telemetry payload"),
         (_msg(robot="R3"), "R2", {}, "telemetry of the wrong shape"),
         (_msg(hlc="yesterday"), "R2", {}, "telemetry without an HLC timestamp"),

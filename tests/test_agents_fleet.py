@@ -37,7 +37,7 @@ def test_a_batch_gives_each_robots_report_checked_as_its_own_message():
 def test_bad_batches_and_bad_items_are_dropped_and_counted():
     drops = DropCounter()
     whole = [  # the whole batch is refused
-        (_batch(_msg()), "R9", "telemetry batch from unknown robot 'R9'"),
+        (_batch(_msg()), "R9", "telemetry batch from unknown robot"),
         (b"\x00not json", "R2", "undecodable telemetry payload"),
         (orjson.dumps([orjson.loads(_msg())]), "R2", "telemetry batch of the wrong shape"),
         (_batch(_msg(robot="R3")), "R2", "telemetry batch of the wrong shape"),  # the key's robot comes first

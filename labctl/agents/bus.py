@@ -22,6 +22,12 @@ from typing import Any, Mapping
 import orjson
 
 NS_PER_S = 1e9
+TELEMETRY_MAX_BYTES = 4096
+"""Largest telemetry message [bytes] read (a batch: this per robot); a real one is ~500 bytes.
+Larger payloads are dropped unread (``OVERSIZED``), before any parsing on Zenoh's thread."""
+UNKNOWN_ROBOT = "telemetry from unknown robot"
+UNKNOWN_BATCH_ROBOT = "telemetry batch from unknown robot"
+OVERSIZED = "oversized telemetry payload"
 
 
 def agent_alive_key(lab: str, robot: str) -> str:
@@ -54,7 +60,8 @@ def hlc_seconds(hlc_ns: int) -> float:
 
 @dataclass
 class DropCounter:
-    """Dropped messages by cause; each cause is reported once (``new_causes``)."""
+    """Dropped messages by cause; each cause is reported once (``new_causes``). Causes are
+    fixed strings (never a name from a key or payload: a peer would grow this without bound)."""
 
     counts: dict[str, int] = field(default_factory=dict)
     _unreported: list[str] = field(default_factory=list)
@@ -71,6 +78,29 @@ class DropCounter:
         with self._lock:
             out, self._unreported = self._unreported, []
         return out
+
+
+class DropFaults:
+    """A telemetry consumer that takes no samples (``queue_length`` 0) and offers a
+    :class:`DropCounter`'s counts as ``<name>.<cause>`` fault counts: how a node's bus drops
+    reach the run's faults table and session.json (the daemon totals its consumers' counts)."""
+
+    queue_length = 0
+
+    def __init__(self, name: str, drops: DropCounter) -> None:
+        self.name = name
+        self.drops = drops
+
+    def consume(self, samples, dropped: int) -> None:
+        """Nothing: no sample ever reaches it."""
+
+    def close(self) -> None:
+        """Nothing to close."""
+
+    def fault_counts(self) -> dict[str, int]:
+        with self.drops._lock:
+            counts = dict(self.drops.counts)
+        return {f"{self.name}.{cause}": n for cause, n in counts.items()}
 
 
 @dataclass
@@ -95,7 +125,10 @@ def decode_telemetry(
 ) -> AgentReport | None:
     """Validate one agent telemetry message; None (and a counted drop) when it must not be used."""
     if key_robot not in known:
-        drops.drop(f"telemetry from unknown robot {key_robot!r}")
+        drops.drop(UNKNOWN_ROBOT)
+        return None
+    if len(payload) > TELEMETRY_MAX_BYTES:
+        drops.drop(OVERSIZED)
         return None
     try:
         data = orjson.loads(payload)
@@ -144,7 +177,10 @@ def decode_batch(
     message is checked as :func:`decode_telemetry` checks one, and a bad one is dropped and
     counted alone. The valid reports, in order."""
     if key_robot not in known:
-        drops.drop(f"telemetry batch from unknown robot {key_robot!r}")
+        drops.drop(UNKNOWN_BATCH_ROBOT)
+        return []
+    if len(payload) > TELEMETRY_MAX_BYTES * len(known):
+        drops.drop(OVERSIZED)
         return []
     try:
         data = orjson.loads(payload)

@@ -320,7 +320,7 @@ class AgentNode:
         leader = robot_of_key(sample.key_expr)
         watch = self.leaders.get(leader)
         if watch is None:
-            self.drops.drop(f"telemetry from robot {leader!r} that no robot here follows")
+            self.drops.drop("telemetry from a robot that no robot here follows")
             return
         local = session.new_timestamp().get_time_as_ntp64().as_nanos()
         report = decode_telemetry(

@@ -22,6 +22,7 @@ import orjson
 from labctl.agents.bus import (
     AgentReport,
     DropCounter,
+    DropFaults,
     agent_alive_key,
     agent_batch_key,
     agent_telemetry_key,
@@ -58,16 +59,23 @@ def supervisor_timer(profile: Profile):
     return TimerMode.sleep if robots and all(r in on_agents for r in robots) else TimerMode.spin
 
 
+UNKNOWN_AGENT = "agent token for unknown robot"
+
+
 class AgentSupervisor:
-    """The supervisor's side of the agents' bus."""
+    """The supervisor's side of the agents' bus. Its drops (fixed causes, each reported once as
+    a ``reject`` event) reach the run's fault totals through :attr:`faults` (``agents.<cause>``)."""
 
     def __init__(self, profile: Profile, context: DriverContext) -> None:
         self.profile = profile
         self.context = context
         self.lab = profile.agents.lab
         self.agents = list(profile.agents.robots)
+        self._known = set(self.agents)
         self.options = bus_options(profile, supervisor=True)
         self.drops = DropCounter()
+        self.faults = DropFaults("agents", self.drops)
+        """Give it to the daemon as a telemetry consumer: its drops then count in the run's faults."""
         self.alive: set[str] = set()
         self.ever_alive: set[str] = set()
         self.reports: dict[str, AgentReport] = {}
@@ -118,11 +126,12 @@ class AgentSupervisor:
         import zenoh
 
         robot = robot_of_key(sample.key_expr)
+        if robot not in self._known:  # its token's end is no event either (a peer could grow the lists)
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.drops.drop(UNKNOWN_AGENT)
+            return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                if robot not in self.agents:
-                    self.drops.drop(f"agent for unknown robot {robot!r}")
-                    return
                 self.alive.add(robot)
                 self.ever_alive.add(robot)
                 self._events.append(("agent_alive", robot, "liveliness token declared"))
@@ -138,7 +147,7 @@ class AgentSupervisor:
         robot = robot_of_key(sample.key_expr)
         local = session.new_timestamp().get_time_as_ntp64().as_nanos()
         report = decode_telemetry(
-            bytes(sample.payload), robot, set(self.agents), self._last_tick, local,
+            bytes(sample.payload), robot, self._known, self._last_tick, local,
             self.profile.agents.future_tolerance_s, self.drops,
         )
         if report is not None:
@@ -151,7 +160,7 @@ class AgentSupervisor:
             return
         local = session.new_timestamp().get_time_as_ntp64().as_nanos()
         reports = decode_batch(
-            bytes(sample.payload), robot_of_key(sample.key_expr), set(self.agents), self._last_tick, local,
+            bytes(sample.payload), robot_of_key(sample.key_expr), self._known, self._last_tick, local,
             self.profile.agents.future_tolerance_s, self.drops,
         )
         self._store(reports)

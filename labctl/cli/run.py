@@ -195,6 +195,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
             from labctl.agents.supervisor import AgentSupervisor
 
             supervisor = AgentSupervisor(p, context)
+            consumers.append(supervisor.faults)  # its bus drops in the run's faults
 
             async def close_supervisor() -> None:
                 supervisor.publish_control(False, "supervisor: run ended")
