@@ -155,7 +155,7 @@ def test_a_stop_of_another_sender_or_a_replayed_stop_never_opens_the_stale_rule(
 
     clock = [100.0]
     monkeypatch.setattr(time, "monotonic", lambda: clock[0])
-    robot = EmulatedRobot("R1", parse_args(["--robot", "R1", "--pose", "0,0,0"]))
+    robot = EmulatedRobot("R1", parse_args(["--robot", "R1", "--connect", "tcp/127.0.0.1:1", "--pose", "0,0,0"]))
     a, b = 11, 22
 
     def put(epoch, seq, sent, stop=False, after=0.001):

@@ -55,7 +55,7 @@ def test_a_new_senders_old_burst_neither_moves_the_robot_nor_takes_it_over(monke
     old_sender) and its burst was the new baseline, so it drove the robot."""
     clock = [100.0]
     monkeypatch.setattr(time, "monotonic", lambda: clock[0])
-    robot = EmulatedRobot("R1", parse_args(["--robot", "R1", "--pose", "0,0,0"]))
+    robot = EmulatedRobot("R1", parse_args(["--robot", "R1", "--connect", "tcp/127.0.0.1:1", "--pose", "0,0,0"]))
 
     def put(epoch, seq, sent, arrival, v=0.2):
         clock[0] = arrival

@@ -1,7 +1,7 @@
 """A robot process on the Zenoh bus: the robot end of KEYS.md, with emulated motion.
 
     python -m labctl.drivers.zenoh_bus.robot --robot R1 --lab lab \\
-        --connect tcp/127.0.0.1:7447 --no-scouting --pose 0,0,0
+        --connect tcp/127.0.0.1:7460 --pose 0,0,0
     python -m labctl.drivers.zenoh_bus.robot --robot R1 --pose 0,0,0 --robot R2 --pose 0.3,0,0 ...
 
 Several ``--robot``: one process emulates them all on one Zenoh session, stepped together (a
@@ -29,6 +29,10 @@ Undecodable or non-finite commands are counted by cause (first of each cause rep
 stderr) and ignored.
 SIGTERM/SIGINT: a final stopped status, token undeclared, session closed (waited for at most
 0.3 s; a close still under way then is left behind by ``os._exit``), exit 0.
+
+Exposure: scouting is off unless ``--scouting`` (warned); a ``--listen`` beyond loopback is refused
+(exit 2) unless it is a mutual-TLS endpoint or ``--insecure-listen`` accepts the risk (warned):
+the robot checks nobody who connects to it, and a peer that reaches it can command it.
 
 On a lab with access control, run it as the robot's device (``--mode client --user robot-r1
 --password-env VAR``, an entry with ``robot: R1``): it may then publish only its own pose, status
@@ -81,8 +85,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--lab", default="lab")
     p.add_argument("--mode", choices=["peer", "client"], default="peer")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
-    p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint (repeatable)")
-    p.add_argument("--no-scouting", action="store_true", help="multicast and gossip scouting off")
+    p.add_argument("--listen", action="append", default=[],
+                   help="Zenoh endpoint (repeatable); beyond loopback only with mutual TLS or --insecure-listen")
+    p.add_argument("--scouting", action="store_true",
+                   help="multicast and gossip scouting on (off by default: it answers on every interface; warned)")
+    p.add_argument("--no-scouting", action="store_true", help="scouting off (the default; kept for older command lines)")
+    p.add_argument("--insecure-listen", action="store_true",
+                   help="accept --listen beyond loopback without authentication (warned)")
     add_auth_arguments(p)
     p.add_argument("--pose", type=_pose, action="append", default=[],
                    help="initial x,y,theta [m, m, rad] (repeatable: one per --robot, in order; default 0,0,0)")
@@ -120,7 +129,52 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--stats-out: with several robots the path needs {robot} (one file per robot)")
     if not args.rate > 0 or not args.status_period > 0 or not args.watchdog > 0 or args.ack_every < 1:
         p.error("--rate, --status-period, --watchdog and --ack-every must be positive")
+    if args.scouting and args.no_scouting:
+        p.error("--scouting and --no-scouting: give one")
+    if not (args.connect or args.listen or args.scouting):
+        p.error("give --connect (the lab's router or daemon) or --listen; scouting is off by default (--scouting)")
+    for problem in exposure_problems(args):
+        if not args.insecure_listen:
+            p.error(f"{problem}; fix: {LISTEN_FIX}")
     return args
+
+
+LISTEN_FIX = ("listen on loopback (tcp/127.0.0.1:<port>) or connect out to the lab's router with --connect (which "
+              "enforces access control), or a tls/ listen endpoint with enable_mtls=true and a root CA "
+              "(client certificates), or accept the risk with --insecure-listen")
+
+
+def listen_authentication(endpoint: str) -> str | None:
+    """How a ``--listen`` endpoint authenticates whoever connects, or None: only mutual TLS (a
+    ``tls/`` endpoint whose ``#`` configuration asks for client certificates against a root CA).
+    The robot's ``--user`` presents credentials to the lab; it checks nobody's."""
+    proto, _, rest = endpoint.partition("/")
+    config = dict(item.partition("=")[::2] for item in rest.partition("#")[2].split(";") if item)
+    if proto == "tls" and config.get("enable_mtls", "").strip().lower() == "true" and config.get("root_ca_certificate_file"):
+        return "mutual TLS (client certificates)"
+    return None
+
+
+def exposure_problems(args: argparse.Namespace) -> list[str]:
+    """One message per ``--listen`` endpoint reachable beyond loopback without authentication
+    (:func:`labctl.security.endpoint_scope`), what it reaches and the risk."""
+    from labctl.security import RISK, endpoint_scope
+
+    out = []
+    for endpoint in args.listen:
+        beyond = endpoint_scope(endpoint)
+        if beyond is not None and listen_authentication(endpoint) is None:
+            out.append(f"--listen {endpoint!r} listens on {beyond} with no authentication: {RISK}")
+    return out
+
+
+def exposure_warnings(args: argparse.Namespace) -> list[str]:
+    """The risks this command line accepts, one line each (printed at start)."""
+    out = [f"--insecure-listen: {problem}" for problem in exposure_problems(args)]
+    if args.scouting:
+        out.append("--scouting: multicast scouting (udp/224.0.0.224:7446) answers on every interface and links to "
+                   "whatever answers, with no authentication; give --connect instead")
+    return out
 
 
 REPLAYED = "replayed"
@@ -442,7 +496,9 @@ class RobotProcess:
 
     def run(self) -> int:
         args = self.args
-        session = open_session(args.mode, args.listen, args.connect, not args.no_scouting, not args.no_scouting, auth_overlay(args))
+        for warning in exposure_warnings(args):
+            print(f"robot {', '.join(self.names)}: warning: {warning}", file=sys.stderr, flush=True)
+        session = open_session(args.mode, args.listen, args.connect, args.scouting, args.scouting, auth_overlay(args))
         batched = len(self.robots) > 1 and not args.pose_singles
         if batched:
             self._batch_pub = session.declare_publisher(
