@@ -16,7 +16,15 @@ import time
 import pytest
 
 from labctl.drivers.zenoh_bus import codec
-from labctl.drivers.zenoh_bus.robot import FORM_S, OLD_SENDER, STALE, UNCONFIRMED, EmulatedRobot, StaleCommands, parse_args
+from labctl.drivers.zenoh_bus.robot import (
+    FORM_S,
+    OLD_SENDER,
+    STALE,
+    UNCONFIRMED,
+    EmulatedRobot,
+    StaleCommands,
+    parse_args,
+)
 from tests.conftest import free_port, stop_processes
 
 
