@@ -55,7 +55,7 @@ def one_round(tree: Path, declare_clock: bool) -> float:
     env = dict(os.environ, PYTHONPATH=str(tree))
     robot = subprocess.Popen([sys.executable, "-m", "labctl.drivers.zenoh_bus.robot", "--robot", "R1", "--mode", "client",
                               "--connect", f"tcp/127.0.0.1:{port}", "--no-scouting", "--pose", "0,0,0"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=tree)  # -m puts the cwd first
     try:
         deadline = time.monotonic() + 20
         while not statuses and time.monotonic() < deadline:
