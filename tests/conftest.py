@@ -61,3 +61,30 @@ def stop_processes(procs) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+class SampleCollector:
+    """A telemetry consumer that keeps every sample (a recorder's input, for tests)."""
+
+    def __init__(self) -> None:
+        self.samples: list = []
+
+    def consume(self, samples, dropped) -> None:
+        self.samples += samples
+
+    def write_truth(self, *args) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def one_second_sim():
+    """(profile, samples) of a 1 s simulation of paper-exp1-adrc: every tick's telemetry."""
+    from labctl.sim.experiment import SimulatedLab
+
+    profile = load("paper-exp1-adrc", duration_s=1.0)
+    sink = SampleCollector()
+    lab = SimulatedLab(profile, sink)  # type: ignore[arg-type]
+    for k in range(profile.n_ticks()):
+        lab.step(k)
+    lab.flush()
+    return profile, sink.samples

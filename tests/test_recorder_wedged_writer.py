@@ -13,35 +13,10 @@ import sys
 import threading
 import time
 
-import pytest
-
 from labctl.session.files import log_extent
 from labctl.session.recorder import SessionRecorder
 from labctl.session.writer import read_result
-from labctl.sim.experiment import SimulatedLab
-from tests.conftest import load, stop_processes
-
-
-class _Collect:
-    def __init__(self) -> None:
-        self.samples: list = []
-
-    def consume(self, samples, dropped) -> None:
-        self.samples += samples
-
-    def write_truth(self, *args) -> None:
-        pass
-
-
-@pytest.fixture(scope="module")
-def run():
-    profile = load("paper-exp1-adrc", duration_s=1.0)
-    sink = _Collect()
-    lab = SimulatedLab(profile, sink)  # type: ignore[arg-type]
-    for k in range(profile.n_ticks()):
-        lab.step(k)
-    lab.flush()
-    return profile, sink.samples
+from tests.conftest import stop_processes
 
 
 def _wait_on_disk(folder, ticks: int, timeout_s: float = 20.0) -> None:
@@ -58,10 +33,10 @@ def _release(proc: subprocess.Popen) -> None:
     stop_processes([proc])
 
 
-def _wedged(tmp_path, run) -> tuple[SessionRecorder, int]:
+def _wedged(tmp_path, one_second_sim) -> tuple[SessionRecorder, int]:
     """A `run` recorder whose writer wrote the first half of the ticks, then was SIGSTOPped
     and handed the second half (in its pipe, never written); returns it and the first half's count."""
-    profile, samples = run
+    profile, samples = one_second_sim
     half = len(samples) // 2
     recorder = SessionRecorder(tmp_path / "s", profile, "run")
     for i in range(0, half, 4):
@@ -73,8 +48,8 @@ def _wedged(tmp_path, run) -> tuple[SessionRecorder, int]:
     return recorder, half
 
 
-def test_a_killed_writer_leaves_the_counts_of_the_file(tmp_path, run):
-    recorder, half = _wedged(tmp_path, run)
+def test_a_killed_writer_leaves_the_counts_of_the_file(tmp_path, one_second_sim):
+    recorder, half = _wedged(tmp_path, one_second_sim)
     try:
         recorder.close(timeout_s=1.0, stall_s=1.0)
         recorder.finalize(exit_code=130, reason="test")
@@ -83,11 +58,11 @@ def test_a_killed_writer_leaves_the_counts_of_the_file(tmp_path, run):
     meta = json.loads((recorder.folder / "session.json").read_text())
     assert recorder.ticks == log_extent(recorder.folder).ticks == half == meta["ticks"]
     assert meta["last_tick"] == half - 1 and meta["frames"] == half
-    assert meta["recorder_error"] and meta["faults"]["recorder.lost"] == len(run[1]) - half
+    assert meta["recorder_error"] and meta["faults"]["recorder.lost"] == len(one_second_sim[1]) - half
 
 
-def test_abandon_ends_the_wait_for_the_writers_result(tmp_path, run):
-    recorder, half = _wedged(tmp_path, run)
+def test_abandon_ends_the_wait_for_the_writers_result(tmp_path, one_second_sim):
+    recorder, half = _wedged(tmp_path, one_second_sim)
     threading.Timer(0.5, recorder.abandon).start()  # as the second Ctrl-C's handler does
     t0 = time.monotonic()
     try:

@@ -18,8 +18,6 @@ import pytest
 from labctl.session import writer as session_writer
 from labctl.session.reader import read_session
 from labctl.session.recorder import SessionRecorder
-from labctl.sim.experiment import SimulatedLab
-from tests.conftest import load
 
 REAL_WRITER_THEN = """\
 import os, sys
@@ -30,28 +28,6 @@ from labctl.session import writer
 writer.main(sys.argv[-1:])
 """
 """A stand-in that writes the log as the real writer does, then sends ``out`` its own reply."""
-
-
-class _Collect:
-    def __init__(self) -> None:
-        self.samples: list = []
-
-    def consume(self, samples, dropped) -> None:
-        self.samples += samples
-
-    def write_truth(self, *args) -> None:
-        pass
-
-
-@pytest.fixture(scope="module")
-def run():
-    profile = load("paper-exp1-adrc", duration_s=1.0)
-    sink = _Collect()
-    lab = SimulatedLab(profile, sink)  # type: ignore[arg-type]
-    for k in range(profile.n_ticks()):
-        lab.step(k)
-    lab.flush()
-    return profile, sink.samples
 
 
 def _stand_in(tmp_path: Path, monkeypatch, body: str) -> None:
@@ -93,8 +69,8 @@ CLOSE_BOUND_S = 40.0
 MEMORY_BOUND = 16 * session_writer.RESULT_LIMIT + (8 << 20)
 
 
-def test_a_writer_that_never_reads_and_floods_its_result_channel(tmp_path, monkeypatch, run):
-    profile, samples = run
+def test_a_writer_that_never_reads_and_floods_its_result_channel(tmp_path, monkeypatch, one_second_sim):
+    profile, samples = one_second_sim
     monkeypatch.setattr(session_writer, "GARBAGE_GRACE_S", 1.0)  # default 10 s
     _stand_in(tmp_path, monkeypatch, """\
         import os
@@ -116,8 +92,8 @@ def test_a_writer_that_never_reads_and_floods_its_result_channel(tmp_path, monke
     assert meta["recorder_error"]  # it wrote no log: said, not claimed as recorded
 
 
-def test_a_writer_that_floods_its_result_channel_while_writing_keeps_every_tick(tmp_path, monkeypatch, run):
-    profile, samples = run
+def test_a_writer_that_floods_its_result_channel_while_writing_keeps_every_tick(tmp_path, monkeypatch, one_second_sim):
+    profile, samples = one_second_sim
     _stand_in(tmp_path, monkeypatch, """\
         import os, sys, threading
         from labctl.session import writer
@@ -146,8 +122,8 @@ def test_a_writer_that_floods_its_result_channel_while_writing_keeps_every_tick(
     b"null\n",
     b'{"ticks": 1e400, "frames": 0, "first_tick": 0, "last_tick": 0, "lost": 0, "write_error": ""}\n',
 ], ids=["binary-8MiB", "3MiB-then-counts", "lying-counts", "missing-keys", "a-list", "null", "overflow"])
-def test_a_garbled_reply_is_counted_and_every_written_tick_kept(tmp_path, monkeypatch, run, reply):
-    profile, samples = run
+def test_a_garbled_reply_is_counted_and_every_written_tick_kept(tmp_path, monkeypatch, one_second_sim, reply):
+    profile, samples = one_second_sim
     payload = tmp_path / "reply.bin"
     payload.write_bytes(reply)
     _stand_in(tmp_path, monkeypatch, REAL_WRITER_THEN + f"""\
@@ -166,8 +142,8 @@ while data:
     assert "recorder_error" not in session.meta  # the log is whole: nothing was lost
 
 
-def test_the_real_writers_reply_is_taken_as_it_is(tmp_path, run):
-    profile, samples = run
+def test_the_real_writers_reply_is_taken_as_it_is(tmp_path, one_second_sim):
+    profile, samples = one_second_sim
     recorder, _ = _record(tmp_path, profile, samples)
     recorder.finalize(exit_code=0, reason="test")
     session = read_session(tmp_path / "s")
@@ -181,13 +157,13 @@ def read_session_meta(folder: Path) -> dict:
     return json.loads((folder / "session.json").read_text())
 
 
-def test_a_lossless_recorder_gives_up_on_a_writer_that_takes_nothing(tmp_path, monkeypatch, run):
+def test_a_lossless_recorder_gives_up_on_a_writer_that_takes_nothing(tmp_path, monkeypatch, one_second_sim):
     """Simulation and replay wait for their writer, but not for ever: a writer that reads nothing
     ends the recording with an error after LOSSLESS_STALL_S without progress (a SIGSTOPped writer
     held a 300 s labctl sim idle for over 80 s)."""
     from labctl.session import recorder as session_recorder
 
-    profile, samples = run
+    profile, samples = one_second_sim
     monkeypatch.setattr(session_recorder, "LOSSLESS_STALL_S", 0.5)
     monkeypatch.setattr(session_writer, "GARBAGE_GRACE_S", 1.0)
     _stand_in(tmp_path, monkeypatch, """\
