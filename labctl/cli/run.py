@@ -36,6 +36,7 @@ from labctl.cli.conventions import examples
 from labctl.errors import LabctlError, ProfileError
 from labctl.runtime.clock import TimerMode
 from labctl.runtime.keepawake import KeepAwakeMode
+from labctl.runtime.placement import move_off_tick
 
 if TYPE_CHECKING:
     from labctl.metrics import RobotMetrics
@@ -217,7 +218,7 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
             status_period_s=0.5 if live else 5.0, keyboard=keyboard and not virtual, on_event=event,
             telemetry=consumers, context=context, **extra,
         )
-        start_placed(started, keep_cpu_awake, virtual, rerun_sink)
+        start_placed(started, keep_cpu_awake, virtual, rerun_sink, recorder.writer_pid)
     except BaseException as exc:  # a start-up failure or signal: what started is closed, the session says why
         started.close()
         end_session_early(recorder, exc)
@@ -236,13 +237,17 @@ def run_command(profile, duration, dry_run, virtual, out, realtime_priority, key
     exit_clear_of_abandoned_calls(code)
 
 
-def start_placed(started: contextlib.ExitStack, keep_cpu_awake: KeepAwakeMode, virtual: bool, rerun_sink) -> None:
+def start_placed(started: contextlib.ExitStack, keep_cpu_awake: KeepAwakeMode, virtual: bool, rerun_sink,
+                 session_writer: int | None = None) -> None:
     """The tick's CPU placement first (``--keep-cpu-awake``: this thread pinned, a spinner there),
-    then the Rerun writer, which reads that placement when it starts and moves off the tick's CPU
-    (:func:`labctl.telemetry.rerun.child.writer_cpus`); both closed by ``started``."""
+    then the session writer (pid ``session_writer``, started before) moved off the tick's CPU, then
+    the Rerun writer, which reads that placement when it starts and moves off it by itself
+    (:func:`labctl.runtime.placement.writer_cpus`); the spinner and the Rerun writer closed by ``started``."""
     awake = keep_awake(keep_cpu_awake, virtual)
     if awake is not None:
         started.callback(awake.stop)
+        if session_writer is not None:
+            move_off_tick(session_writer)
     if rerun_sink is not None:
         rerun_sink.start()
 

@@ -229,10 +229,16 @@ class SessionRecorder:
             inline = kind in IN_PROCESS_KINDS if in_process is None else in_process
             self._inline = LogWriter(self.folder, self.origin_ns, view, chunked) if inline else None
             self._proc = None if inline else _start_writer(self.folder, {"origin_ns": self.origin_ns, "view": view,
-                                                                         "chunked": chunked})
+                                                                         "chunked": chunked,
+                                                                         "niced": kind in REALTIME_KINDS})
         except OSError as exc:
             raise SessionError(f"cannot write session folder {self.folder}: {exc.strerror or exc}") from None
         self._pipe = -1 if self._proc is None else self._proc.stdin.fileno()  # type: ignore[union-attr]
+
+    @property
+    def writer_pid(self) -> int | None:
+        """The writer process's pid (``labctl run`` moves it off the tick's CPU), None when written in process."""
+        return None if self._proc is None else self._proc.pid
 
     def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
         """Pack a batch (frames, ticks, events) into one block for the writer; never blocks a

@@ -4,9 +4,10 @@
 simulation's loop); all it does there is turn each tick into plain dicts and tuples, pack a
 block of them with :mod:`marshal` and hand the block to this process through a pipe. This
 process (``python -m labctl.session.writer FOLDER``, its parameters as one JSON line on
-stdin) decodes each block, writes its messages into ``log.mcap`` (JSON, orjson), adds the
-Foxglove views and flushes the file after every block, so a SIGKILLed run loses at most the
-blocks still in the pipe. The log is streamed (unchunked), or with ``chunked`` (simulation:
+stdin) runs SCHED_OTHER (with ``niced``, a real-time run's, also niced as the Rerun writer:
+:mod:`labctl.runtime.placement`), decodes each block, writes its messages into ``log.mcap``
+(JSON, orjson), adds the Foxglove views and flushes the file after every block, so a
+SIGKILLed run loses at most the blocks still in the pipe. The log is streamed (unchunked), or with ``chunked`` (simulation:
 blocks of 200 ticks) written chunked (zstd) as it goes, each block ending its last chunk before
 the flush — the same crash safety, and no rewrite when the run ends. On end of input (the
 recorder closed, or its process died) it ends the MCAP file (summary, footer) and prints its
@@ -322,14 +323,12 @@ def main(argv: list[str]) -> int:
     """The writer process: parameters as the first line of stdin, then blocks until end of input."""
     import signal
 
+    from labctl.runtime.placement import WRITER_NICE, yield_cpu
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the recorder's process decides when the log ends
-    if hasattr(os, "sched_setscheduler"):
-        try:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # never compete with the tick
-        except OSError:
-            pass
     stdin = sys.stdin.buffer
     params = json.loads(stdin.readline())
+    yield_cpu(WRITER_NICE if params.get("niced") else 0)  # never compete with the tick (no thread made yet)
     writer = LogWriter(Path(argv[0]), int(params["origin_ns"]), params["view"], bool(params.get("chunked")))
     try:
         for segments in read_blocks(stdin):

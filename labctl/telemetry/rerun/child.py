@@ -21,36 +21,24 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from labctl.runtime.placement import WRITER_NICE, writer_cpus  # noqa: F401  (the writer's placement, shared)
 from labctl.telemetry.rerun import wire
 from labctl.telemetry.rerun.blueprint import make_blueprint
 from labctl.telemetry.rerun.target import RerunTarget
 from labctl.telemetry.rerun.viewer import SPAWN_WAIT_S, ViewerError, spawn_viewer
 from labctl.telemetry.rerun.writer import RerunWriter
 
-WRITER_NICE = 10
-"""Niceness the writer adds to itself, all its threads included (numpy's BLAS thread, rerun's
-encoder, file and gRPC threads): telemetry yields the CPU to the control loop."""
-ENTRY = ("import os, sys\n"
-         "try:\n    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\nexcept (OSError, AttributeError):\n"
-         "    pass\n"
-         f"try:\n    os.nice({WRITER_NICE})\nexcept OSError:\n    pass\n"
-         "try:\n    os.sched_setaffinity(0, {int(c) for c in sys.argv[2].split(',')})\n"
-         "except (IndexError, ValueError, OSError, AttributeError):\n    pass\n"
+ENTRY = ("import sys\n"
+         "from labctl.runtime.placement import yield_cpu\n"
+         "try:\n    cpus = {int(c) for c in sys.argv[2].split(',')}\nexcept (IndexError, ValueError):\n    cpus = None\n"
+         "yield_cpu(cpus=cpus)\n"
          "from labctl.telemetry.rerun.child import writer_process_main; writer_process_main(sys.argv[1:2])")
-"""The ``python -c`` code that runs the writer process (``FD [CPUS]``), before any import starts
-a thread (Linux scheduling and nice are per thread; threads inherit them when they are made):
-back to SCHED_OTHER — a writer started by a SCHED_FIFO tick thread (``labctl run`` takes
-SCHED_FIFO before it starts Rerun) inherits SCHED_FIFO at the tick's priority, where nice
-counts for nothing and a flush holds the tick's CPU until it blocks — then nice, then onto
-the CPUs ``CPUS`` (comma list; :func:`writer_cpus`) when given."""
-
-
-def writer_cpus(tick: set[int], online: int) -> set[int]:
-    """CPUs for the writer: all ``online`` CPUs but those of a tick thread pinned to fewer (the
-    keep-awake pin, :mod:`labctl.runtime.keepawake`), so the writer never shares its CPU; the
-    empty set (leave it where it is) when the tick may run anywhere. CPUs outside the process's
-    cpuset are ignored by the kernel; none allowed at all leaves the writer where it is."""
-    return set(range(online)) - tick
+"""The ``python -c`` code that runs the writer process (``FD [CPUS]``), placed before any import
+starts a thread (Linux scheduling and nice are per thread; threads inherit them when they are made;
+:func:`labctl.runtime.placement.yield_cpu`): back to SCHED_OTHER — a writer started by a SCHED_FIFO
+tick thread (``labctl run`` takes SCHED_FIFO before it starts Rerun) inherits SCHED_FIFO at the
+tick's priority, where nice counts for nothing and a flush holds the tick's CPU until it blocks —
+then ``WRITER_NICE``, then onto the CPUs ``CPUS`` (comma list; :func:`writer_cpus`) when given."""
 
 
 def make_sinks(target: RerunTarget) -> tuple[list, Optional[str], Optional[str]]:

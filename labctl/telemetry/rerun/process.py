@@ -23,9 +23,10 @@ from array import array
 from collections import deque
 from typing import TYPE_CHECKING, Mapping, Optional
 
+from labctl.runtime.placement import writer_cpus
 from labctl.telemetry import TelemetrySample
 from labctl.telemetry.rerun import wire
-from labctl.telemetry.rerun.child import ENTRY, writer_cpus
+from labctl.telemetry.rerun.child import ENTRY
 from labctl.telemetry.rerun.layout import RunLayout, event_tuple, fault_sample, pack_sample, wall_offset
 from labctl.telemetry.rerun.target import RerunTarget
 
