@@ -151,9 +151,10 @@ async def run_agent(profile: Profile, robots: list[str] | str, clock, session_ro
         tick_hooks=[lambda k: daemon.request_stop(*end) if (end := node.end_reason(time.monotonic())) else None],
         preflight_checks=[StartWait(node, lambda reason, code: daemon.request_stop(reason, code))] if wait else None,
         open_extra=node.announce,
-        start_at=(lambda: _tick_zero(node, profile.tick_s)) if wait else None,
+        start_at=(lambda: _tick_zero(node, profile.tick_s)) if wait else None, merge_out=node.note_tick,
     )
     node.has_state = lambda robot: robot in daemon.tick.state
+    node.holding = daemon.tick.supervisor.holding_robots
     try:
         await node.open_session(profile.drivers.preflight_timeout_s)
         if on_bus_open is not None:

@@ -3,7 +3,7 @@
 | key | who | payload |
 |---|---|---|
 | ``labctl/<lab>/agent/<robot>/alive`` | each agent | liveliness token |
-| ``labctl/<lab>/agent/<robot>/telemetry`` | each agent, every tick | JSON: robot, tick, t, hlc (Zenoh HLC, ns), lateness, compute, applied [v, ω], u, e, z_hat, meas, ref, status, sat, stopped (reasons: bus stops and the supervisor's, resume hold included), pose [x, y, θ] |
+| ``labctl/<lab>/agent/<robot>/telemetry`` | each agent, every tick | JSON: robot, tick, t, hlc (Zenoh HLC, ns), lateness, compute, applied [v, ω], u, e, z_hat, meas, ref, status, sat, stopped (reasons: bus stops and the supervisor's, resume hold included), holding (true while in its resume hold: no reason left; not in batches), pose [x, y, θ] |
 | ``labctl/<lab>/agent/<robot>/batch`` | an agent process of several robots, every tick | JSON: {"batch": [telemetry, …]}: the telemetry messages of its robots that no other agent process follows, ``<robot>`` the first (one put and one receive per tick instead of one per robot) |
 | ``labctl/<lab>/control`` | the supervisor | JSON: {"run": bool, "reason": str} — start / stop of the experiment |
 
@@ -242,9 +242,11 @@ def undeclare_all(declared: list[Any]) -> None:
     declared.clear()
 
 
-def telemetry_payload(robot: str, hlc: int, sample) -> dict[str, Any]:
+def telemetry_payload(robot: str, hlc: int, sample, holding: bool | None = None) -> dict[str, Any]:
     """One robot's part of an agent tick (a TelemetrySample of its own daemon) as its telemetry
-    message: only that robot's command, pose and stop reasons."""
+    message: only that robot's command, pose and stop reasons; ``holding``: it is in its resume
+    hold this tick (listed stopped with the reasons of its stop, none of them holds any more),
+    given on a robot's own key (another agent process follows it), not in batches."""
     out = sample.out
     res = out.results.get(robot)
     pose = out.fresh.get(robot)
@@ -260,6 +262,8 @@ def telemetry_payload(robot: str, hlc: int, sample) -> dict[str, Any]:
         "pose": None if pose is None else [pose[0], pose[1], pose[2]],
         "stopped": sorted({*filter(None, [(sample.extra_stops or {}).get(robot)]), *out.stopped.get(robot, ())}),
     }
+    if holding is not None:
+        payload["holding"] = holding
     if res is not None:
         o = res.output
         payload.update(
@@ -269,9 +273,9 @@ def telemetry_payload(robot: str, hlc: int, sample) -> dict[str, Any]:
     return payload
 
 
-def encode_telemetry(robot: str, hlc: int, sample) -> bytes:
+def encode_telemetry(robot: str, hlc: int, sample, holding: bool | None = None) -> bytes:
     """:func:`telemetry_payload` as the payload of ``agent/<robot>/telemetry``."""
-    return orjson.dumps(telemetry_payload(robot, hlc, sample))
+    return orjson.dumps(telemetry_payload(robot, hlc, sample, holding))
 
 
 def encode_batch(robots: list[str], hlc: int, sample) -> bytes:

@@ -20,6 +20,7 @@ ended silently would leave the agent to the supervisor timeout, with the wrong r
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
 import math
 import threading
@@ -110,10 +111,15 @@ class LeaderWatch:
     """When its last valid telemetry arrived [s, time.monotonic]."""
 
     def stop_reason(self, now: float, timeout_s: float) -> str | None:
-        """Why its followers must stop at ``now`` [s], None when they may move."""
+        """Why its followers must stop at ``now`` [s], None when they may move (their own resume
+        hold follows). A leader in its resume hold (``holding``) has no reason left: its followers'
+        reason goes, as in one process (:mod:`labctl.runtime.safety`), so they wait out their
+        holds with it instead of starting theirs when its hold ends (one more hold per process)."""
         if not self.alive or self.seen_at is None or now - self.seen_at > timeout_s:
             return LEADER_AGENT_LOST
         report = self.report
+        if report is not None and report.data.get("holding") is True:
+            return None
         if report is not None and JOINING in (report.data.get("stopped") or ()):
             return LEADER_JOINING
         if report is not None and report.data.get("stopped"):  # followers of a stopped robot stop
@@ -154,6 +160,11 @@ class AgentNode:
         """Robots whose telemetry goes in one message per tick (``agent/<first>/batch``): no other agent process follows them."""
         self.solo = [r for r in self.robots if r not in self.batched]
         """Robots whose telemetry goes on their own key (followed from another agent process, or alone)."""
+        self.followed = frozenset(r for r in self.robots if r in watched)
+        """Robots another agent process follows: their telemetry says when they are in their resume hold."""
+        self.holding: Callable[[], frozenset[str]] = frozenset
+        """Robots in their resume hold after the tick just run (set by run_agent: the safety supervisor's)."""
+        self._held: collections.deque[tuple[int, frozenset[str]]] = collections.deque(maxlen=self.queue_length)
         self._batch_publisher = None
         self.options = bus_options(profile)
         self.drops = DropCounter()
@@ -351,6 +362,24 @@ class AgentNode:
                 stops[robot] = reason
         return stops or None
 
+    def note_tick(self, out):
+        """After tick ``out.tick`` (on the tick, the daemon's ``merge_out``): remember which followed
+        robots are in their resume hold, for their telemetry. Nothing while no robot is stopped."""
+        if out.stopped and self.followed:
+            held = self.holding() & self.followed
+            if held:
+                self._held.append((out.tick, held))
+        return out
+
+    def _held_at(self, tick: int) -> frozenset[str]:
+        """The robots noted in their resume hold after ``tick`` (older notes are dropped: ticks come in order)."""
+        held = self._held
+        while held and held[0][0] < tick:
+            held.popleft()
+        if held and held[0][0] == tick:
+            return held.popleft()[1]
+        return frozenset()
+
     # TelemetryConsumer: publish each tick off the tick path: a robot another agent process follows
     # on its own key, the others in one batch (one put per tick instead of one per robot)
     def consume(self, samples: list[TelemetrySample], dropped: int) -> None:
@@ -360,8 +389,9 @@ class AgentNode:
         batch = self._batch_publisher
         for s in samples:
             hlc = session.new_timestamp().get_time_as_ntp64().as_nanos()
+            held = self._held_at(s.tick)
             for robot, publisher in self._publishers.items():
-                publisher.put(encode_telemetry(robot, hlc, s))
+                publisher.put(encode_telemetry(robot, hlc, s, (robot in held) if robot in self.followed else None))
             if batch is not None:
                 batch.put(encode_batch(self.batched, hlc, s))
 

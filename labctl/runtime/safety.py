@@ -345,6 +345,11 @@ class SafetySupervisor:
         """Robots currently stopped, with their reasons."""
         return dict(self.state.stopped)
 
+    def holding_robots(self) -> frozenset[str]:
+        """Robots in their resume hold after the last decide: no stop reason left, commanded
+        (0, 0) until ``resume_hold_s`` of all clear (:meth:`stopped_robots` lists them too)."""
+        return frozenset(self.state.clear_since)
+
     def rejection_counts(self) -> dict[str, int]:
         """Rejected pose samples by ``<body>.<cause>`` (``unknown_body`` alone): running totals."""
         return dict(self.poses.counts)

@@ -355,6 +355,11 @@ class ArraySafetySupervisor:
     def stopped_robots(self) -> dict[str, frozenset[str]]:
         return self.state.stopped
 
+    def holding_robots(self) -> frozenset[str]:
+        """Robots in their resume hold after the last decide, as ``SafetySupervisor.holding_robots``."""
+        names = self.names
+        return frozenset(names[i] for i in np.flatnonzero(~np.isnan(self.state.clear_since)))
+
     def rejection_counts(self) -> dict[str, int]:
         return self.poses.counts
 
