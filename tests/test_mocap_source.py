@@ -36,8 +36,10 @@ BODIES = {
 
 
 def options(**kw) -> MocapSourceOptions:
+    # connect_timeout_s: the first frame of a child starting Python on a busy machine (CI with two busy
+    # loops beside it took over 10 s once); no test here is about that timeout
     base = dict(system="mock", mock_bodies=BODIES, mock_frequency_hz=200, restart_backoff_initial_s=0.2,
-                restart_backoff_max_s=0.8)
+                restart_backoff_max_s=0.8, connect_timeout_s=60.0)
     base.update(kw)
     return MocapSourceOptions(**base)
 

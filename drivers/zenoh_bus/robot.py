@@ -544,8 +544,10 @@ class RobotProcess:
             summary = r.summary(frame, wall, cpu)
             if args.stats_out:
                 path = args.stats_out.replace("{robot}", r.name)
-                with open(path, "w") as f:
+                partial = f"{path}.partial"
+                with open(partial, "w") as f:
                     json.dump({**summary, "latencies_s": r.latencies, "received": r.received}, f)
+                os.replace(partial, path)  # a reader never sees half a file, even if this process is killed now
             print(json.dumps(summary), flush=True)
         return 0
 
