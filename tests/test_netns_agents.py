@@ -156,6 +156,14 @@ class Run:
         for robot, p in self.agents.items():
             p.wait(timeout=30)
             assert p.returncode == 0, f"agent {robot}: exit {p.returncode}: {self.stderr[robot].text()[-2000:]}"
+        for p in self.procs:  # robots write their stats at exit: give them time on a busy machine
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                pass
         stop_processes(self.procs + ([self.proxy] if self.proxy else []))
 
     def robot_commands(self, robot: str) -> list[list]:
